@@ -1,0 +1,247 @@
+"""`python -m bi3d_model <command>`: summary, export, convert, infer, synth, train, eval."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _planes(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"planes must be comma-separated numbers, got {text!r}") from None
+
+
+def cmd_summary(a: argparse.Namespace) -> int:
+    from .config import get_config
+    from .summary import summarize
+
+    print(json.dumps(summarize(get_config(a.config), a.variant, a.height, a.width), indent=2))
+    return 0
+
+
+def cmd_export(a: argparse.Namespace) -> int:
+    import torch
+
+    from .bi3d import Bi3DJoint
+    from .config import get_config
+    from .export import BundleSpec, export_bundle
+
+    if a.weights:
+        from .train import load_joint
+
+        model, ck = load_joint(a.weights)
+        if a.config and model.cfg.name != a.config:
+            print(f"error: {a.weights} holds config {model.cfg.name!r}, not {a.config!r}", file=sys.stderr)
+            return 2
+        weights = f"trained by bi3d_model train ({Path(a.weights).name}, step {ck.get('step')})"
+        licence = a.licence or "Apache-2.0 (weights trained by the bi3d-serve project on synthetic data)"
+        seed = None
+    else:
+        torch.manual_seed(a.seed)
+        model = Bi3DJoint(get_config(a.config or "small"), a.regularization)
+        weights = f"random initialisation (torch.manual_seed({a.seed}))"
+        licence = a.licence or "Apache-2.0"
+        seed = str(a.seed)
+    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "")
+    manifest = export_bundle(spec, a.out, seed_note=seed)
+    print(json.dumps({"bundle": a.out, "graphs": {k: v["file"] for k, v in manifest["graphs"].items()},
+                      "modes": manifest["modes"]}, indent=2))
+    return 0
+
+
+def cmd_convert(a: argparse.Namespace) -> int:
+    from .config import get_config
+    from .convert import ConversionError, convert
+
+    try:
+        manifest = convert(a.binary, a.continuous, a.out, get_config(a.config), a.name)
+    except ConversionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"bundle": a.out, "modes": manifest["modes"], "shared_trunk": manifest["shared_trunk"]}, indent=2))
+    return 0
+
+
+def cmd_infer(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .pipeline import Bundle, load_image
+    from .planes import PlaneError
+
+    b = Bundle(a.bundle, threads=a.threads)
+    left, right = load_image(a.left), load_image(a.right)
+    kw: dict = {}
+    if a.mode == "binary":
+        if a.disparity is None:
+            print("error: binary mode needs --disparity", file=sys.stderr)
+            return 2
+        kw["disparity"] = a.disparity
+    elif a.mode == "quantized":
+        if a.planes is None and a.levels is None:
+            print("error: quantized mode needs --levels or --planes", file=sys.stderr)
+            return 2
+        kw["levels"], kw["planes"] = a.levels, a.planes
+    elif a.mode == "selective":
+        if a.min is None or a.max is None:
+            print("error: selective mode needs --min and --max", file=sys.stderr)
+            return 2
+        kw["min"], kw["max"] = a.min, a.max
+    try:
+        r = b.infer(a.mode, left, right, **kw)
+    except (PlaneError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = r.confidence if a.mode == "binary" else r.disparity
+    np.save(a.out, np.ascontiguousarray(out, dtype=np.float32))
+    if a.labels:
+        np.save(a.labels, r.labels)
+    print(json.dumps({"mode": r.mode, "planes": r.planes, "shape": list(out.shape),
+                      "timings_ms": {k: round(v, 2) for k, v in r.timings_ms.items()}}))
+    return 0
+
+
+def cmd_synth(a: argparse.Namespace) -> int:
+    import numpy as np
+    from PIL import Image
+
+    from .synth import SceneGenerator
+    from .train import VALIDATION_SEED
+
+    gen = SceneGenerator(a.height, a.width, a.max_disparity)
+    out = Path(a.out)
+    start = VALIDATION_SEED + a.offset if a.held_out else a.offset
+    for i in range(a.count):
+        seed = start + i
+        s = gen.sample(seed)
+        d = out / f"synth_{seed}"
+        d.mkdir(parents=True, exist_ok=True)
+        Image.fromarray((s["left"] * 255).round().astype(np.uint8)).save(d / "left.png")
+        Image.fromarray((s["right"] * 255).round().astype(np.uint8)).save(d / "right.png")
+        np.save(d / "disp.npy", s["disparity"].astype(np.float32))
+        (d / "meta.json").write_text(json.dumps({"source": "bi3d_model.synth", "seed": seed,
+                                                 "height": a.height, "width": a.width}) + "\n")
+    print(json.dumps({"out": str(out), "count": a.count, "first_seed": start}))
+    return 0
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    from .train import Recipe, train
+
+    r = Recipe()
+    for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
+              "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
+              "continuous_samples", "full_range_every"):
+        v = getattr(a, k, None)
+        if v is not None:
+            setattr(r, k, v)
+    if a.crop:
+        r.crop_height, r.crop_width = (int(x) for x in a.crop.lower().split("x"))
+    result = train(r, a.out, resume=a.resume, progress=not a.no_progress)
+    print(json.dumps({"step": result["step"], "best": result["best"]}, default=str))
+    return 0
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from .evaluate import evaluate_command
+
+    return evaluate_command(a)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bi3d_model", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("summary", help="parameter counts and MACs per module")
+    s.add_argument("--config", default="paper")
+    s.add_argument("--variant", default="binary", choices=["binary", "continuous2d", "continuous3d"])
+    s.add_argument("--height", type=int, default=576)
+    s.add_argument("--width", type=int, default=960)
+    s.set_defaults(func=cmd_summary)
+
+    s = sub.add_parser("export", help="export a bundle (random init unless --weights)")
+    s.add_argument("--config", default=None, help="paper, small or tiny (default small; taken from --weights)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--weights", help="a bi3d_model training checkpoint (NVlabs checkpoints: use convert)")
+    s.add_argument("--regularization", default="2d", choices=["2d", "3d"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--name")
+    s.add_argument("--description")
+    s.add_argument("--licence")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")
+    s.add_argument("--binary")
+    s.add_argument("--continuous")
+    s.add_argument("--out", required=True)
+    s.add_argument("--config", default="paper")
+    s.add_argument("--name")
+    s.set_defaults(func=cmd_convert)
+
+    s = sub.add_parser("infer", help="run one mode of a bundle on a stereo pair, write float32 HxW .npy")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--left", required=True)
+    s.add_argument("--right", required=True)
+    s.add_argument("--mode", required=True, choices=["binary", "quantized", "selective", "full"])
+    s.add_argument("--disparity", type=float)
+    s.add_argument("--levels", type=int)
+    s.add_argument("--planes", type=_planes)
+    s.add_argument("--min", type=float)
+    s.add_argument("--max", type=float)
+    s.add_argument("--out", required=True)
+    s.add_argument("--labels", help="also write the labels (.npy uint8): quantized level / selective 0,1,2")
+    s.add_argument("--threads", type=int, default=None)
+    s.set_defaults(func=cmd_infer)
+
+    s = sub.add_parser("synth", help="write generated pairs in the dev-pair layout")
+    s.add_argument("--out", required=True)
+    s.add_argument("--count", type=int, default=8)
+    s.add_argument("--height", type=int, default=384)
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--max-disparity", type=float, default=192.0)
+    s.add_argument("--offset", type=int, default=0)
+    s.add_argument("--held-out", action="store_true", help="use the validation seed range (never trained on)")
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("train", help="train a joint (binary + continuous) model on synthetic stereo")
+    s.add_argument("--out", required=True)
+    s.add_argument("--config")
+    s.add_argument("--regularization", choices=["2d", "3d"])
+    s.add_argument("--steps", type=int)
+    s.add_argument("--batch", type=int)
+    s.add_argument("--crop", help="HxW, multiples of 96")
+    s.add_argument("--lr", type=float)
+    s.add_argument("--seed", type=int)
+    s.add_argument("--threads", type=int)
+    s.add_argument("--workers", type=int)
+    s.add_argument("--planes-per-sample", type=int)
+    s.add_argument("--continuous-samples", type=int)
+    s.add_argument("--full-range-every", type=int)
+    s.add_argument("--validate-every", type=int)
+    s.add_argument("--validation-scenes", type=int)
+    s.add_argument("--patience", type=int)
+    s.add_argument("--checkpoint-every", type=int)
+    s.add_argument("--max-hours", type=float)
+    s.add_argument("--resume", action="store_true")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("eval", help="evaluate a bundle (and StereoSGBM) on folders of pairs")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--pairs", required=True, action="append", help="a folder of pair folders (repeatable)")
+    s.add_argument("--json", help="write the results here")
+    s.add_argument("--threads", type=int, default=None)
+    s.add_argument("--no-sgbm", action="store_true")
+    s.add_argument("--write-metrics", action="store_true", help="store the summary in the bundle's manifest")
+    s.add_argument("--metrics-key", help="name of this evaluation in manifest metrics (default: folder name)")
+    s.set_defaults(func=cmd_eval)
+
+    a = p.parse_args(argv)
+    return int(a.func(a))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

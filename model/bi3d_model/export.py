@@ -1,0 +1,295 @@
+"""Export the serving graphs as ONNX and write the bundle (`manifest.json` + `*.onnx`).
+
+The manifest is the contract with the Rust server: graph files and their input/output names and shapes,
+normalisation, padding, feature stride, max disparity, plane step and range rules of each head, modes,
+provenance and metrics. Nothing about a model is known to the server unless it is written here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import onnx
+import torch
+
+from .bi3d import Bi3DBinary, Bi3DContinuous, Bi3DJoint, count_parameters
+from .config import ModelConfig
+from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
+from .serving import FeatNetGraph, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+
+OPSET = 17
+
+
+@dataclass
+class BundleSpec:
+    """What goes into a bundle: a binary model and/or a continuous model.
+
+    When both share the same FeatNet and SegNet objects the bundle gets one trunk; otherwise (the public
+    checkpoints) each head gets its own trunk and the manifest says so.
+    """
+
+    cfg: ModelConfig
+    binary: Bi3DBinary | None
+    continuous: Bi3DContinuous | None
+    name: str
+    weights: str
+    licence: str
+    description: str = ""
+
+    @staticmethod
+    def from_joint(model: Bi3DJoint, name: str, weights: str, licence: str, description: str = "") -> "BundleSpec":
+        return BundleSpec(model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description)
+
+    @property
+    def shared_trunk(self) -> bool:
+        return (
+            self.binary is not None
+            and self.continuous is not None
+            and self.binary.featnet is self.continuous.featnet
+            and self.binary.segnet is self.continuous.segnet
+        )
+
+
+def _io(model: onnx.ModelProto) -> dict[str, list[dict[str, Any]]]:
+    def describe(values) -> list[dict[str, Any]]:
+        out = []
+        for v in values:
+            t = v.type.tensor_type
+            dims: list[Any] = []
+            for d in t.shape.dim:
+                dims.append(d.dim_param if d.dim_param else int(d.dim_value))
+            out.append({"name": v.name, "dtype": onnx.helper.tensor_dtype_to_np_dtype(t.elem_type).name, "shape": dims})
+        return out
+
+    init = {i.name for i in model.graph.initializer}
+    return {"inputs": describe([i for i in model.graph.input if i.name not in init]), "outputs": describe(model.graph.output)}
+
+
+def _export(
+    module: torch.nn.Module,
+    args: tuple,
+    path: Path,
+    inputs: list[str],
+    outputs: list[str],
+    axes: dict,
+    fixed: dict[str, dict[int, int]] | None = None,
+) -> dict:
+    """Export one graph; `fixed` pins output dims the tracer could not prove constant (e.g. a channel of 1)."""
+    module.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with torch.no_grad():
+            torch.onnx.export(
+                module,
+                args,
+                str(path),
+                input_names=inputs,
+                output_names=outputs,
+                dynamic_axes=axes,
+                opset_version=OPSET,
+                do_constant_folding=True,
+                dynamo=False,
+            )
+    model = onnx.load(str(path))
+    if fixed:
+        for out_value in model.graph.output:
+            for axis, value in fixed.get(out_value.name, {}).items():
+                out_value.type.tensor_type.shape.dim[axis].dim_value = value
+        onnx.save(model, str(path))
+    onnx.checker.check_model(model)
+    info = _io(model)
+    info["file"] = path.name
+    info["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    info["bytes"] = path.stat().st_size
+    return info
+
+
+def _example(cfg: ModelConfig) -> tuple[int, int]:
+    """Smallest legal image size: export traces here and tests check other sizes."""
+    m = cfg.min_input_size
+    return m, m + cfg.pad_multiple
+
+
+def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str | None = None) -> dict[str, Any]:
+    cfg = spec.cfg
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.onnx"):
+        old.unlink()
+    hh, ww = _example(cfg)
+    s = cfg.feature_stride
+    h, w = hh // s, ww // s
+    c = cfg.feat_channels
+    img = torch.randn(1, 3, hh, ww)
+    graphs: dict[str, dict] = {}
+    trunks: dict[str, dict[str, str]] = {}
+    shared = spec.shared_trunk
+
+    def trunk(kind: str, featnet, featnethr, segnet) -> None:
+        suffix = "" if shared else f"_{kind}"
+        fname, sname = f"featnet{suffix}", f"segnet{suffix}"
+        if fname not in graphs:
+            outs = ["left_features", "right_features"] + (["left_guide"] if featnethr is not None else [])
+            axes = {
+                "left": {0: "R", 2: "H", 3: "W"},
+                "right": {0: "R", 2: "H", 3: "W"},
+                "left_features": {0: "R", 2: "h", 3: "w"},
+                "right_features": {0: "R", 2: "h", 3: "w"},
+                "left_guide": {0: "R", 2: "H", 3: "W"},
+            }
+            graphs[fname] = _export(
+                FeatNetGraph(featnet, featnethr), (img, img.clone()), out / f"{fname}.onnx", ["left", "right"], outs, axes
+            )
+            graphs[fname]["stage"] = "featnet"
+            feats = torch.randn(2, c, h, w)
+            planes = torch.tensor([0, 1, 1], dtype=torch.int64), torch.tensor([0, 5, cfg.max_shift], dtype=torch.int64)
+            axes = {
+                "left_features": {0: "R", 2: "h", 3: "w"},
+                "right_features": {0: "R", 2: "h", 3: "w"},
+                "plane_request": {0: "P"},
+                "plane_shift": {0: "P"},
+                "logits": {0: "P", 2: "h", 3: "w"},
+            }
+            graphs[sname] = _export(
+                SegNetGraph(segnet, cfg.max_shift),
+                (feats, torch.randn(2, c, h, w), *planes),
+                out / f"{sname}.onnx",
+                ["left_features", "right_features", "plane_request", "plane_shift"],
+                ["logits"],
+                axes,
+            )
+            graphs[sname]["stage"] = "segnet"
+        trunks[kind] = {"featnet": fname, "segnet": sname}
+
+    heads: dict[str, dict[str, Any]] = {}
+    modes: list[str] = []
+    if spec.binary is not None:
+        b = spec.binary
+        trunk("binary", b.featnet, b.featnethr, b.segnet)
+        axes = {
+            "logits": {0: "P", 2: "h", 3: "w"},
+            "left_guide": {0: "R", 2: "H", 3: "W"},
+            "plane_request": {0: "P"},
+            "confidence": {0: "P", 2: "H", 3: "W"},
+        }
+        graphs["segrefine"] = _export(
+            SegRefineGraph(b.refinenet),
+            (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels, hh, ww), torch.tensor([0, 1, 1])),
+            out / "segrefine.onnx",
+            ["logits", "left_guide", "plane_request"],
+            ["confidence"],
+            axes,
+        )
+        graphs["segrefine"]["stage"] = "segrefine"
+        heads["binary"] = {
+            "trunk": "binary",
+            "graph": "segrefine",
+            "plane_step": s,
+            "min_disparity": 0,
+            "max_disparity": cfg.max_disparity,
+            "output": "confidence of 'closer than the plane' at full padded resolution",
+        }
+        modes += ["binary", "quantized"]
+    if spec.continuous is not None:
+        m = spec.continuous
+        featnethr = None
+        if shared and spec.binary is not None:
+            featnethr = spec.binary.featnethr
+        trunk("continuous", m.featnet, featnethr, m.segnet)
+        three_d = m.regularization == "3d"
+        n = cfg.regnet_plane_multiple + 1 if three_d else 5
+        args: tuple = (torch.randn(1, n, h, w), img, torch.tensor([6.0]))
+        names = ["logits", "left_image", "d_min"]
+        axes = {
+            "logits": {0: "R", 1: "N", 2: "h", 3: "w"},
+            "left_image": {0: "R", 2: "H", 3: "W"},
+            "d_min": {0: "R"},
+            "left_features": {0: "R", 2: "h", 3: "w"},
+            "disparity": {0: "R", 2: "H", 3: "W"},
+            "confidence_min": {0: "R", 2: "H", 3: "W"},
+            "confidence_max": {0: "R", 2: "H", 3: "W"},
+        }
+        if three_d:
+            graph = RegNet3DGraph(cfg, m.refinenet, m.refinenet3d)
+            args = args + (torch.randn(1, c, h, w),)
+            names.append("left_features")
+        else:
+            graph = RegNet2DGraph(cfg, m.refinenet, None)
+        graphs["regnet"] = _export(
+            graph,
+            args,
+            out / "regnet.onnx",
+            names,
+            ["disparity", "confidence_min", "confidence_max"],
+            axes,
+            fixed={k: {1: 1} for k in ("disparity", "confidence_min", "confidence_max")},
+        )
+        graphs["regnet"]["stage"] = "regnet"
+        step_multiple = cfg.regnet_plane_multiple * s if three_d else s
+        heads["continuous"] = {
+            "trunk": "continuous",
+            "graph": "regnet",
+            "regularization": m.regularization,
+            "plane_step": s,
+            # (d_max - d_min) must be a multiple of this; RegNet3D halves the plane axis 4 times.
+            "range_multiple": step_multiple,
+            "min_disparity": 0,
+            "max_disparity": cfg.max_disparity,
+            "output": "disparity px (AUC + DispRefine), clamped to [d_min - 0.5, d_max + 0.5]",
+        }
+        modes += ["selective", "full"]
+
+    params: dict[str, int] = {}
+    if spec.binary is not None:
+        params["binary"] = count_parameters(spec.binary)
+    if spec.continuous is not None:
+        params["continuous"] = count_parameters(spec.continuous)
+
+    manifest: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "name": spec.name,
+        "description": spec.description,
+        "opset": OPSET,
+        "input": {
+            "color": "RGB",
+            "layout": "NCHW",
+            "dtype": "float32",
+            "scale": "divide by the pixel type's maximum (255 or 65535)",
+            "mean": [0.5, 0.5, 0.5],
+            "std": [0.5, 0.5, 0.5],
+            "pad": {
+                "multiple": cfg.pad_multiple,
+                "side": "top_left",
+                "value": 0.0,
+                "min_height": cfg.min_input_size,
+                "min_width": cfg.min_input_size,
+            },
+        },
+        "feature_stride": s,
+        "feature_channels": c,
+        "max_disparity": cfg.max_disparity,
+        "max_shift": cfg.max_shift,
+        "shared_trunk": shared,
+        "graphs": graphs,
+        "trunks": trunks,
+        "heads": heads,
+        "modes": modes,
+        "architecture": {"config": cfg.to_dict(), "parameters": params},
+        "provenance": {
+            "config": cfg.name,
+            "weights": spec.weights,
+            "licence": spec.licence,
+            "exporter": f"torch {torch.__version__} torch.onnx (TorchScript), opset {OPSET}",
+        },
+        "metrics": {},
+    }
+    if seed_note:
+        manifest["provenance"]["seed"] = seed_note
+    write_manifest(out, manifest)
+    return manifest

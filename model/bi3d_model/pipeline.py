@@ -1,0 +1,261 @@
+"""Reference pipeline over a bundle, on ONNX Runtime: the same graphs the server runs, for all four modes.
+
+Used by the tests (the server must match it within 1e-3), by evaluation and by `infer`. Mode definitions
+follow DESIGN.md exactly:
+- binary: C_d = P(disparity > d); mask = C_d >= 0.5.
+- quantized (planes d_1 < ... < d_N): S_i = C_{d_i}; prepend ones (d = 0), append zeros (d = max);
+  F = 1 - S; bin probabilities F_{i+1} - F_i; label = argmax; disparity = bin midpoint.
+- selective [d_min, d_max]: continuous disparity in range; pixels whose confidence never crosses 0.5 are
+  labelled closer (C >= 0.5 throughout) or farther (C < 0.5 throughout) and get no disparity (NaN).
+- full: selective over [0, max_disparity]; every pixel gets a disparity.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+
+from .manifest import read_manifest
+from .planes import PlaneRules, bin_midpoints
+
+LABEL_FARTHER = 0
+LABEL_IN_RANGE = 1
+LABEL_CLOSER = 2
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Any PNG/JPEG (8/16-bit, gray/RGB/RGBA) -> float32 RGB [H,W,3] in [0,1]."""
+    img = Image.open(path)
+    arr = np.asarray(img)
+    if arr.dtype == np.uint16 or img.mode.startswith("I;16") or img.mode == "I":
+        a = arr.astype(np.float32) / 65535.0
+    elif arr.dtype == np.uint8:
+        a = arr.astype(np.float32) / 255.0
+    elif arr.dtype == bool:
+        a = arr.astype(np.float32)
+    else:
+        raise ValueError(f"{path}: unsupported pixel type {arr.dtype} ({img.mode})")
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    elif a.shape[2] == 2:  # gray + alpha
+        a = np.repeat(a[:, :, :1], 3, axis=2)
+    elif a.shape[2] == 4:
+        a = a[:, :, :3]
+    return np.ascontiguousarray(a)
+
+
+@dataclass
+class Prepared:
+    left: np.ndarray  # [1,3,Hp,Wp] normalised and padded
+    right: np.ndarray
+    height: int
+    width: int
+    pad_top: int
+    pad_left: int
+
+    def crop(self, a: np.ndarray) -> np.ndarray:
+        return a[..., self.pad_top : self.pad_top + self.height, self.pad_left : self.pad_left + self.width]
+
+
+@dataclass
+class Result:
+    mode: str
+    planes: list[int]
+    disparity: np.ndarray | None = None  # [H,W] float32
+    confidence: np.ndarray | None = None  # binary: [H,W]; quantized: [N,H,W]
+    labels: np.ndarray | None = None  # quantized: level index; selective: 0 farther, 1 in range, 2 closer
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Bundle:
+    def __init__(self, bundle_dir: str | os.PathLike, threads: int | None = None) -> None:
+        self.dir = Path(bundle_dir)
+        self.manifest: dict[str, Any] = read_manifest(self.dir)
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
+        # Sessions run back to back; spinning threads of one would steal the cores of the next.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.sessions: dict[str, ort.InferenceSession] = {}
+        for name, g in self.manifest["graphs"].items():
+            self.sessions[name] = ort.InferenceSession(str(self.dir / g["file"]), opts, providers=["CPUExecutionProvider"])
+        self.max_disparity = int(self.manifest["max_disparity"])
+        self.stride = int(self.manifest["feature_stride"])
+        inp = self.manifest["input"]
+        self.mean = np.asarray(inp["mean"], np.float32).reshape(1, 3, 1, 1)
+        self.std = np.asarray(inp["std"], np.float32).reshape(1, 3, 1, 1)
+        self.pad = inp["pad"]
+
+    @property
+    def modes(self) -> list[str]:
+        return list(self.manifest["modes"])
+
+    def rules(self, head: str) -> PlaneRules:
+        return PlaneRules.from_manifest(self.manifest, head)
+
+    def _run(self, graph: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        sess = self.sessions[graph]
+        wanted = {i.name for i in sess.get_inputs()}
+        return sess.run(None, {k: v for k, v in feeds.items() if k in wanted})
+
+    # -- preprocessing ---------------------------------------------------------------------------------
+    def padded_size(self, height: int, width: int) -> tuple[int, int]:
+        m = int(self.pad["multiple"])
+        hp = max(-(-height // m) * m, int(self.pad["min_height"]))
+        wp = max(-(-width // m) * m, int(self.pad["min_width"]))
+        return hp, wp
+
+    def prepare(self, left: np.ndarray, right: np.ndarray) -> Prepared:
+        if left.shape != right.shape:
+            raise ValueError(f"left {left.shape[:2]} and right {right.shape[:2]} differ in size")
+        h, w = left.shape[:2]
+        hp, wp = self.padded_size(h, w)
+        top, lft = hp - h, wp - w
+
+        def norm(a: np.ndarray) -> np.ndarray:
+            x = (a.transpose(2, 0, 1)[None].astype(np.float32) - self.mean) / self.std
+            out = np.full((1, 3, hp, wp), float(self.pad["value"]), np.float32)
+            out[:, :, top:, lft:] = x
+            return out
+
+        return Prepared(norm(left), norm(right), h, w, top, lft)
+
+    # -- stages -------------------------------------------------------------------------------------------
+    def features(self, trunk: str, p: Prepared) -> dict[str, np.ndarray]:
+        g = self.manifest["trunks"][trunk]["featnet"]
+        outs = self._run(g, {"left": p.left, "right": p.right})
+        names = [o["name"] for o in self.manifest["graphs"][g]["outputs"]]
+        return dict(zip(names, outs))
+
+    def plane_logits(self, trunk: str, feats: dict[str, np.ndarray], shifts: list[int]) -> np.ndarray:
+        g = self.manifest["trunks"][trunk]["segnet"]
+        feeds = {
+            "left_features": feats["left_features"],
+            "right_features": feats["right_features"],
+            "plane_request": np.zeros(len(shifts), np.int64),
+            "plane_shift": np.asarray(shifts, np.int64),
+        }
+        return self._run(g, feeds)[0]
+
+    def binary_confidence(self, p: Prepared, planes: list[int], timings: dict[str, float] | None = None) -> np.ndarray:
+        """Refined confidence of "closer" for each plane (already snapped), cropped: [N,H,W]."""
+        t = timings if timings is not None else {}
+        head = self.manifest["heads"]["binary"]
+        t0 = time.perf_counter()
+        feats = self.features(head["trunk"], p)
+        t1 = time.perf_counter()
+        logits = self.plane_logits(head["trunk"], feats, [d // self.stride for d in planes])
+        conf = self._run(
+            head["graph"],
+            {"logits": logits, "left_guide": feats["left_guide"], "plane_request": np.zeros(len(planes), np.int64)},
+        )[0]
+        t2 = time.perf_counter()
+        t["featnet"] = (t1 - t0) * 1e3
+        t["planes"] = (t2 - t1) * 1e3
+        return p.crop(conf[:, 0])
+
+    def continuous(self, p: Prepared, d_min: int, d_max: int, timings: dict[str, float] | None = None):
+        """-> (disparity [H,W], confidence_min [H,W], confidence_max [H,W])."""
+        t = timings if timings is not None else {}
+        head = self.manifest["heads"]["continuous"]
+        t0 = time.perf_counter()
+        feats = self.features(head["trunk"], p)
+        t1 = time.perf_counter()
+        shifts = [d // self.stride for d in range(d_min, d_max + 1, int(head["plane_step"]))]
+        logits = self.plane_logits(head["trunk"], feats, shifts)  # [N,1,h,w]
+        t2 = time.perf_counter()
+        disp, cmin, cmax = self._run(
+            head["graph"],
+            {
+                "logits": logits[:, 0][None],
+                "left_image": p.left,
+                "d_min": np.asarray([d_min], np.float32),
+                "left_features": feats["left_features"],
+            },
+        )
+        t3 = time.perf_counter()
+        t["featnet"] = (t1 - t0) * 1e3
+        t["planes"] = (t2 - t1) * 1e3
+        t["head"] = (t3 - t2) * 1e3
+        return p.crop(disp[0, 0]), p.crop(cmin[0, 0]), p.crop(cmax[0, 0])
+
+    # -- modes --------------------------------------------------------------------------------------------
+    def binary(self, p: Prepared, disparity: float) -> Result:
+        plane = self.rules("binary").snap(disparity)
+        t: dict[str, float] = {}
+        conf = self.binary_confidence(p, [plane], t)[0]
+        return Result("binary", [plane], confidence=conf, labels=(conf >= 0.5).astype(np.uint8), timings_ms=t)
+
+    def quantized(self, p: Prepared, levels: int | None = None, planes: list[float] | None = None) -> Result:
+        rules = self.rules("binary")
+        if planes is not None:
+            used = rules.explicit_planes(list(planes))
+        elif levels is not None:
+            used = rules.uniform_levels(levels)
+        else:
+            raise ValueError("quantized needs levels or planes")
+        t: dict[str, float] = {}
+        conf = self.binary_confidence(p, used, t)
+        labels, disp = quantize(conf, used, rules.max_disparity)
+        return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t)
+
+    def selective(self, p: Prepared, lo: float, hi: float) -> Result:
+        d_min, d_max = self.rules("continuous").selective_range(lo, hi)
+        return self._continuous_result("selective", p, d_min, d_max)
+
+    def full(self, p: Prepared) -> Result:
+        return self._continuous_result("full", p, 0, self.max_disparity)
+
+    def _continuous_result(self, mode: str, p: Prepared, d_min: int, d_max: int) -> Result:
+        t: dict[str, float] = {}
+        disp, cmin, cmax = self.continuous(p, d_min, d_max, t)
+        labels = range_labels(cmin, cmax)
+        out = disp.astype(np.float32).copy()
+        if mode == "selective":
+            out[labels != LABEL_IN_RANGE] = np.nan
+        else:
+            labels = np.full_like(labels, LABEL_IN_RANGE)
+        planes = self.rules("continuous").range_planes(d_min, d_max)
+        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
+
+    def infer(self, mode: str, left: np.ndarray, right: np.ndarray, **kw: Any) -> Result:
+        if mode not in self.modes:
+            raise ValueError(f"bundle {self.manifest['name']!r} does not support mode {mode!r} ({self.modes})")
+        p = self.prepare(left, right)
+        if mode == "binary":
+            return self.binary(p, float(kw["disparity"]))
+        if mode == "quantized":
+            return self.quantized(p, kw.get("levels"), kw.get("planes"))
+        if mode == "selective":
+            return self.selective(p, float(kw["min"]), float(kw["max"]))
+        if mode == "full":
+            return self.full(p)
+        raise ValueError(f"unknown mode {mode!r}")
+
+
+def quantize(conf: np.ndarray, planes: list[int], max_disparity: int) -> tuple[np.ndarray, np.ndarray]:
+    """CDF bins (paper eq. 5-6): conf [N,H,W] of "closer than d_i" -> (level index [H,W], bin-midpoint disparity)."""
+    n, h, w = conf.shape
+    s = np.concatenate([np.ones((1, h, w), np.float32), conf.astype(np.float32), np.zeros((1, h, w), np.float32)])
+    cdf = 1.0 - s
+    pdf = cdf[1:] - cdf[:-1]
+    labels = np.argmax(pdf, axis=0).astype(np.uint8)
+    mids = np.asarray(bin_midpoints(planes, max_disparity), np.float32)
+    return labels, mids[labels]
+
+
+def range_labels(cmin: np.ndarray, cmax: np.ndarray) -> np.ndarray:
+    """Selective labels: closer if the confidence stays >= 0.5 over the whole range, farther if it stays < 0.5."""
+    labels = np.full(cmin.shape, LABEL_IN_RANGE, np.uint8)
+    labels[cmin >= 0.5] = LABEL_CLOSER
+    labels[cmax < 0.5] = LABEL_FARTHER
+    return labels

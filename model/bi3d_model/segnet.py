@@ -1,0 +1,64 @@
+"""SegNet2D: the per-plane binary classifier (DispNet-like encoder/decoder, LeakyReLU 0.1, no BN)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import ModelConfig
+
+
+def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=True), nn.LeakyReLU(0.1, inplace=True))
+
+
+def _deconv(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=True), nn.LeakyReLU(0.1, inplace=True))
+
+
+class SegNet2D(nn.Module):
+    """Plane-sweep canvas [P, 2C, h, w + max_shift] -> logit [P, 1, h, w + max_shift] of "closer than the plane".
+
+    Skip concatenations are (encoder feature, decoder feature); the last skip is the input canvas itself.
+    Spatial sides must be multiples of 32.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        cin = 2 * cfg.feat_channels
+        e = cfg.segnet_encoder
+        d = cfg.segnet_decoder
+        self.conv1 = _conv(cin, e[0], 2)
+        self.conv1_1 = _conv(e[0], e[0], 1)
+        self.conv2 = _conv(e[0], e[1], 2)
+        self.conv2_1 = _conv(e[1], e[1], 1)
+        self.conv3 = _conv(e[1], e[2], 2)
+        self.conv3_1 = _conv(e[2], e[2], 1)
+        self.conv4 = _conv(e[2], e[3], 2)
+        self.conv4_1 = _conv(e[3], e[3], 1)
+        self.conv5 = _conv(e[3], e[4], 2)
+        self.conv5_1 = _conv(e[4], e[4], 1)
+        self.deconv5 = _deconv(e[4], d[0])
+        self.deconv5_1 = _conv(e[3] + d[0], d[0], 1)
+        self.deconv4 = _deconv(d[0], d[1])
+        self.deconv4_1 = _conv(e[2] + d[1], d[1], 1)
+        self.deconv3 = _deconv(d[1], d[2])
+        self.deconv3_1 = _conv(e[1] + d[2], d[2], 1)
+        self.deconv2 = _deconv(d[2], d[3])
+        self.deconv2_1 = _conv(e[0] + d[3], d[3], 1)
+        self.deconv1 = _deconv(d[3], d[4])
+        self.deconv1_1 = _conv(cin + d[4], d[4], 1)
+        self.last_conv = nn.Conv2d(d[4], 1, 3, 1, 1, bias=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c1 = self.conv1_1(self.conv1(x))
+        c2 = self.conv2_1(self.conv2(c1))
+        c3 = self.conv3_1(self.conv3(c2))
+        c4 = self.conv4_1(self.conv4(c3))
+        c5 = self.conv5_1(self.conv5(c4))
+        y = self.deconv5_1(torch.cat([c4, self.deconv5(c5)], 1))
+        y = self.deconv4_1(torch.cat([c3, self.deconv4(y)], 1))
+        y = self.deconv3_1(torch.cat([c2, self.deconv3(y)], 1))
+        y = self.deconv2_1(torch.cat([c1, self.deconv2(y)], 1))
+        y = self.deconv1_1(torch.cat([x, self.deconv1(y)], 1))
+        return self.last_conv(y)

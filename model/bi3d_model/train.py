@@ -1,0 +1,389 @@
+"""Training on synthetic stereo, as in the paper: BCE on random planes per sample for the binary head,
+BCE 0.1 + SmoothL1 0.9 (on the disparity) for the continuous head, Adam.
+
+The shipped model trains both heads on one shared trunk at once: every step computes FeatNet once per
+pair, K planes per pair through SegNet + SegRefine (binary BCE on the refined and on the raw
+up-sampled logits), and for part of the batch a uniform plane range through SegNet + the continuous head.
+Checkpoints keep model, optimizer, step and the best validation score, so `--resume` continues a run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from .bi3d import Bi3DJoint
+from .config import ModelConfig, get_config
+from .serving import plane_sweep_canvas
+from .synth import SceneGenerator
+
+VALIDATION_SEED = 1_000_000_000  # held-out synthetic scenes use seeds from here on; training never does
+
+
+@dataclass
+class Recipe:
+    config: str = "small"
+    regularization: str = "2d"
+    steps: int = 5000
+    batch: int = 6
+    crop_height: int = 192
+    crop_width: int = 288
+    planes_per_sample: int = 4
+    continuous_samples: int = 2
+    continuous_planes: tuple[int, int] = (5, 17)
+    # Every N steps one sample runs the full 0..max range (65 planes), so DispRefine also learns the
+    # normalisation of full mode (0: never).
+    full_range_every: int = 5
+    lr: float = 1e-3
+    lr_final: float = 5e-5
+    warmup_steps: int = 100
+    seed: int = 1
+    threads: int = 2
+    workers: int = 1
+    validate_every: int = 250
+    validation_scenes: int = 24
+    patience: int = 8  # validations without improvement before stopping
+    checkpoint_every: int = 100
+    max_hours: float = 0.0  # stop after this wall time (0: no limit)
+    # The networks run under bfloat16 autocast on CPU (faster here); the disparity arithmetic, the
+    # residual of DispRefine and the losses stay float32, since bf16 cannot hold sub-pixel disparities.
+    bf16_trunk: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["continuous_planes"] = list(self.continuous_planes)
+        return d
+
+
+class SyntheticStereo(IterableDataset):
+    """Endless stream of generated pairs; each worker takes its own disjoint seed sequence."""
+
+    def __init__(self, height: int, width: int, max_disparity: float, seed: int, start: int = 0) -> None:
+        self.gen = SceneGenerator(height, width, max_disparity)
+        self.seed = seed
+        self.start = start
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        i = self.start + wid
+        while True:
+            s = self.gen.sample(self.seed * 100_000_000 + i)
+            i += nw
+            yield {
+                "left": normalize(s["left"]),
+                "right": normalize(s["right"]),
+                "disparity": s["disparity"].astype(np.float32),
+            }
+
+
+def normalize(img: np.ndarray) -> np.ndarray:
+    """RGB [H,W,3] in [0,1] -> [3,H,W] in [-1,1] (mean 0.5, std 0.5, as the manifest says)."""
+    return ((img.transpose(2, 0, 1) - 0.5) / 0.5).astype(np.float32)
+
+
+def sample_plane_shifts(disparity: torch.Tensor, k: int, max_shift: int, stride: int, gen: torch.Generator) -> torch.Tensor:
+    """[B,H,W] ground truth -> [B,k] integer shifts: half uniform over [0, max_shift], half near the
+    disparity of random pixels (the hard planes, where sub-pixel classification is learned)."""
+    b = disparity.shape[0]
+    flat = disparity.reshape(b, -1)
+    out = torch.empty(b, k, dtype=torch.int64)
+    for i in range(b):
+        for j in range(k):
+            if j % 2 == 0:
+                out[i, j] = int(torch.randint(0, max_shift + 1, (1,), generator=gen))
+            else:
+                px = int(torch.randint(0, flat.shape[1], (1,), generator=gen))
+                jitter = float(torch.empty(1).uniform_(-1.5, 1.5, generator=gen))
+                s = round(float(flat[i, px]) / stride + jitter)
+                out[i, j] = min(max(s, 0), max_shift)
+    return out
+
+
+def trunk_autocast(enabled: bool):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+def binary_loss(
+    model: Bi3DJoint,
+    feats: torch.Tensor,
+    guide: torch.Tensor,
+    disparity: torch.Tensor,
+    shifts: torch.Tensor,
+    bf16: bool = False,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    cfg = model.cfg
+    b, k = shifts.shape
+    half = feats.shape[0] // 2
+    req = torch.arange(b).repeat_interleave(k)
+    sh = shifts.reshape(-1)
+    w = feats.shape[3]
+    with trunk_autocast(bf16):
+        canvas = plane_sweep_canvas(feats[:half], feats[half:], req, sh, cfg.max_shift)
+        logits = model.segnet(canvas)[..., :w]
+    logits = logits.float()
+    size = disparity.shape[1:]
+    up = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+    with trunk_autocast(bf16):
+        refined = model.segrefine(torch.cat([up, guide.index_select(0, req)], 1))
+    refined = refined.float()
+    planes = (sh * cfg.feature_stride).float().reshape(-1, 1, 1, 1)
+    target = (disparity.index_select(0, req).unsqueeze(1) > planes).float()
+    l_ref = F.binary_cross_entropy_with_logits(refined, target)
+    l_raw = F.binary_cross_entropy_with_logits(up, target)
+    with torch.no_grad():
+        acc = ((refined >= 0).float() == target).float().mean().item()
+    return l_ref + 0.5 * l_raw, {"bin_bce": l_ref.item(), "bin_acc": acc}
+
+
+def continuous_forward(
+    model: Bi3DJoint, fl: torch.Tensor, fr: torch.Tensor, left: torch.Tensor, d_min: int, n: int, bf16: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The continuous head in training mode for one uniform range: -> (prob [B,L,H,W], disparity [B,1,H,W])."""
+    cfg = model.cfg
+    s = cfg.feature_stride
+    b = fl.shape[0]
+    req = torch.arange(b).repeat_interleave(n)
+    shifts = (torch.arange(n) + d_min // s).repeat(b)
+    w = fl.shape[3]
+    with trunk_autocast(bf16):
+        logits = model.segnet(plane_sweep_canvas(fl, fr, req, shifts, cfg.max_shift))[..., :w]
+    vol = logits.float().reshape(b, 1, n, fl.shape[2], w)
+    if model.regularization == "3d":
+        vol = torch.cat([vol[:, :, :1], model.regnet3d(fl, vol[:, :, 1:])], 2)
+    up = F.interpolate(vol, size=(s * n, left.shape[2], left.shape[3]), mode="trilinear", align_corners=False)
+    logit_levels = up[:, 0, 1:-1]
+    prob = torch.sigmoid(logit_levels)
+    levels = prob.shape[1]
+    with trunk_autocast(bf16):
+        # DispRefine's residual add stays float32: bf16 conv output + float32 input promotes
+        disp_norm = model.disprefine(torch.cat([prob.mean(1, keepdim=True), left], 1))
+    disp = disp_norm.float() * levels + (d_min - 0.5)
+    return logit_levels, disp
+
+
+def continuous_loss(
+    model: Bi3DJoint,
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    left: torch.Tensor,
+    disparity: torch.Tensor,
+    d_min: int,
+    n: int,
+    bf16: bool = False,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    logit_levels, disp = continuous_forward(model, fl, fr, left, d_min, n, bf16)
+    levels = logit_levels.shape[1]
+    level_disp = (torch.arange(levels, dtype=torch.float32) + d_min).reshape(1, -1, 1, 1)
+    target = (disparity.unsqueeze(1) > level_disp).float()
+    bce = F.binary_cross_entropy_with_logits(logit_levels, target)
+    d_max = d_min + levels - 1
+    in_range = (disparity >= d_min) & (disparity <= d_max)
+    if in_range.any():
+        l1 = F.smooth_l1_loss(disp[:, 0][in_range], disparity[in_range])
+        epe = (disp[:, 0][in_range] - disparity[in_range]).abs().mean().item()
+    else:
+        l1 = disp.sum() * 0.0
+        epe = float("nan")
+    return 0.1 * bce + 0.9 * l1, {"cont_bce": bce.item(), "cont_l1": l1.item(), "cont_epe": epe}
+
+
+def lr_at(step: int, r: Recipe) -> float:
+    if step < r.warmup_steps:
+        return r.lr * (step + 1) / r.warmup_steps
+    t = min(1.0, (step - r.warmup_steps) / max(1, r.steps - r.warmup_steps))
+    return r.lr_final + 0.5 * (r.lr - r.lr_final) * (1 + math.cos(math.pi * t))
+
+
+def train_step(
+    model: Bi3DJoint,
+    opt: torch.optim.Optimizer,
+    batch: dict[str, torch.Tensor],
+    r: Recipe,
+    step: int,
+    gen: torch.Generator,
+) -> dict[str, float]:
+    cfg = model.cfg
+    left, right, disp = batch["left"], batch["right"], batch["disparity"]
+    b = left.shape[0]
+    model.train()
+    with trunk_autocast(r.bf16_trunk):
+        feats = model.featnet(torch.cat([left, right], 0))
+        guide = model.featnethr(left)
+    feats = feats.float()
+    guide = guide.float()
+    shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen)
+    loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk)
+    if r.continuous_samples > 0:
+        c = min(r.continuous_samples, b)
+        s = cfg.feature_stride
+        if r.full_range_every and step % r.full_range_every == 0:
+            d_min, n = 0, cfg.max_shift + 1
+            c = 1
+        else:
+            lo, hi = r.continuous_planes
+            if model.regularization == "3d":
+                n = cfg.regnet_plane_multiple + 1
+            else:
+                n = int(torch.randint(lo, hi + 1, (1,), generator=gen))
+            # centre the range on the disparities present in these samples
+            med = float(disp[:c].median()) / s
+            start = round(med - n / 2 + float(torch.empty(1).uniform_(-n / 3, n / 3, generator=gen)))
+            start = min(max(start, 0), cfg.max_shift - (n - 1))
+            d_min = start * s
+        l_c, st_c = continuous_loss(model, feats[:c], feats[b : b + c], left[:c], disp[:c], d_min, n, r.bf16_trunk)
+        loss = loss + l_c
+        stats.update(st_c)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    stats["loss"] = loss.item()
+    return stats
+
+
+@torch.no_grad()
+def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """Held-out synthetic scenes: binary accuracy at the median-disparity plane and full-range EPE."""
+    model.eval()
+    cfg = model.cfg
+    s = cfg.feature_stride
+    accs, epes = [], []
+    binary = model.binary_model()
+    cont = model.continuous_model()
+    for sc in scenes:
+        left = torch.from_numpy(normalize(sc["left"]))[None]
+        right = torch.from_numpy(normalize(sc["right"]))[None]
+        gt = torch.from_numpy(sc["disparity"])
+        plane = min(int(math.floor(float(gt.median()) / s + 0.5)) * s, cfg.max_disparity)
+        _, conf = binary(left, right, [plane])
+        accs.append(((conf[0, 0] >= 0.5) == (gt > plane)).float().mean().item())
+        _, disp = cont(left, right, 0, cfg.max_disparity)
+        epes.append((disp[0, 0] - gt).abs().mean().item())
+    return {"val_binary_acc": float(np.mean(accs)), "val_epe": float(np.mean(epes))}
+
+
+def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]]:
+    gen = SceneGenerator(r.crop_height, r.crop_width, cfg.max_disparity)
+    return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
+
+
+def save_checkpoint(path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe, best: dict, history: list) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "format": "bi3d-serve-checkpoint",
+            "config": model.cfg.to_dict(),
+            "regularization": model.regularization,
+            "step": step,
+            "state_dict": model.state_dict(),
+            "optimizer": opt.state_dict() if opt is not None else None,
+            "recipe": recipe.to_dict(),
+            "best": best,
+            "history": history,
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if ck.get("format") != "bi3d-serve-checkpoint":
+        raise ValueError(f"{path}: not a bi3d-serve training checkpoint (use `convert` for NVlabs checkpoints)")
+    model = Bi3DJoint(ModelConfig.from_dict(ck["config"]), ck.get("regularization", "2d"))
+    model.load_state_dict(ck["state_dict"])
+    return model, ck
+
+
+def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(recipe.threads)
+    torch.manual_seed(recipe.seed)
+    cfg = get_config(recipe.config)
+    model = Bi3DJoint(cfg, recipe.regularization)
+    opt = torch.optim.Adam(model.parameters(), lr=recipe.lr)
+    step = 0
+    best: dict[str, Any] = {}
+    history: list[dict[str, Any]] = []
+    last = out / "last.pt"
+    if resume and last.exists():
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["state_dict"])
+        opt.load_state_dict(ck["optimizer"])
+        step = int(ck["step"])
+        best = ck.get("best", {})
+        history = ck.get("history", [])
+    (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
+    data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch)
+    loader = DataLoader(
+        data,
+        batch_size=recipe.batch,
+        num_workers=recipe.workers,
+        persistent_workers=recipe.workers > 0,
+        prefetch_factor=4 if recipe.workers > 0 else None,
+    )
+    val = validation_scenes(recipe, cfg)
+    gen = torch.Generator().manual_seed(recipe.seed * 7919 + step)
+    started = time.time()
+    bar = tqdm(total=recipe.steps, initial=step, disable=not progress, dynamic_ncols=True, mininterval=5)
+    ema: dict[str, float] = {}
+    stale = 0 if not best else int(best.get("stale", 0))
+    t_last = time.time()
+    for batch in loader:
+        if step >= recipe.steps:
+            break
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, recipe)
+        stats = train_step(model, opt, batch, recipe, step, gen)
+        step += 1
+        for k, v in stats.items():
+            if not math.isnan(v):
+                ema[k] = v if k not in ema else 0.95 * ema[k] + 0.05 * v
+        now = time.time()
+        rate = recipe.batch / max(now - t_last, 1e-6)
+        t_last = now
+        bar.set_postfix(loss=f"{ema['loss']:.3f}", acc=f"{ema.get('bin_acc', 0):.3f}", epe=f"{ema.get('cont_epe', 0):.2f}",
+                        pairs_s=f"{rate:.1f}")
+        bar.update(1)
+        if step % recipe.checkpoint_every == 0:
+            save_checkpoint(last, model, opt, step, recipe, best, history)
+        if step % recipe.validate_every == 0 or step == recipe.steps:
+            v = validate(model, val)
+            v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
+                      **{f"train_{k}": val_ for k, val_ in ema.items()}})
+            history.append(v)
+            # Score: binary accuracy first (the floor), EPE as the tie-breaker.
+            score = v["val_binary_acc"] - 0.002 * v["val_epe"]
+            if not best or score > best["score"]:
+                best = {"score": score, "step": step, **v, "stale": 0}
+                stale = 0
+                save_checkpoint(out / "best.pt", model, None, step, recipe, best, history)
+            else:
+                stale += 1
+                best["stale"] = stale
+            save_checkpoint(last, model, opt, step, recipe, best, history)
+            (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
+            bar.write(json.dumps({k: round(x, 4) if isinstance(x, float) else x for k, x in v.items()}))
+            if recipe.patience and stale >= recipe.patience:
+                bar.write(f"validation has not improved for {stale} checks; stopping at step {step}")
+                break
+        if recipe.max_hours and (time.time() - started) / 3600 > recipe.max_hours:
+            bar.write(f"time limit of {recipe.max_hours} h reached at step {step}")
+            save_checkpoint(last, model, opt, step, recipe, best, history)
+            break
+    bar.close()
+    return {"step": step, "best": best, "history": history}
