@@ -134,7 +134,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     r = Recipe()
     for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
               "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
-              "continuous_samples", "full_range_every"):
+              "continuous_samples", "full_range_every", "binary_only_steps"):
         v = getattr(a, k, None)
         if v is not None:
             setattr(r, k, v)
@@ -220,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--planes-per-sample", type=int)
     s.add_argument("--continuous-samples", type=int)
     s.add_argument("--full-range-every", type=int)
+    s.add_argument("--binary-only-steps", type=int, help="steps of phase 1 (binary BCE only)")
     s.add_argument("--validate-every", type=int)
     s.add_argument("--validation-scenes", type=int)
     s.add_argument("--patience", type=int)

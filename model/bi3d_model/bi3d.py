@@ -108,15 +108,18 @@ class Bi3DContinuous(nn.Module):
         if regularization == "3d":
             self.refinenet3d = refinenet3d or RegNet3D(cfg)
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, d_min: int, d_max: int):
-        """Padded images -> (confidence volume [B,L,H,W] at 1-px steps d_min..d_max, disparity [B,1,H,W] px)."""
+    def forward(self, left: torch.Tensor, right: torch.Tensor, d_min: int, d_max: int, step: int | None = None):
+        """Padded images -> (confidence volume [B,L,H,W] at 1-px steps d_min..d_max, disparity [B,1,H,W] px).
+
+        `step` (default: the stride, as trained) spaces the planes; levels are then step/stride px apart."""
         stride = self.cfg.feature_stride
-        if d_min % stride or d_max % stride or d_max <= d_min:
-            raise ValueError("d_min < d_max, both multiples of the feature stride")
+        step = step or stride
+        if d_min % stride or d_max % stride or d_max <= d_min or step % stride or (d_max - d_min) % step:
+            raise ValueError("d_min < d_max, both multiples of the feature stride, range a multiple of step")
         b, _, hh, ww = left.shape
         fl = self.featnet(left)
         fr = self.featnet(right)
-        shifts = list(range(d_min // stride, d_max // stride + 1))
+        shifts = list(range(d_min // stride, d_max // stride + 1, step // stride))
         n = len(shifts)
         psv = compute_cost_volume(fl, fr, shifts, self.cfg.max_shift).reshape(b * n, 2 * fl.shape[1], fl.shape[2], -1)
         w = fl.shape[3]
@@ -126,10 +129,11 @@ class Bi3DContinuous(nn.Module):
         vol = F.interpolate(logits, size=(stride * n, hh, ww), mode="trilinear", align_corners=False)
         prob = torch.sigmoid(vol)[:, 0, 1:-1]
         levels = prob.shape[1]
+        delta = step / stride
         disp_norm = prob.mean(1, keepdim=True)
         disp_norm = self.refinenet(torch.cat([disp_norm, left], 1))
-        disp = disp_norm * levels + (d_min - 0.5)
-        disp = disp.clamp(d_min - 0.5, d_max + 0.5)
+        disp = disp_norm * levels * delta + (d_min - 0.5 * delta)
+        disp = disp.clamp(d_min - 0.5 * delta, d_max + 0.5 * delta)
         return prob, disp
 
 

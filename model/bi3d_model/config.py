@@ -29,6 +29,10 @@ class ModelConfig:
     # SegNet2D encoder/decoder widths (5 scales each)
     segnet_encoder: tuple[int, ...] = (128, 256, 512, 512, 512)
     segnet_decoder: tuple[int, ...] = (512, 512, 256, 128, 64)
+    # Extra matching cues appended to SegNet's input canvas: per-pixel mean of left*right features and
+    # mean |left - right| (2 channels). Not in the paper (False there); it lets a small network learn
+    # matching from little training.
+    segnet_correlation: bool = False
     # SegRefine hidden width
     segrefine_channels: int = 8
     # DispRefine (StereoNet refinement)
@@ -108,6 +112,7 @@ SMALL = ModelConfig(
     segrefine_channels=4,
     disprefine_channels=16,
     regnet_channels=8,
+    segnet_correlation=True,
 )
 
 # For unit tests and smoke training only.

@@ -203,12 +203,13 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
         trunk("continuous", m.featnet, featnethr, m.segnet)
         three_d = m.regularization == "3d"
         n = cfg.regnet_plane_multiple + 1 if three_d else 5
-        args: tuple = (torch.randn(1, n, h, w), img, torch.tensor([6.0]))
-        names = ["logits", "left_image", "d_min"]
+        args: tuple = (torch.randn(1, n, h, w), img, torch.tensor([6.0]), torch.tensor([float(s)]))
+        names = ["logits", "left_image", "d_min", "d_step"]
         axes = {
             "logits": {0: "R", 1: "N", 2: "h", 3: "w"},
             "left_image": {0: "R", 2: "H", 3: "W"},
             "d_min": {0: "R"},
+            "d_step": {0: "R"},
             "left_features": {0: "R", 2: "h", 3: "w"},
             "disparity": {0: "R", 2: "H", 3: "W"},
             "confidence_min": {0: "R", 2: "H", 3: "W"},
@@ -238,6 +239,9 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "plane_step": s,
             # (d_max - d_min) must be a multiple of this; RegNet3D halves the plane axis 4 times.
             "range_multiple": step_multiple,
+            # the graph takes d_step: planes may also be spaced at multiples of plane_step (adaptive depth
+            # keeps its plane budget over a wider range that way); trained at plane_step
+            "coarser_steps": not three_d,
             "min_disparity": 0,
             "max_disparity": cfg.max_disparity,
             "output": "disparity px (AUC + DispRefine), clamped to [d_min - 0.5, d_max + 0.5]",

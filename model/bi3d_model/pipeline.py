@@ -163,14 +163,18 @@ class Bundle:
         t["planes"] = (t2 - t1) * 1e3
         return p.crop(conf[:, 0])
 
-    def continuous(self, p: Prepared, d_min: int, d_max: int, timings: dict[str, float] | None = None):
-        """-> (disparity [H,W], confidence_min [H,W], confidence_max [H,W])."""
+    def continuous(
+        self, p: Prepared, d_min: int, d_max: int, timings: dict[str, float] | None = None, step: int | None = None
+    ):
+        """-> (disparity [H,W], confidence_min [H,W], confidence_max [H,W]); planes every `step` px
+        (default: the head's plane step)."""
         t = timings if timings is not None else {}
         head = self.manifest["heads"]["continuous"]
         t0 = time.perf_counter()
         feats = self.features(head["trunk"], p)
         t1 = time.perf_counter()
-        shifts = [d // self.stride for d in range(d_min, d_max + 1, int(head["plane_step"]))]
+        step = step or int(head["plane_step"])
+        shifts = [d // self.stride for d in range(d_min, d_max + 1, step)]
         logits = self.plane_logits(head["trunk"], feats, shifts)  # [N,1,h,w]
         t2 = time.perf_counter()
         disp, cmin, cmax = self._run(
@@ -179,6 +183,7 @@ class Bundle:
                 "logits": logits[:, 0][None],
                 "left_image": p.left,
                 "d_min": np.asarray([d_min], np.float32),
+                "d_step": np.asarray([step], np.float32),
                 "left_features": feats["left_features"],
             },
         )

@@ -19,13 +19,18 @@ def _deconv(cin: int, cout: int) -> nn.Sequential:
 class SegNet2D(nn.Module):
     """Plane-sweep canvas [P, 2C, h, w + max_shift] -> logit [P, 1, h, w + max_shift] of "closer than the plane".
 
+    With `segnet_correlation` the canvas is extended inside the module by two matching cues (mean
+    product and mean absolute difference of the left and right halves) before the first conv.
+
     Skip concatenations are (encoder feature, decoder feature); the last skip is the input canvas itself.
     Spatial sides must be multiples of 32.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        cin = 2 * cfg.feat_channels
+        cin = 2 * cfg.feat_channels + (2 if cfg.segnet_correlation else 0)
+        self.correlation = cfg.segnet_correlation
+        self.feat_channels = cfg.feat_channels
         e = cfg.segnet_encoder
         d = cfg.segnet_decoder
         self.conv1 = _conv(cin, e[0], 2)
@@ -51,6 +56,10 @@ class SegNet2D(nn.Module):
         self.last_conv = nn.Conv2d(d[4], 1, 3, 1, 1, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.correlation:
+            c = self.feat_channels
+            left, right = x[:, :c], x[:, c:]
+            x = torch.cat([x, (left * right).mean(1, keepdim=True), (left - right).abs().mean(1, keepdim=True)], 1)
         c1 = self.conv1_1(self.conv1(x))
         c2 = self.conv2_1(self.conv2(c1))
         c3 = self.conv3_1(self.conv3(c2))

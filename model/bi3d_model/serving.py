@@ -7,8 +7,9 @@
                   shift of the right features happens inside the graph, so one run serves planes of many requests.
 - `SegRefineGraph` (logits [P,1,h,w], left_guide [R,G,H,W], plane_request [P]) -> confidence [P,1,H,W]
                   = sigmoid(SegRefine([bilinear x3 logit, guide])).
-- `RegNetGraph`   (logits [R,N,h,w] of uniform planes d_min, d_min+step, ..., left_image [R,3,H,W], d_min [R]
-                  (+ left_features for RegNet3D)) -> disparity [R,1,H,W] in px, confidence_min/max [R,1,H,W].
+- `RegNetGraph`   (logits [R,N,h,w] of uniform planes d_min, d_min+step, ..., left_image [R,3,H,W], d_min [R],
+                  d_step [R] (+ left_features for RegNet3D)) -> disparity [R,1,H,W] in px, confidence_min/max
+                  [R,1,H,W]. The step is the trained plane step (the feature stride) or a multiple of it.
 """
 
 from __future__ import annotations
@@ -90,8 +91,9 @@ class SegRefineGraph(nn.Module):
 
 
 class RegNetGraph(nn.Module):
-    """Continuous head: optional RegNet3D, trilinear up-sampling of the logit volume to 1-px plane steps,
-    AUC (d = sum_k P_k + d_min - 0.5, paper eq. 3 with unit bins) and DispRefine on the normalised AUC."""
+    """Continuous head: optional RegNet3D, trilinear up-sampling of the logit volume by the stride along the
+    plane axis (1-px levels for the trained step), AUC d = delta * sum_k P_k + d_min - delta/2 (paper eq. 3
+    with bins of delta = d_step / stride px) and DispRefine on the normalised AUC."""
 
     def __init__(self, cfg: ModelConfig, disprefine: DispRefine, regnet3d: RegNet3D | None) -> None:
         super().__init__()
@@ -99,7 +101,7 @@ class RegNetGraph(nn.Module):
         self.disprefine = disprefine
         self.regnet3d = regnet3d
 
-    def _forward(self, logits, left_image, d_min, left_features):
+    def _forward(self, logits, left_image, d_min, d_step, left_features):
         r, n, h, w = logits.shape
         vol = logits.unsqueeze(1)
         if self.regnet3d is not None:
@@ -109,16 +111,18 @@ class RegNetGraph(nn.Module):
         prob = torch.sigmoid(up[:, 0, 1:-1])  # [R, L, H, W], level k is disparity d_min + k
         levels = prob.shape[1]
         disp_norm = self.disprefine(torch.cat([prob.mean(1, keepdim=True), left_image], 1))
-        lo = (d_min - 0.5).reshape(-1, 1, 1, 1)
-        disp = torch.minimum(torch.maximum(disp_norm * levels + lo, lo), lo + levels)
+        delta = (d_step / self.plane_step).reshape(-1, 1, 1, 1)
+        lo = d_min.reshape(-1, 1, 1, 1) - 0.5 * delta
+        span = levels * delta
+        disp = torch.minimum(torch.maximum(disp_norm * span + lo, lo), lo + span)
         return disp, prob.amin(1, keepdim=True), prob.amax(1, keepdim=True)
 
 
 class RegNet2DGraph(RegNetGraph):
-    def forward(self, logits, left_image, d_min):
-        return self._forward(logits, left_image, d_min, None)
+    def forward(self, logits, left_image, d_min, d_step):
+        return self._forward(logits, left_image, d_min, d_step, None)
 
 
 class RegNet3DGraph(RegNetGraph):
-    def forward(self, logits, left_image, d_min, left_features):
-        return self._forward(logits, left_image, d_min, left_features)
+    def forward(self, logits, left_image, d_min, d_step, left_features):
+        return self._forward(logits, left_image, d_min, d_step, left_features)

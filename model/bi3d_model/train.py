@@ -34,8 +34,14 @@ VALIDATION_SEED = 1_000_000_000  # held-out synthetic scenes use seeds from here
 class Recipe:
     config: str = "small"
     regularization: str = "2d"
-    steps: int = 5000
-    batch: int = 6
+    steps: int = 4000
+    # Phase 1 trains the trunk and SegRefine on binary BCE alone (as the paper trains Bi3DNet before the
+    # continuous head); phase 2 adds the continuous head.
+    binary_only_steps: int = 2500
+    # In phase 2 the continuous loss reaches the shared trunk with this weight on its gradient, so the
+    # pixel-scaled SmoothL1 cannot swamp what the binary BCE taught SegNet.
+    continuous_trunk_grad: float = 0.1
+    batch: int = 8
     crop_height: int = 192
     crop_width: int = 288
     planes_per_sample: int = 4
@@ -58,6 +64,8 @@ class Recipe:
     # The networks run under bfloat16 autocast on CPU (faster here); the disparity arithmetic, the
     # residual of DispRefine and the losses stay float32, since bf16 cannot hold sub-pixel disparities.
     bf16_trunk: bool = True
+    # Also report accuracy on the real dev pairs at each validation (monitoring only).
+    monitor_dev: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -146,8 +154,22 @@ def binary_loss(
     return l_ref + 0.5 * l_raw, {"bin_bce": l_ref.item(), "bin_acc": acc}
 
 
+def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
+    """Identity forward; the gradient flowing back through it is multiplied by `factor`."""
+    if factor == 1.0:
+        return x
+    return x.detach() + factor * (x - x.detach())
+
+
 def continuous_forward(
-    model: Bi3DJoint, fl: torch.Tensor, fr: torch.Tensor, left: torch.Tensor, d_min: int, n: int, bf16: bool = False
+    model: Bi3DJoint,
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    left: torch.Tensor,
+    d_min: int,
+    n: int,
+    bf16: bool = False,
+    trunk_grad: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The continuous head in training mode for one uniform range: -> (prob [B,L,H,W], disparity [B,1,H,W])."""
     cfg = model.cfg
@@ -158,7 +180,7 @@ def continuous_forward(
     w = fl.shape[3]
     with trunk_autocast(bf16):
         logits = model.segnet(plane_sweep_canvas(fl, fr, req, shifts, cfg.max_shift))[..., :w]
-    vol = logits.float().reshape(b, 1, n, fl.shape[2], w)
+    vol = scale_grad(logits.float(), trunk_grad).reshape(b, 1, n, fl.shape[2], w)
     if model.regularization == "3d":
         vol = torch.cat([vol[:, :, :1], model.regnet3d(fl, vol[:, :, 1:])], 2)
     up = F.interpolate(vol, size=(s * n, left.shape[2], left.shape[3]), mode="trilinear", align_corners=False)
@@ -181,8 +203,9 @@ def continuous_loss(
     d_min: int,
     n: int,
     bf16: bool = False,
+    trunk_grad: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    logit_levels, disp = continuous_forward(model, fl, fr, left, d_min, n, bf16)
+    logit_levels, disp = continuous_forward(model, fl, fr, left, d_min, n, bf16, trunk_grad)
     levels = logit_levels.shape[1]
     level_disp = (torch.arange(levels, dtype=torch.float32) + d_min).reshape(1, -1, 1, 1)
     target = (disparity.unsqueeze(1) > level_disp).float()
@@ -224,7 +247,7 @@ def train_step(
     guide = guide.float()
     shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen)
     loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk)
-    if r.continuous_samples > 0:
+    if r.continuous_samples > 0 and step >= r.binary_only_steps:
         c = min(r.continuous_samples, b)
         s = cfg.feature_stride
         if r.full_range_every and step % r.full_range_every == 0:
@@ -241,7 +264,9 @@ def train_step(
             start = round(med - n / 2 + float(torch.empty(1).uniform_(-n / 3, n / 3, generator=gen)))
             start = min(max(start, 0), cfg.max_shift - (n - 1))
             d_min = start * s
-        l_c, st_c = continuous_loss(model, feats[:c], feats[b : b + c], left[:c], disp[:c], d_min, n, r.bf16_trunk)
+        l_c, st_c = continuous_loss(
+            model, feats[:c], feats[b : b + c], left[:c], disp[:c], d_min, n, r.bf16_trunk, r.continuous_trunk_grad
+        )
         loss = loss + l_c
         stats.update(st_c)
     opt.zero_grad(set_to_none=True)
@@ -252,29 +277,88 @@ def train_step(
     return stats
 
 
+def _plane_accuracy(conf: torch.Tensor, gt: torch.Tensor, plane: float, margin: float = 0.0) -> float:
+    m = torch.isfinite(gt) & ((gt - plane).abs() > margin)
+    if not m.any():
+        return float("nan")
+    return ((conf >= 0.5) == (gt > plane))[m].float().mean().item()
+
+
 @torch.no_grad()
-def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]]) -> dict[str, float]:
-    """Held-out synthetic scenes: binary accuracy at the median-disparity plane and full-range EPE."""
+def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]], dev: list[dict[str, np.ndarray]] | None = None) -> dict[str, float]:
+    """Held-out synthetic scenes: binary accuracy at the planes nearest the 25/50/75th percentile of each
+    scene's disparity (all pixels, and "decidable" pixels more than 1 px from the plane), full-range EPE.
+    `dev` pairs (real, with ground truth) are reported for monitoring only; they never pick a checkpoint."""
     model.eval()
     cfg = model.cfg
     s = cfg.feature_stride
-    accs, epes = [], []
     binary = model.binary_model()
     cont = model.continuous_model()
-    for sc in scenes:
-        left = torch.from_numpy(normalize(sc["left"]))[None]
-        right = torch.from_numpy(normalize(sc["right"]))[None]
-        gt = torch.from_numpy(sc["disparity"])
-        plane = min(int(math.floor(float(gt.median()) / s + 0.5)) * s, cfg.max_disparity)
-        _, conf = binary(left, right, [plane])
-        accs.append(((conf[0, 0] >= 0.5) == (gt > plane)).float().mean().item())
-        _, disp = cont(left, right, 0, cfg.max_disparity)
-        epes.append((disp[0, 0] - gt).abs().mean().item())
-    return {"val_binary_acc": float(np.mean(accs)), "val_epe": float(np.mean(epes))}
+
+    def planes_of(gt: torch.Tensor) -> list[int]:
+        v = gt[torch.isfinite(gt)].double().numpy()
+        return sorted({min(int(math.floor(float(np.percentile(v, q)) / s + 0.5)) * s, cfg.max_disparity) for q in (25, 50, 75)})
+
+    def run(items, with_epe: bool) -> dict[str, float]:
+        acc, dec, epes = [], [], []
+        for sc in items:
+            left = torch.from_numpy(normalize(sc["left"]))[None]
+            right = torch.from_numpy(normalize(sc["right"]))[None]
+            gt = torch.from_numpy(sc["disparity"])
+            planes = planes_of(gt)
+            _, conf = binary(left, right, planes)
+            for i, p in enumerate(planes):
+                acc.append(_plane_accuracy(conf[0, i], gt, p))
+                dec.append(_plane_accuracy(conf[0, i], gt, p, 1.0))
+            if with_epe:
+                _, disp = cont(left, right, 0, cfg.max_disparity)
+                ok = torch.isfinite(gt)
+                epes.append((disp[0, 0] - gt)[ok].abs().mean().item())
+        out = {"binary_acc": float(np.nanmean(acc)), "binary_acc_decidable": float(np.nanmean(dec))}
+        if with_epe:
+            out["epe"] = float(np.mean(epes))
+        return out
+
+    v = {f"val_{k}": x for k, x in run(scenes, True).items()}
+    if dev:
+        v.update({f"dev_{k}": x for k, x in run(dev, False).items()})
+    return v
+
+
+def dev_pairs(max_side: int = 640) -> list[dict[str, np.ndarray]]:
+    """The real dev pairs (../shared/data/dev) padded to the model's multiple, for monitoring."""
+    from .pipeline import load_image
+
+    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "dev"
+    out = []
+    if not root.exists():
+        return out
+    for d in sorted(root.iterdir()):
+        if not (d / "disp.npy").exists():
+            continue
+        left, right = load_image(d / "left.png"), load_image(d / "right.png")
+        gt = np.load(d / "disp.npy").astype(np.float32)
+        h, w = gt.shape
+        if max(h, w) > max_side:
+            continue
+        hp, wp = -(-h // 96) * 96, -(-w // 96) * 96
+
+        def pad(a: np.ndarray, value: float) -> np.ndarray:
+            widths = [(hp - h, 0), (wp - w, 0)] + [(0, 0)] * (a.ndim - 2)
+            return np.pad(a, widths, constant_values=value)
+
+        # images padded with mid-grey (0 after normalisation), ground truth with NaN
+        out.append({"left": pad(left, 0.5), "right": pad(right, 0.5), "disparity": pad(gt, np.nan), "name": d.name})
+    return out
+
+
+VALIDATION_SIZE = (192, 384)
 
 
 def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]]:
-    gen = SceneGenerator(r.crop_height, r.crop_width, cfg.max_disparity)
+    """Held-out synthetic scenes (seeds never used for training), at a fixed size except for tiny tests."""
+    size = VALIDATION_SIZE if r.config != "tiny" else (r.crop_height, r.crop_width)
+    gen = SceneGenerator(*size, cfg.max_disparity)
     return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
 
 
@@ -337,6 +421,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         prefetch_factor=4 if recipe.workers > 0 else None,
     )
     val = validation_scenes(recipe, cfg)
+    dev = dev_pairs() if recipe.monitor_dev else None
     gen = torch.Generator().manual_seed(recipe.seed * 7919 + step)
     started = time.time()
     bar = tqdm(total=recipe.steps, initial=step, disable=not progress, dynamic_ncols=True, mininterval=5)
@@ -357,18 +442,20 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         rate = recipe.batch / max(now - t_last, 1e-6)
         t_last = now
         bar.set_postfix(loss=f"{ema['loss']:.3f}", acc=f"{ema.get('bin_acc', 0):.3f}", epe=f"{ema.get('cont_epe', 0):.2f}",
-                        pairs_s=f"{rate:.1f}")
+                        pairs_s=f"{rate:.1f}", refresh=False)
         bar.update(1)
         if step % recipe.checkpoint_every == 0:
             save_checkpoint(last, model, opt, step, recipe, best, history)
         if step % recipe.validate_every == 0 or step == recipe.steps:
-            v = validate(model, val)
+            v = validate(model, val, dev)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
             history.append(v)
             # Score: binary accuracy first (the floor), EPE as the tie-breaker.
-            score = v["val_binary_acc"] - 0.002 * v["val_epe"]
-            if not best or score > best["score"]:
+            score = v["val_binary_acc_decidable"] - 0.002 * v["val_epe"]
+            if step <= recipe.binary_only_steps and recipe.continuous_samples > 0:
+                pass  # phase 1: the continuous head is untrained, so no checkpoint competes yet
+            elif not best or score > best["score"]:
                 best = {"score": score, "step": step, **v, "stale": 0}
                 stale = 0
                 save_checkpoint(out / "best.pt", model, None, step, recipe, best, history)

@@ -88,10 +88,11 @@ def test_regnet2d_graph_matches_torch(small_bundle, small_model):
     logits = torch.randn(1, 9, 96, 128) * 3
     img = torch.rand(1, 3, 288, 384) * 2 - 1
     d_min = torch.tensor([12.0])
+    d_step = torch.tensor([3.0])
     with torch.no_grad():
-        want = RegNet2DGraph(small_model.cfg, small_model.disprefine, None)(logits, img, d_min)
+        want = RegNet2DGraph(small_model.cfg, small_model.disprefine, None)(logits, img, d_min, d_step)
     got = _session(small_bundle / "regnet.onnx").run(
-        None, {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy()}
+        None, {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy()}
     )
     levels = 3 * 9 - 2
     # disparity is AUC x levels: compare it in the graph's normalised unit (px / levels)
@@ -108,10 +109,12 @@ def test_regnet3d_graph_matches_torch(tiny3d_bundle, tiny3d_model):
     img = torch.rand(1, 3, 192, 288) * 2 - 1
     lf = torch.randn(1, 8, 64, 96)
     d_min = torch.tensor([0.0])
+    d_step = torch.tensor([3.0])
     with torch.no_grad():
-        want = RegNet3DGraph(tiny3d_model.cfg, tiny3d_model.disprefine, tiny3d_model.regnet3d)(logits, img, d_min, lf)
+        want = RegNet3DGraph(tiny3d_model.cfg, tiny3d_model.disprefine, tiny3d_model.regnet3d)(logits, img, d_min, d_step, lf)
     got = _session(tiny3d_bundle / "regnet.onnx").run(
-        None, {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "left_features": lf.numpy()}
+        None,
+        {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy(), "left_features": lf.numpy()},
     )
     levels = 3 * n - 2
     _check("regnet3d.disparity / levels", got[0] / levels, want[0].numpy() / levels)

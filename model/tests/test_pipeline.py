@@ -94,6 +94,16 @@ def test_selective_equals_reference_and_labels_out_of_range(bundle, small_model,
     assert np.array_equal(r.disparity[inr], d[inr])
 
 
+def test_coarser_plane_step_equals_reference(bundle, small_model, pair):
+    """Adaptive depth spreads a plane budget over a wider range: planes every 6 px instead of 3."""
+    p = bundle.prepare(*pair)
+    d, _, _ = bundle.continuous(p, 12, 60, step=6)
+    with torch.no_grad():
+        _, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 12, 60, step=6)
+    assert np.abs(d - p.crop(disp[0, 0].numpy())).max() <= 1e-3
+    assert d.min() >= 12 - 1 - 1e-4 and d.max() <= 60 + 1 + 1e-4
+
+
 def test_quantize_and_labels_by_hand():
     conf = np.array([[[0.9]], [[0.8]], [[0.1]]], np.float32)  # closer than 24 and 48, not 96
     labels, disp = quantize(conf, [24, 48, 96], 192)

@@ -15,7 +15,7 @@ def test_a_few_steps_lower_the_loss():
     model = Bi3DJoint(TINY)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     r = Recipe(config="tiny", batch=4, crop_height=96, crop_width=192, planes_per_sample=4, continuous_samples=2,
-               continuous_planes=(5, 9), full_range_every=0)
+               continuous_planes=(5, 9), full_range_every=0, binary_only_steps=0)
     data = iter(SyntheticStereo(96, 192, 192.0, seed=5))
     samples = [next(data) for _ in range(4)]
     batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ("left", "right", "disparity")}
@@ -32,7 +32,7 @@ def test_train_writes_checkpoints_and_resumes(tmp_path):
     from bi3d_model.train import train
 
     r = Recipe(config="tiny", steps=4, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
-               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0)
+               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0, monitor_dev=False)
     out = train(r, tmp_path, progress=False)
     assert out["step"] == 4
     assert (tmp_path / "last.pt").exists() and (tmp_path / "best.pt").exists()

@@ -1,0 +1,81 @@
+# bi3d-serve: the two commands a newcomer needs are `make run` and `make test`.
+SHELL := /bin/bash
+.SHELLFLAGS := -euo pipefail -c
+
+ORT_VERSION := 1.31.1
+ORT_DIR := .cache/onnxruntime
+ORT_LIB := $(ORT_DIR)/libonnxruntime.so.$(ORT_VERSION)
+VENV := model/.venv
+PY := $(VENV)/bin/python
+MODEL ?= models/bi3d-small-synth
+PYTHON ?= python3
+CARGO ?= cargo
+
+.PHONY: run test ort model-env model-test rust-test deploy-check bench load-bench train-default fmt clippy clean
+
+## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
+run: $(ORT_LIB)
+	$(CARGO) build --release -p bi3d-server
+	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-server --model $(MODEL) $(ARGS)
+
+## Every test: Rust unit + end-to-end, the model package (pytest), deployment checks.
+test: $(ORT_LIB) model-env
+	$(MAKE) rust-test
+	$(MAKE) model-test
+	$(MAKE) deploy-check
+
+## ONNX Runtime's shared library, unpacked from the onnxruntime==$(ORT_VERSION) wheel on PyPI.
+ort: $(ORT_LIB)
+$(ORT_LIB):
+	mkdir -p $(ORT_DIR)/wheel
+	$(PYTHON) -m pip download --quiet --no-deps --only-binary=:all: --dest $(ORT_DIR)/wheel onnxruntime==$(ORT_VERSION)
+	$(PYTHON) -c "import glob, zipfile, shutil; \
+	w = sorted(glob.glob('$(ORT_DIR)/wheel/onnxruntime-$(ORT_VERSION)-*.whl'))[0]; \
+	z = zipfile.ZipFile(w); src = z.open('onnxruntime/capi/libonnxruntime.so.$(ORT_VERSION)'); \
+	shutil.copyfileobj(src, open('$(ORT_LIB).tmp', 'wb'))"
+	mv $(ORT_LIB).tmp $(ORT_LIB)
+	rm -rf $(ORT_DIR)/wheel
+
+## The model package's virtualenv (torch from PyPI is large: installed once, reused).
+model-env: $(VENV)/.installed
+$(VENV)/.installed: model/requirements.txt model/pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r model/requirements.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps -e model
+	touch $@
+
+model-test: model-env
+	cd model && .venv/bin/python -m pytest -q
+
+rust-test: $(ORT_LIB) model-env
+	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --workspace --release
+
+deploy-check:
+	@echo "deploy checks: see deploy/check.sh"
+	test ! -x deploy/check.sh || deploy/check.sh
+
+## Latency per mode on a dev pair (decode, FeatNet, planes, head, encode; fixed + per-plane fit).
+bench: $(ORT_LIB)
+	$(CARGO) build --release -p bi3d-server
+	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-bench --model $(MODEL) $(ARGS)
+
+## Reproduce the shipped default model: train on synthetic stereo, export, evaluate, fill metrics.
+train-default: model-env
+	$(PY) -m bi3d_model train --config small --out runs/small-synth --resume
+	$(PY) -m bi3d_model export --weights runs/small-synth/best.pt --out $(MODEL) --name bi3d-small-synth
+	$(MAKE) eval-default
+
+eval-default: model-env
+	$(PY) -m bi3d_model synth --held-out --count 16 --height 384 --width 640 --out runs/synth-heldout
+	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs ../shared/data/dev --json runs/eval-dev.json --write-metrics --metrics-key dev
+	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout --json runs/eval-synth.json --write-metrics --metrics-key synthetic_heldout
+
+fmt:
+	$(CARGO) fmt --all
+
+clippy:
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+clean:
+	$(CARGO) clean
+	rm -rf .cache

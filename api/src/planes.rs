@@ -1,0 +1,348 @@
+//! Plane planning: which disparity planes a mode tests, snapped to what the network can test.
+//!
+//! The same rules as `model/bi3d_model/planes.py` (the reference pipeline); the unit tests below pin
+//! the same examples as the Python tests, because end-to-end tests compare the two implementations.
+//!
+//! - A testable plane is a multiple of the head's plane step (the feature stride, 3 px for Bi3D) in
+//!   `[0, max_disparity]`. A requested disparity snaps to the nearest one (ties round up).
+//! - quantized `levels = N`: N−1 planes at `i·max/N`, i = 1..N−1, snapped (DESIGN.md: "levels=8 means
+//!   7 planes"); the bins are `[0, d_1] … [d_{N−1}, max]`.
+//! - selective `[A, B]`: `d_min` = A snapped down, `d_max` = B snapped up, then `d_max − d_min` grown
+//!   to the head's range multiple (RegNet3D needs multiples of 48 px), upwards first, then downwards.
+
+use crate::RequestError;
+
+/// The plane rules of one head of a bundle, read from its manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlaneRules {
+    pub plane_step: u32,
+    pub max_disparity: u32,
+    pub range_multiple: u32,
+}
+
+/// The planes one request will test, all multiples of the plane step, ascending.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlanePlan {
+    /// One geo-fence plane.
+    Binary { plane_px: u32 },
+    /// N planes, N+1 levels.
+    Quantized { planes_px: Vec<u32> },
+    /// Uniform planes `d_min, d_min + step, …, d_max` for the continuous head (step: the head's plane
+    /// step, or a multiple of it when a plane budget is spread over a wider range).
+    Range {
+        d_min_px: u32,
+        d_max_px: u32,
+        step_px: u32,
+        full: bool,
+    },
+}
+
+impl PlanePlan {
+    /// The disparities of the planes SegNet will run, ascending.
+    pub fn planes(&self) -> Vec<u32> {
+        match self {
+            PlanePlan::Binary { plane_px } => vec![*plane_px],
+            PlanePlan::Quantized { planes_px } => planes_px.clone(),
+            PlanePlan::Range {
+                d_min_px,
+                d_max_px,
+                step_px,
+                ..
+            } => (*d_min_px..=*d_max_px)
+                .step_by((*step_px).max(1) as usize)
+                .collect(),
+        }
+    }
+}
+
+fn planes_err(msg: String) -> RequestError {
+    RequestError::Planes(msg)
+}
+
+impl PlaneRules {
+    /// Nearest testable plane; ties round up (floor(d/step + 0.5)).
+    pub fn snap(&self, disparity_px: f64) -> Result<u32, RequestError> {
+        if !disparity_px.is_finite() {
+            return Err(planes_err(format!(
+                "disparity must be a finite number, got {disparity_px}"
+            )));
+        }
+        if disparity_px < 0.0 || disparity_px > self.max_disparity as f64 {
+            return Err(planes_err(format!(
+                "disparity must be within [0, {}] px, got {}",
+                self.max_disparity,
+                fmt_num(disparity_px)
+            )));
+        }
+        let k = (disparity_px / self.plane_step as f64 + 0.5).floor() as u32;
+        Ok((k * self.plane_step).min(self.max_disparity))
+    }
+
+    /// Distinct planes strictly inside (0, max_disparity), plus one.
+    pub fn max_levels(&self) -> u32 {
+        (self.max_disparity - 1) / self.plane_step + 1
+    }
+
+    pub fn uniform_levels(&self, levels: u32) -> Result<Vec<u32>, RequestError> {
+        let max = self.max_levels();
+        if levels < 2 || levels > max {
+            return Err(planes_err(format!(
+                "levels must be between 2 and {max}, got {levels}"
+            )));
+        }
+        (1..levels)
+            .map(|i| self.snap(i as f64 * self.max_disparity as f64 / levels as f64))
+            .collect()
+    }
+
+    pub fn explicit_planes(&self, planes_px: &[f64]) -> Result<Vec<u32>, RequestError> {
+        if planes_px.is_empty() {
+            return Err(planes_err("planes must list at least one disparity".into()));
+        }
+        let max = self.max_levels() - 1;
+        if planes_px.len() > max as usize {
+            return Err(planes_err(format!(
+                "at most {max} planes, got {}",
+                planes_px.len()
+            )));
+        }
+        for w in planes_px.windows(2) {
+            if !(w[1] > w[0]) {
+                return Err(planes_err(format!(
+                    "planes must be strictly ascending, got {} then {}",
+                    fmt_num(w[0]),
+                    fmt_num(w[1])
+                )));
+            }
+        }
+        let snapped = planes_px
+            .iter()
+            .map(|&d| self.snap(d))
+            .collect::<Result<Vec<_>, _>>()?;
+        for i in 1..snapped.len() {
+            if snapped[i] == snapped[i - 1] {
+                return Err(planes_err(format!(
+                    "planes {} and {} both snap to {} px; planes must be at least {} px apart",
+                    fmt_num(planes_px[i - 1]),
+                    fmt_num(planes_px[i]),
+                    snapped[i],
+                    self.plane_step
+                )));
+            }
+        }
+        Ok(snapped)
+    }
+
+    pub fn selective_range(&self, lo: f64, hi: f64) -> Result<(u32, u32), RequestError> {
+        for v in [lo, hi] {
+            if !v.is_finite() || v < 0.0 || v > self.max_disparity as f64 {
+                return Err(planes_err(format!(
+                    "range bounds must be within [0, {}] px, got {}",
+                    self.max_disparity,
+                    fmt_num(v)
+                )));
+            }
+        }
+        if !(lo < hi) {
+            return Err(planes_err(format!(
+                "min must be smaller than max, got min={} max={}",
+                fmt_num(lo),
+                fmt_num(hi)
+            )));
+        }
+        let step = self.plane_step as f64;
+        let mut d_min = (lo / step).floor() as u32 * self.plane_step;
+        let mut d_max = ((hi / step).ceil() as u32 * self.plane_step).min(self.max_disparity);
+        let m = self.range_multiple;
+        let span = (d_max - d_min).max(m);
+        let span = span.div_ceil(m) * m;
+        if span > self.max_disparity {
+            return Err(planes_err(format!(
+                "the range cannot be wider than [0, {}] px",
+                self.max_disparity
+            )));
+        }
+        d_max = d_min + span;
+        if d_max > self.max_disparity {
+            d_max = self.max_disparity;
+            d_min = d_max - span;
+        }
+        Ok((d_min, d_max))
+    }
+}
+
+impl PlaneRules {
+    /// The finest uniform plane set over `[lo, hi]` (snapped outwards) with at most `budget` planes: the
+    /// step is the smallest multiple of the plane step (and of the range multiple) that fits. Adaptive
+    /// depth uses it to keep its plane budget when the range grows.
+    pub fn budgeted_range(
+        &self,
+        lo: f64,
+        hi: f64,
+        budget: u32,
+    ) -> Result<(u32, u32, u32), RequestError> {
+        if budget < 2 {
+            return Err(planes_err(format!(
+                "the plane budget must be at least 2, got {budget}"
+            )));
+        }
+        let (d_min, d_max) = self.selective_range(lo, hi)?;
+        let span = d_max - d_min;
+        let mut step = self.plane_step;
+        while span / step + 1 > budget || span % step != 0 {
+            step += self.plane_step;
+            if step > span {
+                return Err(planes_err(format!(
+                    "no plane spacing covers [{d_min}, {d_max}] px with {budget} planes"
+                )));
+            }
+        }
+        Ok((d_min, d_max, step))
+    }
+}
+
+/// `12`, `12.5`: numbers as a person wrote them, for error messages.
+pub(crate) fn fmt_num(v: f64) -> String {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        format!("{}", v as i64)
+    } else {
+        format!("{v}")
+    }
+}
+
+/// `[0, d_1, …, d_N, max]`: the N+1 bins of a plane set.
+pub fn bin_edges(planes_px: &[u32], max_disparity: u32) -> Vec<f32> {
+    let mut e = Vec::with_capacity(planes_px.len() + 2);
+    e.push(0.0);
+    e.extend(planes_px.iter().map(|&p| p as f32));
+    e.push(max_disparity as f32);
+    e
+}
+
+/// Bin midpoints: the disparity a quantized pixel is given.
+pub fn bin_midpoints(planes_px: &[u32], max_disparity: u32) -> Vec<f32> {
+    let e = bin_edges(planes_px, max_disparity);
+    e.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const R2: PlaneRules = PlaneRules {
+        plane_step: 3,
+        max_disparity: 192,
+        range_multiple: 3,
+    };
+    const R3: PlaneRules = PlaneRules {
+        plane_step: 3,
+        max_disparity: 192,
+        range_multiple: 48,
+    };
+
+    #[test]
+    fn snap_nearest_multiple_ties_up() {
+        assert_eq!(R2.snap(0.0).unwrap(), 0);
+        assert_eq!(R2.snap(4.4).unwrap(), 3);
+        assert_eq!(R2.snap(4.5).unwrap(), 6);
+        assert_eq!(R2.snap(191.0).unwrap(), 192);
+        assert!(R2
+            .snap(193.0)
+            .unwrap_err()
+            .to_string()
+            .contains("within [0, 192]"));
+        assert!(R2.snap(f64::NAN).is_err());
+        assert!(R2.snap(-1.0).is_err());
+    }
+
+    #[test]
+    fn uniform_levels() {
+        assert_eq!(R2.uniform_levels(4).unwrap(), vec![48, 96, 144]);
+        assert_eq!(
+            R2.uniform_levels(8).unwrap(),
+            vec![24, 48, 72, 96, 120, 144, 168]
+        );
+        assert_eq!(R2.uniform_levels(5).unwrap(), vec![39, 78, 114, 153]);
+        assert_eq!(R2.uniform_levels(16).unwrap().len(), 15);
+        assert_eq!(R2.max_levels(), 64);
+        assert_eq!(
+            R2.uniform_levels(64).unwrap(),
+            (1..64).map(|i| 3 * i).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            R2.uniform_levels(1).unwrap_err().to_string(),
+            "levels must be between 2 and 64, got 1"
+        );
+        assert!(R2.uniform_levels(65).is_err());
+    }
+
+    #[test]
+    fn explicit_planes() {
+        assert_eq!(
+            R2.explicit_planes(&[10.0, 20.0, 40.0]).unwrap(),
+            vec![9, 21, 39]
+        );
+        assert!(R2
+            .explicit_planes(&[20.0, 10.0])
+            .unwrap_err()
+            .to_string()
+            .contains("ascending, got 20 then 10"));
+        assert!(R2
+            .explicit_planes(&[9.0, 10.0])
+            .unwrap_err()
+            .to_string()
+            .contains("both snap to 9"));
+        assert!(R2
+            .explicit_planes(&[10.0, 500.0])
+            .unwrap_err()
+            .to_string()
+            .contains("within"));
+        assert!(R2.explicit_planes(&[]).is_err());
+    }
+
+    #[test]
+    fn selective_range() {
+        assert_eq!(R2.selective_range(18.0, 60.0).unwrap(), (18, 60));
+        assert_eq!(R2.selective_range(17.0, 61.0).unwrap(), (15, 63));
+        assert_eq!(R2.selective_range(4.0, 5.0).unwrap(), (3, 6));
+        assert_eq!(R3.selective_range(18.0, 60.0).unwrap(), (18, 66));
+        assert_eq!(R3.selective_range(180.0, 190.0).unwrap(), (144, 192));
+        assert_eq!(R3.selective_range(0.0, 192.0).unwrap(), (0, 192));
+        assert!(R2
+            .selective_range(30.0, 30.0)
+            .unwrap_err()
+            .to_string()
+            .contains("smaller than max"));
+    }
+
+    #[test]
+    fn budgeted_ranges_coarsen_the_step() {
+        assert_eq!(R2.budgeted_range(30.0, 60.0, 11).unwrap(), (30, 60, 3));
+        assert_eq!(R2.budgeted_range(30.0, 60.0, 6).unwrap(), (30, 60, 6));
+        assert_eq!(R2.budgeted_range(6.0, 60.0, 11).unwrap(), (6, 60, 6));
+        assert_eq!(R2.budgeted_range(6.0, 60.0, 4).unwrap(), (6, 60, 18));
+        assert!(R2.budgeted_range(6.0, 60.0, 1).is_err());
+    }
+
+    #[test]
+    fn midpoints() {
+        assert_eq!(
+            bin_midpoints(&[24, 36, 54, 96, 144], 192),
+            vec![12.0, 30.0, 45.0, 75.0, 120.0, 168.0]
+        );
+        let plan = PlanePlan::Range {
+            d_min_px: 15,
+            d_max_px: 27,
+            step_px: 3,
+            full: false,
+        };
+        assert_eq!(plan.planes(), vec![15, 18, 21, 24, 27]);
+        let plan = PlanePlan::Range {
+            d_min_px: 12,
+            d_max_px: 60,
+            step_px: 12,
+            full: false,
+        };
+        assert_eq!(plan.planes(), vec![12, 24, 36, 48, 60]);
+    }
+}

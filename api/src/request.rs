@@ -1,0 +1,700 @@
+//! Depth requests: the parameters of each mode as a client sends them (HTTP query or gRPC message),
+//! and their validation into a [`DepthRequest`] the server can run.
+
+use std::fmt;
+
+use crate::planes::fmt_num;
+use crate::{Calibration, PlanePlan, PlaneRules, RequestError};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Mode {
+    Binary,
+    Quantized,
+    Selective,
+    Full,
+}
+
+impl Mode {
+    pub const ALL: [Mode; 4] = [Mode::Binary, Mode::Quantized, Mode::Selective, Mode::Full];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Binary => "binary",
+            Mode::Quantized => "quantized",
+            Mode::Selective => "selective",
+            Mode::Full => "full",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Mode, RequestError> {
+        match s {
+            "binary" => Ok(Mode::Binary),
+            "quantized" => Ok(Mode::Quantized),
+            "selective" => Ok(Mode::Selective),
+            "full" => Ok(Mode::Full),
+            other => Err(RequestError::UnknownMode(other.to_string())),
+        }
+    }
+
+    /// Binary and quantized run on the binary head (SegRefine); selective and full on the continuous head.
+    pub fn uses_continuous_head(&self) -> bool {
+        matches!(self, Mode::Selective | Mode::Full)
+    }
+
+    pub fn formats(&self) -> &'static [OutputFormat] {
+        use OutputFormat::*;
+        match self {
+            Mode::Binary => &[Png, Confidence, Color, Npy, Json],
+            Mode::Quantized => &[Png, Color, Npy, Json],
+            Mode::Selective => &[Png, Labels, Color, Npy, Json],
+            Mode::Full => &[Png, Color, Npy, Json],
+        }
+    }
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How the answer is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum OutputFormat {
+    /// binary: 8-bit mask (255 = closer); quantized: 8-bit level index; selective/full: 16-bit KITTI
+    /// disparity (value = d·256, 0 = none).
+    Png,
+    /// binary: 8-bit 255·P(closer).
+    Confidence,
+    /// A colour-mapped picture for people.
+    Color,
+    /// float32 H×W `.npy`: binary confidence, quantized bin-midpoint disparity, selective/full disparity
+    /// (NaN where selective labels a pixel closer/farther than the range).
+    Npy,
+    /// Metadata and summary statistics.
+    Json,
+    /// selective: 8-bit labels, 0 = farther than the range, 1 = inside, 2 = closer.
+    Labels,
+}
+
+impl OutputFormat {
+    pub const ALL: [OutputFormat; 6] = [
+        OutputFormat::Png,
+        OutputFormat::Confidence,
+        OutputFormat::Color,
+        OutputFormat::Npy,
+        OutputFormat::Json,
+        OutputFormat::Labels,
+    ];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            OutputFormat::Png => "png",
+            OutputFormat::Confidence => "confidence",
+            OutputFormat::Color => "color",
+            OutputFormat::Npy => "npy",
+            OutputFormat::Json => "json",
+            OutputFormat::Labels => "labels",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<OutputFormat, RequestError> {
+        OutputFormat::ALL
+            .into_iter()
+            .find(|f| f.as_str() == s)
+            .ok_or_else(|| {
+                RequestError::UnknownFormat(
+                    s.to_string(),
+                    join(OutputFormat::ALL.iter().map(|f| f.as_str())),
+                )
+            })
+    }
+
+    pub fn content_type(&self) -> &'static str {
+        match self {
+            OutputFormat::Png
+            | OutputFormat::Confidence
+            | OutputFormat::Color
+            | OutputFormat::Labels => "image/png",
+            OutputFormat::Npy => "application/x-npy",
+            OutputFormat::Json => "application/json",
+        }
+    }
+}
+
+impl fmt::Display for OutputFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+fn join<'a>(items: impl Iterator<Item = &'a str>) -> String {
+    items.collect::<Vec<_>>().join(", ")
+}
+
+/// What a bundle can answer: the plane rules of each head it has (from its manifest).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Capabilities {
+    pub binary: Option<PlaneRules>,
+    pub continuous: Option<PlaneRules>,
+}
+
+impl Capabilities {
+    pub fn modes(&self) -> Vec<Mode> {
+        Mode::ALL
+            .into_iter()
+            .filter(|m| {
+                if m.uses_continuous_head() {
+                    self.continuous.is_some()
+                } else {
+                    self.binary.is_some()
+                }
+            })
+            .collect()
+    }
+
+    pub fn rules(&self, mode: Mode) -> Option<&PlaneRules> {
+        if mode.uses_continuous_head() {
+            self.continuous.as_ref()
+        } else {
+            self.binary.as_ref()
+        }
+    }
+}
+
+/// A validated request.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthRequest {
+    pub mode: Mode,
+    pub plan: PlanePlan,
+    pub format: OutputFormat,
+    pub calibration: Option<Calibration>,
+    pub timeout_ms: Option<u64>,
+}
+
+/// Parameters as sent, typed but not yet checked against each other or against the model.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DepthParams {
+    pub mode: Option<String>,
+    pub format: Option<String>,
+    /// binary: the plane, in px ...
+    pub disparity: Option<f64>,
+    /// ... or in metres (needs calibration)
+    pub depth_m: Option<f64>,
+    /// quantized: N levels = N−1 uniform planes ...
+    pub levels: Option<u32>,
+    /// ... or explicit ascending planes in px ...
+    pub planes: Option<Vec<f64>>,
+    /// ... or in metres, any order
+    pub depths_m: Option<Vec<f64>>,
+    /// selective: range in px ...
+    pub min: Option<f64>,
+    pub max: Option<f64>,
+    /// ... or in metres
+    pub min_depth_m: Option<f64>,
+    pub max_depth_m: Option<f64>,
+    pub focal_px: Option<f64>,
+    pub baseline_m: Option<f64>,
+    pub timeout_ms: Option<u64>,
+}
+
+/// Every query parameter [`DepthParams::from_pairs`] accepts.
+pub const PARAMETERS: &[&str] = &[
+    "mode",
+    "format",
+    "disparity",
+    "depth_m",
+    "levels",
+    "planes",
+    "depths_m",
+    "min",
+    "max",
+    "min_depth_m",
+    "max_depth_m",
+    "focal_px",
+    "baseline_m",
+    "timeout_ms",
+];
+
+fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
+    let x: f64 = v.trim().parse().map_err(|_| RequestError::BadParameter {
+        name: name.to_string(),
+        expected: "a number",
+        value: v.to_string(),
+    })?;
+    if !x.is_finite() {
+        return Err(RequestError::BadParameter {
+            name: name.to_string(),
+            expected: "a finite number",
+            value: v.to_string(),
+        });
+    }
+    Ok(x)
+}
+
+fn parse_list(name: &str, v: &str) -> Result<Vec<f64>, RequestError> {
+    v.split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| parse_f64(name, s))
+        .collect::<Result<Vec<_>, _>>()
+        .and_then(|l| {
+            if l.is_empty() {
+                Err(RequestError::BadParameter {
+                    name: name.to_string(),
+                    expected: "a comma-separated list of numbers",
+                    value: v.to_string(),
+                })
+            } else {
+                Ok(l)
+            }
+        })
+}
+
+impl DepthParams {
+    /// From `key=value` pairs (an HTTP query string). Unknown keys and repeated keys are errors, so a
+    /// typo never silently falls back to a default.
+    pub fn from_pairs<'a>(
+        pairs: impl IntoIterator<Item = (&'a str, &'a str)>,
+    ) -> Result<Self, RequestError> {
+        let mut p = DepthParams::default();
+        let mut seen: Vec<&str> = Vec::new();
+        for (k, v) in pairs {
+            let Some(&name) = PARAMETERS.iter().find(|&&n| n == k) else {
+                return Err(RequestError::UnknownParameter(k.to_string()));
+            };
+            if seen.contains(&name) {
+                return Err(RequestError::BadParameter {
+                    name: name.to_string(),
+                    expected: "given once",
+                    value: v.to_string(),
+                });
+            }
+            seen.push(name);
+            match name {
+                "mode" => p.mode = Some(v.to_string()),
+                "format" => p.format = Some(v.to_string()),
+                "disparity" => p.disparity = Some(parse_f64(name, v)?),
+                "depth_m" => p.depth_m = Some(parse_f64(name, v)?),
+                "levels" => {
+                    p.levels = Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
+                        name: name.into(),
+                        expected: "a whole number",
+                        value: v.to_string(),
+                    })?)
+                }
+                "planes" => p.planes = Some(parse_list(name, v)?),
+                "depths_m" => p.depths_m = Some(parse_list(name, v)?),
+                "min" => p.min = Some(parse_f64(name, v)?),
+                "max" => p.max = Some(parse_f64(name, v)?),
+                "min_depth_m" => p.min_depth_m = Some(parse_f64(name, v)?),
+                "max_depth_m" => p.max_depth_m = Some(parse_f64(name, v)?),
+                "focal_px" => p.focal_px = Some(parse_f64(name, v)?),
+                "baseline_m" => p.baseline_m = Some(parse_f64(name, v)?),
+                "timeout_ms" => {
+                    p.timeout_ms =
+                        Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
+                            name: name.into(),
+                            expected: "a whole number of milliseconds",
+                            value: v.to_string(),
+                        })?)
+                }
+                _ => unreachable!("every name in PARAMETERS is handled"),
+            }
+        }
+        Ok(p)
+    }
+
+    fn calibration(&self) -> Result<Option<Calibration>, RequestError> {
+        match (self.focal_px, self.baseline_m) {
+            (Some(f), Some(b)) => Calibration::new(f, b).map(Some),
+            (None, None) => Ok(None),
+            (Some(_), None) => Err(RequestError::MissingParameter(
+                "baseline_m",
+                "focal_px needs baseline_m (metres)",
+            )),
+            (None, Some(_)) => Err(RequestError::MissingParameter(
+                "focal_px",
+                "baseline_m needs focal_px (pixels)",
+            )),
+        }
+    }
+
+    fn need_calibration(cal: Option<Calibration>, what: &str) -> Result<Calibration, RequestError> {
+        cal.ok_or_else(|| {
+            RequestError::Calibration(format!(
+                "{what} is in metres and needs the calibration: add focal_px and baseline_m"
+            ))
+        })
+    }
+
+    /// Checks everything against the model's capabilities and resolves the plane plan.
+    pub fn validate(&self, caps: &Capabilities) -> Result<DepthRequest, RequestError> {
+        let mode = Mode::parse(self.mode.as_deref().ok_or(RequestError::MissingParameter(
+            "mode",
+            "use mode=binary, quantized, selective or full",
+        ))?)?;
+        let Some(rules) = caps.rules(mode) else {
+            return Err(RequestError::ModeNotSupported(
+                mode.to_string(),
+                join(caps.modes().iter().map(|m| m.as_str())),
+            ));
+        };
+        let format = match &self.format {
+            None => OutputFormat::Png,
+            Some(f) => OutputFormat::parse(f)?,
+        };
+        if !mode.formats().contains(&format) {
+            return Err(RequestError::FormatNotForMode {
+                format: format.to_string(),
+                mode: mode.to_string(),
+                allowed: join(mode.formats().iter().map(|f| f.as_str())),
+            });
+        }
+        let cal = self.calibration()?;
+        let only = |present: &[(&'static str, bool)]| -> Result<(), RequestError> {
+            if let Some((name, _)) = present.iter().find(|(_, p)| *p) {
+                return Err(RequestError::BadParameter {
+                    name: name.to_string(),
+                    expected: "absent for this mode",
+                    value: format!("(mode={mode})"),
+                });
+            }
+            Ok(())
+        };
+        let plan = match mode {
+            Mode::Binary => {
+                only(&[
+                    ("levels", self.levels.is_some()),
+                    ("planes", self.planes.is_some()),
+                    ("depths_m", self.depths_m.is_some()),
+                    ("min", self.min.is_some()),
+                    ("max", self.max.is_some()),
+                    ("min_depth_m", self.min_depth_m.is_some()),
+                    ("max_depth_m", self.max_depth_m.is_some()),
+                ])?;
+                let d = match (self.disparity, self.depth_m) {
+                    (Some(_), Some(_)) => return Err(RequestError::Conflict("disparity", "depth_m")),
+                    (Some(d), None) => d,
+                    (None, Some(z)) => metres_to_px(Self::need_calibration(cal, "depth_m")?, "depth_m", z, rules)?,
+                    (None, None) => {
+                        return Err(RequestError::MissingParameter(
+                            "disparity",
+                            "binary needs the plane: disparity=D (px) or depth_m=Z with focal_px and baseline_m",
+                        ))
+                    }
+                };
+                PlanePlan::Binary {
+                    plane_px: rules.snap(d)?,
+                }
+            }
+            Mode::Quantized => {
+                only(&[
+                    ("disparity", self.disparity.is_some()),
+                    ("depth_m", self.depth_m.is_some()),
+                    ("min", self.min.is_some()),
+                    ("max", self.max.is_some()),
+                    ("min_depth_m", self.min_depth_m.is_some()),
+                    ("max_depth_m", self.max_depth_m.is_some()),
+                ])?;
+                let planes =
+                    match (self.levels, &self.planes, &self.depths_m) {
+                        (Some(n), None, None) => rules.uniform_levels(n)?,
+                        (None, Some(p), None) => rules.explicit_planes(p)?,
+                        (None, None, Some(z)) => {
+                            let c = Self::need_calibration(cal, "depths_m")?;
+                            let mut d = z
+                                .iter()
+                                .map(|&z| metres_to_px(c, "depths_m", z, rules))
+                                .collect::<Result<Vec<_>, _>>()?;
+                            d.sort_by(|a, b| a.total_cmp(b));
+                            rules.explicit_planes(&d)?
+                        }
+                        (None, None, None) => return Err(RequestError::MissingParameter(
+                            "levels",
+                            "quantized needs levels=N, planes=d1,d2,... (px) or depths_m=z1,z2,...",
+                        )),
+                        (Some(_), Some(_), _) => {
+                            return Err(RequestError::Conflict("levels", "planes"))
+                        }
+                        (Some(_), _, Some(_)) => {
+                            return Err(RequestError::Conflict("levels", "depths_m"))
+                        }
+                        (_, Some(_), Some(_)) => {
+                            return Err(RequestError::Conflict("planes", "depths_m"))
+                        }
+                    };
+                PlanePlan::Quantized { planes_px: planes }
+            }
+            Mode::Selective => {
+                only(&[
+                    ("disparity", self.disparity.is_some()),
+                    ("depth_m", self.depth_m.is_some()),
+                    ("levels", self.levels.is_some()),
+                    ("planes", self.planes.is_some()),
+                    ("depths_m", self.depths_m.is_some()),
+                ])?;
+                let px = self.min.is_some() || self.max.is_some();
+                let m = self.min_depth_m.is_some() || self.max_depth_m.is_some();
+                if px && m {
+                    return Err(RequestError::Conflict("min/max", "min_depth_m/max_depth_m"));
+                }
+                let (lo, hi) = if m {
+                    let c = Self::need_calibration(cal, "min_depth_m/max_depth_m")?;
+                    let near = self.min_depth_m.ok_or(RequestError::MissingParameter(
+                        "min_depth_m",
+                        "selective in metres needs min_depth_m and max_depth_m",
+                    ))?;
+                    let far = self.max_depth_m.ok_or(RequestError::MissingParameter(
+                        "max_depth_m",
+                        "selective in metres needs min_depth_m and max_depth_m",
+                    ))?;
+                    if !(near < far) {
+                        return Err(RequestError::Planes(format!(
+                            "min_depth_m must be smaller than max_depth_m, got {} and {}",
+                            fmt_num(near),
+                            fmt_num(far)
+                        )));
+                    }
+                    (
+                        metres_to_px(c, "max_depth_m", far, rules)?,
+                        metres_to_px(c, "min_depth_m", near, rules)?,
+                    )
+                } else {
+                    let lo = self.min.ok_or(RequestError::MissingParameter(
+                        "min",
+                        "selective needs min=A and max=B (px)",
+                    ))?;
+                    let hi = self.max.ok_or(RequestError::MissingParameter(
+                        "max",
+                        "selective needs min=A and max=B (px)",
+                    ))?;
+                    (lo, hi)
+                };
+                let (d_min, d_max) = rules.selective_range(lo, hi)?;
+                PlanePlan::Range {
+                    d_min_px: d_min,
+                    d_max_px: d_max,
+                    step_px: rules.plane_step,
+                    full: false,
+                }
+            }
+            Mode::Full => {
+                only(&[
+                    ("disparity", self.disparity.is_some()),
+                    ("depth_m", self.depth_m.is_some()),
+                    ("levels", self.levels.is_some()),
+                    ("planes", self.planes.is_some()),
+                    ("depths_m", self.depths_m.is_some()),
+                    ("min", self.min.is_some()),
+                    ("max", self.max.is_some()),
+                    ("min_depth_m", self.min_depth_m.is_some()),
+                    ("max_depth_m", self.max_depth_m.is_some()),
+                ])?;
+                PlanePlan::Range {
+                    d_min_px: 0,
+                    d_max_px: rules.max_disparity,
+                    step_px: rules.plane_step,
+                    full: true,
+                }
+            }
+        };
+        if self.timeout_ms == Some(0) {
+            return Err(RequestError::BadParameter {
+                name: "timeout_ms".into(),
+                expected: "at least 1",
+                value: "0".into(),
+            });
+        }
+        Ok(DepthRequest {
+            mode,
+            plan,
+            format,
+            calibration: cal,
+            timeout_ms: self.timeout_ms,
+        })
+    }
+}
+
+fn metres_to_px(
+    c: Calibration,
+    name: &str,
+    z: f64,
+    rules: &PlaneRules,
+) -> Result<f64, RequestError> {
+    let d = c.disparity_px(z)?;
+    if d > rules.max_disparity as f64 {
+        let closest = c.fb() / rules.max_disparity as f64;
+        return Err(RequestError::Calibration(format!(
+            "{name} {} m is a disparity of {:.1} px, beyond the model's {} px; with this calibration the closest testable depth is {:.3} m",
+            fmt_num(z),
+            d,
+            rules.max_disparity,
+            closest
+        )));
+    }
+    Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const RULES: PlaneRules = PlaneRules {
+        plane_step: 3,
+        max_disparity: 192,
+        range_multiple: 3,
+    };
+    const CAPS: Capabilities = Capabilities {
+        binary: Some(RULES),
+        continuous: Some(RULES),
+    };
+
+    fn parse(q: &str) -> Result<DepthRequest, RequestError> {
+        let pairs: Vec<(&str, &str)> = q
+            .split('&')
+            .filter(|s| !s.is_empty())
+            .map(|kv| kv.split_once('=').unwrap_or((kv, "")))
+            .collect();
+        DepthParams::from_pairs(pairs)?.validate(&CAPS)
+    }
+
+    #[test]
+    fn modes() {
+        let r = parse("mode=binary&disparity=31").unwrap();
+        assert_eq!(r.plan, PlanePlan::Binary { plane_px: 30 });
+        assert_eq!(r.format, OutputFormat::Png);
+        let r = parse("mode=quantized&levels=4&format=json").unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Quantized {
+                planes_px: vec![48, 96, 144]
+            }
+        );
+        let r = parse("mode=quantized&planes=10,20,40").unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Quantized {
+                planes_px: vec![9, 21, 39]
+            }
+        );
+        let r = parse("mode=selective&min=17&max=61&format=labels").unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Range {
+                d_min_px: 15,
+                d_max_px: 63,
+                step_px: 3,
+                full: false
+            }
+        );
+        let r = parse("mode=full&format=npy&timeout_ms=500").unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Range {
+                d_min_px: 0,
+                d_max_px: 192,
+                step_px: 3,
+                full: true
+            }
+        );
+        assert_eq!(r.timeout_ms, Some(500));
+    }
+
+    #[test]
+    fn metres() {
+        // f·B = 720 * 0.5 = 360 px·m: 10 m is 36 px
+        let r = parse("mode=binary&depth_m=10&focal_px=720&baseline_m=0.5").unwrap();
+        assert_eq!(r.plan, PlanePlan::Binary { plane_px: 36 });
+        let r = parse("mode=selective&min_depth_m=5&max_depth_m=20&focal_px=720&baseline_m=0.5")
+            .unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Range {
+                d_min_px: 18,
+                d_max_px: 72,
+                step_px: 3,
+                full: false
+            }
+        );
+        let r = parse("mode=quantized&depths_m=20,5,10&focal_px=720&baseline_m=0.5").unwrap();
+        assert_eq!(
+            r.plan,
+            PlanePlan::Quantized {
+                planes_px: vec![18, 36, 72]
+            }
+        );
+        let e = parse("mode=binary&depth_m=10").unwrap_err();
+        assert_eq!(e.code(), "bad_calibration");
+        assert!(e.to_string().contains("focal_px and baseline_m"));
+        let e = parse("mode=binary&depth_m=1&focal_px=720&baseline_m=0.5").unwrap_err();
+        assert!(
+            e.to_string().contains("closest testable depth is 1.875 m"),
+            "{e}"
+        );
+        assert_eq!(
+            parse("mode=binary&depth_m=1&focal_px=720")
+                .unwrap_err()
+                .code(),
+            "missing_parameter"
+        );
+    }
+
+    #[test]
+    fn bad_requests_say_what_to_fix() {
+        let cases = [
+            ("", "missing_parameter"),
+            ("mode=fast", "unknown_mode"),
+            ("mode=binary", "missing_parameter"),
+            ("mode=binary&disparity=abc", "bad_parameter"),
+            ("mode=binary&disparity=500", "bad_planes"),
+            (
+                "mode=binary&disparity=10&depth_m=3",
+                "conflicting_parameters",
+            ),
+            (
+                "mode=binary&disparity=10&format=labels",
+                "format_not_for_mode",
+            ),
+            ("mode=binary&disparity=10&format=tiff", "unknown_format"),
+            ("mode=binary&disparity=10&levels=4", "bad_parameter"),
+            ("mode=binary&disparity=10&disparity=12", "bad_parameter"),
+            ("mode=binary&dispariti=10", "unknown_parameter"),
+            ("mode=quantized&levels=1", "bad_planes"),
+            ("mode=quantized&levels=65", "bad_planes"),
+            (
+                "mode=quantized&levels=4&planes=10",
+                "conflicting_parameters",
+            ),
+            ("mode=quantized&planes=30,20", "bad_planes"),
+            ("mode=quantized&planes=", "bad_parameter"),
+            ("mode=selective&min=40&max=40", "bad_planes"),
+            ("mode=selective&min=40", "missing_parameter"),
+            ("mode=full&min=3", "bad_parameter"),
+            ("mode=full&timeout_ms=0", "bad_parameter"),
+        ];
+        for (q, code) in cases {
+            let e = parse(q).expect_err(q);
+            assert_eq!(e.code(), code, "{q}: {e}");
+        }
+        assert_eq!(
+            parse("mode=quantized&levels=1").unwrap_err().to_string(),
+            "levels must be between 2 and 64, got 1"
+        );
+    }
+
+    #[test]
+    fn capabilities_limit_modes() {
+        let caps = Capabilities {
+            binary: Some(RULES),
+            continuous: None,
+        };
+        let e = DepthParams {
+            mode: Some("full".into()),
+            ..Default::default()
+        }
+        .validate(&caps)
+        .unwrap_err();
+        assert_eq!(e.code(), "mode_not_supported");
+        assert!(e.to_string().contains("binary, quantized"));
+    }
+}

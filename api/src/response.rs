@@ -1,0 +1,107 @@
+//! What the server answers besides the pixels: the JSON summary of a depth request and the model
+//! summary of `GET /v1/model` (the same fields travel in the gRPC messages).
+
+use serde::{Deserialize, Serialize};
+
+/// Per-stage wall times of one request, in milliseconds.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimings {
+    pub decode_ms: f64,
+    /// FeatNet, including its queue wait.
+    pub featnet_ms: f64,
+    /// All SegNet (+ SegRefine) planes, including queue waits.
+    pub planes_ms: f64,
+    /// Mode head: CDF bins, labels or RegNet/AUC/DispRefine.
+    pub head_ms: f64,
+    pub encode_ms: f64,
+    /// Time spent waiting in stage queues (part of featnet_ms, planes_ms and head_ms).
+    pub queue_ms: f64,
+    pub total_ms: f64,
+}
+
+/// One tested plane and how much of the image is closer than it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlaneStat {
+    pub disparity_px: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub depth_m: Option<f64>,
+    pub fraction_closer: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DisparityStats {
+    pub min_px: f64,
+    pub median_px: f64,
+    pub max_px: f64,
+    /// Pixels that carry a disparity (selective: inside the range).
+    pub valid_fraction: f64,
+}
+
+/// `format=json`: everything about a result except its pixels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthSummary {
+    pub mode: String,
+    pub width: u32,
+    pub height: u32,
+    pub model: String,
+    /// The planes actually tested (snapped to what the model can test), ascending, px.
+    pub planes_px: Vec<u32>,
+    pub planes: Vec<PlaneStat>,
+    /// selective/full: the range actually covered, px.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub range_px: Option<[u32; 2]>,
+    /// quantized: fraction of pixels in each level (level 0 is farther than every plane).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub level_fractions: Option<Vec<f64>>,
+    /// selective: fractions farther than the range, inside it, closer than it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label_fractions: Option<LabelFractions>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub disparity: Option<DisparityStats>,
+    pub timings: StageTimings,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelFractions {
+    pub farther: f64,
+    pub in_range: f64,
+    pub closer: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeadSummary {
+    pub plane_step_px: u32,
+    pub max_disparity_px: u32,
+    pub range_multiple_px: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub regularization: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_levels: Option<u32>,
+}
+
+/// `GET /v1/model`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSummary {
+    pub name: String,
+    pub description: String,
+    pub modes: Vec<String>,
+    pub shared_trunk: bool,
+    pub feature_stride: u32,
+    pub max_disparity_px: u32,
+    pub pad_multiple: u32,
+    pub min_input: [u32; 2],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub binary: Option<HeadSummary>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub continuous: Option<HeadSummary>,
+    pub execution_provider: String,
+    pub provenance: serde_json::Value,
+    pub metrics: serde_json::Value,
+    pub limits: Limits,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Limits {
+    pub max_pixels: u64,
+    pub max_body_bytes: u64,
+}

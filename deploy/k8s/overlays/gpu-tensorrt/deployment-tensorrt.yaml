@@ -1,0 +1,21 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: bi3d-serve
+spec:
+  template:
+    spec:
+      containers:
+        - name: bi3d-server
+          # A first start builds every TensorRT engine before /readyz turns ready: allow
+          # 90 x 10 s = 15 minutes. With a filled cache it is about as fast as CUDA.
+          startupProbe:
+            periodSeconds: 10
+            failureThreshold: 90
+          volumeMounts:
+            - name: tensorrt-cache
+              mountPath: /var/cache/bi3d/tensorrt
+      volumes:
+        - name: tensorrt-cache
+          persistentVolumeClaim:
+            claimName: bi3d-serve-tensorrt-cache

@@ -1,0 +1,40 @@
+# bi3d-serve on NVIDIA GPU nodes with the CUDA execution provider: image bi3d-serve:cuda
+# (deploy/docker/Dockerfile.cuda). For TensorRT use overlays/gpu-tensorrt, which builds on this one.
+#
+# Needs the NVIDIA device plugin (or GPU Operator) advertising nvidia.com/gpu, nodes labelled
+# nvidia.com/gpu.present=true (GPU feature discovery does this) and an NVIDIA driver for CUDA 13
+# (R580 or newer) on them.
+#
+#   kubectl create namespace bi3d      # once (see deploy/README.md for the pod-security label)
+#   kubectl apply -k deploy/k8s/overlays/gpu
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+
+namespace: bi3d
+
+resources:
+  - ../../base
+
+# The image tag is the deployment's variable: CI sets it with
+#   kustomize edit set image bi3d-serve=REGISTRY/bi3d-serve:cuda-GITSHA
+images:
+  - name: bi3d-serve
+    newName: bi3d-serve
+    newTag: cuda
+
+configMapGenerator:
+  - name: bi3d-serve-config
+    behavior: merge
+    literals:
+      - BI3D_EXECUTION_PROVIDER=cuda
+      # The pod sees exactly one GPU (nvidia.com/gpu: 1), always as device 0.
+      - BI3D_DEVICE_ID=0
+      # CPU threads only run the few nodes ONNX Runtime keeps on the CPU; decode/encode of images
+      # runs on the server's own threads.
+      - BI3D_INTRA_THREADS=2
+      # Keep the CUDA JIT cache on the writable /tmp volume (the root filesystem is read-only).
+      - CUDA_CACHE_PATH=/tmp/cuda-cache
+
+patches:
+  - path: deployment-gpu.yaml
+  - path: hpa-gpu.yaml

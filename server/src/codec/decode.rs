@@ -1,0 +1,395 @@
+//! Decoding uploads into the network's input: PNG or JPEG, 8- or 16-bit, gray/RGB/RGBA -> RGB,
+//! normalised with the manifest's mean/std and padded top/left to the bundle's multiple.
+//!
+//! Size limits are checked on the header before a single pixel is decoded, so a decompression bomb
+//! (a tiny file claiming a huge image) costs nothing.
+
+use std::io::Cursor;
+use std::sync::Arc;
+
+use image::{DynamicImage, ImageFormat, ImageReader, Limits};
+use thiserror::Error;
+
+use crate::engine::bundle::InputSpec;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum DecodeError {
+    #[error("{field}: not a PNG or JPEG image ({detail})")]
+    NotAnImage { field: &'static str, detail: String },
+    #[error("{field}: the image is truncated or corrupt ({detail})")]
+    Corrupt { field: &'static str, detail: String },
+    #[error("{field}: {width}x{height} is {pixels} pixels, over the limit of {limit}; downscale it (and its disparities) first")]
+    TooLarge {
+        field: &'static str,
+        width: u32,
+        height: u32,
+        pixels: u64,
+        limit: u64,
+    },
+    #[error("{field}: the image is empty (0 pixels)")]
+    Empty { field: &'static str },
+    #[error("{field}: unsupported pixel type {detail}; send 8- or 16-bit gray, RGB or RGBA")]
+    PixelType { field: &'static str, detail: String },
+    #[error("left is {lw}x{lh} but right is {rw}x{rh}; the views of a rectified pair have the same size")]
+    SizeMismatch { lw: u32, lh: u32, rw: u32, rh: u32 },
+}
+
+impl DecodeError {
+    pub fn code(&self) -> &'static str {
+        match self {
+            DecodeError::NotAnImage { .. } => "not_an_image",
+            DecodeError::Corrupt { .. } => "corrupt_image",
+            DecodeError::TooLarge { .. } => "image_too_large",
+            DecodeError::Empty { .. } => "empty_image",
+            DecodeError::PixelType { .. } => "unsupported_pixel_type",
+            DecodeError::SizeMismatch { .. } => "size_mismatch",
+        }
+    }
+}
+
+/// One decoded view: RGB in [0, 1], interleaved `[H, W, 3]`, plus 8-bit RGB for pictures.
+#[derive(Debug, Clone)]
+pub struct RgbImage {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<f32>,
+}
+
+impl RgbImage {
+    /// 8-bit RGB of the image (for the colour outputs that blend with the input).
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        self.pixels
+            .iter()
+            .map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect()
+    }
+}
+
+/// Raw pixel layouts a gRPC client may send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RawFormat {
+    Gray8,
+    Rgb8,
+    Bgr8,
+}
+
+pub fn decode_encoded(
+    bytes: &[u8],
+    field: &'static str,
+    max_pixels: u64,
+) -> Result<RgbImage, DecodeError> {
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeError::NotAnImage {
+            field,
+            detail: e.to_string(),
+        })?;
+    match reader.format() {
+        Some(ImageFormat::Png) | Some(ImageFormat::Jpeg) => {}
+        Some(other) => {
+            return Err(DecodeError::NotAnImage {
+                field,
+                detail: format!("{other:?} is not accepted"),
+            });
+        }
+        None => {
+            return Err(DecodeError::NotAnImage {
+                field,
+                detail: format!("{} bytes of unknown content", bytes.len()),
+            });
+        }
+    }
+    let (width, height) = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeError::NotAnImage {
+            field,
+            detail: e.to_string(),
+        })?
+        .into_dimensions()
+        .map_err(|e| DecodeError::Corrupt {
+            field,
+            detail: e.to_string(),
+        })?;
+    check_size(field, width, height, max_pixels)?;
+    let mut reader = reader;
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    // 16-bit RGBA is the largest decoded form: 8 bytes a pixel, plus slack for the decoder.
+    limits.max_alloc = Some(width as u64 * height as u64 * 8 + (16 << 20));
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| DecodeError::Corrupt {
+        field,
+        detail: e.to_string(),
+    })?;
+    to_rgb(img, field)
+}
+
+pub fn decode_raw(
+    bytes: &[u8],
+    field: &'static str,
+    width: u32,
+    height: u32,
+    format: RawFormat,
+    row_stride: usize,
+    max_pixels: u64,
+) -> Result<RgbImage, DecodeError> {
+    check_size(field, width, height, max_pixels)?;
+    let ch = match format {
+        RawFormat::Gray8 => 1,
+        RawFormat::Rgb8 | RawFormat::Bgr8 => 3,
+    };
+    let row = width as usize * ch;
+    let stride = if row_stride == 0 { row } else { row_stride };
+    if stride < row {
+        return Err(DecodeError::Corrupt {
+            field,
+            detail: format!("row_stride {stride} is shorter than a row of {row} bytes"),
+        });
+    }
+    let need = stride * (height as usize - 1) + row;
+    if bytes.len() < need {
+        return Err(DecodeError::Corrupt {
+            field,
+            detail: format!(
+                "{} bytes for {width}x{height} at stride {stride}; need {need}",
+                bytes.len()
+            ),
+        });
+    }
+    let mut pixels = Vec::with_capacity(width as usize * height as usize * 3);
+    for y in 0..height as usize {
+        let r = &bytes[y * stride..y * stride + row];
+        match format {
+            RawFormat::Gray8 => {
+                for &v in r {
+                    let f = v as f32 / 255.0;
+                    pixels.extend_from_slice(&[f, f, f]);
+                }
+            }
+            RawFormat::Rgb8 => pixels.extend(r.iter().map(|&v| v as f32 / 255.0)),
+            RawFormat::Bgr8 => {
+                for p in r.chunks_exact(3) {
+                    pixels.extend_from_slice(&[
+                        p[2] as f32 / 255.0,
+                        p[1] as f32 / 255.0,
+                        p[0] as f32 / 255.0,
+                    ]);
+                }
+            }
+        }
+    }
+    Ok(RgbImage {
+        width,
+        height,
+        pixels,
+    })
+}
+
+fn check_size(
+    field: &'static str,
+    width: u32,
+    height: u32,
+    max_pixels: u64,
+) -> Result<(), DecodeError> {
+    if width == 0 || height == 0 {
+        return Err(DecodeError::Empty { field });
+    }
+    let pixels = width as u64 * height as u64;
+    if pixels > max_pixels {
+        return Err(DecodeError::TooLarge {
+            field,
+            width,
+            height,
+            pixels,
+            limit: max_pixels,
+        });
+    }
+    Ok(())
+}
+
+fn to_rgb(img: DynamicImage, field: &'static str) -> Result<RgbImage, DecodeError> {
+    let (width, height) = (img.width(), img.height());
+    let n = width as usize * height as usize;
+    let mut pixels = Vec::with_capacity(n * 3);
+    // The same arithmetic as the reference pipeline: value / type max, in f32.
+    let u8v = |v: u8| v as f32 / 255.0;
+    let u16v = |v: u16| v as f32 / 65535.0;
+    match img {
+        DynamicImage::ImageLuma8(b) => b
+            .as_raw()
+            .iter()
+            .for_each(|&v| pixels.extend_from_slice(&[u8v(v); 3])),
+        DynamicImage::ImageLumaA8(b) => b
+            .as_raw()
+            .chunks_exact(2)
+            .for_each(|p| pixels.extend_from_slice(&[u8v(p[0]); 3])),
+        DynamicImage::ImageRgb8(b) => pixels.extend(b.as_raw().iter().map(|&v| u8v(v))),
+        DynamicImage::ImageRgba8(b) => b
+            .as_raw()
+            .chunks_exact(4)
+            .for_each(|p| pixels.extend(p[..3].iter().map(|&v| u8v(v)))),
+        DynamicImage::ImageLuma16(b) => b
+            .as_raw()
+            .iter()
+            .for_each(|&v| pixels.extend_from_slice(&[u16v(v); 3])),
+        DynamicImage::ImageLumaA16(b) => b
+            .as_raw()
+            .chunks_exact(2)
+            .for_each(|p| pixels.extend_from_slice(&[u16v(p[0]); 3])),
+        DynamicImage::ImageRgb16(b) => pixels.extend(b.as_raw().iter().map(|&v| u16v(v))),
+        DynamicImage::ImageRgba16(b) => b
+            .as_raw()
+            .chunks_exact(4)
+            .for_each(|p| pixels.extend(p[..3].iter().map(|&v| u16v(v)))),
+        other => {
+            return Err(DecodeError::PixelType {
+                field,
+                detail: format!("{:?}", other.color()),
+            })
+        }
+    }
+    Ok(RgbImage {
+        width,
+        height,
+        pixels,
+    })
+}
+
+/// Where the image sits inside the padded network input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Crop {
+    pub padded_height: usize,
+    pub padded_width: usize,
+    pub top: usize,
+    pub left: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl Crop {
+    pub fn new(height: u32, width: u32, padded: (u32, u32)) -> Crop {
+        let (ph, pw) = (padded.0 as usize, padded.1 as usize);
+        Crop {
+            padded_height: ph,
+            padded_width: pw,
+            top: ph - height as usize,
+            left: pw - width as usize,
+            height: height as usize,
+            width: width as usize,
+        }
+    }
+
+    /// The image region of one padded `[H, W]` plane.
+    pub fn apply<T: Copy>(&self, plane: &[T]) -> Vec<T> {
+        let mut out = Vec::with_capacity(self.height * self.width);
+        for y in self.top..self.top + self.height {
+            let row = y * self.padded_width;
+            out.extend_from_slice(&plane[row + self.left..row + self.left + self.width]);
+        }
+        out
+    }
+}
+
+/// Normalised `[3, H, W]` network input with top/left padding (the reference pads after normalising).
+pub fn to_network_input(img: &RgbImage, spec: &InputSpec, crop: &Crop) -> Arc<[f32]> {
+    let (ph, pw) = (crop.padded_height, crop.padded_width);
+    let mut out = vec![spec.pad.value; 3 * ph * pw];
+    let w = img.width as usize;
+    for c in 0..3 {
+        let (mean, std) = (spec.mean[c], spec.std[c]);
+        let plane = &mut out[c * ph * pw..(c + 1) * ph * pw];
+        for y in 0..img.height as usize {
+            let dst =
+                &mut plane[(y + crop.top) * pw + crop.left..(y + crop.top) * pw + crop.left + w];
+            let src = &img.pixels[y * w * 3..(y + 1) * w * 3];
+            for (x, d) in dst.iter_mut().enumerate() {
+                *d = (src[x * 3 + c] - mean) / std;
+            }
+        }
+    }
+    out.into()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{ImageBuffer, Luma, Rgba};
+
+    fn png<P: image::Pixel<Subpixel = S> + image::PixelWithColorType, S: image::Primitive>(
+        img: ImageBuffer<P, Vec<S>>,
+    ) -> Vec<u8>
+    where
+        [S]: image::EncodableLayout,
+    {
+        let mut v = Vec::new();
+        img.write_to(&mut Cursor::new(&mut v), ImageFormat::Png)
+            .unwrap();
+        v
+    }
+
+    #[test]
+    fn gray16_and_rgba_become_rgb() {
+        let g = ImageBuffer::<Luma<u16>, _>::from_fn(4, 2, |x, _| Luma([(x * 20000) as u16]));
+        let img = decode_encoded(&png(g), "left", 100).unwrap();
+        assert_eq!((img.width, img.height), (4, 2));
+        assert_eq!(&img.pixels[3..6], &[20000.0 / 65535.0; 3]);
+        let rgba = ImageBuffer::<Rgba<u8>, _>::from_fn(2, 2, |_, _| Rgba([255, 0, 51, 7]));
+        let img = decode_encoded(&png(rgba), "right", 100).unwrap();
+        assert_eq!(&img.pixels[..3], &[1.0, 0.0, 0.2]);
+    }
+
+    #[test]
+    fn refuses_bad_uploads_with_reasons() {
+        assert_eq!(
+            decode_encoded(b"hello", "left", 100).unwrap_err().code(),
+            "not_an_image"
+        );
+        let g = ImageBuffer::<Luma<u8>, _>::from_fn(64, 64, |x, y| Luma([(x ^ y) as u8]));
+        let bytes = png(g);
+        assert_eq!(
+            decode_encoded(&bytes[..bytes.len() / 2], "left", 1 << 20)
+                .unwrap_err()
+                .code(),
+            "corrupt_image"
+        );
+        let e = decode_encoded(&bytes, "left", 100).unwrap_err();
+        assert_eq!(e.code(), "image_too_large");
+        assert!(e.to_string().contains("64x64 is 4096 pixels"), "{e}");
+    }
+
+    #[test]
+    fn raw_strided_bgr() {
+        // 2x2 BGR with 2 padding bytes per row
+        let bytes = [1u8, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12, 0, 0];
+        let img = decode_raw(&bytes, "left", 2, 2, RawFormat::Bgr8, 8, 100).unwrap();
+        assert_eq!(img.to_rgb8(), vec![3, 2, 1, 6, 5, 4, 9, 8, 7, 12, 11, 10]);
+        assert_eq!(
+            decode_raw(&bytes[..10], "left", 2, 2, RawFormat::Bgr8, 8, 100)
+                .unwrap_err()
+                .code(),
+            "corrupt_image"
+        );
+    }
+
+    #[test]
+    fn pads_top_left_after_normalising_and_crops_back() {
+        let img = RgbImage {
+            width: 2,
+            height: 1,
+            pixels: vec![1.0, 0.5, 0.0, 0.0, 0.0, 0.0],
+        };
+        let spec: InputSpec = serde_json::from_value(serde_json::json!({
+            "color": "RGB", "layout": "NCHW", "mean": [0.5, 0.5, 0.5], "std": [0.5, 0.5, 0.5],
+            "pad": {"multiple": 3, "side": "top_left", "value": 0.0, "min_height": 3, "min_width": 3}
+        }))
+        .unwrap();
+        let crop = Crop::new(1, 2, (3, 3));
+        assert_eq!((crop.top, crop.left), (2, 1));
+        let t = to_network_input(&img, &spec, &crop);
+        // channel 0: row 2 holds [pad, 1.0, -1.0]
+        assert_eq!(&t[6..9], &[0.0, 1.0, -1.0]);
+        assert_eq!(&t[..6], &[0.0; 6]);
+        assert_eq!(crop.apply(&t[..9]), vec![1.0, -1.0]);
+    }
+}

@@ -1,0 +1,5 @@
+//! Decoding uploads into network inputs and encoding results.
+
+pub mod decode;
+pub mod encode;
+pub mod render;

@@ -1,0 +1,234 @@
+//! Server configuration: every flag also reads an environment variable (`BI3D_…`), and `--help`,
+//! the environment and the README describe the same set.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Parser, ValueEnum};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExecutionProvider {
+    /// ONNX Runtime's CPU kernels.
+    Cpu,
+    /// CUDA (cuDNN); fails start-up if it cannot be registered.
+    Cuda,
+    /// TensorRT with CUDA for the nodes TensorRT does not take; fails start-up if it cannot be registered.
+    Tensorrt,
+}
+
+impl ExecutionProvider {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ExecutionProvider::Cpu => "cpu",
+            ExecutionProvider::Cuda => "cuda",
+            ExecutionProvider::Tensorrt => "tensorrt",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line, for log collectors.
+    Json,
+}
+
+#[derive(Debug, Clone, Parser)]
+#[command(
+    name = "bi3d-server",
+    version,
+    about = "Bi3D stereo depth over HTTP and gRPC on ONNX Runtime"
+)]
+pub struct Config {
+    /// Address of the HTTP API (POST /depth, /healthz, /readyz, /metrics, /v1/model).
+    #[arg(long, env = "BI3D_HTTP_ADDR", default_value = "0.0.0.0:8000")]
+    pub http_addr: SocketAddr,
+
+    /// Address of the gRPC API (bi3d.v1.Depth, grpc.health.v1, reflection); "off" disables it.
+    #[arg(long, env = "BI3D_GRPC_ADDR", default_value = "0.0.0.0:8001")]
+    pub grpc_addr: String,
+
+    /// Model bundle directory (manifest.json + *.onnx). Default: the shipped bundle in models/.
+    #[arg(long, env = "BI3D_MODEL")]
+    pub model: Option<PathBuf>,
+
+    /// ONNX Runtime shared library (libonnxruntime.so.1.31.x). Default: ORT_DYLIB_PATH, then the
+    /// project's copy installed by `make ort` (.cache/onnxruntime/), then /opt/onnxruntime/lib.
+    #[arg(long, env = "BI3D_ORT_LIB")]
+    pub ort_lib: Option<PathBuf>,
+
+    /// Execution provider for every graph.
+    #[arg(
+        long,
+        env = "BI3D_EXECUTION_PROVIDER",
+        value_enum,
+        default_value = "cpu"
+    )]
+    pub execution_provider: ExecutionProvider,
+
+    /// GPU device id for the CUDA and TensorRT providers.
+    #[arg(long, env = "BI3D_DEVICE_ID", default_value_t = 0)]
+    pub device_id: i32,
+
+    /// With a GPU provider, refuse to start if ONNX Runtime would run any node on the CPU.
+    #[arg(long, env = "BI3D_DISALLOW_CPU_FALLBACK", default_value_t = false)]
+    pub disallow_cpu_fallback: bool,
+
+    /// TensorRT engine and timing cache directory (mount a volume here so restarts skip engine builds).
+    #[arg(
+        long,
+        env = "BI3D_TRT_CACHE_DIR",
+        default_value = "/var/cache/bi3d/tensorrt"
+    )]
+    pub trt_cache_dir: PathBuf,
+
+    /// TensorRT: build fp16 engines.
+    #[arg(long, env = "BI3D_TRT_FP16", default_value_t = true, action = clap::ArgAction::Set)]
+    pub trt_fp16: bool,
+
+    /// Threads of ONNX Runtime's intra-op pool, shared by all sessions (0: one per core).
+    #[arg(long, env = "BI3D_INTRA_THREADS", default_value_t = 0)]
+    pub intra_threads: usize,
+
+    /// Largest image accepted, in pixels (width x height) of each view; larger uploads get 413
+    /// before any pixel is decoded.
+    #[arg(long, env = "BI3D_MAX_PIXELS", default_value_t = 4096 * 2160)]
+    pub max_pixels: u64,
+
+    /// Largest request body (both images and the form), bytes. axum's 2 MB default is too small.
+    #[arg(long, env = "BI3D_MAX_BODY_BYTES", default_value_t = 64 << 20)]
+    pub max_body_bytes: usize,
+
+    /// Largest gRPC message, bytes (tonic's 4 MiB default is too small for raw frames).
+    #[arg(long, env = "BI3D_GRPC_MAX_MESSAGE_BYTES", default_value_t = 64 << 20)]
+    pub grpc_max_message_bytes: usize,
+
+    /// Requests admitted at once (HTTP and gRPC frames together); the next gets 429 /
+    /// RESOURCE_EXHAUSTED with Retry-After.
+    #[arg(long, env = "BI3D_MAX_INFLIGHT", default_value_t = 64)]
+    pub max_inflight: usize,
+
+    /// Default per-request deadline in milliseconds when the client sets none (0: none).
+    #[arg(long, env = "BI3D_DEFAULT_TIMEOUT_MS", default_value_t = 60_000)]
+    pub default_timeout_ms: u64,
+
+    /// FeatNet batch size, in image pairs.
+    #[arg(long, env = "BI3D_FEATNET_MAX_BATCH", default_value_t = 4)]
+    pub featnet_max_batch: usize,
+
+    /// SegNet(+SegRefine) batch size, in planes (of any requests).
+    #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", default_value_t = 16)]
+    pub segnet_max_batch: usize,
+
+    /// RegNet batch size, in requests.
+    #[arg(long, env = "BI3D_REGNET_MAX_BATCH", default_value_t = 2)]
+    pub regnet_max_batch: usize,
+
+    /// How long a batch waits for more work after its first item, microseconds (0: run at once).
+    #[arg(long, env = "BI3D_MAX_BATCH_WAIT_US", default_value_t = 2000)]
+    pub max_batch_wait_us: u64,
+
+    /// ONNX Runtime sessions (worker threads) per stage.
+    #[arg(long, env = "BI3D_SESSIONS_PER_STAGE", default_value_t = 1)]
+    pub sessions_per_stage: usize,
+
+    /// Capacity of each stage queue (images for FeatNet, planes for SegNet, requests for RegNet).
+    #[arg(long, env = "BI3D_QUEUE_CAPACITY", default_value_t = 1024)]
+    pub queue_capacity: usize,
+
+    /// Image sizes (HxW) to warm up before /readyz turns ready; each is padded like a request.
+    #[arg(
+        long,
+        env = "BI3D_WARMUP",
+        value_delimiter = ',',
+        default_value = "384x640"
+    )]
+    pub warmup: Vec<String>,
+
+    /// gRPC: frames in flight per stream when the client does not say.
+    #[arg(long, env = "BI3D_STREAM_INFLIGHT", default_value_t = 4)]
+    pub stream_inflight: usize,
+
+    /// gRPC: most frames in flight a stream may ask for.
+    #[arg(long, env = "BI3D_STREAM_MAX_INFLIGHT", default_value_t = 32)]
+    pub stream_max_inflight: usize,
+
+    /// gRPC: open streams at once; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "BI3D_MAX_STREAMS", default_value_t = 64)]
+    pub max_streams: usize,
+
+    /// gRPC HTTP/2 keepalive ping interval, seconds (0: off).
+    #[arg(long, env = "BI3D_GRPC_KEEPALIVE_S", default_value_t = 30)]
+    pub grpc_keepalive_s: u64,
+
+    /// On SIGTERM: readiness turns false at once, in-flight work gets this long to finish.
+    #[arg(long, env = "BI3D_SHUTDOWN_GRACE_S", default_value_t = 25)]
+    pub shutdown_grace_s: u64,
+
+    /// On SIGTERM, keep serving (not ready) this long so load balancers stop routing first.
+    #[arg(long, env = "BI3D_DRAIN_DELAY_S", default_value_t = 0)]
+    pub drain_delay_s: u64,
+
+    /// Log format.
+    #[arg(long, env = "BI3D_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+
+    /// Log filter (tracing EnvFilter syntax), e.g. "info,bi3d_server=debug".
+    #[arg(long, env = "BI3D_LOG", default_value = "info")]
+    pub log: String,
+}
+
+impl Config {
+    /// The gRPC address, or None when disabled.
+    pub fn grpc_socket(&self) -> anyhow::Result<Option<SocketAddr>> {
+        if self.grpc_addr.eq_ignore_ascii_case("off") || self.grpc_addr.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(self.grpc_addr.parse().map_err(|e| {
+            anyhow::anyhow!("--grpc-addr {:?}: {e}", self.grpc_addr)
+        })?))
+    }
+
+    /// Warm-up sizes as (height, width).
+    pub fn warmup_sizes(&self) -> anyhow::Result<Vec<(u32, u32)>> {
+        self.warmup
+            .iter()
+            .filter(|s| !s.trim().is_empty() && s.trim() != "none")
+            .map(|s| {
+                let (h, w) = s
+                    .trim()
+                    .split_once(['x', 'X'])
+                    .ok_or_else(|| anyhow::anyhow!("--warmup {s:?}: expected HxW, e.g. 576x960"))?;
+                Ok((h.parse()?, w.parse()?))
+            })
+            .collect()
+    }
+
+    /// Default model: `models/<default>` next to the working directory or above the executable.
+    pub fn model_dir(&self) -> anyhow::Result<PathBuf> {
+        if let Some(m) = &self.model {
+            return Ok(m.clone());
+        }
+        let name = crate::DEFAULT_MODEL;
+        let mut candidates = vec![
+            PathBuf::from("models").join(name),
+            PathBuf::from("/opt/bi3d/models").join(name),
+        ];
+        if let Ok(exe) = std::env::current_exe() {
+            for dir in exe.ancestors().skip(1).take(4) {
+                candidates.push(dir.join("models").join(name));
+            }
+        }
+        candidates
+            .iter()
+            .find(|p| p.join("manifest.json").exists())
+            .cloned()
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no model bundle given and the default models/{name} was not found (looked in {}); pass --model DIR",
+                    candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                )
+            })
+    }
+}

@@ -1,0 +1,85 @@
+//! Mode heads on the CPU side: the CDF bins of quantized depth and the labels of selective depth.
+//! Arithmetic is f32 in the same order as the reference pipeline (`bi3d_model.pipeline`), so the
+//! two agree bit for bit on the same confidences.
+
+/// Selective labels.
+pub const LABEL_FARTHER: u8 = 0;
+pub const LABEL_IN_RANGE: u8 = 1;
+pub const LABEL_CLOSER: u8 = 2;
+
+/// Quantized depth (paper eqs. 5-6): confidences `[N, P]` of "closer than d_i" for N ascending planes
+/// over P pixels -> per pixel the argmax bin of the CDF F = 1 - S with S_0 = 1 (d = 0) and
+/// S_{N+1} = 0 (d = max), and that bin's midpoint disparity.
+pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32]) -> (Vec<u8>, Vec<f32>) {
+    assert_eq!(midpoints.len(), planes + 1, "one midpoint per bin");
+    let px = conf.len() / planes.max(1);
+    let mut labels = Vec::with_capacity(px);
+    let mut disp = Vec::with_capacity(px);
+    for p in 0..px {
+        // cdf_k = 1 - s_k; bin k has mass cdf_{k+1} - cdf_k; the first maximum wins (numpy argmax).
+        let s = |k: usize| -> f32 {
+            if k == 0 {
+                1.0
+            } else if k == planes + 1 {
+                0.0
+            } else {
+                conf[(k - 1) * px + p]
+            }
+        };
+        let mut best = 0usize;
+        let mut best_mass = f32::NEG_INFINITY;
+        for k in 0..=planes {
+            let mass = (1.0 - s(k + 1)) - (1.0 - s(k));
+            if mass > best_mass {
+                best_mass = mass;
+                best = k;
+            }
+        }
+        labels.push(best as u8);
+        disp.push(midpoints[best]);
+    }
+    (labels, disp)
+}
+
+/// Selective labels from the minimum and maximum confidence over the range: closer if it never drops
+/// below 0.5, farther if it never reaches 0.5.
+pub fn range_labels(cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
+    cmin.iter()
+        .zip(cmax)
+        .map(|(&lo, &hi)| {
+            if hi < 0.5 {
+                LABEL_FARTHER
+            } else if lo >= 0.5 {
+                LABEL_CLOSER
+            } else {
+                LABEL_IN_RANGE
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cdf_bins_by_hand() {
+        // two pixels, planes 24, 48, 96: pixel 0 closer than 24 and 48 only; pixel 1 farther than all
+        let conf = [0.9, 0.1, 0.8, 0.2, 0.1, 0.05];
+        let mids = [12.0, 36.0, 72.0, 144.0];
+        let (l, d) = quantize(&conf, 3, &mids);
+        assert_eq!(l, vec![2, 0]);
+        assert_eq!(d, vec![72.0, 12.0]);
+        // one plane: closer iff C > 0.5 (ties go to the farther bin, as numpy's argmax does)
+        let (l, _) = quantize(&[0.7, 0.3, 0.5], 1, &[5.0, 100.0]);
+        assert_eq!(l, vec![1, 0, 0]);
+    }
+
+    #[test]
+    fn labels() {
+        assert_eq!(
+            range_labels(&[0.6, 0.1, 0.2], &[0.9, 0.4, 0.8]),
+            vec![LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE]
+        );
+    }
+}

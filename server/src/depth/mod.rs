@@ -1,0 +1,285 @@
+//! The mode pipelines: a validated request and a decoded pair in, a cropped result out.
+//!
+//! FeatNet once per pair -> the plane plan's planes through SegNet (+ SegRefine), batched with other
+//! requests by the engine -> the mode head (threshold, CDF bins, or RegNet/AUC/DispRefine) -> crop.
+
+pub mod adaptive;
+pub mod heads;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bi3d_api::planes::bin_midpoints;
+use bi3d_api::{DepthRequest, Mode, PlanePlan};
+
+use crate::batch::StageError;
+use crate::codec::decode::{to_network_input, Crop, RgbImage};
+use crate::engine::{Engine, Head, PairTensor};
+
+/// What a request produced, at the input's size.
+#[derive(Debug)]
+pub enum DepthMap {
+    /// Confidence of "closer than the plane", `[H·W]`.
+    Binary { confidence: Vec<f32> },
+    /// Level index (0 = farther than every plane) and bin-midpoint disparity.
+    Quantized {
+        levels: Vec<u8>,
+        disparity: Vec<f32>,
+    },
+    /// Disparity (NaN where selective labels a pixel outside the range) and labels.
+    Continuous {
+        disparity: Vec<f32>,
+        labels: Vec<u8>,
+    },
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Timings {
+    pub featnet: Duration,
+    pub planes: Duration,
+    pub head: Duration,
+    pub queue: Duration,
+}
+
+#[derive(Debug)]
+pub struct DepthResult {
+    pub mode: Mode,
+    pub width: usize,
+    pub height: usize,
+    /// The planes actually tested, px.
+    pub planes: Vec<u32>,
+    /// selective/full: [d_min, d_max] px.
+    pub range: Option<[u32; 2]>,
+    pub map: DepthMap,
+    pub timings: Timings,
+}
+
+/// Runs one request through the engine. Dropping the returned future (client gone) stops its
+/// remaining work: queued jobs whose requester went away are discarded before they run.
+pub async fn estimate(
+    engine: &Engine,
+    request: &DepthRequest,
+    left: &RgbImage,
+    right: &RgbImage,
+    deadline: Option<Instant>,
+) -> Result<DepthResult, StageError> {
+    let bundle = &engine.bundle;
+    let spec = &bundle.manifest.input;
+    let padded = bundle.padded_size(left.height, left.width);
+    let crop = Crop::new(left.height, left.width, padded);
+    let pair = PairTensor {
+        height: crop.padded_height,
+        width: crop.padded_width,
+        left: to_network_input(left, spec, &crop),
+        right: to_network_input(right, spec, &crop),
+    };
+    let mode = request.mode;
+    let rules = bundle
+        .capabilities()
+        .rules(mode)
+        .copied()
+        .ok_or_else(|| StageError::Runtime(format!("the bundle has no head for {mode}")))?;
+    let planes = request.plan.planes();
+    let stride = bundle.manifest.feature_stride;
+    let shifts: Vec<i64> = planes.iter().map(|&d| (d / stride) as i64).collect();
+    let head = if mode.uses_continuous_head() {
+        Head::Continuous
+    } else {
+        Head::Binary
+    };
+    let left_image = pair.left.clone();
+
+    let (features, t_feat) = engine.features(head, pair, deadline).await?;
+    let (plane_out, t_planes) = engine.planes(head, &features, &shifts, deadline).await?;
+    let mut timings = Timings {
+        featnet: t_feat.wall,
+        planes: t_planes.wall,
+        head: Duration::ZERO,
+        queue: t_feat.queue + t_planes.queue,
+    };
+    let n = planes.len();
+    let hw = crop.padded_height * crop.padded_width;
+    let (map, range) = match (&request.plan, head) {
+        (PlanePlan::Binary { .. }, Head::Binary) => {
+            let t = Instant::now();
+            let confidence = crop.apply(&plane_out[..hw]);
+            timings.head = t.elapsed();
+            (DepthMap::Binary { confidence }, None)
+        }
+        (PlanePlan::Quantized { planes_px }, Head::Binary) => {
+            let t = Instant::now();
+            let cropped: Vec<f32> = (0..n)
+                .flat_map(|i| crop.apply(&plane_out[i * hw..(i + 1) * hw]))
+                .collect();
+            let mids = bin_midpoints(planes_px, rules.max_disparity);
+            let (levels, disparity) = heads::quantize(&cropped, n, &mids);
+            timings.head = t.elapsed();
+            (DepthMap::Quantized { levels, disparity }, None)
+        }
+        (
+            PlanePlan::Range {
+                d_min_px,
+                d_max_px,
+                step_px,
+                full,
+            },
+            Head::Continuous,
+        ) => {
+            let (out, t_head) = engine
+                .continuous(
+                    &features,
+                    plane_out,
+                    n,
+                    *d_min_px as f32,
+                    *step_px as f32,
+                    left_image,
+                    deadline,
+                )
+                .await?;
+            timings.head = t_head.wall;
+            timings.queue += t_head.queue;
+            let mut disparity = crop.apply(&out.disparity);
+            let cmin = crop.apply(&out.confidence_min);
+            let cmax = crop.apply(&out.confidence_max);
+            let labels = if *full {
+                vec![heads::LABEL_IN_RANGE; disparity.len()]
+            } else {
+                let labels = heads::range_labels(&cmin, &cmax);
+                for (d, &l) in disparity.iter_mut().zip(&labels) {
+                    if l != heads::LABEL_IN_RANGE {
+                        *d = f32::NAN;
+                    }
+                }
+                labels
+            };
+            (
+                DepthMap::Continuous { disparity, labels },
+                Some([*d_min_px, *d_max_px]),
+            )
+        }
+        _ => return Err(StageError::Runtime("plan and head disagree".into())),
+    };
+    Ok(DepthResult {
+        mode,
+        width: crop.width,
+        height: crop.height,
+        planes,
+        range,
+        map,
+        timings,
+    })
+}
+
+/// An adaptive frame: selective depth over `plan`'s range plus the binary fence plane.
+pub struct AdaptiveFrame {
+    pub result: DepthResult,
+    /// Confidence of "closer than the fence", `[H·W]` at the input's size.
+    pub fence_confidence: Vec<f32>,
+}
+
+pub async fn estimate_adaptive(
+    engine: &Engine,
+    plan: &adaptive::AdaptivePlan,
+    left: &RgbImage,
+    right: &RgbImage,
+    deadline: Option<Instant>,
+) -> Result<AdaptiveFrame, StageError> {
+    let bundle = &engine.bundle;
+    let spec = &bundle.manifest.input;
+    let padded = bundle.padded_size(left.height, left.width);
+    let crop = Crop::new(left.height, left.width, padded);
+    let pair = PairTensor {
+        height: crop.padded_height,
+        width: crop.padded_width,
+        left: to_network_input(left, spec, &crop),
+        right: to_network_input(right, spec, &crop),
+    };
+    let stride = bundle.manifest.feature_stride;
+    let left_image = pair.left.clone();
+    let shared = engine.same_trunk_features();
+    let (features_c, t_feat) = engine
+        .features(Head::Continuous, pair.clone(), deadline)
+        .await?;
+    let features_b = if shared {
+        features_c.clone()
+    } else {
+        engine.features(Head::Binary, pair, deadline).await?.0
+    };
+    let range = PlanePlan::Range {
+        d_min_px: plan.d_min_px,
+        d_max_px: plan.d_max_px,
+        step_px: plan.step_px,
+        full: false,
+    };
+    let planes = range.planes();
+    let shifts: Vec<i64> = planes.iter().map(|&d| (d / stride) as i64).collect();
+    let fence_shift = [(plan.fence_px / stride) as i64];
+    // the range planes and the fence plane go to the SegNet queue together and batch with each other
+    let (range_out, fence_out) = tokio::join!(
+        engine.planes(Head::Continuous, &features_c, &shifts, deadline),
+        engine.planes(Head::Binary, &features_b, &fence_shift, deadline)
+    );
+    let (logits, t_planes) = range_out?;
+    let (fence, _) = fence_out?;
+    let (out, t_head) = engine
+        .continuous(
+            &features_c,
+            logits,
+            planes.len(),
+            plan.d_min_px as f32,
+            plan.step_px as f32,
+            left_image,
+            deadline,
+        )
+        .await?;
+    let mut disparity = crop.apply(&out.disparity);
+    let labels = heads::range_labels(
+        &crop.apply(&out.confidence_min),
+        &crop.apply(&out.confidence_max),
+    );
+    for (d, &l) in disparity.iter_mut().zip(&labels) {
+        if l != heads::LABEL_IN_RANGE {
+            *d = f32::NAN;
+        }
+    }
+    let mut all_planes = vec![plan.fence_px];
+    all_planes.extend(&planes);
+    Ok(AdaptiveFrame {
+        result: DepthResult {
+            mode: Mode::Selective,
+            width: crop.width,
+            height: crop.height,
+            planes: all_planes,
+            range: Some([plan.d_min_px, plan.d_max_px]),
+            map: DepthMap::Continuous { disparity, labels },
+            timings: Timings {
+                featnet: t_feat.wall,
+                planes: t_planes.wall,
+                head: t_head.wall,
+                queue: t_feat.queue + t_planes.queue + t_head.queue,
+            },
+        },
+        fence_confidence: crop.apply(&fence),
+    })
+}
+
+/// Compile-time check: the pipelines' futures can move between threads (axum and tonic need it).
+#[allow(dead_code)]
+fn assert_send(
+    engine: Arc<Engine>,
+    r: DepthRequest,
+    l: RgbImage,
+    rr: RgbImage,
+) -> impl std::future::Future + Send {
+    async move {
+        let _ = estimate(&engine, &r, &l, &rr, None).await;
+        let plan = adaptive::AdaptivePlan {
+            d_min_px: 0,
+            d_max_px: 3,
+            step_px: 3,
+            fence_px: 0,
+            extended: false,
+        };
+        let _ = estimate_adaptive(&engine, &plan, &l, &rr, None).await;
+    }
+}

@@ -1,0 +1,364 @@
+//! The model bundle: `manifest.json` and its graphs. Everything the server knows about a model comes
+//! from here (input normalisation, padding, stride, plane rules, which graph feeds which head).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use bi3d_api::request::Capabilities;
+use bi3d_api::PlaneRules;
+use serde::Deserialize;
+
+use super::EngineError;
+
+pub const FORMAT: &str = "bi3d-bundle";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub input: InputSpec,
+    pub feature_stride: u32,
+    pub feature_channels: u32,
+    pub max_disparity: u32,
+    #[serde(default)]
+    pub shared_trunk: bool,
+    pub graphs: BTreeMap<String, GraphSpec>,
+    pub trunks: BTreeMap<String, TrunkSpec>,
+    pub heads: Heads,
+    pub modes: Vec<String>,
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+    #[serde(default)]
+    pub metrics: serde_json::Value,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct InputSpec {
+    pub color: String,
+    pub layout: String,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub pad: PadSpec,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct PadSpec {
+    pub multiple: u32,
+    pub side: String,
+    pub value: f32,
+    pub min_height: u32,
+    pub min_width: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub dtype: String,
+    pub shape: Vec<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct GraphSpec {
+    pub file: String,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+    #[serde(default)]
+    pub stage: String,
+}
+
+impl GraphSpec {
+    pub fn has_input(&self, name: &str) -> bool {
+        self.inputs.iter().any(|t| t.name == name)
+    }
+    pub fn has_output(&self, name: &str) -> bool {
+        self.outputs.iter().any(|t| t.name == name)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+pub struct TrunkSpec {
+    pub featnet: String,
+    pub segnet: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct HeadSpec {
+    pub trunk: String,
+    pub graph: String,
+    pub plane_step: u32,
+    pub max_disparity: u32,
+    #[serde(default)]
+    pub min_disparity: u32,
+    #[serde(default)]
+    pub range_multiple: Option<u32>,
+    #[serde(default)]
+    pub regularization: Option<String>,
+}
+
+impl HeadSpec {
+    pub fn rules(&self) -> PlaneRules {
+        PlaneRules {
+            plane_step: self.plane_step,
+            max_disparity: self.max_disparity,
+            range_multiple: self.range_multiple.unwrap_or(self.plane_step),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Heads {
+    #[serde(default)]
+    pub binary: Option<HeadSpec>,
+    #[serde(default)]
+    pub continuous: Option<HeadSpec>,
+}
+
+/// A loaded, validated bundle.
+#[derive(Debug, Clone)]
+pub struct Bundle {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+}
+
+fn bad(dir: &Path, msg: impl std::fmt::Display) -> EngineError {
+    EngineError::Bundle(format!("{}: {msg}", dir.display()))
+}
+
+impl Bundle {
+    pub fn load(dir: &Path) -> Result<Bundle, EngineError> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| bad(dir, format!("cannot read manifest.json: {e}")))?;
+        let manifest: Manifest =
+            serde_json::from_str(&text).map_err(|e| bad(dir, format!("manifest.json: {e}")))?;
+        let b = Bundle {
+            dir: dir.to_path_buf(),
+            manifest,
+        };
+        b.validate()?;
+        Ok(b)
+    }
+
+    fn validate(&self) -> Result<(), EngineError> {
+        let m = &self.manifest;
+        let d = &self.dir;
+        if m.format != FORMAT {
+            return Err(bad(
+                d,
+                format!("format is {:?}, expected {FORMAT:?}", m.format),
+            ));
+        }
+        if m.format_version != FORMAT_VERSION {
+            return Err(bad(
+                d,
+                format!(
+                    "format_version {} is not supported (this server reads {FORMAT_VERSION})",
+                    m.format_version
+                ),
+            ));
+        }
+        if m.input.color != "RGB" || m.input.layout != "NCHW" {
+            return Err(bad(
+                d,
+                format!(
+                    "input must be RGB NCHW, manifest says {} {}",
+                    m.input.color, m.input.layout
+                ),
+            ));
+        }
+        if m.input.pad.side != "top_left" {
+            return Err(bad(
+                d,
+                format!(
+                    "pad side {:?} is not supported (top_left)",
+                    m.input.pad.side
+                ),
+            ));
+        }
+        if m.input.pad.multiple == 0
+            || m.feature_stride == 0
+            || m.input.pad.multiple % m.feature_stride != 0
+        {
+            return Err(bad(
+                d,
+                "pad multiple must be a positive multiple of the feature stride",
+            ));
+        }
+        for (name, g) in &m.graphs {
+            let f = self.dir.join(&g.file);
+            if !f.is_file() {
+                return Err(bad(d, format!("graph {name}: file {} is missing", g.file)));
+            }
+        }
+        let graph = |name: &str, what: &str| -> Result<&GraphSpec, EngineError> {
+            m.graphs.get(name).ok_or_else(|| {
+                bad(
+                    d,
+                    format!("{what} names graph {name:?}, which the manifest does not list"),
+                )
+            })
+        };
+        let need = |g: &GraphSpec,
+                    name: &str,
+                    inputs: &[&str],
+                    outputs: &[&str]|
+         -> Result<(), EngineError> {
+            for i in inputs {
+                if !g.has_input(i) {
+                    return Err(bad(d, format!("graph {name} has no input {i:?}")));
+                }
+            }
+            for o in outputs {
+                if !g.has_output(o) {
+                    return Err(bad(d, format!("graph {name} has no output {o:?}")));
+                }
+            }
+            Ok(())
+        };
+        for (tname, t) in &m.trunks {
+            let f = graph(&t.featnet, &format!("trunk {tname}"))?;
+            need(
+                f,
+                &t.featnet,
+                &["left", "right"],
+                &["left_features", "right_features"],
+            )?;
+            let s = graph(&t.segnet, &format!("trunk {tname}"))?;
+            need(
+                s,
+                &t.segnet,
+                &[
+                    "left_features",
+                    "right_features",
+                    "plane_request",
+                    "plane_shift",
+                ],
+                &["logits"],
+            )?;
+        }
+        if let Some(h) = &m.heads.binary {
+            let t = m
+                .trunks
+                .get(&h.trunk)
+                .ok_or_else(|| bad(d, format!("binary head uses unknown trunk {:?}", h.trunk)))?;
+            need(
+                graph(&t.featnet, "binary trunk")?,
+                &t.featnet,
+                &[],
+                &["left_guide"],
+            )?;
+            need(
+                graph(&h.graph, "binary head")?,
+                &h.graph,
+                &["logits", "left_guide", "plane_request"],
+                &["confidence"],
+            )?;
+        }
+        if let Some(h) = &m.heads.continuous {
+            if !m.trunks.contains_key(&h.trunk) {
+                return Err(bad(
+                    d,
+                    format!("continuous head uses unknown trunk {:?}", h.trunk),
+                ));
+            }
+            need(
+                graph(&h.graph, "continuous head")?,
+                &h.graph,
+                &["logits", "left_image", "d_min"],
+                &["disparity", "confidence_min", "confidence_max"],
+            )?;
+            let rm = h.range_multiple.unwrap_or(h.plane_step);
+            if rm == 0 || rm % h.plane_step != 0 {
+                return Err(bad(
+                    d,
+                    "continuous range_multiple must be a multiple of its plane_step",
+                ));
+            }
+        }
+        for head in [&m.heads.binary, &m.heads.continuous].into_iter().flatten() {
+            if head.plane_step == 0 || head.plane_step % m.feature_stride != 0 {
+                return Err(bad(
+                    d,
+                    "a head's plane_step must be a multiple of the feature stride",
+                ));
+            }
+            if head.max_disparity > m.max_disparity || head.max_disparity % head.plane_step != 0 {
+                return Err(bad(d, "a head's max_disparity must be a multiple of its plane step within the model's"));
+            }
+        }
+        if m.heads.binary.is_none() && m.heads.continuous.is_none() {
+            return Err(bad(d, "the manifest has no head"));
+        }
+        Ok(())
+    }
+
+    pub fn capabilities(&self) -> Capabilities {
+        Capabilities {
+            binary: self.manifest.heads.binary.as_ref().map(HeadSpec::rules),
+            continuous: self.manifest.heads.continuous.as_ref().map(HeadSpec::rules),
+        }
+    }
+
+    pub fn graph_path(&self, name: &str) -> PathBuf {
+        self.dir.join(&self.manifest.graphs[name].file)
+    }
+
+    /// The padded network input size for an image (top/left padding up to the multiple and minimum).
+    pub fn padded_size(&self, height: u32, width: u32) -> (u32, u32) {
+        let p = &self.manifest.input.pad;
+        let up = |v: u32, min: u32| (v.div_ceil(p.multiple) * p.multiple).max(min);
+        (up(height, p.min_height), up(width, p.min_width))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_bundle_loads_and_pads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(crate::DEFAULT_MODEL);
+        let b = Bundle::load(&dir).expect("the shipped default bundle is valid");
+        assert_eq!(b.padded_size(540, 960), (576, 960));
+        assert_eq!(b.padded_size(375, 1242), (384, 1248));
+        assert_eq!(
+            b.padded_size(10, 10),
+            (
+                b.manifest.input.pad.min_height,
+                b.manifest.input.pad.min_width
+            )
+        );
+        let caps = b.capabilities();
+        assert!(caps.binary.is_some() && caps.continuous.is_some());
+    }
+
+    #[test]
+    fn broken_manifests_are_refused_with_the_reason() {
+        let dir = std::env::temp_dir().join(format!("bi3d-bundle-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("manifest.json"),
+            "{\"format\": \"something-else\"}",
+        )
+        .unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("manifest.json"), "{e}");
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(crate::DEFAULT_MODEL)
+            .join("manifest.json");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
+        m["format_version"] = serde_json::json!(99);
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("format_version 99"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,376 @@
+//! The engine: a loaded bundle, its ONNX Runtime sessions and the three batched stages. It knows
+//! tensors, graphs and sessions, never HTTP or gRPC.
+
+pub mod bundle;
+pub mod runtime;
+pub mod stages;
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+use tokio::sync::oneshot;
+
+pub use bundle::Bundle;
+pub use runtime::ORT_VERSION;
+pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
+
+use crate::batch::{JobTiming, Policy, Stage, StageError};
+use crate::config::{Config, ExecutionProvider};
+use crate::metrics::Metrics;
+use stages::{FeatJob, FeatRunner, RegJob, RegRunner, SegJob, SegRunner};
+
+#[derive(Debug, Error)]
+pub enum EngineError {
+    #[error("model bundle {0}")]
+    Bundle(String),
+    #[error("{0}")]
+    Runtime(String),
+}
+
+/// Which head a trunk's planes feed: binary planes go through SegRefine, continuous ones return logits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Head {
+    Binary,
+    Continuous,
+}
+
+/// Batching knobs of the three stages.
+#[derive(Debug, Clone)]
+pub struct BatchConfig {
+    pub featnet_max_batch: usize,
+    pub segnet_max_batch: usize,
+    pub regnet_max_batch: usize,
+    pub max_wait: Duration,
+    pub sessions_per_stage: usize,
+    pub queue_capacity: usize,
+}
+
+impl BatchConfig {
+    pub fn from_config(c: &Config) -> Self {
+        BatchConfig {
+            featnet_max_batch: c.featnet_max_batch.max(1),
+            segnet_max_batch: c.segnet_max_batch.max(1),
+            regnet_max_batch: c.regnet_max_batch.max(1),
+            max_wait: Duration::from_micros(c.max_batch_wait_us),
+            sessions_per_stage: c.sessions_per_stage.max(1),
+            queue_capacity: c.queue_capacity.max(1),
+        }
+    }
+}
+
+pub struct Engine {
+    pub bundle: Bundle,
+    pub provider: ExecutionProvider,
+    featnet: Stage<FeatJob>,
+    segnet: Stage<SegJob>,
+    regnet: Option<Stage<RegJob>>,
+    /// graph name -> index into the featnet / segnet session lists
+    featnet_index: BTreeMap<String, usize>,
+    segnet_index: BTreeMap<String, usize>,
+    segnet_chunk: usize,
+}
+
+/// Stage timing of one request part, summed over its jobs.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PartTiming {
+    pub wall: Duration,
+    pub queue: Duration,
+}
+
+impl Engine {
+    pub fn start(
+        bundle: Bundle,
+        env: &ort::environment::Environment,
+        sessions: &runtime::SessionConfig,
+        batching: &BatchConfig,
+        metrics: Arc<Metrics>,
+    ) -> Result<Engine, EngineError> {
+        let m = &bundle.manifest;
+        let stride = m.feature_stride as usize;
+        let channels = m.feature_channels as usize;
+        // The distinct featnet / segnet graphs (one of each for a shared trunk, two for separate trunks).
+        let mut featnet_graphs: Vec<String> = Vec::new();
+        let mut segnet_graphs: Vec<String> = Vec::new();
+        for t in m.trunks.values() {
+            if !featnet_graphs.contains(&t.featnet) {
+                featnet_graphs.push(t.featnet.clone());
+            }
+            if !segnet_graphs.contains(&t.segnet) {
+                segnet_graphs.push(t.segnet.clone());
+            }
+        }
+        let binary_trunk = m.heads.binary.as_ref().map(|h| m.trunks[&h.trunk].clone());
+        let guide_channels: Vec<Option<usize>> = featnet_graphs
+            .iter()
+            .map(|g| {
+                m.graphs[g]
+                    .outputs
+                    .iter()
+                    .find(|o| o.name == "left_guide")
+                    .and_then(|o| o.shape.get(1))
+                    .and_then(|v| v.as_u64())
+                    .map(|v| v as usize)
+            })
+            .collect();
+        let n = batching.sessions_per_stage;
+        let mut feat_runners = Vec::new();
+        let mut seg_runners = Vec::new();
+        let mut reg_runners = Vec::new();
+        for _ in 0..n {
+            let mut fs = Vec::new();
+            for g in &featnet_graphs {
+                fs.push(runtime::build_session(
+                    env,
+                    &bundle.graph_path(g),
+                    sessions,
+                )?);
+            }
+            feat_runners.push(FeatRunner {
+                sessions: fs,
+                stride,
+                channels,
+                guide_channels: guide_channels.clone(),
+            });
+            let mut ss = Vec::new();
+            let mut rs = Vec::new();
+            for g in &segnet_graphs {
+                ss.push(runtime::build_session(
+                    env,
+                    &bundle.graph_path(g),
+                    sessions,
+                )?);
+                let refine = match (&binary_trunk, &m.heads.binary) {
+                    (Some(t), Some(h)) if &t.segnet == g => Some(runtime::build_session(
+                        env,
+                        &bundle.graph_path(&h.graph),
+                        sessions,
+                    )?),
+                    _ => None,
+                };
+                rs.push(refine);
+            }
+            seg_runners.push(SegRunner {
+                segnet: ss,
+                segrefine: rs,
+            });
+            if let Some(h) = &m.heads.continuous {
+                let g = &m.graphs[&h.graph];
+                reg_runners.push(RegRunner {
+                    session: runtime::build_session(env, &bundle.graph_path(&h.graph), sessions)?,
+                    wants_features: g.has_input("left_features"),
+                    takes_step: g.has_input("d_step"),
+                });
+            }
+        }
+        let policy = |max: usize| Policy {
+            max_cost: max,
+            max_wait: batching.max_wait,
+            capacity: batching.queue_capacity,
+        };
+        let featnet = Stage::start(
+            "featnet",
+            policy(batching.featnet_max_batch),
+            feat_runners,
+            metrics.clone(),
+        );
+        let segnet = Stage::start(
+            "segnet",
+            policy(batching.segnet_max_batch),
+            seg_runners,
+            metrics.clone(),
+        );
+        let regnet = if reg_runners.is_empty() {
+            None
+        } else {
+            Some(Stage::start(
+                "regnet",
+                policy(batching.regnet_max_batch),
+                reg_runners,
+                metrics.clone(),
+            ))
+        };
+        Ok(Engine {
+            featnet_index: featnet_graphs
+                .iter()
+                .cloned()
+                .enumerate()
+                .map(|(i, g)| (g, i))
+                .collect(),
+            segnet_index: segnet_graphs
+                .iter()
+                .cloned()
+                .enumerate()
+                .map(|(i, g)| (g, i))
+                .collect(),
+            bundle,
+            provider: sessions.provider,
+            featnet,
+            segnet,
+            regnet,
+            segnet_chunk: batching.segnet_max_batch,
+        })
+    }
+
+    fn trunk(&self, head: Head) -> Result<&bundle::TrunkSpec, StageError> {
+        let m = &self.bundle.manifest;
+        let h = match head {
+            Head::Binary => m.heads.binary.as_ref(),
+            Head::Continuous => m.heads.continuous.as_ref(),
+        }
+        .ok_or_else(|| StageError::Runtime(format!("the bundle has no {head:?} head")))?;
+        Ok(&m.trunks[&h.trunk])
+    }
+
+    /// FeatNet for one pair on the trunk of `head`.
+    pub async fn features(
+        &self,
+        head: Head,
+        pair: PairTensor,
+        deadline: Option<Instant>,
+    ) -> Result<(Arc<Features>, PartTiming), StageError> {
+        let t0 = Instant::now();
+        let graph = self.featnet_index[&self.trunk(head)?.featnet];
+        let (tx, rx) = oneshot::channel();
+        self.featnet.submit(FeatJob {
+            graph,
+            pair,
+            deadline,
+            reply: tx,
+        })?;
+        let (f, t) = rx
+            .await
+            .map_err(|_| StageError::Runtime("the featnet worker failed".into()))??;
+        Ok((
+            f,
+            PartTiming {
+                wall: t0.elapsed(),
+                queue: t.queue_wait,
+            },
+        ))
+    }
+
+    /// SegNet (+ SegRefine for the binary head) for the given integer feature shifts, split into
+    /// chunks of at most one batch each so other requests' planes interleave.
+    pub async fn planes(
+        &self,
+        head: Head,
+        features: &Arc<Features>,
+        shifts: &[i64],
+        deadline: Option<Instant>,
+    ) -> Result<(Vec<f32>, PartTiming), StageError> {
+        let t0 = Instant::now();
+        let graph = self.segnet_index[&self.trunk(head)?.segnet];
+        let refine = head == Head::Binary;
+        let mut waits = Vec::new();
+        for chunk in shifts.chunks(self.segnet_chunk.max(1)) {
+            let (tx, rx) = oneshot::channel();
+            self.segnet.submit(SegJob {
+                graph,
+                features: features.clone(),
+                shifts: chunk.to_vec(),
+                refine,
+                deadline,
+                reply: tx,
+            })?;
+            waits.push(rx);
+        }
+        let mut out = Vec::new();
+        let mut queue = Duration::ZERO;
+        for rx in waits {
+            let (o, t): (PlaneOutput, JobTiming) = rx
+                .await
+                .map_err(|_| StageError::Runtime("the segnet worker failed".into()))??;
+            queue += t.queue_wait;
+            match o {
+                PlaneOutput::Confidence(v) | PlaneOutput::Logits(v) => out.extend_from_slice(&v),
+            }
+        }
+        Ok((
+            out,
+            PartTiming {
+                wall: t0.elapsed(),
+                queue,
+            },
+        ))
+    }
+
+    /// The continuous head over the logits of uniform planes starting at `d_min`.
+    pub async fn continuous(
+        &self,
+        features: &Arc<Features>,
+        logits: Vec<f32>,
+        planes: usize,
+        d_min: f32,
+        d_step: f32,
+        left_image: Arc<[f32]>,
+        deadline: Option<Instant>,
+    ) -> Result<(ContinuousOutput, PartTiming), StageError> {
+        let t0 = Instant::now();
+        let stage = self
+            .regnet
+            .as_ref()
+            .ok_or_else(|| StageError::Runtime("the bundle has no continuous head".into()))?;
+        let (tx, rx) = oneshot::channel();
+        stage.submit(RegJob {
+            logits,
+            planes,
+            d_min,
+            d_step,
+            features: features.clone(),
+            left_image,
+            deadline,
+            reply: tx,
+        })?;
+        let (o, t) = rx
+            .await
+            .map_err(|_| StageError::Runtime("the regnet worker failed".into()))??;
+        Ok((
+            o,
+            PartTiming {
+                wall: t0.elapsed(),
+                queue: t.queue_wait,
+            },
+        ))
+    }
+
+    /// Whether the binary and continuous heads share one FeatNet graph (so one FeatNet run serves both).
+    pub fn same_trunk_features(&self) -> bool {
+        let m = &self.bundle.manifest;
+        match (&m.heads.binary, &m.heads.continuous) {
+            (Some(b), Some(c)) => m.trunks[&b.trunk].featnet == m.trunks[&c.trunk].featnet,
+            _ => false,
+        }
+    }
+
+    /// Whether the continuous head accepts plane spacings coarser than its trained step (a `d_step` input).
+    pub fn coarser_steps(&self) -> bool {
+        let m = &self.bundle.manifest;
+        m.heads
+            .continuous
+            .as_ref()
+            .is_some_and(|h| m.graphs[&h.graph].has_input("d_step"))
+    }
+
+    /// Work queued in all stages (for readiness and draining).
+    pub fn queued(&self) -> usize {
+        self.featnet.queued()
+            + self.segnet.queued()
+            + self.regnet.as_ref().map_or(0, |s| s.queued())
+    }
+
+    /// Stops the stages after they have run what is queued.
+    pub fn shutdown(&self) {
+        self.featnet.close();
+        self.segnet.close();
+        if let Some(r) = &self.regnet {
+            r.close();
+        }
+        self.featnet.join();
+        self.segnet.join();
+        if let Some(r) = &self.regnet {
+            r.join();
+        }
+    }
+}

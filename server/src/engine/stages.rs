@@ -1,0 +1,547 @@
+//! The three stage runners: each owns its ONNX Runtime session(s) and turns a batch of jobs into one
+//! `run`, then splits the outputs back per job.
+//!
+//! - FeatNet: R pairs of one padded size -> left/right features (+ left guide) per pair.
+//! - SegNet (+ SegRefine): planes of any requests of one feature size, packed into one run; the
+//!   graph's `plane_request` input says which request each plane belongs to. Jobs that want binary
+//!   confidences get SegRefine on their planes in a second run with the same packing.
+//! - RegNet: continuous head per request (requests with the same plane count and size batch).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use ort::session::Session;
+use ort::value::TensorRef;
+use tokio::sync::oneshot;
+
+use crate::batch::{Job, JobTiming, Queued, Reject, Runner, StageError};
+
+/// Normalised, padded views of one pair, `[3, H, W]` each.
+#[derive(Debug, Clone)]
+pub struct PairTensor {
+    pub height: usize,
+    pub width: usize,
+    pub left: Arc<[f32]>,
+    pub right: Arc<[f32]>,
+}
+
+/// FeatNet outputs of one pair.
+#[derive(Debug)]
+pub struct Features {
+    pub channels: usize,
+    pub h: usize,
+    pub w: usize,
+    pub height: usize,
+    pub width: usize,
+    pub left: Vec<f32>,
+    pub right: Vec<f32>,
+    /// `[G, H, W]` guide features for SegRefine, when the trunk feeds the binary head.
+    pub guide: Option<(usize, Vec<f32>)>,
+}
+
+type Reply<T> = oneshot::Sender<Result<(T, JobTiming), StageError>>;
+
+fn answer<T>(reply: Reply<T>, value: Result<T, StageError>, timing: JobTiming) {
+    // The requester may be gone; then there is nobody to tell.
+    let _ = reply.send(value.map(|v| (v, timing)));
+}
+
+fn ort_error(e: impl std::fmt::Display) -> StageError {
+    StageError::Runtime(e.to_string())
+}
+
+fn timing(q: &Instant, started: Instant, cost: usize) -> JobTiming {
+    JobTiming {
+        queue_wait: started.saturating_duration_since(*q),
+        compute: started.elapsed(),
+        batch_cost: cost,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// FeatNet
+
+pub struct FeatJob {
+    pub graph: usize,
+    pub pair: PairTensor,
+    pub deadline: Option<Instant>,
+    pub reply: Reply<Arc<Features>>,
+}
+
+impl Job for FeatJob {
+    type Key = (usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (self.graph, self.pair.height, self.pair.width)
+    }
+    fn cost(&self) -> usize {
+        1
+    }
+    fn abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+    fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+}
+
+impl Reject for FeatJob {
+    fn reject(self, err: StageError) {
+        answer(self.reply, Err(err), JobTiming::default());
+    }
+}
+
+pub struct FeatRunner {
+    pub sessions: Vec<Session>,
+    pub stride: usize,
+    pub channels: usize,
+    pub guide_channels: Vec<Option<usize>>,
+}
+
+impl FeatRunner {
+    fn run_graph(
+        &mut self,
+        graph: usize,
+        jobs: &[Queued<FeatJob>],
+    ) -> Result<Vec<Features>, StageError> {
+        let (hh, ww) = (jobs[0].job.pair.height, jobs[0].job.pair.width);
+        let r = jobs.len();
+        let plane = 3 * hh * ww;
+        let mut left = Vec::with_capacity(r * plane);
+        let mut right = Vec::with_capacity(r * plane);
+        for q in jobs {
+            left.extend_from_slice(&q.job.pair.left);
+            right.extend_from_slice(&q.job.pair.right);
+        }
+        let (h, w) = (hh / self.stride, ww / self.stride);
+        let c = self.channels;
+        let guide_c = self.guide_channels[graph];
+        let session = &mut self.sessions[graph];
+        let outputs = session
+            .run(ort::inputs![
+                "left" => TensorRef::from_array_view(([r, 3, hh, ww], &left[..])).map_err(ort_error)?,
+                "right" => TensorRef::from_array_view(([r, 3, hh, ww], &right[..])).map_err(ort_error)?,
+            ])
+            .map_err(ort_error)?;
+        let extract = |name: &str, per: usize| -> Result<Vec<Vec<f32>>, StageError> {
+            let (shape, data) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(ort_error)?;
+            if data.len() != per * r {
+                return Err(StageError::Runtime(format!(
+                    "featnet output {name} has shape {shape:?}, expected {r}x{per}"
+                )));
+            }
+            Ok(data.chunks(per).map(|c| c.to_vec()).collect())
+        };
+        let lf = extract("left_features", c * h * w)?;
+        let rf = extract("right_features", c * h * w)?;
+        let guides = match guide_c {
+            Some(g) => extract("left_guide", g * hh * ww)?
+                .into_iter()
+                .map(|v| Some((g, v)))
+                .collect(),
+            None => vec![None; r],
+        };
+        Ok(lf
+            .into_iter()
+            .zip(rf)
+            .zip(guides)
+            .map(|((left, right), guide)| Features {
+                channels: c,
+                h,
+                w,
+                height: hh,
+                width: ww,
+                left,
+                right,
+                guide,
+            })
+            .collect())
+    }
+}
+
+impl Runner for FeatRunner {
+    type Job = FeatJob;
+    fn run(&mut self, batch: Vec<Queued<FeatJob>>, started: Instant) -> usize {
+        let graph = batch[0].job.graph;
+        let cost = batch.len();
+        match self.run_graph(graph, &batch) {
+            Ok(feats) => {
+                for (q, f) in batch.into_iter().zip(feats) {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Ok(Arc::new(f)), t);
+                }
+            }
+            Err(e) => {
+                for q in batch {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Err(e.clone()), t);
+                }
+            }
+        }
+        0
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// SegNet (+ SegRefine)
+
+/// What a plane job gets back.
+#[derive(Debug)]
+pub enum PlaneOutput {
+    /// `[n, H, W]` refined confidence of "closer" (binary head).
+    Confidence(Vec<f32>),
+    /// `[n, h, w]` raw SegNet logits (continuous head).
+    Logits(Vec<f32>),
+}
+
+pub struct SegJob {
+    pub graph: usize,
+    pub features: Arc<Features>,
+    pub shifts: Vec<i64>,
+    pub refine: bool,
+    pub deadline: Option<Instant>,
+    pub reply: Reply<PlaneOutput>,
+}
+
+impl Job for SegJob {
+    type Key = (usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (self.graph, self.features.h, self.features.w)
+    }
+    fn cost(&self) -> usize {
+        self.shifts.len()
+    }
+    fn abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+    fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+}
+
+impl Reject for SegJob {
+    fn reject(self, err: StageError) {
+        answer(self.reply, Err(err), JobTiming::default());
+    }
+}
+
+pub struct SegRunner {
+    pub segnet: Vec<Session>,
+    /// SegRefine session for graphs whose trunk feeds the binary head.
+    pub segrefine: Vec<Option<Session>>,
+}
+
+/// Packs the distinct feature sets of a batch: index per job, and the concatenated tensors.
+fn pack_features<'a>(
+    feats: impl Iterator<Item = &'a Arc<Features>>,
+) -> (Vec<usize>, Vec<&'a Arc<Features>>) {
+    let mut uniq: Vec<&Arc<Features>> = Vec::new();
+    let mut index = Vec::new();
+    for f in feats {
+        let i = match uniq.iter().position(|u| Arc::ptr_eq(u, f)) {
+            Some(i) => i,
+            None => {
+                uniq.push(f);
+                uniq.len() - 1
+            }
+        };
+        index.push(i);
+    }
+    (index, uniq)
+}
+
+impl SegRunner {
+    fn run_graph(
+        &mut self,
+        graph: usize,
+        jobs: &[Queued<SegJob>],
+    ) -> Result<Vec<PlaneOutput>, StageError> {
+        let f0 = &jobs[0].job.features;
+        let (c, h, w, hh, ww) = (f0.channels, f0.h, f0.w, f0.height, f0.width);
+        let (req_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.features));
+        let r = uniq.len();
+        let mut lf = Vec::with_capacity(r * c * h * w);
+        let mut rf = Vec::with_capacity(r * c * h * w);
+        for f in &uniq {
+            lf.extend_from_slice(&f.left);
+            rf.extend_from_slice(&f.right);
+        }
+        let mut plane_request = Vec::new();
+        let mut plane_shift = Vec::new();
+        for (q, &ri) in jobs.iter().zip(&req_of_job) {
+            for &s in &q.job.shifts {
+                plane_request.push(ri as i64);
+                plane_shift.push(s);
+            }
+        }
+        let p = plane_request.len();
+        let logits: Vec<f32> = {
+            let outputs = self.segnet[graph]
+                .run(ort::inputs![
+                    "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
+                    "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
+                    "plane_request" => TensorRef::from_array_view(([p], &plane_request[..])).map_err(ort_error)?,
+                    "plane_shift" => TensorRef::from_array_view(([p], &plane_shift[..])).map_err(ort_error)?,
+                ])
+                .map_err(ort_error)?;
+            let (_, data) = outputs["logits"]
+                .try_extract_tensor::<f32>()
+                .map_err(ort_error)?;
+            if data.len() != p * h * w {
+                return Err(StageError::Runtime(format!(
+                    "segnet logits have {} values, expected {}",
+                    data.len(),
+                    p * h * w
+                )));
+            }
+            data.to_vec()
+        };
+        // Refinement for the jobs that want binary confidences, packed the same way.
+        let refine_jobs: Vec<usize> = (0..jobs.len()).filter(|&i| jobs[i].job.refine).collect();
+        let mut refined: Vec<Option<Vec<f32>>> = vec![None; jobs.len()];
+        if !refine_jobs.is_empty() {
+            let Some(session) = self.segrefine[graph].as_mut() else {
+                return Err(StageError::Runtime(
+                    "this trunk has no SegRefine graph".into(),
+                ));
+            };
+            let (req_of_refine, uniq_r) =
+                pack_features(refine_jobs.iter().map(|&i| &jobs[i].job.features));
+            let mut guide = Vec::new();
+            let mut g = 0;
+            for f in &uniq_r {
+                let Some((gc, data)) = &f.guide else {
+                    return Err(StageError::Runtime(
+                        "features of this trunk carry no guide for SegRefine".into(),
+                    ));
+                };
+                g = *gc;
+                guide.extend_from_slice(data);
+            }
+            let mut sel_logits = Vec::new();
+            let mut sel_req = Vec::new();
+            let mut offsets = Vec::new();
+            let mut offset = 0usize;
+            let mut plane_start = 0usize;
+            let starts: Vec<usize> = jobs
+                .iter()
+                .map(|q| {
+                    let s = plane_start;
+                    plane_start += q.job.shifts.len();
+                    s
+                })
+                .collect();
+            for (k, &i) in refine_jobs.iter().enumerate() {
+                let n = jobs[i].job.shifts.len();
+                sel_logits.extend_from_slice(&logits[starts[i] * h * w..(starts[i] + n) * h * w]);
+                sel_req.extend(std::iter::repeat_n(req_of_refine[k] as i64, n));
+                offsets.push(offset);
+                offset += n;
+            }
+            let pr = sel_req.len();
+            let outputs = session
+                .run(ort::inputs![
+                    "logits" => TensorRef::from_array_view(([pr, 1, h, w], &sel_logits[..])).map_err(ort_error)?,
+                    "left_guide" => TensorRef::from_array_view(([uniq_r.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
+                    "plane_request" => TensorRef::from_array_view(([pr], &sel_req[..])).map_err(ort_error)?,
+                ])
+                .map_err(ort_error)?;
+            let (_, conf) = outputs["confidence"]
+                .try_extract_tensor::<f32>()
+                .map_err(ort_error)?;
+            if conf.len() != pr * hh * ww {
+                return Err(StageError::Runtime(
+                    "segrefine confidence has an unexpected size".into(),
+                ));
+            }
+            for (k, &i) in refine_jobs.iter().enumerate() {
+                let n = jobs[i].job.shifts.len();
+                refined[i] = Some(conf[offsets[k] * hh * ww..(offsets[k] + n) * hh * ww].to_vec());
+            }
+        }
+        let mut out = Vec::with_capacity(jobs.len());
+        let mut start = 0usize;
+        for (q, r) in jobs.iter().zip(refined) {
+            let n = q.job.shifts.len();
+            out.push(match r {
+                Some(conf) => PlaneOutput::Confidence(conf),
+                None => PlaneOutput::Logits(logits[start * h * w..(start + n) * h * w].to_vec()),
+            });
+            start += n;
+        }
+        Ok(out)
+    }
+}
+
+impl Runner for SegRunner {
+    type Job = SegJob;
+    fn run(&mut self, batch: Vec<Queued<SegJob>>, started: Instant) -> usize {
+        let graph = batch[0].job.graph;
+        let cost: usize = batch.iter().map(|q| q.job.shifts.len()).sum();
+        match self.run_graph(graph, &batch) {
+            Ok(outs) => {
+                for (q, o) in batch.into_iter().zip(outs) {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Ok(o), t);
+                }
+            }
+            Err(e) => {
+                for q in batch {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Err(e.clone()), t);
+                }
+            }
+        }
+        cost
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// RegNet (continuous head)
+
+/// Continuous head outputs, `[H, W]` each at padded size.
+#[derive(Debug)]
+pub struct ContinuousOutput {
+    pub disparity: Vec<f32>,
+    pub confidence_min: Vec<f32>,
+    pub confidence_max: Vec<f32>,
+}
+
+pub struct RegJob {
+    /// `[N, h, w]` logits of the uniform planes d_min, d_min + step, ...
+    pub logits: Vec<f32>,
+    pub planes: usize,
+    pub d_min: f32,
+    /// Plane spacing, px (the trained plane step or a multiple of it).
+    pub d_step: f32,
+    pub features: Arc<Features>,
+    pub left_image: Arc<[f32]>,
+    pub deadline: Option<Instant>,
+    pub reply: Reply<ContinuousOutput>,
+}
+
+impl Job for RegJob {
+    type Key = (usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (self.planes, self.features.height, self.features.width)
+    }
+    // d_min and d_step are per request inputs of the graph, so they need not match within a batch.
+    fn cost(&self) -> usize {
+        1
+    }
+    fn abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+    fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+}
+
+impl Reject for RegJob {
+    fn reject(self, err: StageError) {
+        answer(self.reply, Err(err), JobTiming::default());
+    }
+}
+
+pub struct RegRunner {
+    pub session: Session,
+    /// RegNet3D graphs also take the left features.
+    pub wants_features: bool,
+    /// Graphs with a `d_step` input accept plane spacings other than the trained one.
+    pub takes_step: bool,
+}
+
+impl RegRunner {
+    fn run_batch(&mut self, jobs: &[Queued<RegJob>]) -> Result<Vec<ContinuousOutput>, StageError> {
+        let j0 = &jobs[0].job;
+        let f0 = &j0.features;
+        let (n, c, h, w, hh, ww) = (j0.planes, f0.channels, f0.h, f0.w, f0.height, f0.width);
+        let r = jobs.len();
+        let mut logits = Vec::with_capacity(r * n * h * w);
+        let mut image = Vec::with_capacity(r * 3 * hh * ww);
+        let mut d_min = Vec::with_capacity(r);
+        let mut d_step = Vec::with_capacity(r);
+        let mut feats = Vec::new();
+        for q in jobs {
+            logits.extend_from_slice(&q.job.logits);
+            image.extend_from_slice(&q.job.left_image);
+            d_min.push(q.job.d_min);
+            d_step.push(q.job.d_step);
+            if self.wants_features {
+                feats.extend_from_slice(&q.job.features.left);
+            }
+        }
+        let mut inputs = ort::inputs![
+            "logits" => TensorRef::from_array_view(([r, n, h, w], &logits[..])).map_err(ort_error)?,
+            "left_image" => TensorRef::from_array_view(([r, 3, hh, ww], &image[..])).map_err(ort_error)?,
+            "d_min" => TensorRef::from_array_view(([r], &d_min[..])).map_err(ort_error)?,
+        ];
+        if self.takes_step {
+            inputs.push((
+                "d_step".into(),
+                TensorRef::from_array_view(([r], &d_step[..]))
+                    .map_err(ort_error)?
+                    .into(),
+            ));
+        }
+        if self.wants_features {
+            inputs.push((
+                "left_features".into(),
+                TensorRef::from_array_view(([r, c, h, w], &feats[..]))
+                    .map_err(ort_error)?
+                    .into(),
+            ));
+        }
+        let outputs = self.session.run(inputs).map_err(ort_error)?;
+        let per = hh * ww;
+        let split = |name: &str| -> Result<Vec<Vec<f32>>, StageError> {
+            let (_, d) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(ort_error)?;
+            if d.len() != r * per {
+                return Err(StageError::Runtime(format!(
+                    "regnet output {name} has an unexpected size"
+                )));
+            }
+            Ok(d.chunks(per).map(|c| c.to_vec()).collect())
+        };
+        let disp = split("disparity")?;
+        let cmin = split("confidence_min")?;
+        let cmax = split("confidence_max")?;
+        Ok(disp
+            .into_iter()
+            .zip(cmin)
+            .zip(cmax)
+            .map(
+                |((disparity, confidence_min), confidence_max)| ContinuousOutput {
+                    disparity,
+                    confidence_min,
+                    confidence_max,
+                },
+            )
+            .collect())
+    }
+}
+
+impl Runner for RegRunner {
+    type Job = RegJob;
+    fn run(&mut self, batch: Vec<Queued<RegJob>>, started: Instant) -> usize {
+        let cost = batch.len();
+        match self.run_batch(&batch) {
+            Ok(outs) => {
+                for (q, o) in batch.into_iter().zip(outs) {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Ok(o), t);
+                }
+            }
+            Err(e) => {
+                for q in batch {
+                    let t = timing(&q.enqueued, started, cost);
+                    answer(q.job.reply, Err(e.clone()), t);
+                }
+            }
+        }
+        0
+    }
+}

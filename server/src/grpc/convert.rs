@@ -1,0 +1,216 @@
+//! Between the protobuf messages and the service's types.
+
+use bi3d_api::proto as pb;
+use bi3d_api::response::StageTimings;
+use bi3d_api::{DepthParams, DepthSummary, Mode, RequestError};
+
+use crate::codec::decode::{decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage};
+use crate::depth::{DepthMap, DepthResult};
+use crate::error::ServiceError;
+
+pub fn mode_name(m: i32) -> Result<&'static str, RequestError> {
+    match pb::Mode::try_from(m) {
+        Ok(pb::Mode::Binary) => Ok("binary"),
+        Ok(pb::Mode::Quantized) => Ok("quantized"),
+        Ok(pb::Mode::Selective) => Ok("selective"),
+        Ok(pb::Mode::Full) => Ok("full"),
+        Ok(pb::Mode::Unspecified) => Err(RequestError::MissingParameter(
+            "mode",
+            "set params.mode to MODE_BINARY, MODE_QUANTIZED, MODE_SELECTIVE or MODE_FULL",
+        )),
+        Err(_) => Err(RequestError::UnknownMode(format!("enum value {m}"))),
+    }
+}
+
+pub fn mode_enum(m: Mode) -> pb::Mode {
+    match m {
+        Mode::Binary => pb::Mode::Binary,
+        Mode::Quantized => pb::Mode::Quantized,
+        Mode::Selective => pb::Mode::Selective,
+        Mode::Full => pb::Mode::Full,
+    }
+}
+
+/// `params` -> the same typed parameters an HTTP query gives. `output = PNG` maps to `format=png`,
+/// raw arrays to `format=npy` (the same float32 content).
+pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
+    let list = |v: &Vec<f64>| (!v.is_empty()).then(|| v.clone());
+    let (focal_px, baseline_m) = match &p.calibration {
+        Some(c) => (Some(c.focal_px), Some(c.baseline_m)),
+        None => (None, None),
+    };
+    Ok(DepthParams {
+        mode: Some(mode_name(p.mode)?.to_string()),
+        format: Some(if png_output(p) { "png" } else { "npy" }.to_string()),
+        disparity: p.disparity,
+        depth_m: p.depth_m,
+        levels: p.levels,
+        planes: list(&p.planes),
+        depths_m: list(&p.depths_m),
+        min: p.min,
+        max: p.max,
+        min_depth_m: p.min_depth_m,
+        max_depth_m: p.max_depth_m,
+        focal_px,
+        baseline_m,
+        timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
+    })
+}
+
+pub fn png_output(p: &pb::DepthParams) -> bool {
+    p.output == pb::OutputEncoding::Png as i32
+}
+
+pub fn image(
+    img: Option<&pb::Image>,
+    field: &'static str,
+    max_pixels: u64,
+) -> Result<RgbImage, ServiceError> {
+    let missing = || ServiceError::Upload {
+        code: "missing_part",
+        message: format!("{field} image is missing"),
+    };
+    let img = img.ok_or_else(missing)?;
+    match &img.data {
+        Some(pb::image::Data::Encoded(bytes)) => Ok(decode_encoded(bytes, field, max_pixels)?),
+        Some(pb::image::Data::Raw(raw)) => {
+            let format = match pb::PixelFormat::try_from(raw.format) {
+                Ok(pb::PixelFormat::Gray8) => RawFormat::Gray8,
+                Ok(pb::PixelFormat::Rgb8) => RawFormat::Rgb8,
+                Ok(pb::PixelFormat::Bgr8) => RawFormat::Bgr8,
+                _ => {
+                    return Err(DecodeError::PixelType {
+                        field,
+                        detail: format!("raw format {}", raw.format),
+                    }
+                    .into());
+                }
+            };
+            Ok(decode_raw(
+                &raw.data,
+                field,
+                raw.width,
+                raw.height,
+                format,
+                raw.row_stride as usize,
+                max_pixels,
+            )?)
+        }
+        None => Err(missing()),
+    }
+}
+
+pub fn pair(
+    left: Option<&pb::Image>,
+    right: Option<&pb::Image>,
+    max_pixels: u64,
+) -> Result<(RgbImage, RgbImage), ServiceError> {
+    let l = image(left, "left", max_pixels)?;
+    let r = image(right, "right", max_pixels)?;
+    if (l.width, l.height) != (r.width, r.height) {
+        return Err(DecodeError::SizeMismatch {
+            lw: l.width,
+            lh: l.height,
+            rw: r.width,
+            rh: r.height,
+        }
+        .into());
+    }
+    Ok((l, r))
+}
+
+fn f32_array(h: usize, w: usize, v: &[f32]) -> pb::Array {
+    let mut data = Vec::with_capacity(v.len() * 4);
+    for x in v {
+        data.extend_from_slice(&x.to_le_bytes());
+    }
+    pb::Array {
+        shape: vec![h as u32, w as u32],
+        dtype: pb::ElementType::Float32 as i32,
+        data,
+    }
+}
+
+fn u8_array(h: usize, w: usize, v: Vec<u8>) -> pb::Array {
+    pb::Array {
+        shape: vec![h as u32, w as u32],
+        dtype: pb::ElementType::Uint8 as i32,
+        data: v,
+    }
+}
+
+pub fn timings(t: &StageTimings) -> pb::Timings {
+    pb::Timings {
+        decode_ms: t.decode_ms,
+        featnet_ms: t.featnet_ms,
+        planes_ms: t.planes_ms,
+        head_ms: t.head_ms,
+        encode_ms: t.encode_ms,
+        queue_ms: t.queue_ms,
+        total_ms: t.total_ms,
+    }
+}
+
+/// The response of one estimate: arrays, or the PNG the HTTP API would send.
+pub fn response(
+    result: &DepthResult,
+    summary: &DepthSummary,
+    png: Option<Vec<u8>>,
+    step_px: u32,
+) -> pb::EstimateResponse {
+    let (h, w) = (result.height, result.width);
+    let mut r = pb::EstimateResponse {
+        mode: mode_enum(result.mode) as i32,
+        width: w as u32,
+        height: h as u32,
+        planes_px: result.planes.clone(),
+        range: result.range.map(|[a, b]| pb::Range {
+            min_px: a,
+            max_px: b,
+            step_px,
+        }),
+        timings: Some(timings(&summary.timings)),
+        planes: summary
+            .planes
+            .iter()
+            .map(|p| pb::PlaneStat {
+                disparity_px: p.disparity_px,
+                depth_m: p.depth_m,
+                fraction_closer: p.fraction_closer,
+            })
+            .collect(),
+        model: summary.model.clone(),
+        ..Default::default()
+    };
+    if let Some(png) = png {
+        r.png = png;
+        return r;
+    }
+    match &result.map {
+        DepthMap::Binary { confidence } => {
+            r.confidence = Some(f32_array(h, w, confidence));
+            r.labels = Some(u8_array(
+                h,
+                w,
+                confidence.iter().map(|&c| (c >= 0.5) as u8).collect(),
+            ));
+        }
+        DepthMap::Quantized { levels, disparity } => {
+            r.disparity = Some(f32_array(h, w, disparity));
+            r.labels = Some(u8_array(h, w, levels.clone()));
+        }
+        DepthMap::Continuous { disparity, labels } => {
+            r.disparity = Some(f32_array(h, w, disparity));
+            r.labels = Some(u8_array(h, w, labels.clone()));
+        }
+    }
+    r
+}
+
+/// Little-endian float32 array contents (for clients and tests).
+pub fn read_f32(a: &pb::Array) -> Vec<f32> {
+    a.data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}

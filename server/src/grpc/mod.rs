@@ -1,0 +1,232 @@
+//! The gRPC API (tonic): `bi3d.v1.Depth` (Estimate, StreamEstimate, GetModel), `grpc.health.v1`
+//! tied to readiness, and server reflection so `grpcurl` works without the .proto file.
+
+pub mod convert;
+mod stream;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bi3d_api::proto as pb;
+use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+
+use crate::config::Config;
+use crate::error::ServiceError;
+use crate::service::Service;
+
+/// Generated service and client stubs (messages live in `bi3d_api::proto`).
+pub mod pb_service {
+    #![allow(clippy::all)]
+    tonic::include_proto!("bi3d.v1");
+}
+
+pub use pb_service::depth_client::DepthClient;
+use pb_service::depth_server::{Depth, DepthServer};
+
+pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("bi3d_descriptor");
+
+/// Stream limits from the configuration.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamLimits {
+    pub default_inflight: usize,
+    pub max_inflight: usize,
+}
+
+pub struct DepthService {
+    service: Arc<Service>,
+    streams: Arc<Semaphore>,
+    limits: StreamLimits,
+    stop: CancellationToken,
+}
+
+#[tonic::async_trait]
+impl Depth for DepthService {
+    async fn estimate(
+        &self,
+        request: Request<pb::EstimateRequest>,
+    ) -> Result<Response<pb::EstimateResponse>, Status> {
+        let req = request.into_inner();
+        let mut mode = "unknown";
+        let out = async {
+            let _admission = self.service.admit("grpc")?;
+            let p = req
+                .params
+                .as_ref()
+                .ok_or(bi3d_api::RequestError::MissingParameter(
+                    "params",
+                    "set params.mode and its parameters",
+                ))?;
+            let png = convert::png_output(p);
+            let request = convert::params(p)?.validate(&self.service.capabilities)?;
+            mode = request.mode.as_str();
+            let t0 = Instant::now();
+            let max_pixels = self.service.max_pixels;
+            let (left, right) = tokio::task::spawn_blocking(move || {
+                convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels)
+            })
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))??;
+            let answer = self
+                .service
+                .execute("grpc", &request, left, right, t0.elapsed(), png)
+                .await?;
+            let step = match request.plan {
+                bi3d_api::PlanePlan::Range { step_px, .. } => step_px,
+                _ => 0,
+            };
+            Ok::<_, ServiceError>(convert::response(
+                &answer.result,
+                &answer.summary,
+                answer.rendered.map(|r| r.body),
+                step,
+            ))
+        }
+        .await;
+        match out {
+            Ok(r) => Ok(Response::new(r)),
+            Err(e) => {
+                self.service.record_failure(mode, "grpc", &e);
+                Err(e.to_status())
+            }
+        }
+    }
+
+    type StreamEstimateStream = stream::ResponseStream;
+
+    async fn stream_estimate(
+        &self,
+        request: Request<tonic::Streaming<pb::StreamRequest>>,
+    ) -> Result<Response<Self::StreamEstimateStream>, Status> {
+        if !self.service.is_ready() {
+            return Err(ServiceError::Unavailable(
+                "the model is warming up or the server is shutting down".into(),
+            )
+            .to_status());
+        }
+        let permit = self.streams.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::Overloaded(
+                "the server's limit of open streams (--max-streams) is reached".into(),
+            )
+            .to_status()
+        })?;
+        let out = stream::start(
+            self.service.clone(),
+            request.into_inner(),
+            self.limits,
+            permit,
+            self.stop.clone(),
+        )
+        .await?;
+        Ok(Response::new(out))
+    }
+
+    async fn get_model(
+        &self,
+        _: Request<pb::GetModelRequest>,
+    ) -> Result<Response<pb::ModelInfo>, Status> {
+        let s = &self.service.summary;
+        let head = s.binary.as_ref().or(s.continuous.as_ref());
+        Ok(Response::new(pb::ModelInfo {
+            name: s.name.clone(),
+            description: s.description.clone(),
+            modes: s.modes.clone(),
+            feature_stride: s.feature_stride,
+            max_disparity_px: s.max_disparity_px,
+            pad_multiple: s.pad_multiple,
+            plane_step_px: head.map_or(0, |h| h.plane_step_px),
+            max_levels: s.binary.as_ref().and_then(|b| b.max_levels).unwrap_or(0),
+            shared_trunk: s.shared_trunk,
+            execution_provider: s.execution_provider.clone(),
+            summary_json: serde_json::to_string(s).unwrap_or_default(),
+        }))
+    }
+}
+
+/// Serves gRPC on `listener` until `stop` fires; then streams finish their in-flight frames and end.
+pub async fn serve(
+    service: Arc<Service>,
+    listener: TcpListener,
+    config: Config,
+    stop: CancellationToken,
+) -> anyhow::Result<()> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    reporter
+        .set_not_serving::<DepthServer<DepthService>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let limits = StreamLimits {
+        default_inflight: config
+            .stream_inflight
+            .clamp(1, config.stream_max_inflight.max(1)),
+        max_inflight: config.stream_max_inflight.max(1),
+    };
+    let depth = DepthService {
+        service: service.clone(),
+        streams: Arc::new(Semaphore::new(config.max_streams.max(1))),
+        limits,
+        stop: stop.clone(),
+    };
+    let max = config.grpc_max_message_bytes;
+    let depth = DepthServer::new(depth)
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+
+    // grpc.health.v1 follows readiness (warm-up, draining)
+    let watcher = {
+        let service = service.clone();
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let mut last = None;
+            loop {
+                let ready = service.is_ready() && !stop.is_cancelled();
+                if last != Some(ready) {
+                    let status = if ready {
+                        tonic_health::ServingStatus::Serving
+                    } else {
+                        tonic_health::ServingStatus::NotServing
+                    };
+                    reporter.set_service_status("", status).await;
+                    if ready {
+                        reporter.set_serving::<DepthServer<DepthService>>().await;
+                    } else {
+                        reporter
+                            .set_not_serving::<DepthServer<DepthService>>()
+                            .await;
+                    }
+                    last = Some(ready);
+                }
+                if stop.is_cancelled() {
+                    break;
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                    _ = stop.cancelled() => {}
+                }
+            }
+        })
+    };
+
+    let keepalive =
+        (config.grpc_keepalive_s > 0).then(|| Duration::from_secs(config.grpc_keepalive_s));
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let r = tonic::transport::Server::builder()
+        .http2_keepalive_interval(keepalive)
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .http2_adaptive_window(Some(true))
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(depth)
+        .serve_with_incoming_shutdown(incoming, async move { stop.cancelled().await })
+        .await;
+    let _ = watcher.await;
+    r.map_err(|e| anyhow::anyhow!("gRPC server: {e}"))
+}

@@ -1,0 +1,247 @@
+//! The HTTP API (axum): `POST /depth`, `GET /healthz`, `/readyz`, `/metrics`, `/v1/model`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::extract::multipart::MultipartRejection;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{DefaultBodyLimit, Multipart, Query, State};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use bi3d_api::DepthParams;
+use bytes::Bytes;
+
+use crate::codec::decode::{decode_encoded, DecodeError};
+use crate::error::ServiceError;
+use crate::service::{Answer, Service};
+
+pub fn router(service: Arc<Service>) -> Router {
+    let limit = service.max_body_bytes;
+    Router::new()
+        .route("/depth", post(depth))
+        .route("/v1/depth", post(depth))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/v1/model", get(model))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
+            ServiceError::Internal("the handler panicked; the request was not completed".into())
+                .into_response()
+        }))
+        .with_state(service)
+}
+
+async fn healthz() -> impl IntoResponse {
+    Json(serde_json::json!({ "status": "alive" }))
+}
+
+async fn readyz(State(s): State<Arc<Service>>) -> Response {
+    if s.is_ready() {
+        Json(serde_json::json!({ "status": "ready", "model": s.summary.name })).into_response()
+    } else {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(serde_json::json!({ "status": "not ready" })),
+        )
+            .into_response()
+    }
+}
+
+async fn metrics(State(s): State<Arc<Service>>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        s.metrics.encode(),
+    )
+        .into_response()
+}
+
+async fn model(State(s): State<Arc<Service>>) -> Response {
+    Json(s.summary.clone()).into_response()
+}
+
+async fn not_found() -> Response {
+    let body = serde_json::json!({ "error": { "code": "not_found", "message": "no such endpoint; use POST /depth, GET /healthz, /readyz, /metrics, /v1/model" } });
+    (StatusCode::NOT_FOUND, Json(body)).into_response()
+}
+
+async fn method_not_allowed() -> Response {
+    let body = serde_json::json!({ "error": { "code": "method_not_allowed", "message": "this endpoint does not take that method; POST /depth, GET for the rest" } });
+    (StatusCode::METHOD_NOT_ALLOWED, Json(body)).into_response()
+}
+
+/// Both views, as uploaded.
+struct Upload {
+    left: Bytes,
+    right: Bytes,
+}
+
+async fn read_upload(
+    multipart: Result<Multipart, MultipartRejection>,
+    limit: usize,
+) -> Result<Upload, ServiceError> {
+    let mut mp = multipart.map_err(|e| ServiceError::Upload {
+        code: "bad_upload",
+        message: format!(
+            "send multipart/form-data with parts left and right ({})",
+            e.body_text()
+        ),
+    })?;
+    let (mut left, mut right) = (None, None);
+    loop {
+        let field = match mp.next_field().await {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => return Err(multipart_error(e, limit)),
+        };
+        let name = field.name().unwrap_or("").to_string();
+        let slot =
+            match name.as_str() {
+                "left" => &mut left,
+                "right" => &mut right,
+                other => return Err(ServiceError::Upload {
+                    code: "unexpected_part",
+                    message: format!(
+                        "unexpected form part {other:?}; send exactly two parts, left and right"
+                    ),
+                }),
+            };
+        if slot.is_some() {
+            return Err(ServiceError::Upload {
+                code: "duplicate_part",
+                message: format!("part {name:?} was sent twice"),
+            });
+        }
+        let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
+        *slot = Some(bytes);
+    }
+    match (left, right) {
+        (Some(left), Some(right)) => Ok(Upload { left, right }),
+        (l, _) => Err(ServiceError::Upload {
+            code: "missing_part",
+            message: format!(
+                "missing form part {}; send -F left=@L.png -F right=@R.png",
+                if l.is_none() { "left" } else { "right" }
+            ),
+        }),
+    }
+}
+
+fn multipart_error(e: axum::extract::multipart::MultipartError, limit: usize) -> ServiceError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ServiceError::BodyTooLarge { limit }
+    } else {
+        ServiceError::Upload {
+            code: "bad_upload",
+            message: format!("the multipart body could not be read: {}", e.body_text()),
+        }
+    }
+}
+
+async fn depth(
+    State(s): State<Arc<Service>>,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+    multipart: Result<Multipart, MultipartRejection>,
+) -> Response {
+    let mut mode = "unknown";
+    match depth_inner(&s, query, multipart, &mut mode).await {
+        Ok(answer) => respond(&s, answer),
+        Err(e) => {
+            s.record_failure(mode, "http", &e);
+            if matches!(e, ServiceError::Internal(_)) {
+                tracing::error!(error = %e, "depth request failed");
+            }
+            e.into_response()
+        }
+    }
+}
+
+async fn depth_inner(
+    s: &Arc<Service>,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+    multipart: Result<Multipart, MultipartRejection>,
+    mode: &mut &'static str,
+) -> Result<Answer, ServiceError> {
+    let _admission = s.admit("http")?;
+    let Query(pairs) = query.map_err(|e| ServiceError::Upload {
+        code: "bad_query",
+        message: e.body_text(),
+    })?;
+    let params = DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
+    let request = params.validate(&s.capabilities)?;
+    *mode = request.mode.as_str();
+    let upload = read_upload(multipart, s.max_body_bytes).await?;
+    let t0 = Instant::now();
+    let max_pixels = s.max_pixels;
+    let (left, right) = tokio::task::spawn_blocking(move || {
+        let left = decode_encoded(&upload.left, "left", max_pixels)?;
+        let right = decode_encoded(&upload.right, "right", max_pixels)?;
+        if (left.width, left.height) != (right.width, right.height) {
+            return Err(DecodeError::SizeMismatch {
+                lw: left.width,
+                lh: left.height,
+                rw: right.width,
+                rh: right.height,
+            });
+        }
+        Ok((left, right))
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(format!("decoding failed: {e}")))??;
+    s.execute("http", &request, left, right, t0.elapsed(), true)
+        .await
+}
+
+fn respond(s: &Service, answer: Answer) -> Response {
+    let Answer {
+        summary, rendered, ..
+    } = answer;
+    let Some(rendered) = rendered else {
+        return ServiceError::Internal("nothing was rendered".into()).into_response();
+    };
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static(rendered.content_type),
+    );
+    let mut put = |name: &'static str, value: String| {
+        if let Ok(v) = HeaderValue::from_str(&value) {
+            headers.insert(HeaderName::from_static(name), v);
+        }
+    };
+    let t = &summary.timings;
+    put("x-bi3d-model", s.summary.name.clone());
+    put("x-bi3d-mode", summary.mode.clone());
+    put(
+        "x-bi3d-size",
+        format!("{}x{}", summary.width, summary.height),
+    );
+    put(
+        "x-bi3d-planes",
+        summary
+            .planes_px
+            .iter()
+            .map(|p| p.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+    );
+    if let Some([a, b]) = summary.range_px {
+        put("x-bi3d-range", format!("{a},{b}"));
+    }
+    put("x-bi3d-decode-ms", format!("{:.3}", t.decode_ms));
+    put("x-bi3d-featnet-ms", format!("{:.3}", t.featnet_ms));
+    put("x-bi3d-planes-ms", format!("{:.3}", t.planes_ms));
+    put("x-bi3d-head-ms", format!("{:.3}", t.head_ms));
+    put("x-bi3d-encode-ms", format!("{:.3}", t.encode_ms));
+    put("x-bi3d-queue-ms", format!("{:.3}", t.queue_ms));
+    put("x-bi3d-total-ms", format!("{:.3}", t.total_ms));
+    (StatusCode::OK, headers, Body::from(rendered.body)).into_response()
+}

@@ -1,0 +1,223 @@
+//! bi3d-serve: Bi3D stereo depth (binary, quantized, selective, full, adaptive) over HTTP and gRPC
+//! on ONNX Runtime.
+//!
+//! Layers, outermost first: `http` / `grpc` (transports) -> `service` (admission, deadlines,
+//! metrics) -> `depth` (mode pipelines) -> `engine` (bundle, sessions, batched stages in `batch`).
+//! `codec` decodes uploads and encodes results.
+
+pub mod batch;
+pub mod codec;
+pub mod config;
+pub mod depth;
+pub mod engine;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod service;
+pub mod telemetry;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use bi3d_api::{DepthParams, DepthRequest};
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+use crate::codec::decode::RgbImage;
+use crate::config::Config;
+use crate::engine::runtime::{self, SessionConfig};
+use crate::engine::{BatchConfig, Bundle, Engine};
+use crate::metrics::Metrics;
+use crate::service::Service;
+
+/// The bundle served when `--model` is not given (shipped in `models/`).
+pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
+
+/// Loads the bundle and ONNX Runtime and starts the batched stages (blocking; seconds).
+pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<Arc<Service>> {
+    let dir = config.model_dir()?;
+    let bundle = Bundle::load(&dir)?;
+    let lib = runtime::locate_library(config.ort_lib.as_deref())?;
+    let env = runtime::init_environment(&lib, config.intra_threads)?;
+    tracing::info!(library = %lib.display(), provider = config.execution_provider.as_str(), "ONNX Runtime loaded");
+    let name = bundle.manifest.name.clone();
+    let engine = Engine::start(
+        bundle,
+        &env,
+        &SessionConfig::from_config(config),
+        &BatchConfig::from_config(config),
+        metrics.clone(),
+    )?;
+    metrics.model_info(&name, config.execution_provider.as_str());
+    tracing::info!(model = %name, dir = %dir.display(), "model bundle loaded");
+    Ok(Arc::new(Service::new(
+        Arc::new(engine),
+        metrics,
+        config.max_inflight,
+        config.max_pixels,
+        config.max_body_bytes,
+        config.default_timeout_ms,
+    )))
+}
+
+/// Runs every shape bucket once per head before the server reports ready, so the first client does
+/// not pay for ONNX Runtime's (or TensorRT's) first-run cost.
+pub async fn warm_up(service: &Service, sizes: &[(u32, u32)]) -> anyhow::Result<()> {
+    for &(h, w) in sizes {
+        let img = RgbImage {
+            width: w,
+            height: h,
+            pixels: vec![0.5; (w * h * 3) as usize],
+        };
+        let mut queries = Vec::new();
+        if service.capabilities.binary.is_some() {
+            queries.push(DepthParams {
+                mode: Some("quantized".into()),
+                levels: Some(3),
+                ..Default::default()
+            });
+        }
+        if let Some(rules) = service.capabilities.continuous {
+            // the smallest legal range: exercises SegNet logits and the continuous head at this size
+            queries.push(DepthParams {
+                mode: Some("selective".into()),
+                min: Some(0.0),
+                max: Some(rules.range_multiple as f64),
+                ..Default::default()
+            });
+        }
+        for q in queries {
+            let request: DepthRequest = q.validate(&service.capabilities)?;
+            let t = Instant::now();
+            service
+                .execute(
+                    "warmup",
+                    &request,
+                    img.clone(),
+                    img.clone(),
+                    Duration::ZERO,
+                    false,
+                )
+                .await
+                .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
+            tracing::info!(size = %format!("{h}x{w}"), mode = request.mode.as_str(), ms = t.elapsed().as_millis() as u64, "warmed up");
+        }
+    }
+    Ok(())
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// The whole server: HTTP and gRPC listeners, warm-up, readiness, graceful shutdown on
+/// SIGTERM/Ctrl-C (readiness turns false, in-flight requests and streams finish within the grace).
+pub async fn run(config: Config) -> anyhow::Result<()> {
+    let metrics = Arc::new(Metrics::new());
+    let http_listener = TcpListener::bind(config.http_addr)
+        .await
+        .with_context(|| format!("binding HTTP {}", config.http_addr))?;
+    let grpc_listener = match config.grpc_socket()? {
+        Some(a) => Some(
+            TcpListener::bind(a)
+                .await
+                .with_context(|| format!("binding gRPC {a}"))?,
+        ),
+        None => None,
+    };
+    let cfg = config.clone();
+    let m = metrics.clone();
+    let service = tokio::task::spawn_blocking(move || build_service(&cfg, m)).await??;
+    let http_addr = http_listener.local_addr()?;
+    let grpc_addr = grpc_listener.as_ref().map(|l| l.local_addr()).transpose()?;
+    println!(
+        "bi3d-server listening http={http_addr} grpc={}",
+        grpc_addr
+            .map(|a| a.to_string())
+            .unwrap_or_else(|| "off".into())
+    );
+    tracing::info!(http = %http_addr, grpc = ?grpc_addr, "listening");
+
+    let stop = CancellationToken::new();
+    let http = {
+        let router = http::router(service.clone());
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            axum::serve(http_listener, router.into_make_service())
+                .with_graceful_shutdown(async move { stop.cancelled().await })
+                .await
+        })
+    };
+    let grpc = grpc_listener.map(|l| {
+        tokio::spawn(grpc::serve(
+            service.clone(),
+            l,
+            config.clone(),
+            stop.clone(),
+        ))
+    });
+
+    let warm = {
+        let service = service.clone();
+        let sizes = config.warmup_sizes()?;
+        tokio::spawn(async move {
+            // warm-up calls the service directly, before readiness and admission
+            let r = warm_up(&service, &sizes).await;
+            service.set_ready(r.is_ok());
+            r
+        })
+    };
+
+    tokio::select! {
+        _ = shutdown_signal() => {}
+        r = warm => {
+            r??;
+            tracing::info!("ready");
+            shutdown_signal().await;
+        }
+    }
+    tracing::info!(
+        grace_s = config.shutdown_grace_s,
+        "shutting down: not ready, draining in-flight work"
+    );
+    service.set_ready(false);
+    if config.drain_delay_s > 0 {
+        tokio::time::sleep(Duration::from_secs(config.drain_delay_s)).await;
+    }
+    stop.cancel();
+    let grace = Duration::from_secs(config.shutdown_grace_s);
+    let drained = tokio::time::timeout(grace, async {
+        let _ = http.await;
+        if let Some(g) = grpc {
+            let _ = g.await;
+        }
+    })
+    .await;
+    if drained.is_err() {
+        tracing::warn!("grace period over with work still in flight; exiting");
+    }
+    let engine = service.engine.clone();
+    tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+    tracing::info!("stopped");
+    Ok(())
+}

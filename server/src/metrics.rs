@@ -1,0 +1,440 @@
+//! Prometheus metrics: every name is a constant here, described once at start-up, and recorded
+//! through one method per event. Histograms use one bucket layout that resolves both a GPU
+//! (sub-millisecond per plane) and a CPU (tens to thousands of milliseconds).
+
+use std::time::Duration;
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::{Registry, Unit};
+
+/// Metric names (without the `_total` / unit suffixes the encoder appends).
+pub mod names {
+    pub const REQUESTS: &str = "bi3d_requests";
+    pub const REQUEST_FAILURES: &str = "bi3d_request_failures";
+    pub const REQUEST_DURATION: &str = "bi3d_request_duration";
+    pub const REQUEST_STAGE_DURATION: &str = "bi3d_request_stage_duration";
+    pub const PLANE_LATENCY: &str = "bi3d_plane_latency";
+    pub const PLANE_COMPUTE: &str = "bi3d_plane_compute";
+    pub const PLANES: &str = "bi3d_planes";
+    pub const QUEUE_WAIT: &str = "bi3d_queue_wait";
+    pub const STAGE_COMPUTE: &str = "bi3d_stage_compute";
+    pub const BATCH_SIZE: &str = "bi3d_batch_size";
+    pub const DROPPED_JOBS: &str = "bi3d_dropped_jobs";
+    pub const QUEUE_DEPTH: &str = "bi3d_queue_depth";
+    pub const INFLIGHT: &str = "bi3d_inflight_requests";
+    pub const SESSIONS_BUSY: &str = "bi3d_sessions_busy";
+    pub const READY: &str = "bi3d_ready";
+    pub const MODEL_INFO: &str = "bi3d_model_info";
+    pub const OPEN_STREAMS: &str = "bi3d_grpc_open_streams";
+    pub const STREAM_FRAMES: &str = "bi3d_grpc_stream_frames";
+    pub const STREAM_DROPPED_FRAMES: &str = "bi3d_grpc_stream_dropped_frames";
+    pub const ADAPTIVE_EXTENSIONS: &str = "bi3d_adaptive_range_extensions";
+
+    /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
+    pub const EXPORTED: &[&str] = &[
+        "bi3d_requests_total",
+        "bi3d_request_failures_total",
+        "bi3d_request_duration_seconds",
+        "bi3d_request_stage_duration_seconds",
+        "bi3d_plane_latency_seconds",
+        "bi3d_plane_compute_seconds",
+        "bi3d_planes_total",
+        "bi3d_queue_wait_seconds",
+        "bi3d_stage_compute_seconds",
+        "bi3d_batch_size",
+        "bi3d_dropped_jobs_total",
+        "bi3d_queue_depth",
+        "bi3d_inflight_requests",
+        "bi3d_sessions_busy",
+        "bi3d_ready",
+        "bi3d_model_info",
+        "bi3d_grpc_open_streams",
+        "bi3d_grpc_stream_frames",
+        "bi3d_grpc_stream_dropped_frames_total",
+        "bi3d_adaptive_range_extensions_total",
+    ];
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ModeLabels {
+    pub mode: &'static str,
+    pub transport: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct FailureLabels {
+    pub mode: &'static str,
+    pub transport: &'static str,
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct StageLabels {
+    pub stage: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct DropLabels {
+    pub stage: &'static str,
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct TransportLabels {
+    pub transport: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ModelLabels {
+    pub model: String,
+    pub execution_provider: String,
+    pub version: String,
+    pub onnxruntime: String,
+}
+
+fn latency_buckets() -> Histogram {
+    // 50 µs .. ~105 s
+    Histogram::new(exponential_buckets(0.00005, 2.0, 22))
+}
+
+fn batch_buckets() -> Histogram {
+    Histogram::new([
+        1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0,
+    ])
+}
+
+fn frame_buckets() -> Histogram {
+    Histogram::new(exponential_buckets(1.0, 4.0, 10))
+}
+
+type HistFamily<L> = Family<L, Histogram, fn() -> Histogram>;
+
+pub struct Metrics {
+    registry: Registry,
+    requests: Family<ModeLabels, Counter>,
+    failures: Family<FailureLabels, Counter>,
+    request_duration: HistFamily<ModeLabels>,
+    request_stage: HistFamily<StageLabels>,
+    plane_latency: HistFamily<ModeLabels>,
+    plane_compute: HistFamily<StageLabels>,
+    planes: Family<StageLabels, Counter>,
+    queue_wait: HistFamily<StageLabels>,
+    stage_compute: HistFamily<StageLabels>,
+    batch_size: HistFamily<StageLabels>,
+    dropped: Family<DropLabels, Counter>,
+    queue_depth: Family<StageLabels, Gauge>,
+    inflight: Family<TransportLabels, Gauge>,
+    sessions_busy: Family<StageLabels, Gauge>,
+    ready: Gauge,
+    model_info: Family<ModelLabels, Gauge>,
+    open_streams: Gauge,
+    stream_frames: Histogram,
+    stream_dropped: Counter,
+    adaptive_extensions: Counter,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Metrics {
+    pub fn new() -> Metrics {
+        use names::*;
+        let mut r = Registry::default();
+        let m = Metrics {
+            requests: Family::default(),
+            failures: Family::default(),
+            request_duration: Family::new_with_constructor(latency_buckets),
+            request_stage: Family::new_with_constructor(latency_buckets),
+            plane_latency: Family::new_with_constructor(latency_buckets),
+            plane_compute: Family::new_with_constructor(latency_buckets),
+            planes: Family::default(),
+            queue_wait: Family::new_with_constructor(latency_buckets),
+            stage_compute: Family::new_with_constructor(latency_buckets),
+            batch_size: Family::new_with_constructor(batch_buckets),
+            dropped: Family::default(),
+            queue_depth: Family::default(),
+            inflight: Family::default(),
+            sessions_busy: Family::default(),
+            ready: Gauge::default(),
+            model_info: Family::default(),
+            open_streams: Gauge::default(),
+            stream_frames: frame_buckets(),
+            stream_dropped: Counter::default(),
+            adaptive_extensions: Counter::default(),
+            registry: Registry::default(),
+        };
+        r.register(
+            REQUESTS,
+            "Depth requests answered, by mode and transport",
+            m.requests.clone(),
+        );
+        r.register(
+            REQUEST_FAILURES,
+            "Depth requests that failed, by reason",
+            m.failures.clone(),
+        );
+        r.register_with_unit(
+            REQUEST_DURATION,
+            "End-to-end request latency (decode to encode), by mode and transport",
+            Unit::Seconds,
+            m.request_duration.clone(),
+        );
+        r.register_with_unit(
+            REQUEST_STAGE_DURATION,
+            "Per-request time in each stage (decode, featnet, planes, head, encode), queue waits included",
+            Unit::Seconds,
+            m.request_stage.clone(),
+        );
+        r.register_with_unit(
+            PLANE_LATENCY,
+            "Per-plane latency as the client sees it: a request's plane phase divided by its planes",
+            Unit::Seconds,
+            m.plane_latency.clone(),
+        );
+        r.register_with_unit(
+            PLANE_COMPUTE,
+            "Per-plane compute: a SegNet(+SegRefine) batch's run time divided over its planes",
+            Unit::Seconds,
+            m.plane_compute.clone(),
+        );
+        r.register(
+            PLANES,
+            "Planes run through SegNet, by stage",
+            m.planes.clone(),
+        );
+        r.register_with_unit(
+            QUEUE_WAIT,
+            "Time a job waited in a stage queue",
+            Unit::Seconds,
+            m.queue_wait.clone(),
+        );
+        r.register_with_unit(
+            STAGE_COMPUTE,
+            "Run time of one batch of a stage",
+            Unit::Seconds,
+            m.stage_compute.clone(),
+        );
+        r.register(
+            BATCH_SIZE,
+            "Batch size per stage run (image pairs for featnet, planes for segnet, requests for regnet)",
+            m.batch_size.clone(),
+        );
+        r.register(
+            DROPPED_JOBS,
+            "Jobs taken out of a queue without running (client gone, deadline passed, shutdown)",
+            m.dropped.clone(),
+        );
+        r.register(
+            QUEUE_DEPTH,
+            "Work waiting in each stage queue (its batch unit)",
+            m.queue_depth.clone(),
+        );
+        r.register(
+            INFLIGHT,
+            "Requests (and stream frames) admitted and not yet answered",
+            m.inflight.clone(),
+        );
+        r.register(
+            SESSIONS_BUSY,
+            "ONNX Runtime sessions running a batch now, per stage",
+            m.sessions_busy.clone(),
+        );
+        r.register(
+            READY,
+            "1 when the model is loaded and warmed up and the server takes requests",
+            m.ready.clone(),
+        );
+        r.register(
+            MODEL_INFO,
+            "The model served and how (value is always 1)",
+            m.model_info.clone(),
+        );
+        r.register(
+            OPEN_STREAMS,
+            "Open gRPC StreamEstimate streams",
+            m.open_streams.clone(),
+        );
+        r.register(
+            STREAM_FRAMES,
+            "Frames answered per gRPC stream, observed when the stream ends",
+            m.stream_frames.clone(),
+        );
+        r.register(
+            STREAM_DROPPED_FRAMES,
+            "Frames dropped by the latest-frame overflow policy",
+            m.stream_dropped.clone(),
+        );
+        r.register(
+            ADAPTIVE_EXTENSIONS,
+            "Adaptive streams that extended their range because something crossed the fence",
+            m.adaptive_extensions.clone(),
+        );
+        Metrics { registry: r, ..m }
+    }
+
+    /// Prometheus text exposition format 0.0.4.
+    pub fn encode(&self) -> String {
+        let mut s = String::new();
+        prometheus_client::encoding::prometheus_text::encode(&mut s, &self.registry)
+            .expect("writing to a String cannot fail");
+        s
+    }
+
+    pub fn model_info(&self, model: &str, provider: &str) {
+        self.model_info
+            .get_or_create(&ModelLabels {
+                model: model.to_string(),
+                execution_provider: provider.to_string(),
+                version: env!("CARGO_PKG_VERSION").to_string(),
+                onnxruntime: crate::engine::ORT_VERSION.to_string(),
+            })
+            .set(1);
+    }
+
+    pub fn set_ready(&self, ready: bool) {
+        self.ready.set(ready as i64);
+    }
+
+    pub fn request_done(
+        &self,
+        mode: &'static str,
+        transport: &'static str,
+        seconds: f64,
+        planes: usize,
+        planes_seconds: f64,
+    ) {
+        let l = ModeLabels { mode, transport };
+        self.requests.get_or_create(&l).inc();
+        self.request_duration.get_or_create(&l).observe(seconds);
+        if planes > 0 {
+            let per = planes_seconds / planes as f64;
+            let h = self.plane_latency.get_or_create(&l);
+            for _ in 0..planes {
+                h.observe(per);
+            }
+        }
+    }
+
+    pub fn request_stage(&self, stage: &'static str, d: Duration) {
+        self.request_stage
+            .get_or_create(&StageLabels { stage })
+            .observe(d.as_secs_f64());
+    }
+
+    pub fn request_failed(
+        &self,
+        mode: &'static str,
+        transport: &'static str,
+        reason: &'static str,
+    ) {
+        self.failures
+            .get_or_create(&FailureLabels {
+                mode,
+                transport,
+                reason,
+            })
+            .inc();
+    }
+
+    /// The in-flight gauge of a transport (inc on admission, dec when answered).
+    pub fn inflight(&self, transport: &'static str) -> Gauge {
+        self.inflight
+            .get_or_create_owned(&TransportLabels { transport })
+    }
+
+    pub fn queue_wait(&self, stage: &'static str, d: Duration) {
+        self.queue_wait
+            .get_or_create(&StageLabels { stage })
+            .observe(d.as_secs_f64());
+    }
+
+    pub fn batch_run(&self, stage: &'static str, size: usize, d: Duration, planes: usize) {
+        let l = StageLabels { stage };
+        self.batch_size.get_or_create(&l).observe(size as f64);
+        self.stage_compute
+            .get_or_create(&l)
+            .observe(d.as_secs_f64());
+        if planes > 0 {
+            self.planes.get_or_create(&l).inc_by(planes as u64);
+            let per = d.as_secs_f64() / planes as f64;
+            let h = self.plane_compute.get_or_create(&l);
+            for _ in 0..planes {
+                h.observe(per);
+            }
+        }
+    }
+
+    pub fn dropped(&self, stage: &'static str, reason: &'static str, jobs: u64) {
+        self.dropped
+            .get_or_create(&DropLabels { stage, reason })
+            .inc_by(jobs);
+    }
+
+    pub fn queue_depth(&self, stage: &'static str, depth: usize) {
+        self.queue_depth
+            .get_or_create(&StageLabels { stage })
+            .set(depth as i64);
+    }
+
+    pub fn sessions_busy(&self, stage: &'static str, delta: i64) {
+        self.sessions_busy
+            .get_or_create(&StageLabels { stage })
+            .inc_by(delta);
+    }
+
+    pub fn stream_opened(&self) {
+        self.open_streams.inc();
+    }
+
+    pub fn stream_closed(&self, frames: u64) {
+        self.open_streams.dec();
+        self.stream_frames.observe(frames as f64);
+    }
+
+    pub fn stream_dropped(&self, frames: u64) {
+        self.stream_dropped.inc_by(frames);
+    }
+
+    pub fn adaptive_extended(&self) {
+        self.adaptive_extensions.inc();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exported_names_match_what_is_encoded() {
+        let m = Metrics::new();
+        m.model_info("m", "cpu");
+        m.request_done("binary", "http", 0.01, 1, 0.005);
+        m.request_failed("binary", "http", "bad_request");
+        m.request_stage("decode", Duration::from_millis(1));
+        m.batch_run("segnet", 3, Duration::from_millis(3), 3);
+        m.queue_wait("segnet", Duration::from_millis(1));
+        m.dropped("segnet", "abandoned", 1);
+        m.queue_depth("segnet", 0);
+        m.sessions_busy("segnet", 0);
+        let _ = m.inflight("http");
+        m.stream_opened();
+        m.stream_closed(3);
+        m.stream_dropped(1);
+        m.adaptive_extended();
+        let text = m.encode();
+        for name in names::EXPORTED {
+            assert!(
+                text.contains(&format!("# TYPE {name} ")),
+                "{name} missing from:\n{text}"
+            );
+        }
+        assert!(text.contains("bi3d_plane_compute_seconds_count{stage=\"segnet\"} 3"));
+    }
+}

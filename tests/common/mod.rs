@@ -1,0 +1,304 @@
+//! Test harness: the real `bi3d-server` binary on loopback, the real bundle, real clients.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
+}
+
+pub fn dev_pair(name: &str) -> (PathBuf, PathBuf) {
+    let d = repo().join("../shared/data/dev").join(name);
+    assert!(
+        d.join("left.png").exists(),
+        "dev pair {} is missing (../shared/data/dev)",
+        d.display()
+    );
+    (d.join("left.png"), d.join("right.png"))
+}
+
+pub fn dev_gt(name: &str) -> (Vec<f32>, usize, usize) {
+    read_npy(
+        &std::fs::read(
+            repo()
+                .join("../shared/data/dev")
+                .join(name)
+                .join("disp.npy"),
+        )
+        .unwrap(),
+    )
+}
+
+pub fn model_dir() -> PathBuf {
+    std::env::var_os("BI3D_TEST_MODEL")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join("models/bi3d-small-synth"))
+}
+
+pub fn ort_lib() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return PathBuf::from(p);
+    }
+    let p = repo().join(".cache/onnxruntime/libonnxruntime.so.1.31.1");
+    assert!(
+        p.exists(),
+        "ONNX Runtime not found: run `make ort` or set ORT_DYLIB_PATH"
+    );
+    p
+}
+
+/// A running server; SIGTERM then kill on drop.
+pub struct Server {
+    pub child: Child,
+    pub http: String,
+    pub grpc: String,
+    pub stderr_log: PathBuf,
+}
+
+impl Server {
+    pub fn start(extra: &[&str]) -> Server {
+        let log = std::env::temp_dir().join(format!(
+            "bi3d-test-{}-{}.log",
+            std::process::id(),
+            rand_suffix()
+        ));
+        let err = std::fs::File::create(&log).unwrap();
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_bi3d-server"));
+        cmd.args([
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+            "--warmup",
+            "288x384",
+            "--intra-threads",
+            "2",
+        ])
+        .arg("--model")
+        .arg(model_dir())
+        .args(extra)
+        .env("ORT_DYLIB_PATH", ort_lib())
+        .env("BI3D_LOG", "info,ort=warn")
+        .stdout(Stdio::piped())
+        .stderr(err);
+        let mut child = cmd.spawn().expect("starting bi3d-server");
+        let stdout = child.stdout.take().unwrap();
+        let mut lines = BufReader::new(stdout).lines();
+        let (mut http, mut grpc) = (String::new(), String::new());
+        for line in lines.by_ref() {
+            let line = line.unwrap();
+            if let Some(rest) = line.strip_prefix("bi3d-server listening ") {
+                for kv in rest.split_whitespace() {
+                    if let Some(v) = kv.strip_prefix("http=") {
+                        http = format!("http://{v}");
+                    }
+                    if let Some(v) = kv.strip_prefix("grpc=") {
+                        grpc = format!("http://{v}");
+                    }
+                }
+                break;
+            }
+        }
+        std::thread::spawn(move || for _ in lines {});
+        assert!(
+            !http.is_empty(),
+            "the server did not start; see {}",
+            log.display()
+        );
+        let s = Server {
+            child,
+            http,
+            grpc,
+            stderr_log: log,
+        };
+        s.wait_ready(Duration::from_secs(180));
+        s
+    }
+
+    pub fn wait_ready(&self, timeout: Duration) {
+        let t = Instant::now();
+        loop {
+            if let Ok(200) = http_status(&format!("{}/readyz", self.http)) {
+                return;
+            }
+            assert!(
+                t.elapsed() < timeout,
+                "server not ready after {timeout:?}; log: {}",
+                std::fs::read_to_string(&self.stderr_log).unwrap_or_default()
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    pub fn rss_kb(&self) -> u64 {
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap_or_default();
+        s.lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap_or(0)
+    }
+
+    pub fn terminate(&mut self) {
+        unsafe_kill(self.child.id(), 15);
+    }
+
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.stderr_log).unwrap_or_default()
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        unsafe_kill(self.child.id(), 15);
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(10) {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn unsafe_kill(pid: u32, sig: i32) {
+    let _ = Command::new("kill")
+        .arg(format!("-{sig}"))
+        .arg(pid.to_string())
+        .status();
+}
+
+fn rand_suffix() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(Instant::now().elapsed().as_nanos());
+    h.finish() % 1_000_000
+}
+
+/// HTTP/1.0 GET over a plain socket (no async runtime needed); returns the status code.
+pub fn http_status(url: &str) -> std::io::Result<u16> {
+    use std::io::{Read, Write};
+    let rest = url.strip_prefix("http://").unwrap_or(url);
+    let (host, path) = rest
+        .split_once('/')
+        .map(|(h, p)| (h, format!("/{p}")))
+        .unwrap_or((rest, "/".into()));
+    let mut s = std::net::TcpStream::connect(host)?;
+    s.set_read_timeout(Some(Duration::from_secs(5)))?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {host}\r\n\r\n")?;
+    let mut buf = String::new();
+    s.read_to_string(&mut buf)?;
+    buf.split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .ok_or(std::io::ErrorKind::InvalidData.into())
+}
+
+/// Reads a little-endian float32 (or uint8) `.npy` into f32 values, with its 2-D shape.
+pub fn read_npy(b: &[u8]) -> (Vec<f32>, usize, usize) {
+    assert_eq!(&b[..6], b"\x93NUMPY", "not an npy file");
+    let (hl, start) = if b[6] == 1 {
+        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    };
+    let header = std::str::from_utf8(&b[start..start + hl]).unwrap();
+    let shape = header
+        .split("'shape': (")
+        .nth(1)
+        .unwrap()
+        .split(')')
+        .next()
+        .unwrap();
+    let dims: Vec<usize> = shape
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect();
+    let data = &b[start + hl..];
+    let v: Vec<f32> = if header.contains("'<f4'") {
+        data.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    } else if header.contains("'|u1'") {
+        data.iter().map(|&x| x as f32).collect()
+    } else {
+        panic!("unsupported npy dtype: {header}")
+    };
+    (v, dims[0], dims[1])
+}
+
+/// The Python reference pipeline (`python -m bi3d_model infer`) on the same bundle and inputs.
+pub fn python_infer(left: &Path, right: &Path, args: &[&str]) -> Vec<f32> {
+    let python = std::env::var("BI3D_PYTHON")
+        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string());
+    assert!(Path::new(&python).exists(), "the reference pipeline needs the model environment: run `make model-env` (or set BI3D_PYTHON)");
+    let out = std::env::temp_dir().join(format!(
+        "bi3d-ref-{}-{}.npy",
+        std::process::id(),
+        rand_suffix()
+    ));
+    let status = Command::new(&python)
+        .current_dir(repo().join("model"))
+        .args(["-m", "bi3d_model", "infer", "--bundle"])
+        .arg(model_dir())
+        .arg("--left")
+        .arg(left)
+        .arg("--right")
+        .arg(right)
+        .args(args)
+        .arg("--out")
+        .arg(&out)
+        .arg("--threads")
+        .arg("2")
+        .stdout(Stdio::null())
+        .status()
+        .expect("running the Python reference");
+    assert!(status.success(), "reference infer failed for {args:?}");
+    let v = read_npy(&std::fs::read(&out).unwrap()).0;
+    let _ = std::fs::remove_file(out);
+    v
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            if x.is_nan() && y.is_nan() {
+                0.0
+            } else if x.is_nan() || y.is_nan() {
+                f32::INFINITY
+            } else {
+                (x - y).abs()
+            }
+        })
+        .fold(0.0, f32::max)
+}
+
+/// The value of a Prometheus series (sum over series matching all `labels`) from /metrics text.
+pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
+    text.lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter(|l| {
+            l.starts_with(name)
+                && (l[name.len()..].starts_with('{') || l[name.len()..].starts_with(' '))
+        })
+        .filter(|l| {
+            labels
+                .iter()
+                .all(|(k, v)| l.contains(&format!("{k}=\"{v}\"")))
+        })
+        .filter_map(|l| l.rsplit(' ').next().and_then(|v| v.parse::<f64>().ok()))
+        .sum()
+}

@@ -1,0 +1,685 @@
+//! End-to-end: the real server binary over HTTP with the shipped bundle and the dev pairs.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use reqwest::multipart::{Form, Part};
+
+const TSUKUBA: &str = "middlebury2001_tsukuba";
+const VENUS: &str = "middlebury2001_venus";
+
+fn form(left: &Path, right: &Path) -> Form {
+    Form::new()
+        .part(
+            "left",
+            Part::bytes(std::fs::read(left).unwrap()).file_name("left.png"),
+        )
+        .part(
+            "right",
+            Part::bytes(std::fs::read(right).unwrap()).file_name("right.png"),
+        )
+}
+
+fn form_bytes(left: Vec<u8>, right: Vec<u8>) -> Form {
+    Form::new()
+        .part("left", Part::bytes(left).file_name("l.png"))
+        .part("right", Part::bytes(right).file_name("r.png"))
+}
+
+struct Reply {
+    status: u16,
+    headers: reqwest::header::HeaderMap,
+    body: Vec<u8>,
+}
+
+async fn post(server: &Server, query: &str, form: Form) -> Reply {
+    let r = reqwest::Client::new()
+        .post(format!("{}/depth?{query}", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    let headers = r.headers().clone();
+    Reply {
+        status,
+        headers,
+        body: r.bytes().await.unwrap().to_vec(),
+    }
+}
+
+fn header<'a>(r: &'a Reply, name: &str) -> &'a str {
+    r.headers
+        .get(name)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+}
+
+fn error_code(r: &Reply) -> String {
+    let v: serde_json::Value = serde_json::from_slice(&r.body)
+        .unwrap_or_else(|_| panic!("not JSON: {:?}", String::from_utf8_lossy(&r.body)));
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()),
+        "error without a message: {v}"
+    );
+    v["error"]["code"].as_str().unwrap().to_string()
+}
+
+fn png_dims(b: &[u8]) -> (u32, u32, image::ColorType) {
+    let img = image::load_from_memory(b).expect("a PNG");
+    (img.width(), img.height(), img.color())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_mode_and_format_decodes_to_the_input_size() {
+    let server = Server::start(&[]);
+    for pair in [TSUKUBA, VENUS] {
+        let (l, r) = dev_pair(pair);
+        let (w, h) = image::image_dimensions(&l).unwrap();
+        let cases: &[(&str, &[&str])] = &[
+            (
+                "mode=binary&disparity=9",
+                &["png", "confidence", "color", "npy", "json"],
+            ),
+            ("mode=quantized&levels=8", &["png", "color", "npy", "json"]),
+            ("mode=quantized&planes=6,9,15", &["png", "npy"]),
+            (
+                "mode=selective&min=3&max=21",
+                &["png", "labels", "color", "npy", "json"],
+            ),
+            ("mode=full", &["png", "color", "npy", "json"]),
+        ];
+        for (q, formats) in cases {
+            for f in *formats {
+                let rep = post(&server, &format!("{q}&format={f}"), form(&l, &r)).await;
+                assert_eq!(
+                    rep.status,
+                    200,
+                    "{pair} {q} {f}: {}",
+                    String::from_utf8_lossy(&rep.body)
+                );
+                assert!(!header(&rep, "x-bi3d-planes").is_empty());
+                for t in [
+                    "x-bi3d-decode-ms",
+                    "x-bi3d-featnet-ms",
+                    "x-bi3d-planes-ms",
+                    "x-bi3d-head-ms",
+                    "x-bi3d-encode-ms",
+                    "x-bi3d-total-ms",
+                ] {
+                    assert!(header(&rep, t).parse::<f64>().is_ok(), "{t} missing");
+                }
+                match *f {
+                    "npy" => {
+                        let (_, nh, nw) = read_npy(&rep.body);
+                        assert_eq!((nw as u32, nh as u32), (w, h), "{pair} {q} npy");
+                    }
+                    "json" => {
+                        let v: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
+                        assert_eq!(
+                            (
+                                v["width"].as_u64().unwrap() as u32,
+                                v["height"].as_u64().unwrap() as u32
+                            ),
+                            (w, h)
+                        );
+                        assert!(!v["planes_px"].as_array().unwrap().is_empty());
+                        assert!(v["timings"]["total_ms"].as_f64().unwrap() > 0.0);
+                    }
+                    _ => {
+                        let (pw, ph, color) = png_dims(&rep.body);
+                        assert_eq!((pw, ph), (w, h), "{pair} {q} {f}");
+                        let expect = match (*f, q.split('&').next().unwrap()) {
+                            ("color", _) => image::ColorType::Rgb8,
+                            ("png", "mode=selective") | ("png", "mode=full") => {
+                                image::ColorType::L16
+                            }
+                            _ => image::ColorType::L8,
+                        };
+                        assert_eq!(color, expect, "{pair} {q} {f}");
+                    }
+                }
+            }
+        }
+    }
+    // the planes actually used are reported, snapped to the model's plane step
+    let (l, r) = dev_pair(TSUKUBA);
+    let rep = post(&server, "mode=binary&disparity=10", form(&l, &r)).await;
+    assert_eq!(header(&rep, "x-bi3d-planes"), "9");
+    let rep = post(&server, "mode=selective&min=4&max=20", form(&l, &r)).await;
+    assert_eq!(header(&rep, "x-bi3d-range"), "3,21");
+    assert_eq!(header(&rep, "x-bi3d-planes"), "3,6,9,12,15,18,21");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn outputs_match_the_python_reference() {
+    let server = Server::start(&[]);
+    let (l, r) = dev_pair(VENUS);
+    let cases: &[(&str, &[&str])] = &[
+        (
+            "mode=binary&disparity=9",
+            &["--mode", "binary", "--disparity", "9"],
+        ),
+        (
+            "mode=quantized&levels=8",
+            &["--mode", "quantized", "--levels", "8"],
+        ),
+        (
+            "mode=quantized&planes=5,10,20",
+            &["--mode", "quantized", "--planes", "5,10,20"],
+        ),
+        (
+            "mode=selective&min=4&max=20",
+            &["--mode", "selective", "--min", "4", "--max", "20"],
+        ),
+        ("mode=full", &["--mode", "full"]),
+    ];
+    for (q, args) in cases {
+        let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;
+        assert_eq!(rep.status, 200);
+        let (ours, _, _) = read_npy(&rep.body);
+        let reference = python_infer(&l, &r, args);
+        let d = max_abs_diff(&ours, &reference);
+        println!("{q}: max |server - reference| = {d:e}");
+        assert!(d <= 1e-3, "{q}: server and reference differ by {d}");
+    }
+}
+
+fn closer(v: &[f32]) -> Vec<bool> {
+    v.iter().map(|&c| c >= 0.5).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn modes_agree_with_each_other() {
+    let server = Server::start(&[]);
+    let (l, r) = dev_pair(TSUKUBA);
+    let get = |q: String| {
+        let (l, r) = (l.clone(), r.clone());
+        let server = &server;
+        async move {
+            let rep = post(server, &q, form(&l, &r)).await;
+            assert_eq!(rep.status, 200, "{q}");
+            read_npy(&rep.body).0
+        }
+    };
+    let full = get("mode=full&format=npy".into()).await;
+    for d in [6u32, 9, 12] {
+        let binary = closer(&get(format!("mode=binary&disparity={d}&format=npy")).await);
+        // quantized with the plane set {d}: "closer than d" is exactly the binary mask
+        let q1 = get(format!("mode=quantized&planes={d}&format=npy")).await;
+        let q1_closer: Vec<bool> = q1.iter().map(|&m| m > d as f32).collect();
+        let agree = binary
+            .iter()
+            .zip(&q1_closer)
+            .filter(|(a, b)| a == b)
+            .count() as f64
+            / binary.len() as f64;
+        assert!(
+            agree > 0.9999,
+            "plane {d}: binary vs quantized{{{d}}} agree on {agree}"
+        );
+        // a larger plane set containing d: the CDF bins agree with the mask wherever the confidences are monotone
+        let qn = get(format!("mode=quantized&planes=3,{d},{}&format=npy", d + 12)).await;
+        let qn_closer: Vec<bool> = qn.iter().map(|&m| m > d as f32).collect();
+        let agree_n = binary
+            .iter()
+            .zip(&qn_closer)
+            .filter(|(a, b)| a == b)
+            .count() as f64
+            / binary.len() as f64;
+        // full-mode disparity agrees with binary at plane d, up to the plane step
+        let step = 3.0;
+        let (mut n, mut ok) = (0usize, 0usize);
+        for (&fd, &b) in full.iter().zip(&binary) {
+            if (fd - d as f32).abs() > step {
+                n += 1;
+                ok += ((fd > d as f32) == b) as usize;
+            }
+        }
+        let agree_full = ok as f64 / n.max(1) as f64;
+        println!("plane {d}: quantized{{3,{d},{}}} agree {agree_n:.4}, full agree {agree_full:.4} on {n} px", d + 12);
+        assert!(
+            agree_n > 0.98,
+            "plane {d}: multi-plane quantized agrees with binary on only {agree_n}"
+        );
+        assert!(
+            agree_full > 0.9,
+            "plane {d}: full disparity agrees with binary on only {agree_full} of {n} px"
+        );
+    }
+}
+
+/// A PNG whose header claims `w`x`h` pixels but which carries almost no data.
+fn bomb_png(w: u32, h: u32) -> Vec<u8> {
+    fn crc(data: &[u8]) -> u32 {
+        let mut c = 0xffff_ffffu32;
+        for &b in data {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xedb8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut chunk = |kind: &[u8], data: &[u8]| {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc(&body).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&w.to_be_bytes());
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+    chunk(b"IEND", &[]);
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_a_4xx_with_the_reason_and_the_server_keeps_serving() {
+    let server = Server::start(&["--max-pixels", "200000", "--max-body-bytes", "3000000"]);
+    let (l, r) = dev_pair(TSUKUBA);
+    let (vl, _) = dev_pair(VENUS);
+    let (fl, fr) = dev_pair("flyingthings3d_TRAIN_A_0000_0006");
+    let lb = std::fs::read(&l).unwrap();
+    let rb = std::fs::read(&r).unwrap();
+    let ok = "mode=binary&disparity=9";
+    let cases: Vec<(&str, String, Form, u16, &str)> = vec![
+        (
+            "missing right",
+            ok.into(),
+            Form::new().part("left", Part::bytes(lb.clone())),
+            400,
+            "missing_part",
+        ),
+        (
+            "extra part",
+            ok.into(),
+            form(&l, &r).part("depth", Part::bytes(vec![1, 2, 3])),
+            400,
+            "unexpected_part",
+        ),
+        (
+            "duplicate part",
+            ok.into(),
+            form(&l, &r).part("left", Part::bytes(lb.clone())),
+            400,
+            "duplicate_part",
+        ),
+        (
+            "not an image",
+            ok.into(),
+            form_bytes(b"hello world".to_vec(), rb.clone()),
+            400,
+            "not_an_image",
+        ),
+        (
+            "truncated image",
+            ok.into(),
+            form_bytes(lb[..lb.len() / 3].to_vec(), rb.clone()),
+            400,
+            "corrupt_image",
+        ),
+        (
+            "mismatched sizes",
+            ok.into(),
+            form(&vl, &r),
+            400,
+            "size_mismatch",
+        ),
+        (
+            "over the pixel limit",
+            ok.into(),
+            form(&fl, &fr),
+            413,
+            "image_too_large",
+        ),
+        (
+            "decompression bomb",
+            ok.into(),
+            form_bytes(bomb_png(30000, 30000), bomb_png(30000, 30000)),
+            413,
+            "image_too_large",
+        ),
+        (
+            "levels < 2",
+            "mode=quantized&levels=1".into(),
+            form(&l, &r),
+            400,
+            "bad_planes",
+        ),
+        (
+            "levels over the maximum",
+            "mode=quantized&levels=1000".into(),
+            form(&l, &r),
+            400,
+            "bad_planes",
+        ),
+        (
+            "planes not ascending",
+            "mode=quantized&planes=30,10".into(),
+            form(&l, &r),
+            400,
+            "bad_planes",
+        ),
+        (
+            "planes outside the range",
+            "mode=quantized&planes=10,400".into(),
+            form(&l, &r),
+            400,
+            "bad_planes",
+        ),
+        (
+            "min >= max",
+            "mode=selective&min=30&max=10".into(),
+            form(&l, &r),
+            400,
+            "bad_planes",
+        ),
+        (
+            "metres without calibration",
+            "mode=binary&depth_m=10".into(),
+            form(&l, &r),
+            400,
+            "bad_calibration",
+        ),
+        (
+            "unknown mode",
+            "mode=everything".into(),
+            form(&l, &r),
+            400,
+            "unknown_mode",
+        ),
+        (
+            "unknown format",
+            "mode=full&format=tiff".into(),
+            form(&l, &r),
+            400,
+            "unknown_format",
+        ),
+        (
+            "format not for the mode",
+            "mode=full&format=confidence".into(),
+            form(&l, &r),
+            400,
+            "format_not_for_mode",
+        ),
+        (
+            "unknown parameter",
+            "mode=binary&disparty=9".into(),
+            form(&l, &r),
+            400,
+            "unknown_parameter",
+        ),
+        (
+            "no mode",
+            "levels=4".into(),
+            form(&l, &r),
+            400,
+            "missing_parameter",
+        ),
+        (
+            "body over the limit",
+            ok.into(),
+            form_bytes(vec![0u8; 4_000_000], rb.clone()),
+            413,
+            "body_too_large",
+        ),
+    ];
+    for (what, q, f, status, code) in cases {
+        let rep = post(&server, &q, f).await;
+        assert_eq!(
+            rep.status,
+            status,
+            "{what}: {}",
+            String::from_utf8_lossy(&rep.body)
+        );
+        assert_eq!(error_code(&rep), code, "{what}");
+    }
+    // not multipart at all
+    let rep = reqwest::Client::new()
+        .post(format!("{}/depth?{ok}", server.http))
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(rep.status(), 400);
+    let v: serde_json::Value = rep.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "bad_upload");
+    // unknown endpoint and method
+    let rep = reqwest::get(format!("{}/nope", server.http)).await.unwrap();
+    assert_eq!(rep.status(), 404);
+    assert_eq!(
+        rep.json::<serde_json::Value>().await.unwrap()["error"]["code"],
+        "not_found"
+    );
+    let rep = reqwest::get(format!("{}/depth", server.http))
+        .await
+        .unwrap();
+    assert_eq!(rep.status(), 405);
+    // ... and the server still answers
+    let rep = post(&server, ok, form(&l, &r)).await;
+    assert_eq!(rep.status, 200);
+    let m = reqwest::get(format!("{}/metrics", server.http))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metric(
+            &m,
+            "bi3d_request_failures_total",
+            &[("reason", "bad_request")]
+        ) >= 15.0
+    );
+    assert!(
+        metric(
+            &m,
+            "bi3d_request_failures_total",
+            &[("reason", "too_large")]
+        ) >= 3.0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn image_variants_and_operational_endpoints() {
+    let server = Server::start(&["--execution-provider", "cpu"]);
+    let (l, r) = dev_pair(TSUKUBA);
+    let li = image::open(&l).unwrap();
+    let ri = image::open(&r).unwrap();
+    let enc = |img: image::DynamicImage, f: image::ImageFormat| {
+        let mut b = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut b), f).unwrap();
+        b
+    };
+    // 16-bit RGB, gray, RGBA and JPEG inputs are all accepted
+    let variants = [
+        (
+            "rgb16",
+            image::DynamicImage::ImageRgb16(li.to_rgb16()),
+            image::DynamicImage::ImageRgb16(ri.to_rgb16()),
+            image::ImageFormat::Png,
+        ),
+        (
+            "gray",
+            image::DynamicImage::ImageLuma8(li.to_luma8()),
+            image::DynamicImage::ImageLuma8(ri.to_luma8()),
+            image::ImageFormat::Png,
+        ),
+        (
+            "rgba",
+            image::DynamicImage::ImageRgba8(li.to_rgba8()),
+            image::DynamicImage::ImageRgba8(ri.to_rgba8()),
+            image::ImageFormat::Png,
+        ),
+        (
+            "jpeg",
+            image::DynamicImage::ImageRgb8(li.to_rgb8()),
+            image::DynamicImage::ImageRgb8(ri.to_rgb8()),
+            image::ImageFormat::Jpeg,
+        ),
+    ];
+    let base = post(&server, "mode=binary&disparity=9&format=npy", form(&l, &r)).await;
+    let (base, _, _) = read_npy(&base.body);
+    for (name, a, b, f) in variants {
+        let rep = post(
+            &server,
+            "mode=binary&disparity=9&format=npy",
+            form_bytes(enc(a, f), enc(b, f)),
+        )
+        .await;
+        assert_eq!(rep.status, 200, "{name}");
+        let (v, h, w) = read_npy(&rep.body);
+        assert_eq!((w, h), (384, 288), "{name}");
+        if name == "rgb16" || name == "rgba" {
+            // lossless conversions of the same pixels give the same answer
+            assert!(max_abs_diff(&v, &base) < 1e-3, "{name}");
+        }
+    }
+    let health: serde_json::Value = reqwest::get(format!("{}/healthz", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(health["status"], "alive");
+    let ready = reqwest::get(format!("{}/readyz", server.http))
+        .await
+        .unwrap();
+    assert_eq!(ready.status(), 200);
+    let model: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["name"], "bi3d-small-synth");
+    assert_eq!(model["execution_provider"], "cpu");
+    assert_eq!(
+        model["modes"],
+        serde_json::json!(["binary", "quantized", "selective", "full"])
+    );
+    assert_eq!(model["pad_multiple"], 96);
+    let m = reqwest::get(format!("{}/metrics", server.http))
+        .await
+        .unwrap();
+    assert!(m.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/plain"));
+    let m = m.text().await.unwrap();
+    assert!(
+        metric(
+            &m,
+            "bi3d_requests_total",
+            &[("mode", "binary"), ("transport", "http")]
+        ) >= 5.0
+    );
+    assert!(
+        metric(
+            &m,
+            "bi3d_request_duration_seconds_count",
+            &[("mode", "binary")]
+        ) >= 5.0
+    );
+    assert!(
+        metric(
+            &m,
+            "bi3d_plane_latency_seconds_count",
+            &[("mode", "binary")]
+        ) >= 5.0
+    );
+    assert!(
+        metric(
+            &m,
+            "bi3d_request_stage_duration_seconds_count",
+            &[("stage", "featnet")]
+        ) >= 5.0
+    );
+    assert_eq!(metric(&m, "bi3d_ready", &[]), 1.0);
+    assert_eq!(
+        metric(&m, "bi3d_model_info", &[("execution_provider", "cpu")]),
+        1.0
+    );
+}
+
+#[test]
+fn a_gpu_provider_that_cannot_register_fails_start_up() {
+    // the CPU build of ONNX Runtime has no CUDA provider: start-up must fail loudly, not fall back
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
+        .args([
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "off",
+            "--execution-provider",
+            "cuda",
+            "--model",
+        ])
+        .arg(model_dir())
+        .env("ORT_DYLIB_PATH", ort_lib())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("CUDA"), "{err}");
+    // and a missing ONNX Runtime library is an error that says how to get one
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
+        .args([
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "off",
+            "--ort-lib",
+            "/nonexistent/libonnxruntime.so",
+            "--model",
+        ])
+        .arg(model_dir())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("--ort-lib /nonexistent/libonnxruntime.so: no such file"));
+}
+
+#[test]
+fn sigterm_finishes_in_flight_requests() {
+    let mut server = Server::start(&[]);
+    let (l, r) = dev_pair(TSUKUBA);
+    let url = format!("{}/depth?mode=quantized&levels=16&format=json", server.http);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let req = rt.spawn(async move {
+        reqwest::Client::new()
+            .post(url)
+            .multipart(form(&l, &r))
+            .send()
+            .await
+            .map(|r| r.status().as_u16())
+    });
+    std::thread::sleep(std::time::Duration::from_millis(150));
+    server.terminate();
+    let status = rt
+        .block_on(req)
+        .unwrap()
+        .expect("the in-flight request completes");
+    assert_eq!(status, 200);
+    let exit = server.child.wait().unwrap();
+    assert!(
+        exit.success(),
+        "clean exit after SIGTERM: {exit:?}\n{}",
+        server.log()
+    );
+}
