@@ -29,10 +29,11 @@ class ModelConfig:
     # SegNet2D encoder/decoder widths (5 scales each)
     segnet_encoder: tuple[int, ...] = (128, 256, 512, 512, 512)
     segnet_decoder: tuple[int, ...] = (512, 512, 256, 128, 64)
-    # Extra matching cues appended to SegNet's input canvas: per-pixel mean of left*right features and
-    # mean |left - right| (2 channels). Not in the paper (False there); it lets a small network learn
-    # matching from little training.
-    segnet_correlation: bool = False
+    # Extra matching cues appended to SegNet's input canvas: the mean product of the left features with
+    # the plane-warped right features at residual offsets -K..K feature columns (a local cost curve whose
+    # peak is on the "closer" side for k < 0 and the "farther" side for k > 0), and mean |left - right|.
+    # 0 disables it (the paper); the small config uses it so that little training learns matching.
+    segnet_correlation: int = 0
     # SegRefine hidden width
     segrefine_channels: int = 8
     # DispRefine (StereoNet refinement)
@@ -112,7 +113,7 @@ SMALL = ModelConfig(
     segrefine_channels=4,
     disprefine_channels=16,
     regnet_channels=8,
-    segnet_correlation=True,
+    segnet_correlation=4,
 )
 
 # For unit tests and smoke training only.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .config import ModelConfig
@@ -19,8 +20,8 @@ def _deconv(cin: int, cout: int) -> nn.Sequential:
 class SegNet2D(nn.Module):
     """Plane-sweep canvas [P, 2C, h, w + max_shift] -> logit [P, 1, h, w + max_shift] of "closer than the plane".
 
-    With `segnet_correlation` the canvas is extended inside the module by two matching cues (mean
-    product and mean absolute difference of the left and right halves) before the first conv.
+    With `segnet_correlation = K` the canvas is extended inside the module by 2K+2 matching cues before
+    the first conv: mean(left * right shifted by o columns) for o = -K..K, and mean |left - right|.
 
     Skip concatenations are (encoder feature, decoder feature); the last skip is the input canvas itself.
     Spatial sides must be multiples of 32.
@@ -28,8 +29,9 @@ class SegNet2D(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        cin = 2 * cfg.feat_channels + (2 if cfg.segnet_correlation else 0)
-        self.correlation = cfg.segnet_correlation
+        k = int(cfg.segnet_correlation)
+        cin = 2 * cfg.feat_channels + ((2 * k + 2) if k else 0)
+        self.correlation = k
         self.feat_channels = cfg.feat_channels
         e = cfg.segnet_encoder
         d = cfg.segnet_decoder
@@ -58,8 +60,13 @@ class SegNet2D(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.correlation:
             c = self.feat_channels
+            k = self.correlation
             left, right = x[:, :c], x[:, c:]
-            x = torch.cat([x, (left * right).mean(1, keepdim=True), (left - right).abs().mean(1, keepdim=True)], 1)
+            padded = F.pad(right, (k, k))
+            width = x.shape[3]
+            cues = [(left * padded[..., k + o : k + o + width]).mean(1, keepdim=True) for o in range(-k, k + 1)]
+            cues.append((left - right).abs().mean(1, keepdim=True))
+            x = torch.cat([x] + cues, 1)
         c1 = self.conv1_1(self.conv1(x))
         c2 = self.conv2_1(self.conv2(c1))
         c3 = self.conv3_1(self.conv3(c2))

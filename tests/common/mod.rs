@@ -84,7 +84,10 @@ impl Server {
         .arg(model_dir())
         .args(extra)
         .env("ORT_DYLIB_PATH", ort_lib())
-        .env("BI3D_LOG", "info,ort=warn")
+        .env(
+            "BI3D_LOG",
+            std::env::var("BI3D_TEST_LOG").unwrap_or_else(|_| "info,ort=warn".into()),
+        )
         .stdout(Stdio::piped())
         .stderr(err);
         let mut child = cmd.spawn().expect("starting bi3d-server");

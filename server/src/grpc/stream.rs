@@ -393,14 +393,27 @@ async fn run(
                         let _ = tx.send(Err(invalid("empty stream message"))).await;
                         break;
                     }
-                    Ok(None) => input_open = false,
-                    Err(_) => break, // client cancelled or the connection broke
+                    Ok(None) => {
+                        tracing::debug!("stream input ended");
+                        input_open = false
+                    }
+                    Err(e) => {
+                        tracing::debug!(error = %e, "stream input failed");
+                        break; // client cancelled or the connection broke
+                    }
                 }
             }
             _ = stop.cancelled(), if input_open => {
                 input_open = false;
             }
+            // the client cancelled (tonic dropped the response stream): stop at once, even while every
+            // slot is busy and no frame is being read
+            _ = tx.closed() => {
+                tracing::debug!("stream output closed by the client");
+                break;
+            }
         }
     }
     service.metrics.stream_closed(answered);
+    tracing::info!(answered, still_running = running.len(), "stream ended");
 }

@@ -103,17 +103,18 @@ async fn read_upload(
             Err(e) => return Err(multipart_error(e, limit)),
         };
         let name = field.name().unwrap_or("").to_string();
-        let slot =
-            match name.as_str() {
-                "left" => &mut left,
-                "right" => &mut right,
-                other => return Err(ServiceError::Upload {
+        let slot = match name.as_str() {
+            "left" => &mut left,
+            "right" => &mut right,
+            other => {
+                return Err(ServiceError::Upload {
                     code: "unexpected_part",
                     message: format!(
                         "unexpected form part {other:?}; send exactly two parts, left and right"
                     ),
-                }),
-            };
+                })
+            }
+        };
         if slot.is_some() {
             return Err(ServiceError::Upload {
                 code: "duplicate_part",

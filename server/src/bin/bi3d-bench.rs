@@ -1,0 +1,203 @@
+//! Latency per mode on one stereo pair, in-process (no network): decode, FeatNet, planes, head, encode,
+//! and a least-squares fit of total time = fixed + per-plane x planes over the binary/quantized runs.
+//!
+//! `bi3d-bench --model models/bi3d-small-synth --pair ../shared/data/dev/flyingthings3d_TRAIN_A_0000_0006`
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use bi3d_api::{DepthParams, OutputFormat};
+use bi3d_server::codec::decode::decode_encoded;
+use bi3d_server::config::Config;
+use bi3d_server::metrics::Metrics;
+use clap::Parser;
+
+#[derive(Parser)]
+#[command(about = "Latency of every Bi3D mode on one stereo pair, split by stage")]
+struct Args {
+    /// Model bundle (default: the shipped one).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// A folder with left.png and right.png.
+    #[arg(
+        long,
+        default_value = "../shared/data/dev/flyingthings3d_TRAIN_A_0000_0006"
+    )]
+    pair: PathBuf,
+    /// Timed repetitions per mode (the table shows the median).
+    #[arg(long, default_value_t = 5)]
+    repeat: usize,
+    /// ONNX Runtime intra-op threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    intra_threads: usize,
+    /// Execution provider (cpu, cuda, tensorrt).
+    #[arg(long, default_value = "cpu")]
+    execution_provider: String,
+    /// Also time full mode (65 planes and the continuous head; slow on a CPU).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    full: bool,
+}
+
+#[derive(Default, Clone, Copy)]
+struct Row {
+    decode: f64,
+    featnet: f64,
+    planes: f64,
+    head: f64,
+    encode: f64,
+    total: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    let mut argv = vec![
+        "bi3d-server".to_string(),
+        "--warmup".into(),
+        "none".into(),
+        "--execution-provider".into(),
+        a.execution_provider.clone(),
+    ];
+    argv.extend([
+        "--intra-threads".into(),
+        a.intra_threads.to_string(),
+        "--max-batch-wait-us".into(),
+        "0".into(),
+    ]);
+    if let Some(m) = &a.model {
+        argv.extend(["--model".into(), m.display().to_string()]);
+    }
+    let config = Config::parse_from(argv);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let service = bi3d_server::build_service(&config, std::sync::Arc::new(Metrics::new()))?;
+    let left_bytes = std::fs::read(a.pair.join("left.png"))?;
+    let right_bytes = std::fs::read(a.pair.join("right.png"))?;
+    let t = Instant::now();
+    let left = decode_encoded(&left_bytes, "left", u64::MAX)?;
+    let right = decode_encoded(&right_bytes, "right", u64::MAX)?;
+    let decode_once = t.elapsed();
+    let (w, h) = (left.width, left.height);
+    let mut modes: Vec<(String, DepthParams)> = vec![(
+        "binary".into(),
+        DepthParams {
+            mode: Some("binary".into()),
+            disparity: Some(30.0),
+            format: Some("png".into()),
+            ..Default::default()
+        },
+    )];
+    for levels in [2u32, 4, 8, 16] {
+        modes.push((
+            format!("quantized {levels} levels"),
+            DepthParams {
+                mode: Some("quantized".into()),
+                levels: Some(levels),
+                format: Some("png".into()),
+                ..Default::default()
+            },
+        ));
+    }
+    if service.capabilities.continuous.is_some() {
+        modes.push((
+            "selective 18-60".into(),
+            DepthParams {
+                mode: Some("selective".into()),
+                min: Some(18.0),
+                max: Some(60.0),
+                format: Some("png".into()),
+                ..Default::default()
+            },
+        ));
+        if a.full {
+            modes.push((
+                "full 0-192".into(),
+                DepthParams {
+                    mode: Some("full".into()),
+                    format: Some("png".into()),
+                    ..Default::default()
+                },
+            ));
+        }
+    }
+    let mut rows = Vec::new();
+    let mut fit = Vec::new();
+    for (name, params) in &modes {
+        let request = params.validate(&service.capabilities)?;
+        assert_eq!(request.format, OutputFormat::Png);
+        let planes = request.plan.planes().len();
+        let mut samples = Vec::new();
+        for i in 0..=a.repeat {
+            let (l, r) = (left.clone(), right.clone());
+            let t = Instant::now();
+            let ans = rt
+                .block_on(service.execute("bench", &request, l, r, decode_once, true))
+                .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+            let wall = t.elapsed();
+            let tm = &ans.summary.timings;
+            if i > 0 {
+                samples.push(Row {
+                    decode: tm.decode_ms,
+                    featnet: tm.featnet_ms,
+                    planes: tm.planes_ms,
+                    head: tm.head_ms,
+                    encode: tm.encode_ms,
+                    total: (wall + decode_once).as_secs_f64() * 1e3,
+                });
+            }
+        }
+        let m = |f: fn(&Row) -> f64| median(samples.iter().map(f).collect());
+        let row = Row {
+            decode: m(|r| r.decode),
+            featnet: m(|r| r.featnet),
+            planes: m(|r| r.planes),
+            head: m(|r| r.head),
+            encode: m(|r| r.encode),
+            total: m(|r| r.total),
+        };
+        if !name.starts_with("selective") && !name.starts_with("full") {
+            fit.push((planes as f64, row.total));
+        }
+        rows.push((name.clone(), planes, row));
+    }
+    println!(
+        "model {} on {} ({w}x{h}), provider {}, {} intra-op threads, median of {} runs",
+        service.summary.name,
+        a.pair.display(),
+        a.execution_provider,
+        if a.intra_threads == 0 {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        } else {
+            a.intra_threads
+        },
+        a.repeat
+    );
+    println!(
+        "| mode | planes | decode ms | FeatNet ms | planes ms | head ms | encode ms | total ms |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    for (name, planes, r) in &rows {
+        println!(
+            "| {name} | {planes} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            r.decode, r.featnet, r.planes, r.head, r.encode, r.total
+        );
+    }
+    // least squares total = a + b * planes
+    let n = fit.len() as f64;
+    let (sx, sy) = fit.iter().fold((0.0, 0.0), |(x, y), (p, t)| (x + p, y + t));
+    let sxx: f64 = fit.iter().map(|(p, _)| p * p).sum();
+    let sxy: f64 = fit.iter().map(|(p, t)| p * t).sum();
+    let b = (n * sxy - sx * sy) / (n * sxx - sx * sx);
+    let a0 = (sy - b * sx) / n;
+    println!("fit over binary and quantized: total ≈ {a0:.1} ms fixed + {b:.1} ms per plane");
+    drop(service);
+    Ok(())
+}

@@ -1,0 +1,238 @@
+//! Batching across clients, admission control and cancellation, against the real server.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::*;
+use reqwest::multipart::{Form, Part};
+
+fn form(pair: &str) -> Form {
+    let (l, r) = dev_pair(pair);
+    Form::new()
+        .part(
+            "left",
+            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+        )
+        .part(
+            "right",
+            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+        )
+}
+
+async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
+    let r = reqwest::Client::new()
+        .post(format!("{}/depth?{q}&format=npy", server.http))
+        .multipart(form(pair))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{q}");
+    read_npy(&r.bytes().await.unwrap()).0
+}
+
+async fn metrics(server: &Server) -> String {
+    reqwest::get(format!("{}/metrics", server.http))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
+/// Batches of a stage larger than one item, from the batch-size histogram.
+fn batches_over_one(m: &str, stage: &str) -> f64 {
+    metric(m, "bi3d_batch_size_count", &[("stage", stage)])
+        - metric(
+            m,
+            "bi3d_batch_size_bucket",
+            &[("stage", stage), ("le", "1.0")],
+        )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
+    // a generous batch window so that concurrent requests share runs
+    let server = Server::start(&[
+        "--max-batch-wait-us",
+        "40000",
+        "--segnet-max-batch",
+        "16",
+        "--featnet-max-batch",
+        "4",
+    ]);
+    let queries = [
+        ("mode=binary&disparity=9", "middlebury2001_tsukuba"),
+        ("mode=quantized&levels=4", "middlebury2001_tsukuba"),
+        ("mode=quantized&planes=6,12,18", "middlebury2001_tsukuba"),
+        ("mode=selective&min=3&max=21", "middlebury2001_tsukuba"),
+    ];
+    let mut solo = Vec::new();
+    for (q, p) in &queries {
+        solo.push(npy(&server, q, p).await);
+    }
+    let before = metrics(&server).await;
+    // 8 clients at once, two of each kind
+    let mut tasks = Vec::new();
+    for i in 0..8 {
+        let (q, p) = queries[i % queries.len()];
+        let url = format!("{}/depth?{q}&format=npy", server.http);
+        tasks.push(tokio::spawn(async move {
+            let r = reqwest::Client::new()
+                .post(url)
+                .multipart(form(p))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            (i, read_npy(&r.bytes().await.unwrap()).0)
+        }));
+    }
+    for t in tasks {
+        let (i, got) = t.await.unwrap();
+        let d = max_abs_diff(&got, &solo[i % queries.len()]);
+        assert!(
+            d <= 1e-4,
+            "client {i} ({}): batched result differs from its solo result by {d}",
+            queries[i % queries.len()].0
+        );
+    }
+    let after = metrics(&server).await;
+    let seg = batches_over_one(&after, "segnet") - batches_over_one(&before, "segnet");
+    let feat = batches_over_one(&after, "featnet") - batches_over_one(&before, "featnet");
+    println!("batches larger than one during the burst: segnet {seg}, featnet {feat}");
+    assert!(
+        seg >= 1.0,
+        "no SegNet batch packed more than one request's planes:\n{after}"
+    );
+    assert!(feat >= 1.0, "no FeatNet batch carried more than one pair");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_full_server_answers_429_with_retry_after_and_recovers() {
+    let server = Server::start(&["--max-inflight", "2"]);
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let url = format!("{}/depth?mode=quantized&levels=16&format=json", server.http);
+        tasks.push(tokio::spawn(async move {
+            let r = reqwest::Client::new()
+                .post(url)
+                .multipart(form("middlebury2001_tsukuba"))
+                .send()
+                .await
+                .unwrap();
+            let status = r.status().as_u16();
+            let retry = r
+                .headers()
+                .get("retry-after")
+                .map(|v| v.to_str().unwrap().to_string());
+            let body: serde_json::Value = r.json().await.unwrap();
+            (status, retry, body)
+        }));
+    }
+    let mut statuses = Vec::new();
+    for t in tasks {
+        let (status, retry, body) = t.await.unwrap();
+        if status == 429 {
+            assert_eq!(body["error"]["code"], "overloaded");
+            assert!(
+                retry.is_some_and(|r| r.parse::<u64>().unwrap() >= 1),
+                "429 without Retry-After"
+            );
+        } else {
+            assert_eq!(status, 200, "{body}");
+        }
+        statuses.push(status);
+    }
+    assert!(
+        statuses.contains(&429),
+        "8 concurrent requests against --max-inflight 2 were never refused: {statuses:?}"
+    );
+    assert!(statuses.contains(&200));
+    // once the burst is over, the server serves again
+    let v = npy(&server, "mode=binary&disparity=9", "middlebury2001_tsukuba").await;
+    assert_eq!(v.len(), 384 * 288);
+    let m = metrics(&server).await;
+    assert!(
+        metric(
+            &m,
+            "bi3d_request_failures_total",
+            &[("reason", "overloaded")]
+        ) >= 1.0
+    );
+    assert_eq!(
+        metric(&m, "bi3d_inflight_requests", &[("transport", "http")]),
+        0.0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_client_that_disconnects_does_not_get_its_planes_run() {
+    // one plane per SegNet run, so a 63-plane request is 63 queued jobs
+    let server = Server::start(&["--segnet-max-batch", "1", "--max-batch-wait-us", "0"]);
+    let before = metrics(&server).await;
+    let planes_before = metric(&before, "bi3d_planes_total", &[("stage", "segnet")]);
+    let url = format!("{}/depth?mode=quantized&levels=64&format=json", server.http);
+    let task = tokio::spawn(async move {
+        reqwest::Client::new()
+            .post(url)
+            .multipart(form("middlebury2001_venus"))
+            .send()
+            .await
+    });
+    // let it get past decoding and FeatNet and start on its planes, then hang up
+    let t = Instant::now();
+    loop {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let m = metrics(&server).await;
+        if metric(&m, "bi3d_planes_total", &[("stage", "segnet")]) > planes_before {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the request never reached SegNet"
+        );
+    }
+    task.abort();
+    let _ = task.await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let m = metrics(&server).await;
+    let run = metric(&m, "bi3d_planes_total", &[("stage", "segnet")]) - planes_before;
+    let abandoned = metric(
+        &m,
+        "bi3d_dropped_jobs_total",
+        &[("stage", "segnet"), ("reason", "abandoned")],
+    );
+    println!("planes run after the client left: {run} of 63; segnet jobs dropped as abandoned: {abandoned}");
+    assert!(
+        abandoned >= 1.0,
+        "no queued plane was dropped after the client disconnected"
+    );
+    assert!(run < 63.0, "all 63 planes ran for a client that had gone");
+    assert_eq!(
+        metric(&m, "bi3d_inflight_requests", &[("transport", "http")]),
+        0.0
+    );
+    assert!(metric(&m, "bi3d_queue_depth", &[("stage", "segnet")]) == 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_expired_deadline_is_answered_504_and_costs_no_more_planes() {
+    let server = Server::start(&["--segnet-max-batch", "1", "--max-batch-wait-us", "0"]);
+    let r = reqwest::Client::new()
+        .post(format!(
+            "{}/depth?mode=quantized&levels=64&timeout_ms=300&format=json",
+            server.http
+        ))
+        .multipart(form("middlebury2001_venus"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 504);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "deadline_exceeded");
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let m = metrics(&server).await;
+    assert!(metric(&m, "bi3d_request_failures_total", &[("reason", "timeout")]) >= 1.0);
+    assert!(metric(&m, "bi3d_queue_depth", &[("stage", "segnet")]) == 0.0);
+}

@@ -1,0 +1,635 @@
+//! End-to-end gRPC: a real tonic client against the real server binary.
+
+mod common;
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bi3d_api::proto as pb;
+use bi3d_server::grpc::convert::read_f32;
+use bi3d_server::grpc::DepthClient;
+use common::*;
+use futures::StreamExt;
+use reqwest::multipart::{Form, Part};
+use tokio_stream::wrappers::ReceiverStream;
+
+const TSUKUBA: &str = "middlebury2001_tsukuba";
+
+fn png(pair: &str) -> (Vec<u8>, Vec<u8>) {
+    let (l, r) = dev_pair(pair);
+    (std::fs::read(l).unwrap(), std::fs::read(r).unwrap())
+}
+
+fn image(bytes: &[u8]) -> Option<pb::Image> {
+    Some(pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes.to_vec())),
+    })
+}
+
+fn raw_image(path: &std::path::Path) -> Option<pb::Image> {
+    let img = image::open(path).unwrap().to_rgb8();
+    let (w, h) = img.dimensions();
+    Some(pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: w,
+            height: h,
+            format: pb::PixelFormat::Rgb8 as i32,
+            row_stride: 0,
+            data: img.into_raw(),
+        })),
+    })
+}
+
+async fn client(server: &Server) -> DepthClient<tonic::transport::Channel> {
+    DepthClient::connect(server.grpc.clone())
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20)
+}
+
+fn params(mode: pb::Mode) -> pb::DepthParams {
+    pb::DepthParams {
+        mode: mode as i32,
+        ..Default::default()
+    }
+}
+
+async fn http_npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
+    let (l, r) = png(pair);
+    let form = Form::new()
+        .part("left", Part::bytes(l).file_name("l.png"))
+        .part("right", Part::bytes(r).file_name("r.png"));
+    let rep = reqwest::Client::new()
+        .post(format!("{}/depth?{q}&format=npy", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(rep.status(), 200);
+    read_npy(&rep.bytes().await.unwrap()).0
+}
+
+async fn metrics(server: &Server) -> String {
+    reqwest::get(format!("{}/metrics", server.http))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
+fn frame(seq: u64, l: &[u8], r: &[u8]) -> pb::StreamRequest {
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Frame(pb::Frame {
+            sequence: seq,
+            timestamp_ns: 1_000 + seq as i64,
+            left: image(l),
+            right: image(r),
+        })),
+    }
+}
+
+fn config(p: pb::DepthParams, inflight: u32, overflow: pb::OverflowPolicy) -> pb::StreamRequest {
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(p),
+            max_inflight: inflight,
+            overflow: overflow as i32,
+            adaptive: None,
+        })),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn unary_estimate_matches_http_for_every_mode() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let cases: Vec<(&str, pb::DepthParams)> = vec![
+        (
+            "mode=binary&disparity=9",
+            pb::DepthParams {
+                disparity: Some(9.0),
+                ..params(pb::Mode::Binary)
+            },
+        ),
+        (
+            "mode=quantized&levels=8",
+            pb::DepthParams {
+                levels: Some(8),
+                ..params(pb::Mode::Quantized)
+            },
+        ),
+        (
+            "mode=quantized&planes=6,12,18",
+            pb::DepthParams {
+                planes: vec![6.0, 12.0, 18.0],
+                ..params(pb::Mode::Quantized)
+            },
+        ),
+        (
+            "mode=selective&min=3&max=21",
+            pb::DepthParams {
+                min: Some(3.0),
+                max: Some(21.0),
+                ..params(pb::Mode::Selective)
+            },
+        ),
+        ("mode=full", params(pb::Mode::Full)),
+    ];
+    for (q, p) in cases {
+        let resp = c
+            .estimate(pb::EstimateRequest {
+                left: image(&l),
+                right: image(&r),
+                params: Some(p.clone()),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((resp.width, resp.height), (384, 288));
+        let arr = if q.starts_with("mode=binary") {
+            resp.confidence.as_ref()
+        } else {
+            resp.disparity.as_ref()
+        }
+        .unwrap();
+        assert_eq!(arr.shape, vec![288, 384]);
+        assert_eq!(arr.dtype, pb::ElementType::Float32 as i32);
+        let http = http_npy(&server, q, TSUKUBA).await;
+        let d = max_abs_diff(&read_f32(arr), &http);
+        assert!(d <= 1e-5, "{q}: gRPC and HTTP differ by {d}");
+        assert!(!resp.planes_px.is_empty());
+        assert!(resp.timings.unwrap().total_ms > 0.0);
+        // PNG output is the HTTP format=png image
+        let png_resp = c
+            .estimate(pb::EstimateRequest {
+                left: image(&l),
+                right: image(&r),
+                params: Some(pb::DepthParams {
+                    output: pb::OutputEncoding::Png as i32,
+                    ..p
+                }),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let img = image::load_from_memory(&png_resp.png).unwrap();
+        assert_eq!((img.width(), img.height()), (384, 288));
+    }
+    // raw RGB8 input gives the same answer as the PNG it came from
+    let (lp, rp) = dev_pair(TSUKUBA);
+    let p = pb::DepthParams {
+        disparity: Some(9.0),
+        ..params(pb::Mode::Binary)
+    };
+    let raw = c
+        .estimate(pb::EstimateRequest {
+            left: raw_image(&lp),
+            right: raw_image(&rp),
+            params: Some(p.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let enc = c
+        .estimate(pb::EstimateRequest {
+            left: image(&l),
+            right: image(&r),
+            params: Some(p),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        read_f32(raw.confidence.as_ref().unwrap()),
+        read_f32(enc.confidence.as_ref().unwrap())
+    );
+    // bad requests are INVALID_ARGUMENT with the reason
+    let e = c
+        .estimate(pb::EstimateRequest {
+            left: image(&l),
+            right: image(&r),
+            params: Some(pb::DepthParams {
+                levels: Some(1),
+                ..params(pb::Mode::Quantized)
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(
+        e.message().contains("levels must be between 2 and"),
+        "{}",
+        e.message()
+    );
+    let e = c
+        .estimate(pb::EstimateRequest {
+            left: image(b"junk"),
+            right: image(&r),
+            params: Some(params(pb::Mode::Full)),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    // GetModel, health and reflection
+    let m = c
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(m.name, "bi3d-small-synth");
+    assert_eq!(m.modes, vec!["binary", "quantized", "selective", "full"]);
+    assert!(serde_json::from_str::<serde_json::Value>(&m.summary_json).is_ok());
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    for service in ["", "bi3d.v1.Depth"] {
+        let s = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            s.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32,
+            "{service:?}"
+        );
+    }
+    let mut refl =
+        tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
+    let req = tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(
+                String::new(),
+            ),
+        ),
+    };
+    let mut resp = refl
+        .server_reflection_info(futures::stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let listed = format!("{:?}", resp.message().await.unwrap().unwrap());
+    assert!(
+        listed.contains("bi3d.v1.Depth") && listed.contains("grpc.health.v1.Health"),
+        "{listed}"
+    );
+    let text = metrics(&server).await;
+    assert!(metric(&text, "bi3d_requests_total", &[("transport", "grpc")]) >= 10.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stream_of_50_frames_answers_50_times_in_order() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let mut msgs = vec![config(
+        pb::DepthParams {
+            disparity: Some(9.0),
+            ..params(pb::Mode::Binary)
+        },
+        4,
+        pb::OverflowPolicy::Block,
+    )];
+    for i in 0..50 {
+        msgs.push(frame(100 + i, &l, &r));
+    }
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut seqs = Vec::new();
+    while let Some(m) = out.message().await.unwrap() {
+        assert_eq!(m.timestamp_ns, 1_000 + m.sequence as i64);
+        match m.result {
+            Some(pb::stream_response::Result::Depth(d)) => assert_eq!(d.planes_px, vec![9]),
+            other => panic!("frame {} failed: {other:?}", m.sequence),
+        }
+        seqs.push(m.sequence);
+    }
+    assert_eq!(seqs, (100..150).collect::<Vec<_>>());
+    let text = metrics(&server).await;
+    assert_eq!(metric(&text, "bi3d_grpc_open_streams", &[]), 0.0);
+    assert!(metric(&text, "bi3d_grpc_stream_frames_sum", &[]) >= 50.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (lp, rp) = dev_pair(TSUKUBA);
+    let (li, ri) = (raw_image(&lp), raw_image(&rp));
+    let total = 120u64;
+    let pulled = Arc::new(AtomicUsize::new(0));
+    // the client offers frames as fast as tonic will take them
+    let p = pulled.clone();
+    let requests = futures::stream::iter(0..=total).map(move |i| {
+        if i == 0 {
+            config(
+                pb::DepthParams {
+                    levels: Some(4),
+                    ..params(pb::Mode::Quantized)
+                },
+                2,
+                pb::OverflowPolicy::Block,
+            )
+        } else {
+            p.fetch_add(1, Ordering::SeqCst);
+            pb::StreamRequest {
+                message: Some(pb::stream_request::Message::Frame(pb::Frame {
+                    sequence: i,
+                    timestamp_ns: 0,
+                    left: li.clone(),
+                    right: ri.clone(),
+                })),
+            }
+        }
+    });
+    let rss_start = server.rss_kb();
+    let mut out = c.stream_estimate(requests).await.unwrap().into_inner();
+    let (mut received, mut max_ahead, mut rss_max) = (0usize, 0usize, rss_start);
+    while let Some(m) = out.message().await.unwrap() {
+        assert!(matches!(
+            m.result,
+            Some(pb::stream_response::Result::Depth(_))
+        ));
+        received += 1;
+        max_ahead = max_ahead.max(pulled.load(Ordering::SeqCst) - received);
+        if received % 10 == 0 {
+            rss_max = rss_max.max(server.rss_kb());
+        }
+    }
+    assert_eq!(received, total as usize);
+    let grown_mb = (rss_max.saturating_sub(rss_start)) as f64 / 1024.0;
+    println!("frames taken ahead of answers: at most {max_ahead}; server RSS {} MB -> max {} MB (+{grown_mb:.0} MB)", rss_start / 1024, rss_max / 1024);
+    // 120 raw frames are 80 MB of pixels; the server may only hold a few in flight plus transport buffers
+    assert!(
+        max_ahead <= 40,
+        "the client got {max_ahead} frames ahead: no backpressure"
+    );
+    assert!(
+        grown_mb < 120.0,
+        "server memory grew by {grown_mb:.0} MB while streaming"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn latest_policy_drops_pending_frames_and_reports_them() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let mut msgs = vec![config(
+        pb::DepthParams {
+            levels: Some(8),
+            ..params(pb::Mode::Quantized)
+        },
+        1,
+        pb::OverflowPolicy::Latest,
+    )];
+    for i in 0..20 {
+        msgs.push(frame(i, &l, &r));
+    }
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let (mut seqs, mut dropped, mut answered) = (Vec::new(), Vec::new(), 0);
+    while let Some(m) = out.message().await.unwrap() {
+        seqs.push(m.sequence);
+        match m.result {
+            Some(pb::stream_response::Result::Depth(_)) => answered += 1,
+            Some(pb::stream_response::Result::Error(e)) => {
+                assert_eq!(e.code, "dropped", "{}", e.message);
+                assert_eq!(m.dropped, vec![m.sequence]);
+                dropped.push(m.sequence);
+            }
+            None => panic!("empty response"),
+        }
+    }
+    println!("latest: {answered} answered, dropped {dropped:?}");
+    assert_eq!(
+        seqs,
+        (0..20).collect::<Vec<_>>(),
+        "every frame answered once, in order"
+    );
+    assert!(
+        !dropped.is_empty(),
+        "20 frames sent at once with one in flight: some must be dropped"
+    );
+    assert!(answered >= 2);
+    assert!(
+        metric(
+            &metrics(&server).await,
+            "bi3d_grpc_stream_dropped_frames_total",
+            &[]
+        ) >= dropped.len() as f64
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_corrupt_frame_gets_its_own_error_and_the_stream_goes_on() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let (vl, _) = png("middlebury2001_venus");
+    let mut msgs = vec![config(
+        pb::DepthParams {
+            disparity: Some(9.0),
+            ..params(pb::Mode::Binary)
+        },
+        2,
+        pb::OverflowPolicy::Block,
+    )];
+    for i in 0..8u64 {
+        msgs.push(match i {
+            3 => frame(i, &l[..l.len() / 2], &r),
+            5 => frame(i, &vl, &r),
+            _ => frame(i, &l, &r),
+        });
+    }
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut results = Vec::new();
+    while let Some(m) = out.message().await.unwrap() {
+        results.push((m.sequence, m.result));
+    }
+    assert_eq!(results.len(), 8);
+    for (seq, res) in results {
+        match (seq, res) {
+            (3, Some(pb::stream_response::Result::Error(e))) => assert_eq!(e.code, "corrupt_image"),
+            (5, Some(pb::stream_response::Result::Error(e))) => assert_eq!(e.code, "size_mismatch"),
+            (s, Some(pb::stream_response::Result::Depth(_))) if s != 3 && s != 5 => {}
+            (s, other) => panic!("frame {s}: unexpected {other:?}"),
+        }
+    }
+    // a bad config ends the stream with INVALID_ARGUMENT
+    let bad = vec![config(
+        pb::DepthParams {
+            levels: Some(1),
+            ..params(pb::Mode::Quantized)
+        },
+        2,
+        pb::OverflowPolicy::Block,
+    )];
+    let e = c
+        .stream_estimate(futures::stream::iter(bad))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    let e = c
+        .stream_estimate(futures::stream::iter(vec![frame(0, &l, &r)]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("first message must be a config"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn cancelling_mid_stream_stops_the_work() {
+    let server = Server::start(&["--segnet-max-batch", "1", "--max-batch-wait-us", "0"]);
+    let (l, r) = png("middlebury2001_venus");
+    let url = server.grpc.clone();
+    // The client lives on its own runtime; shutting that runtime down is a client that cancels its call
+    // and goes away (its connection closes mid-stream), as a rig that is stopped does.
+    let (first_tx, first_rx) = std::sync::mpsc::channel::<u64>();
+    let client_rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    client_rt.spawn(async move {
+        let mut c = DepthClient::connect(url)
+            .await
+            .unwrap()
+            .max_encoding_message_size(64 << 20);
+        let mut msgs = vec![config(
+            pb::DepthParams {
+                levels: Some(64),
+                ..params(pb::Mode::Quantized)
+            },
+            4,
+            pb::OverflowPolicy::Block,
+        )];
+        for i in 0..30 {
+            msgs.push(frame(i, &l, &r));
+        }
+        let mut out = c
+            .stream_estimate(futures::stream::iter(msgs))
+            .await
+            .unwrap()
+            .into_inner();
+        let first = out.message().await.unwrap().unwrap();
+        first_tx.send(first.sequence).unwrap();
+        futures::future::pending::<()>().await;
+    });
+    let first = tokio::task::spawn_blocking(move || {
+        first_rx.recv_timeout(Duration::from_secs(300)).unwrap()
+    })
+    .await
+    .unwrap();
+    assert_eq!(first, 0);
+    std::thread::spawn(move || client_rt.shutdown_timeout(Duration::from_secs(1)))
+        .join()
+        .unwrap();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let a = metric(
+        &metrics(&server).await,
+        "bi3d_planes_total",
+        &[("stage", "segnet")],
+    );
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let m = metrics(&server).await;
+    let b = metric(&m, "bi3d_planes_total", &[("stage", "segnet")]);
+    let abandoned = metric(
+        &m,
+        "bi3d_dropped_jobs_total",
+        &[("stage", "segnet"), ("reason", "abandoned")],
+    );
+    println!("planes: {a} two seconds after the client left, {b} three seconds later; {abandoned} queued planes dropped");
+    assert_eq!(a, b, "planes kept running after the stream was cancelled");
+    assert!(
+        abandoned >= 1.0,
+        "the queued planes of the cancelled frames were not dropped"
+    );
+    assert!(b < 63.0 * 30.0);
+    assert_eq!(metric(&m, "bi3d_grpc_open_streams", &[]), 0.0);
+    assert_eq!(
+        metric(&m, "bi3d_inflight_requests", &[("transport", "grpc")]),
+        0.0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn stream_limits_are_enforced() {
+    let server = Server::start(&["--max-streams", "1", "--stream-max-inflight", "8"]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(config(
+        pb::DepthParams {
+            disparity: Some(9.0),
+            ..params(pb::Mode::Binary)
+        },
+        2,
+        pb::OverflowPolicy::Block,
+    ))
+    .await
+    .unwrap();
+    tx.send(frame(0, &l, &r)).await.unwrap();
+    let mut first = c
+        .stream_estimate(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(first.message().await.unwrap().is_some());
+    // a second stream is over --max-streams
+    let e = c
+        .stream_estimate(futures::stream::iter(vec![config(
+            params(pb::Mode::Full),
+            1,
+            pb::OverflowPolicy::Block,
+        )]))
+        .await;
+    assert_eq!(e.unwrap_err().code(), tonic::Code::ResourceExhausted);
+    drop(tx);
+    while first.message().await.unwrap().is_some() {}
+    // asking for more frames in flight than allowed is a bad config
+    let t = Instant::now();
+    loop {
+        let e = c
+            .stream_estimate(futures::stream::iter(vec![config(
+                params(pb::Mode::Full),
+                9,
+                pb::OverflowPolicy::Block,
+            )]))
+            .await;
+        match e {
+            Err(e)
+                if e.code() == tonic::Code::ResourceExhausted
+                    && t.elapsed() < Duration::from_secs(5) =>
+            {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => {
+                assert_eq!(e.code(), tonic::Code::InvalidArgument);
+                assert!(e.message().contains("--stream-max-inflight"));
+                break;
+            }
+            Ok(_) => panic!("max_inflight 9 over a limit of 8 was accepted"),
+        }
+    }
+}
