@@ -11,7 +11,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: run test ort model-env model-test rust-test deploy-check bench load-bench train-default fmt clippy clean
+.PHONY: run test ort model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(ORT_LIB)
@@ -50,14 +50,27 @@ model-test: model-env
 rust-test: $(ORT_LIB) model-env
 	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --workspace --release
 
+## Dockerfiles (hadolint), Kubernetes objects of base and overlays (schema), dashboard, alert rules.
 deploy-check:
-	@echo "deploy checks: see deploy/check.sh"
-	test ! -x deploy/check.sh || deploy/check.sh
+	deploy/check.sh
 
 ## Latency per mode on a dev pair (decode, FeatNet, planes, head, encode; fixed + per-plane fit).
 bench: $(ORT_LIB)
 	$(CARGO) build --release -p bi3d-server
 	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-bench --model $(MODEL) $(ARGS)
+
+## Batching on vs off under load: starts the server twice on port 18080, drives it with bi3d-load.
+LOAD_ARGS ?= --duration 60 --mix binary,quantized4
+load-bench: $(ORT_LIB)
+	$(CARGO) build --release -p bi3d-server
+	for cfg in "batching on|" "batching off|--featnet-max-batch 1 --segnet-max-batch 1 --regnet-max-batch 1 --max-batch-wait-us 0"; do \
+	  label=$${cfg%%|*}; flags=$${cfg#*|}; \
+	  ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-server --model $(MODEL) --http-addr 127.0.0.1:18080 \
+	    --grpc-addr off --log warn $$flags & pid=$$!; \
+	  until curl -sf 127.0.0.1:18080/readyz >/dev/null; do sleep 0.5; done; \
+	  for c in 1 8; do ./target/release/bi3d-load --url http://127.0.0.1:18080 --clients $$c --label "$$label" $(LOAD_ARGS); done; \
+	  kill $$pid; wait $$pid || true; \
+	done
 
 ## Reproduce the shipped default model: train on synthetic stereo, export, evaluate, fill metrics.
 train-default: model-env

@@ -633,3 +633,248 @@ async fn stream_limits_are_enforced() {
         }
     }
 }
+
+/// A smooth random texture (sum of value-noise octaves), gray levels in 0..255, `[H·W]`.
+fn texture(w: usize, h: usize, seed: u64) -> Vec<f32> {
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    let mut rnd = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 33) as f32) / (1u64 << 31) as f32
+    };
+    let mut out = vec![0.0f32; w * h];
+    let mut amp = 1.0;
+    let mut total = 0.0;
+    for cell in [32usize, 16, 8, 4, 2] {
+        let (gw, gh) = (w / cell + 2, h / cell + 2);
+        let grid: Vec<f32> = (0..gw * gh).map(|_| rnd()).collect();
+        for y in 0..h {
+            for x in 0..w {
+                let (fx, fy) = (x as f32 / cell as f32, y as f32 / cell as f32);
+                let (x0, y0) = (fx as usize, fy as usize);
+                let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
+                let g = |i: usize, j: usize| grid[j * gw + i];
+                let v = (g(x0, y0) * (1.0 - tx) + g(x0 + 1, y0) * tx) * (1.0 - ty)
+                    + (g(x0, y0 + 1) * (1.0 - tx) + g(x0 + 1, y0 + 1) * tx) * ty;
+                out[y * w + x] += amp * v;
+            }
+        }
+        total += amp;
+        amp *= 0.6;
+    }
+    out.iter()
+        .map(|v| (v / total * 255.0).clamp(0.0, 255.0))
+        .collect()
+}
+
+/// A rectified pair: a far textured wall at `bg` px and, when `obj` is Some(d), a textured box in
+/// front of it at disparity d (z-buffered in both views). Gray PNGs.
+fn scene(bg: f32, obj: Option<f32>) -> (Vec<u8>, Vec<u8>) {
+    let (w, h) = (384usize, 288usize);
+    let wall = texture(w + 64, h, 7);
+    let boxt = texture(w + 64, h, 11);
+    let (bx0, bx1, by0, by1) = (150.0f32, 270.0f32, 80usize, 220usize);
+    let sample = |t: &Vec<f32>, x: f32, y: usize| -> f32 {
+        let x = x.clamp(0.0, (w + 62) as f32);
+        let x0 = x as usize;
+        let f = x - x0 as f32;
+        t[y * (w + 64) + x0] * (1.0 - f) + t[y * (w + 64) + x0 + 1] * f
+    };
+    let mut left = vec![0u8; w * h];
+    let mut right = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let xf = x as f32;
+            // texture coordinates are left-view positions (offset 32 so right-view lookups stay inside)
+            let l = match obj {
+                Some(_) if xf >= bx0 && xf < bx1 && y >= by0 && y < by1 => {
+                    sample(&boxt, xf + 32.0, y)
+                }
+                _ => sample(&wall, xf + 32.0, y),
+            };
+            let r = match obj {
+                Some(d) if xf + d >= bx0 && xf + d < bx1 && y >= by0 && y < by1 => {
+                    sample(&boxt, xf + d + 32.0, y)
+                }
+                _ => sample(&wall, xf + bg + 32.0, y),
+            };
+            left[y * w + x] = l.round() as u8;
+            right[y * w + x] = r.round() as u8;
+        }
+    }
+    let enc = |v: Vec<u8>| {
+        let mut b = Vec::new();
+        image::GrayImage::from_raw(w as u32, h as u32, v)
+            .unwrap()
+            .write_to(&mut std::io::Cursor::new(&mut b), image::ImageFormat::Png)
+            .unwrap();
+        b
+    };
+    (enc(left), enc(right))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn adaptive_depth_extends_its_range_when_an_object_crosses_the_fence_and_shrinks_back() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    // wall at 3 px; fence at 9 px; near range [24, 48] px. The box comes from the wall to 18 px
+    // (closer than the fence, farther than the near range) and leaves again.
+    let path: Vec<Option<f32>> = [
+        None,
+        None,
+        Some(3.0),
+        Some(18.0),
+        Some(18.0),
+        Some(18.0),
+        Some(18.0),
+        Some(18.0),
+        None,
+        None,
+        None,
+        None,
+        None,
+    ]
+    .into_iter()
+    .collect();
+    let adaptive = pb::AdaptiveConfig {
+        near_min: Some(24.0),
+        near_max: Some(48.0),
+        fence: Some(9.0),
+        plane_budget: 9,
+        trigger_fraction: 0.03,
+        hold_frames: 2,
+        release_fraction: 0.01,
+        ..Default::default()
+    };
+    let mut msgs = vec![pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(pb::DepthParams::default()),
+            max_inflight: 1,
+            overflow: pb::OverflowPolicy::Block as i32,
+            adaptive: Some(adaptive),
+        })),
+    }];
+    for (i, obj) in path.iter().enumerate() {
+        let (l, r) = scene(3.0, *obj);
+        msgs.push(frame(i as u64, &l, &r));
+    }
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut states = Vec::new();
+    while let Some(m) = out.message().await.unwrap() {
+        let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+            panic!("frame {} failed: {:?}", m.sequence, m.result)
+        };
+        let a = d.adaptive.expect("adaptive state");
+        let range = a.range.unwrap();
+        println!(
+            "frame {:2} box {:>5}: range [{:2}, {:2}] step {} extended {:5} crossing {:.3} (area {} px), closer than fence {:.3}",
+            m.sequence,
+            format!("{:?}", path[m.sequence as usize]),
+            range.min_px,
+            range.max_px,
+            range.step_px,
+            a.extended,
+            a.crossing_fraction,
+            a.crossing_area_px,
+            a.fence_fraction_closer
+        );
+        assert_eq!(a.fence_px, 9);
+        assert_eq!(
+            d.planes_px.len() as u32,
+            1 + (range.max_px - range.min_px) / range.step_px + 1,
+            "fence + range planes"
+        );
+        assert!(
+            (range.max_px - range.min_px) / range.step_px + 1 <= 9,
+            "plane budget kept"
+        );
+        states.push((a.extended, a.crossing_fraction, range.min_px, range.step_px));
+    }
+    assert_eq!(states.len(), path.len());
+    // no crossing before the box appears: the near range at the model's plane step
+    assert!(!states[0].0 && !states[1].0);
+    assert_eq!((states[0].2, states[0].3), (24, 3));
+    // the box at 18 px is seen crossing, and later frames run the extended range down to the fence
+    assert!(
+        states[3..8].iter().any(|s| s.1 >= 0.03),
+        "the box crossing the fence was not detected: {states:?}"
+    );
+    let ext: Vec<_> = states.iter().filter(|s| s.0).collect();
+    assert!(!ext.is_empty(), "the range never extended: {states:?}");
+    assert!(
+        ext.iter().all(|s| s.2 <= 9 && s.3 > 3),
+        "the extended range reaches the fence with coarser steps"
+    );
+    // and it shrinks back after the box has left
+    assert!(
+        !states.last().unwrap().0,
+        "the range did not shrink back: {states:?}"
+    );
+    let m = metrics(&server).await;
+    assert!(metric(&m, "bi3d_adaptive_range_extensions_total", &[]) >= 1.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn shutdown_finishes_running_frames_and_ends_streams_cleanly() {
+    let mut server = Server::start(&["--shutdown-grace-s", "20"]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(config(
+        pb::DepthParams {
+            levels: Some(16),
+            ..params(pb::Mode::Quantized)
+        },
+        2,
+        pb::OverflowPolicy::Block,
+    ))
+    .await
+    .unwrap();
+    for i in 0..3 {
+        tx.send(frame(i, &l, &r)).await.unwrap();
+    }
+    let mut out = c
+        .stream_estimate(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let first = out.message().await.unwrap().unwrap();
+    assert!(matches!(
+        first.result,
+        Some(pb::stream_response::Result::Depth(_))
+    ));
+    server.terminate();
+    // the frames already running are answered, then the stream ends with OK, not an error
+    let mut seqs = vec![first.sequence];
+    loop {
+        match out.message().await {
+            Ok(Some(m)) => {
+                match m.result {
+                    Some(pb::stream_response::Result::Depth(_)) => {}
+                    Some(pb::stream_response::Result::Error(e)) => {
+                        assert_eq!(e.code, "unavailable", "{}", e.message)
+                    }
+                    None => panic!("empty answer"),
+                }
+                seqs.push(m.sequence);
+            }
+            Ok(None) => break,
+            Err(s) => panic!("the stream ended with an error on shutdown: {s:?}"),
+        }
+    }
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "{seqs:?}");
+    assert!(
+        seqs.len() >= 2,
+        "the frame running at SIGTERM was not answered: {seqs:?}"
+    );
+    drop(tx);
+    let exit = server.child.wait().unwrap();
+    assert!(exit.success(), "{exit:?}");
+}

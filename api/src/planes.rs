@@ -172,9 +172,10 @@ impl PlaneRules {
 }
 
 impl PlaneRules {
-    /// The finest uniform plane set over `[lo, hi]` (snapped outwards) with at most `budget` planes: the
-    /// step is the smallest multiple of the plane step (and of the range multiple) that fits. Adaptive
-    /// depth uses it to keep its plane budget when the range grows.
+    /// The finest uniform plane set covering `[lo, hi]` (snapped outwards) with at most `budget`
+    /// planes: the step is the smallest multiple of the plane step that fits, and the range grows
+    /// farther (down from `hi`) to a whole number of steps. Adaptive depth uses it to keep its plane
+    /// budget when its range grows.
     pub fn budgeted_range(
         &self,
         lo: f64,
@@ -189,15 +190,24 @@ impl PlaneRules {
         let (d_min, d_max) = self.selective_range(lo, hi)?;
         let span = d_max - d_min;
         let mut step = self.plane_step;
-        while span / step + 1 > budget || span % step != 0 {
-            step += self.plane_step;
-            if step > span {
-                return Err(planes_err(format!(
-                    "no plane spacing covers [{d_min}, {d_max}] px with {budget} planes"
-                )));
+        loop {
+            let intervals = span.div_ceil(step);
+            if intervals + 1 <= budget {
+                let covered = intervals * step;
+                let (lo, hi) = if covered <= d_max {
+                    (d_max - covered, d_max)
+                } else {
+                    (0, covered)
+                };
+                if hi > self.max_disparity {
+                    return Err(planes_err(format!(
+                        "no plane spacing covers [{d_min}, {d_max}] px with {budget} planes"
+                    )));
+                }
+                return Ok((lo, hi, step));
             }
+            step += self.plane_step;
         }
-        Ok((d_min, d_max, step))
     }
 }
 
@@ -321,6 +331,9 @@ mod tests {
         assert_eq!(R2.budgeted_range(30.0, 60.0, 6).unwrap(), (30, 60, 6));
         assert_eq!(R2.budgeted_range(6.0, 60.0, 11).unwrap(), (6, 60, 6));
         assert_eq!(R2.budgeted_range(6.0, 60.0, 4).unwrap(), (6, 60, 18));
+        // [9, 48] is 39 px: 8 planes 6 px apart cover it when the range grows to 6 px
+        assert_eq!(R2.budgeted_range(9.0, 48.0, 9).unwrap(), (6, 48, 6));
+        assert_eq!(R2.budgeted_range(1.0, 10.0, 2).unwrap(), (0, 12, 12));
         assert!(R2.budgeted_range(6.0, 60.0, 1).is_err());
     }
 

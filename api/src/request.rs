@@ -351,27 +351,33 @@ impl DepthParams {
             });
         }
         let cal = self.calibration()?;
-        let only = |present: &[(&'static str, bool)]| -> Result<(), RequestError> {
-            if let Some((name, _)) = present.iter().find(|(_, p)| *p) {
-                return Err(RequestError::BadParameter {
-                    name: name.to_string(),
-                    expected: "absent for this mode",
-                    value: format!("(mode={mode})"),
-                });
-            }
-            Ok(())
+        // each mode takes only its own plane parameters
+        let present = [
+            ("disparity", self.disparity.is_some()),
+            ("depth_m", self.depth_m.is_some()),
+            ("levels", self.levels.is_some()),
+            ("planes", self.planes.is_some()),
+            ("depths_m", self.depths_m.is_some()),
+            ("min", self.min.is_some()),
+            ("max", self.max.is_some()),
+            ("min_depth_m", self.min_depth_m.is_some()),
+            ("max_depth_m", self.max_depth_m.is_some()),
+        ];
+        let allowed: &[&str] = match mode {
+            Mode::Binary => &["disparity", "depth_m"],
+            Mode::Quantized => &["levels", "planes", "depths_m"],
+            Mode::Selective => &["min", "max", "min_depth_m", "max_depth_m"],
+            Mode::Full => &[],
         };
+        if let Some((name, _)) = present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
+            return Err(RequestError::BadParameter {
+                name: name.to_string(),
+                expected: "absent for this mode",
+                value: format!("(mode={mode})"),
+            });
+        }
         let plan = match mode {
             Mode::Binary => {
-                only(&[
-                    ("levels", self.levels.is_some()),
-                    ("planes", self.planes.is_some()),
-                    ("depths_m", self.depths_m.is_some()),
-                    ("min", self.min.is_some()),
-                    ("max", self.max.is_some()),
-                    ("min_depth_m", self.min_depth_m.is_some()),
-                    ("max_depth_m", self.max_depth_m.is_some()),
-                ])?;
                 let d = match (self.disparity, self.depth_m) {
                     (Some(_), Some(_)) => return Err(RequestError::Conflict("disparity", "depth_m")),
                     (Some(d), None) => d,
@@ -388,14 +394,6 @@ impl DepthParams {
                 }
             }
             Mode::Quantized => {
-                only(&[
-                    ("disparity", self.disparity.is_some()),
-                    ("depth_m", self.depth_m.is_some()),
-                    ("min", self.min.is_some()),
-                    ("max", self.max.is_some()),
-                    ("min_depth_m", self.min_depth_m.is_some()),
-                    ("max_depth_m", self.max_depth_m.is_some()),
-                ])?;
                 let planes =
                     match (self.levels, &self.planes, &self.depths_m) {
                         (Some(n), None, None) => rules.uniform_levels(n)?,
@@ -426,13 +424,6 @@ impl DepthParams {
                 PlanePlan::Quantized { planes_px: planes }
             }
             Mode::Selective => {
-                only(&[
-                    ("disparity", self.disparity.is_some()),
-                    ("depth_m", self.depth_m.is_some()),
-                    ("levels", self.levels.is_some()),
-                    ("planes", self.planes.is_some()),
-                    ("depths_m", self.depths_m.is_some()),
-                ])?;
                 let px = self.min.is_some() || self.max.is_some();
                 let m = self.min_depth_m.is_some() || self.max_depth_m.is_some();
                 if px && m {
@@ -478,25 +469,12 @@ impl DepthParams {
                     full: false,
                 }
             }
-            Mode::Full => {
-                only(&[
-                    ("disparity", self.disparity.is_some()),
-                    ("depth_m", self.depth_m.is_some()),
-                    ("levels", self.levels.is_some()),
-                    ("planes", self.planes.is_some()),
-                    ("depths_m", self.depths_m.is_some()),
-                    ("min", self.min.is_some()),
-                    ("max", self.max.is_some()),
-                    ("min_depth_m", self.min_depth_m.is_some()),
-                    ("max_depth_m", self.max_depth_m.is_some()),
-                ])?;
-                PlanePlan::Range {
-                    d_min_px: 0,
-                    d_max_px: rules.max_disparity,
-                    step_px: rules.plane_step,
-                    full: true,
-                }
-            }
+            Mode::Full => PlanePlan::Range {
+                d_min_px: 0,
+                d_max_px: rules.max_disparity,
+                step_px: rules.plane_step,
+                full: true,
+            },
         };
         if self.timeout_ms == Some(0) {
             return Err(RequestError::BadParameter {

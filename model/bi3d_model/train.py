@@ -53,7 +53,7 @@ class Recipe:
     lr: float = 1e-3
     lr_final: float = 5e-5
     warmup_steps: int = 100
-    seed: int = 1
+    seed: int = 2
     threads: int = 2
     workers: int = 1
     validate_every: int = 250
@@ -100,19 +100,23 @@ def normalize(img: np.ndarray) -> np.ndarray:
     return ((img.transpose(2, 0, 1) - 0.5) / 0.5).astype(np.float32)
 
 
-def sample_plane_shifts(disparity: torch.Tensor, k: int, max_shift: int, stride: int, gen: torch.Generator) -> torch.Tensor:
-    """[B,H,W] ground truth -> [B,k] integer shifts: half uniform over [0, max_shift], half near the
-    disparity of random pixels (the hard planes, where sub-pixel classification is learned)."""
+def sample_plane_shifts(
+    disparity: torch.Tensor, k: int, max_shift: int, stride: int, gen: torch.Generator, near_fraction: float = 0.75
+) -> torch.Tensor:
+    """[B,H,W] ground truth -> [B,k] integer shifts: most near the disparity of a random pixel (within
+    one feature column: the hard planes, where sub-pixel classification is learned), the rest uniform
+    over [0, max_shift] (so the far-from-everything cases are seen too)."""
     b = disparity.shape[0]
     flat = disparity.reshape(b, -1)
     out = torch.empty(b, k, dtype=torch.int64)
+    near = max(1, round(k * near_fraction))
     for i in range(b):
         for j in range(k):
-            if j % 2 == 0:
+            if j >= near:
                 out[i, j] = int(torch.randint(0, max_shift + 1, (1,), generator=gen))
             else:
                 px = int(torch.randint(0, flat.shape[1], (1,), generator=gen))
-                jitter = float(torch.empty(1).uniform_(-1.5, 1.5, generator=gen))
+                jitter = float(torch.empty(1).uniform_(-1.0, 1.0, generator=gen))
                 s = round(float(flat[i, px]) / stride + jitter)
                 out[i, j] = min(max(s, 0), max_shift)
     return out

@@ -59,6 +59,27 @@ pub mod names {
     ];
 }
 
+/// Label values, bounded so that the series count stays bounded.
+pub const TRANSPORTS: [&str; 2] = ["http", "grpc"];
+pub const MODES: [&str; 6] = [
+    "binary",
+    "quantized",
+    "selective",
+    "full",
+    "adaptive",
+    "unknown",
+];
+pub const STAGES: [&str; 3] = ["featnet", "segnet", "regnet"];
+pub const FAILURE_REASONS: [&str; 7] = [
+    "bad_request",
+    "too_large",
+    "overloaded",
+    "timeout",
+    "cancelled",
+    "unavailable",
+    "internal",
+];
+
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct ModeLabels {
     pub mode: &'static str,
@@ -276,7 +297,30 @@ impl Metrics {
             "Adaptive streams that extended their range because something crossed the fence",
             m.adaptive_extensions.clone(),
         );
-        Metrics { registry: r, ..m }
+        let m = Metrics { registry: r, ..m };
+        // Series that alerts, dashboards and the autoscaler read exist from the start at 0, so rate()
+        // and ratios work before the first event and an idle pod reports 0 in flight, not nothing.
+        for transport in TRANSPORTS {
+            m.inflight
+                .get_or_create(&TransportLabels { transport })
+                .set(0);
+            for mode in MODES {
+                let _ = m.requests.get_or_create(&ModeLabels { mode, transport });
+                for reason in FAILURE_REASONS {
+                    let _ = m.failures.get_or_create(&FailureLabels {
+                        mode,
+                        transport,
+                        reason,
+                    });
+                }
+            }
+        }
+        for stage in STAGES {
+            for reason in ["abandoned", "deadline"] {
+                let _ = m.dropped.get_or_create(&DropLabels { stage, reason });
+            }
+        }
+        m
     }
 
     /// Prometheus text exposition format 0.0.4.

@@ -202,15 +202,7 @@ impl Service {
             other => other,
         })?;
         let t_enc = Instant::now();
-        let mut timings = StageTimings {
-            decode_ms: ms(decode_time),
-            featnet_ms: ms(result.timings.featnet),
-            planes_ms: ms(result.timings.planes),
-            head_ms: ms(result.timings.head),
-            encode_ms: 0.0,
-            queue_ms: ms(result.timings.queue),
-            total_ms: 0.0,
-        };
+        let mut timings = stage_timings(decode_time, &result);
         let model = self.summary.name.clone();
         let max_disp = self.summary.max_disparity_px;
         let format = request.format;
@@ -294,15 +286,7 @@ impl Service {
         }?;
         let result = frame.result;
         let t_enc = Instant::now();
-        let mut timings = StageTimings {
-            decode_ms: ms(decode_time),
-            featnet_ms: ms(result.timings.featnet),
-            planes_ms: ms(result.timings.planes),
-            head_ms: ms(result.timings.head),
-            encode_ms: 0.0,
-            queue_ms: ms(result.timings.queue),
-            total_ms: 0.0,
-        };
+        let mut timings = stage_timings(decode_time, &result);
         let mut summary =
             render::summarize(&result, &self.summary.name, calibration, timings.clone());
         let rendered = png.then(|| {
@@ -336,6 +320,19 @@ impl Service {
 
     pub fn record_failure(&self, mode: &'static str, transport: &'static str, err: &ServiceError) {
         self.metrics.request_failed(mode, transport, err.reason());
+    }
+}
+
+/// The request's stage times so far (encode and total are filled in last).
+fn stage_timings(decode: Duration, result: &DepthResult) -> StageTimings {
+    StageTimings {
+        decode_ms: ms(decode),
+        featnet_ms: ms(result.timings.featnet),
+        planes_ms: ms(result.timings.planes),
+        head_ms: ms(result.timings.head),
+        encode_ms: 0.0,
+        queue_ms: ms(result.timings.queue),
+        total_ms: 0.0,
     }
 }
 

@@ -135,12 +135,15 @@ impl<J: Job> BatchQueue<J> {
         // Plan the batch: indices of same-key jobs, oldest first, within max cost.
         let mut picked = Vec::new();
         let mut total = 0usize;
+        // the next waiting job of this key does not fit: the batch cannot grow, so it is full
+        let mut blocked = false;
         for (i, q) in self.items.iter().enumerate() {
             if q.job.key() != key {
                 continue;
             }
             let c = q.job.cost();
             if !picked.is_empty() && total + c > max {
+                blocked = true;
                 break;
             }
             picked.push(i);
@@ -149,7 +152,7 @@ impl<J: Job> BatchQueue<J> {
                 break;
             }
         }
-        let full = total >= max;
+        let full = total >= max || blocked;
         let due = opened + self.policy.max_wait;
         if !(full || closing || now >= due) {
             return Decision::WaitUntil(due);

@@ -54,6 +54,35 @@ pub struct DepthResult {
     pub timings: Timings,
 }
 
+/// Normalised, padded network inputs of a pair and where the image sits inside them.
+fn prepare(engine: &Engine, left: &RgbImage, right: &RgbImage) -> (PairTensor, Crop) {
+    let bundle = &engine.bundle;
+    let spec = &bundle.manifest.input;
+    let crop = Crop::new(
+        left.height,
+        left.width,
+        bundle.padded_size(left.height, left.width),
+    );
+    let pair = PairTensor {
+        height: crop.padded_height,
+        width: crop.padded_width,
+        left: to_network_input(left, spec, &crop),
+        right: to_network_input(right, spec, &crop),
+    };
+    (pair, crop)
+}
+
+/// Selective labels for the cropped head outputs; pixels outside the range lose their disparity.
+fn label_range(disparity: &mut [f32], cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
+    let labels = heads::range_labels(cmin, cmax);
+    for (d, &l) in disparity.iter_mut().zip(&labels) {
+        if l != heads::LABEL_IN_RANGE {
+            *d = f32::NAN;
+        }
+    }
+    labels
+}
+
 /// Runs one request through the engine. Dropping the returned future (client gone) stops its
 /// remaining work: queued jobs whose requester went away are discarded before they run.
 pub async fn estimate(
@@ -64,15 +93,7 @@ pub async fn estimate(
     deadline: Option<Instant>,
 ) -> Result<DepthResult, StageError> {
     let bundle = &engine.bundle;
-    let spec = &bundle.manifest.input;
-    let padded = bundle.padded_size(left.height, left.width);
-    let crop = Crop::new(left.height, left.width, padded);
-    let pair = PairTensor {
-        height: crop.padded_height,
-        width: crop.padded_width,
-        left: to_network_input(left, spec, &crop),
-        right: to_network_input(right, spec, &crop),
-    };
+    let (pair, crop) = prepare(engine, left, right);
     let mode = request.mode;
     let rules = bundle
         .capabilities()
@@ -144,13 +165,7 @@ pub async fn estimate(
             let labels = if *full {
                 vec![heads::LABEL_IN_RANGE; disparity.len()]
             } else {
-                let labels = heads::range_labels(&cmin, &cmax);
-                for (d, &l) in disparity.iter_mut().zip(&labels) {
-                    if l != heads::LABEL_IN_RANGE {
-                        *d = f32::NAN;
-                    }
-                }
-                labels
+                label_range(&mut disparity, &cmin, &cmax)
             };
             (
                 DepthMap::Continuous { disparity, labels },
@@ -185,15 +200,7 @@ pub async fn estimate_adaptive(
     deadline: Option<Instant>,
 ) -> Result<AdaptiveFrame, StageError> {
     let bundle = &engine.bundle;
-    let spec = &bundle.manifest.input;
-    let padded = bundle.padded_size(left.height, left.width);
-    let crop = Crop::new(left.height, left.width, padded);
-    let pair = PairTensor {
-        height: crop.padded_height,
-        width: crop.padded_width,
-        left: to_network_input(left, spec, &crop),
-        right: to_network_input(right, spec, &crop),
-    };
+    let (pair, crop) = prepare(engine, left, right);
     let stride = bundle.manifest.feature_stride;
     let left_image = pair.left.clone();
     let shared = engine.same_trunk_features();

@@ -58,6 +58,77 @@ fn timing(q: &Instant, started: Instant, cost: usize) -> JobTiming {
     }
 }
 
+/// A stage job: its reply channel and its deadline.
+pub trait Replies {
+    type Out;
+    fn reply(&self) -> &Reply<Self::Out>;
+    fn into_reply(self) -> Reply<Self::Out>;
+    fn deadline_at(&self) -> Option<Instant>;
+}
+
+/// Answers every job of a batch with its share of the batch's outputs, or all with the batch's error.
+fn finish<J: Replies>(
+    batch: Vec<Queued<J>>,
+    outputs: Result<Vec<J::Out>, StageError>,
+    started: Instant,
+    cost: usize,
+) {
+    match outputs {
+        Ok(outs) => {
+            for (q, o) in batch.into_iter().zip(outs) {
+                let t = timing(&q.enqueued, started, cost);
+                answer(q.job.into_reply(), Ok(o), t);
+            }
+        }
+        Err(e) => {
+            for q in batch {
+                let t = timing(&q.enqueued, started, cost);
+                answer(q.job.into_reply(), Err(e.clone()), t);
+            }
+        }
+    }
+}
+
+/// The queue-facing half of every stage job (key, cost, abandoned, deadline, reject).
+macro_rules! stage_job {
+    ($job:ty, $out:ty, $key:ty, |$s:ident| $key_expr:expr, |$c:ident| $cost_expr:expr) => {
+        impl Replies for $job {
+            type Out = $out;
+            fn reply(&self) -> &Reply<$out> {
+                &self.reply
+            }
+            fn into_reply(self) -> Reply<$out> {
+                self.reply
+            }
+            fn deadline_at(&self) -> Option<Instant> {
+                self.deadline
+            }
+        }
+        impl Job for $job {
+            type Key = $key;
+            fn key(&self) -> Self::Key {
+                let $s = self;
+                $key_expr
+            }
+            fn cost(&self) -> usize {
+                let $c = self;
+                $cost_expr
+            }
+            fn abandoned(&self) -> bool {
+                self.reply().is_closed()
+            }
+            fn deadline(&self) -> Option<Instant> {
+                self.deadline_at()
+            }
+        }
+        impl Reject for $job {
+            fn reject(self, err: StageError) {
+                answer(self.into_reply(), Err(err), JobTiming::default());
+            }
+        }
+    };
+}
+
 // ---------------------------------------------------------------------------------------------------
 // FeatNet
 
@@ -68,27 +139,13 @@ pub struct FeatJob {
     pub reply: Reply<Arc<Features>>,
 }
 
-impl Job for FeatJob {
-    type Key = (usize, usize, usize);
-    fn key(&self) -> Self::Key {
-        (self.graph, self.pair.height, self.pair.width)
-    }
-    fn cost(&self) -> usize {
-        1
-    }
-    fn abandoned(&self) -> bool {
-        self.reply.is_closed()
-    }
-    fn deadline(&self) -> Option<Instant> {
-        self.deadline
-    }
-}
-
-impl Reject for FeatJob {
-    fn reject(self, err: StageError) {
-        answer(self.reply, Err(err), JobTiming::default());
-    }
-}
+stage_job!(
+    FeatJob,
+    Arc<Features>,
+    (usize, usize, usize),
+    |j| (j.graph, j.pair.height, j.pair.width),
+    |_j| 1
+);
 
 pub struct FeatRunner {
     pub sessions: Vec<Session>,
@@ -165,20 +222,10 @@ impl Runner for FeatRunner {
     fn run(&mut self, batch: Vec<Queued<FeatJob>>, started: Instant) -> usize {
         let graph = batch[0].job.graph;
         let cost = batch.len();
-        match self.run_graph(graph, &batch) {
-            Ok(feats) => {
-                for (q, f) in batch.into_iter().zip(feats) {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Ok(Arc::new(f)), t);
-                }
-            }
-            Err(e) => {
-                for q in batch {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Err(e.clone()), t);
-                }
-            }
-        }
+        let out = self
+            .run_graph(graph, &batch)
+            .map(|f| f.into_iter().map(Arc::new).collect());
+        finish(batch, out, started, cost);
         0
     }
 }
@@ -204,27 +251,13 @@ pub struct SegJob {
     pub reply: Reply<PlaneOutput>,
 }
 
-impl Job for SegJob {
-    type Key = (usize, usize, usize);
-    fn key(&self) -> Self::Key {
-        (self.graph, self.features.h, self.features.w)
-    }
-    fn cost(&self) -> usize {
-        self.shifts.len()
-    }
-    fn abandoned(&self) -> bool {
-        self.reply.is_closed()
-    }
-    fn deadline(&self) -> Option<Instant> {
-        self.deadline
-    }
-}
-
-impl Reject for SegJob {
-    fn reject(self, err: StageError) {
-        answer(self.reply, Err(err), JobTiming::default());
-    }
-}
+stage_job!(
+    SegJob,
+    PlaneOutput,
+    (usize, usize, usize),
+    |j| (j.graph, j.features.h, j.features.w),
+    |j| j.shifts.len()
+);
 
 pub struct SegRunner {
     pub segnet: Vec<Session>,
@@ -379,20 +412,8 @@ impl Runner for SegRunner {
     fn run(&mut self, batch: Vec<Queued<SegJob>>, started: Instant) -> usize {
         let graph = batch[0].job.graph;
         let cost: usize = batch.iter().map(|q| q.job.shifts.len()).sum();
-        match self.run_graph(graph, &batch) {
-            Ok(outs) => {
-                for (q, o) in batch.into_iter().zip(outs) {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Ok(o), t);
-                }
-            }
-            Err(e) => {
-                for q in batch {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Err(e.clone()), t);
-                }
-            }
-        }
+        let out = self.run_graph(graph, &batch);
+        finish(batch, out, started, cost);
         cost
     }
 }
@@ -421,28 +442,14 @@ pub struct RegJob {
     pub reply: Reply<ContinuousOutput>,
 }
 
-impl Job for RegJob {
-    type Key = (usize, usize, usize);
-    fn key(&self) -> Self::Key {
-        (self.planes, self.features.height, self.features.width)
-    }
-    // d_min and d_step are per request inputs of the graph, so they need not match within a batch.
-    fn cost(&self) -> usize {
-        1
-    }
-    fn abandoned(&self) -> bool {
-        self.reply.is_closed()
-    }
-    fn deadline(&self) -> Option<Instant> {
-        self.deadline
-    }
-}
-
-impl Reject for RegJob {
-    fn reject(self, err: StageError) {
-        answer(self.reply, Err(err), JobTiming::default());
-    }
-}
+// d_min and d_step are per-request graph inputs, so they need not match within a batch.
+stage_job!(
+    RegJob,
+    ContinuousOutput,
+    (usize, usize, usize),
+    |j| (j.planes, j.features.height, j.features.width),
+    |_j| 1
+);
 
 pub struct RegRunner {
     pub session: Session,
@@ -528,20 +535,8 @@ impl Runner for RegRunner {
     type Job = RegJob;
     fn run(&mut self, batch: Vec<Queued<RegJob>>, started: Instant) -> usize {
         let cost = batch.len();
-        match self.run_batch(&batch) {
-            Ok(outs) => {
-                for (q, o) in batch.into_iter().zip(outs) {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Ok(o), t);
-                }
-            }
-            Err(e) => {
-                for q in batch {
-                    let t = timing(&q.enqueued, started, cost);
-                    answer(q.job.reply, Err(e.clone()), t);
-                }
-            }
-        }
+        let out = self.run_batch(&batch);
+        finish(batch, out, started, cost);
         0
     }
 }
