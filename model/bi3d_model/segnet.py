@@ -21,7 +21,8 @@ class SegNet2D(nn.Module):
     """Plane-sweep canvas [P, 2C, h, w + max_shift] -> logit [P, 1, h, w + max_shift] of "closer than the plane".
 
     With `segnet_correlation = K` the canvas is extended inside the module by 2K+2 matching cues before
-    the first conv: mean(left * right shifted by o columns) for o = -K..K, and mean |left - right|.
+    the first conv: the cosine similarity of left and right shifted by o columns for o = -K..K, and the
+    normalised mean |left - right|.
 
     Skip concatenations are (encoder feature, decoder feature); the last skip is the input canvas itself.
     Spatial sides must be multiples of 32.
@@ -57,16 +58,27 @@ class SegNet2D(nn.Module):
         self.deconv1_1 = _conv(cin + d[4], d[4], 1)
         self.last_conv = nn.Conv2d(d[4], 1, 3, 1, 1, bias=True)
 
+    def matching_cues(self, x: torch.Tensor) -> torch.Tensor:
+        """[P, 2C, h, W] canvas -> [P, 2K+2, h, W]: cosine similarity of the left features with the warped
+        right features at residual offsets -K..K columns, and their normalised absolute difference.
+        Normalised, so the cues are on the same scale whatever the features' magnitude."""
+        c = self.feat_channels
+        k = self.correlation
+        left, right = x[:, :c], x[:, c:]
+        eps = 1e-6
+        width = x.shape[3]
+        padded = F.pad(right, (k, k))
+        ln = left / (left.norm(dim=1, keepdim=True) + eps)
+        pn = padded / (padded.norm(dim=1, keepdim=True) + eps)
+        cues = [(ln * pn[..., k + o : k + o + width]).sum(1, keepdim=True) for o in range(-k, k + 1)]
+        diff = (left - right).abs().mean(1, keepdim=True)
+        scale = left.abs().mean(1, keepdim=True) + right.abs().mean(1, keepdim=True) + eps
+        cues.append(diff / scale)
+        return torch.cat(cues, 1)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.correlation:
-            c = self.feat_channels
-            k = self.correlation
-            left, right = x[:, :c], x[:, c:]
-            padded = F.pad(right, (k, k))
-            width = x.shape[3]
-            cues = [(left * padded[..., k + o : k + o + width]).mean(1, keepdim=True) for o in range(-k, k + 1)]
-            cues.append((left - right).abs().mean(1, keepdim=True))
-            x = torch.cat([x] + cues, 1)
+            x = torch.cat([x, self.matching_cues(x)], 1)
         c1 = self.conv1_1(self.conv1(x))
         c2 = self.conv2_1(self.conv2(c1))
         c3 = self.conv3_1(self.conv3(c2))

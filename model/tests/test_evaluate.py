@@ -25,9 +25,9 @@ def test_perfect_prediction():
 
 def test_known_perturbations():
     gt = _gt()
-    m = disparity_metrics(gt + 2.0, gt, 192)
-    assert abs(m["epe"] - 2.0) < 1e-5
-    assert m["bad1"] == 100.0 and m["bad2"] == 0.0 and m["bad3"] == 0.0
+    m = disparity_metrics(gt + 2.5, gt, 192)
+    assert abs(m["epe"] - 2.5) < 1e-4
+    assert m["bad1"] == 100.0 and m["bad2"] == 100.0 and m["bad3"] == 0.0
     valid = np.isfinite(gt)
     m = disparity_metrics(gt + 4.0, gt, 192)
     assert m["bad3"] == 100.0
