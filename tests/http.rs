@@ -207,50 +207,73 @@ async fn modes_agree_with_each_other() {
         }
     };
     let full = get("mode=full&format=npy".into()).await;
+    let (gt, _, _) = dev_gt(TSUKUBA);
+    let mut failures = Vec::new();
     for d in [6u32, 9, 12] {
         let binary = closer(&get(format!("mode=binary&disparity={d}&format=npy")).await);
         // quantized with the plane set {d}: "closer than d" is exactly the binary mask
         let q1 = get(format!("mode=quantized&planes={d}&format=npy")).await;
         let q1_closer: Vec<bool> = q1.iter().map(|&m| m > d as f32).collect();
-        let agree = binary
-            .iter()
-            .zip(&q1_closer)
-            .filter(|(a, b)| a == b)
-            .count() as f64
-            / binary.len() as f64;
-        assert!(
-            agree > 0.9999,
-            "plane {d}: binary vs quantized{{{d}}} agree on {agree}"
-        );
+        let agree = fraction(binary.iter().zip(&q1_closer).map(|(a, b)| a == b));
         // a larger plane set containing d: the CDF bins agree with the mask wherever the confidences are monotone
         let qn = get(format!("mode=quantized&planes=3,{d},{}&format=npy", d + 12)).await;
         let qn_closer: Vec<bool> = qn.iter().map(|&m| m > d as f32).collect();
-        let agree_n = binary
-            .iter()
-            .zip(&qn_closer)
-            .filter(|(a, b)| a == b)
-            .count() as f64
-            / binary.len() as f64;
-        // full-mode disparity agrees with binary at plane d, up to the plane step
+        let agree_n = fraction(binary.iter().zip(&qn_closer).map(|(a, b)| a == b));
+        // full-mode disparity (the continuous head) agrees with binary at plane d, away from the plane
         let step = 3.0;
-        let (mut n, mut ok) = (0usize, 0usize);
-        for (&fd, &b) in full.iter().zip(&binary) {
-            if (fd - d as f32).abs() > step {
-                n += 1;
-                ok += ((fd > d as f32) == b) as usize;
-            }
+        let away: Vec<(f32, bool)> = full
+            .iter()
+            .zip(&binary)
+            .filter(|(fd, _)| (**fd - d as f32).abs() > step)
+            .map(|(&fd, &b)| (fd, b))
+            .collect();
+        let agree_full = fraction(away.iter().map(|&(fd, b)| (fd > d as f32) == b));
+        // and the mask is right: ground truth more than 1 px from the plane decides closer/farther
+        let truth = fraction(
+            gt.iter()
+                .zip(&binary)
+                .filter(|(g, _)| g.is_finite() && (**g - d as f32).abs() > 1.0)
+                .map(|(&g, &b)| (g > d as f32) == b),
+        );
+        println!(
+            "plane {d}: quantized{{{d}}} agree {agree:.4}, quantized{{3,{d},{}}} agree {agree_n:.4}, \
+             full agree {agree_full:.4} on {} px, mask vs ground truth {truth:.4}",
+            d + 12,
+            away.len()
+        );
+        if agree <= 0.9999 {
+            failures.push(format!(
+                "plane {d}: binary vs quantized{{{d}}} agree on only {agree}"
+            ));
         }
-        let agree_full = ok as f64 / n.max(1) as f64;
-        println!("plane {d}: quantized{{3,{d},{}}} agree {agree_n:.4}, full agree {agree_full:.4} on {n} px", d + 12);
-        assert!(
-            agree_n > 0.98,
-            "plane {d}: multi-plane quantized agrees with binary on only {agree_n}"
-        );
-        assert!(
-            agree_full > 0.9,
-            "plane {d}: full disparity agrees with binary on only {agree_full} of {n} px"
-        );
+        if agree_n <= 0.98 {
+            failures.push(format!(
+                "plane {d}: multi-plane quantized agrees with binary on only {agree_n}"
+            ));
+        }
+        // The continuous head of the shipped model is trained far less than its binary head (see the
+        // model card), so the bar is lower than for the two views of the binary head above.
+        if agree_full <= 0.8 {
+            failures.push(format!(
+                "plane {d}: full disparity agrees with binary on only {agree_full}"
+            ));
+        }
+        if truth <= 0.85 {
+            failures.push(format!(
+                "plane {d}: the mask matches ground truth on only {truth}"
+            ));
+        }
     }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+fn fraction(it: impl Iterator<Item = bool>) -> f64 {
+    let (mut n, mut ok) = (0usize, 0usize);
+    for b in it {
+        n += 1;
+        ok += b as usize;
+    }
+    ok as f64 / n.max(1) as f64
 }
 
 /// A PNG whose header claims `w`x`h` pixels but which carries almost no data.

@@ -34,10 +34,10 @@ VALIDATION_SEED = 1_000_000_000  # held-out synthetic scenes use seeds from here
 class Recipe:
     config: str = "small"
     regularization: str = "2d"
-    steps: int = 4000
+    steps: int = 2400
     # Phase 1 trains the trunk and SegRefine on binary BCE alone (as the paper trains Bi3DNet before the
     # continuous head); phase 2 adds the continuous head.
-    binary_only_steps: int = 2500
+    binary_only_steps: int = 1700
     # In phase 2 the continuous loss reaches the shared trunk with this weight on its gradient, so the
     # pixel-scaled SmoothL1 cannot swamp what the binary BCE taught SegNet.
     continuous_trunk_grad: float = 0.1
@@ -56,7 +56,7 @@ class Recipe:
     seed: int = 2
     threads: int = 2
     workers: int = 1
-    validate_every: int = 250
+    validate_every: int = 200
     validation_scenes: int = 24
     patience: int = 8  # validations without improvement before stopping
     checkpoint_every: int = 100
