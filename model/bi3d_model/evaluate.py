@@ -117,6 +117,8 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int) ->
     import cv2
 
     nd = int(math.ceil(max(16, num_disparities) / 16) * 16)
+    # OpenCV needs the search range to fit inside the image (a multiple of 16 below its width).
+    nd = max(16, min(nd, (left.shape[1] - 1) // 16 * 16))
     block = 5
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0,
@@ -273,9 +275,9 @@ def evaluate_command(a) -> int:
         m = read_manifest(a.bundle)
         key = a.metrics_key or Path(a.pairs[0]).name
         entry: dict[str, Any] = {"pairs": a.pairs, "bi3d": results["bi3d"]["mean"]}
-        for key in ("sgbm", "sgbm_tuned"):
-            if key in results:
-                entry[key] = results[key]["mean"]
+        for method in ("sgbm", "sgbm_tuned"):
+            if method in results:
+                entry[method] = results[method]["mean"]
         entry["per_pair"] = {
             k: {x: v[x] for x in ("epe", "bad3", "d1", "binary_acc", "miou")} for k, v in results["bi3d"]["pairs"].items()
         }

@@ -50,3 +50,23 @@ def test_known_perturbations():
 def test_fill_invalid_takes_the_background_neighbour():
     d = np.array([[5.0, -1, -1, 9.0, -1]], np.float32)
     assert fill_invalid(d).tolist() == [[5.0, 5.0, 5.0, 9.0, 9.0]]
+
+
+def test_eval_command_stores_each_evaluation_under_its_own_key(tmp_path, tiny3d_bundle):
+    import json
+    import shutil
+
+    from bi3d_model.__main__ import main
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny3d_bundle, bundle)
+    pairs = tmp_path / "pairs"
+    assert main(["synth", "--out", str(pairs), "--count", "1", "--height", "96", "--width", "192", "--held-out"]) == 0
+    for key in ("first", "second"):
+        assert main(["eval", "--bundle", str(bundle), "--pairs", str(pairs), "--write-metrics", "--metrics-key", key]) == 0
+    metrics = json.loads((bundle / "manifest.json").read_text())["metrics"]
+    assert {"first", "second"} <= set(metrics)
+    for key in ("first", "second"):
+        assert metrics[key]["pairs"] == [str(pairs)]
+        assert set(metrics[key]) >= {"bi3d", "sgbm", "sgbm_tuned", "per_pair"}
+        assert 0.0 <= metrics[key]["bi3d"]["binary_acc"]["p50"] <= 1.0
