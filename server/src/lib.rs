@@ -63,47 +63,76 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
 }
 
 /// Runs every shape bucket once per head before the server reports ready, so the first client does
-/// not pay for ONNX Runtime's (or TensorRT's) first-run cost.
-pub async fn warm_up(service: &Service, sizes: &[(u32, u32)]) -> anyhow::Result<()> {
+/// not pay for ONNX Runtime's (or TensorRT's) first-run cost; then once more with every stage at its
+/// largest batch, so ONNX Runtime's memory arena reaches its working size before ready and the
+/// server's memory stays flat under load afterwards (the arena grows in doublings, so a first large
+/// batch in the middle of serving would show as a step of hundreds of MB).
+pub async fn warm_up(
+    service: &Service,
+    sizes: &[(u32, u32)],
+    batching: &engine::BatchConfig,
+) -> anyhow::Result<()> {
     for &(h, w) in sizes {
         let img = RgbImage {
             width: w,
             height: h,
             pixels: vec![0.5; (w * h * 3) as usize],
         };
-        let mut queries = Vec::new();
-        if service.capabilities.binary.is_some() {
-            queries.push(DepthParams {
+        let mut single = Vec::new();
+        let mut peak = Vec::new();
+        if let Some(rules) = service.capabilities.binary {
+            single.push(DepthParams {
                 mode: Some("quantized".into()),
                 levels: Some(3),
                 ..Default::default()
             });
+            // FeatNet's largest batch of pairs, carrying together SegNet's largest batch of planes
+            let pairs = batching.featnet_max_batch;
+            let planes = batching.segnet_max_batch.div_ceil(pairs) as u32;
+            let levels = (planes + 1).clamp(2, rules.max_levels());
+            for _ in 0..pairs {
+                peak.push(DepthParams {
+                    mode: Some("quantized".into()),
+                    levels: Some(levels),
+                    ..Default::default()
+                });
+            }
         }
         if let Some(rules) = service.capabilities.continuous {
             // the smallest legal range: exercises SegNet logits and the continuous head at this size
-            queries.push(DepthParams {
+            let q = DepthParams {
                 mode: Some("selective".into()),
                 min: Some(0.0),
                 max: Some(rules.range_multiple as f64),
                 ..Default::default()
-            });
+            };
+            single.push(q.clone());
+            for _ in 0..batching.regnet_max_batch {
+                peak.push(q.clone());
+            }
         }
-        for q in queries {
-            let request: DepthRequest = q.validate(&service.capabilities)?;
+        let run = |q: DepthParams| {
+            let img = img.clone();
+            async move {
+                let request: DepthRequest = q.validate(&service.capabilities)?;
+                service
+                    .execute("warmup", &request, img.clone(), img, Duration::ZERO, false)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
+                anyhow::Ok(request.mode)
+            }
+        };
+        for q in single {
             let t = Instant::now();
-            service
-                .execute(
-                    "warmup",
-                    &request,
-                    img.clone(),
-                    img.clone(),
-                    Duration::ZERO,
-                    false,
-                )
-                .await
-                .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
-            tracing::info!(size = %format!("{h}x{w}"), mode = request.mode.as_str(), ms = t.elapsed().as_millis() as u64, "warmed up");
+            let mode = run(q).await?;
+            tracing::info!(size = %format!("{h}x{w}"), mode = mode.as_str(), ms = t.elapsed().as_millis() as u64, "warmed up");
         }
+        let t = Instant::now();
+        let n = peak.len();
+        for r in futures::future::join_all(peak.into_iter().map(run)).await {
+            r?;
+        }
+        tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at peak batch");
     }
     Ok(())
 }
@@ -180,9 +209,10 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
     let warm = {
         let service = service.clone();
         let sizes = config.warmup_sizes()?;
+        let batching = engine::BatchConfig::from_config(&config);
         tokio::spawn(async move {
             // warm-up calls the service directly, before readiness and admission
-            let r = warm_up(&service, &sizes).await;
+            let r = warm_up(&service, &sizes, &batching).await;
             service.set_ready(r.is_ok());
             r
         })
