@@ -35,19 +35,22 @@ struct Reply {
 }
 
 async fn post(server: &Server, query: &str, form: Form) -> Reply {
+    try_post(server, query, form).await.unwrap()
+}
+
+async fn try_post(server: &Server, query: &str, form: Form) -> reqwest::Result<Reply> {
     let r = reqwest::Client::new()
         .post(format!("{}/depth?{query}", server.http))
         .multipart(form)
         .send()
-        .await
-        .unwrap();
+        .await?;
     let status = r.status().as_u16();
     let headers = r.headers().clone();
-    Reply {
+    Ok(Reply {
         status,
         headers,
-        body: r.bytes().await.unwrap().to_vec(),
-    }
+        body: r.bytes().await?.to_vec(),
+    })
 }
 
 fn header<'a>(r: &'a Reply, name: &str) -> &'a str {
@@ -462,7 +465,18 @@ async fn bad_input_gets_a_4xx_with_the_reason_and_the_server_keeps_serving() {
         ),
     ];
     for (what, q, f, status, code) in cases {
-        let rep = post(&server, &q, f).await;
+        let rep = match try_post(&server, &q, f).await {
+            Ok(rep) => rep,
+            // The server answers 413 and closes once the limit is reached; a client still sending
+            // the rest may see the close before it reads the answer (the server drains the bodies
+            // it rejects for other reasons, but cannot drain past its limit). The failure is
+            // still counted, and the server keeps serving, as checked below.
+            Err(e) if code == "body_too_large" && e.is_request() => {
+                println!("{what}: the connection closed while sending ({e})");
+                continue;
+            }
+            Err(e) => panic!("{what}: {e}"),
+        };
         assert_eq!(
             rep.status,
             status,

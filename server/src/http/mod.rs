@@ -1,7 +1,7 @@
 //! The HTTP API (axum): `POST /depth`, `GET /healthz`, `/readyz`, `/metrics`, `/v1/model`.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::Body;
 use axum::extract::multipart::MultipartRejection;
@@ -85,16 +85,19 @@ struct Upload {
 }
 
 async fn read_upload(
-    multipart: Result<Multipart, MultipartRejection>,
+    multipart: Option<&mut Multipart>,
+    rejection: Option<MultipartRejection>,
     limit: usize,
 ) -> Result<Upload, ServiceError> {
-    let mut mp = multipart.map_err(|e| ServiceError::Upload {
-        code: "bad_upload",
-        message: format!(
-            "send multipart/form-data with parts left and right ({})",
-            e.body_text()
-        ),
-    })?;
+    let Some(mp) = multipart else {
+        return Err(ServiceError::Upload {
+            code: "bad_upload",
+            message: format!(
+                "send multipart/form-data with parts left and right ({})",
+                rejection.map(|e| e.body_text()).unwrap_or_default()
+            ),
+        });
+    };
     let (mut left, mut right) = (None, None);
     loop {
         let field = match mp.next_field().await {
@@ -153,22 +156,43 @@ async fn depth(
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Response {
     let mut mode = "unknown";
-    match depth_inner(&s, query, multipart, &mut mode).await {
+    let (mut mp, rejection) = match multipart {
+        Ok(m) => (Some(m), None),
+        Err(e) => (None, Some(e)),
+    };
+    match depth_inner(&s, query, mp.as_mut(), rejection, &mut mode).await {
         Ok(answer) => respond(&s, answer),
         Err(e) => {
             s.record_failure(mode, "http", &e);
             if matches!(e, ServiceError::Internal(_)) {
                 tracing::error!(error = %e, "depth request failed");
             }
+            if let Some(mp) = mp.as_mut() {
+                drain(mp).await;
+            }
             e.into_response()
         }
     }
 }
 
+/// Reads and discards what is left of a rejected upload (at most the body limit, for at most a few
+/// seconds), so a client that is still sending reads the error answer instead of a reset
+/// connection. A body over the limit cannot be drained past it: such a client may see the
+/// connection close while it sends.
+async fn drain(mp: &mut Multipart) {
+    let _ = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Ok(Some(mut field)) = mp.next_field().await {
+            while let Ok(Some(_)) = field.chunk().await {}
+        }
+    })
+    .await;
+}
+
 async fn depth_inner(
     s: &Arc<Service>,
     query: Result<Query<Vec<(String, String)>>, QueryRejection>,
-    multipart: Result<Multipart, MultipartRejection>,
+    multipart: Option<&mut Multipart>,
+    rejection: Option<MultipartRejection>,
     mode: &mut &'static str,
 ) -> Result<Answer, ServiceError> {
     let _admission = s.admit("http")?;
@@ -179,7 +203,7 @@ async fn depth_inner(
     let params = DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
     let request = params.validate(&s.capabilities)?;
     *mode = request.mode.as_str();
-    let upload = read_upload(multipart, s.max_body_bytes).await?;
+    let upload = read_upload(multipart, rejection, s.max_body_bytes).await?;
     let t0 = Instant::now();
     let max_pixels = s.max_pixels;
     let (left, right) = tokio::task::spawn_blocking(move || {
