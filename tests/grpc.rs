@@ -521,7 +521,9 @@ async fn cancelling_mid_stream_stops_the_work() {
                 levels: Some(64),
                 ..params(pb::Mode::Quantized)
             },
-            4,
+            // 16 frames in flight: when the first answer arrives, about 15 frames' planes are queued
+            // (tens of seconds of work here), far more than the time it takes to see the disconnect
+            16,
             pb::OverflowPolicy::Block,
         )];
         for i in 0..30 {
