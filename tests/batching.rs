@@ -31,15 +31,6 @@ async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
     read_npy(&r.bytes().await.unwrap()).0
 }
 
-async fn metrics(server: &Server) -> String {
-    reqwest::get(format!("{}/metrics", server.http))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
-}
-
 /// Batches of a stage larger than one item, from the batch-size histogram.
 fn batches_over_one(m: &str, stage: &str) -> f64 {
     metric(m, "bi3d_batch_size_count", &[("stage", stage)])

@@ -38,12 +38,7 @@ fn names_in(text: &str) -> BTreeSet<String> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deploy_files_only_use_exported_metric_names() {
     let server = Server::start(&[]);
-    let m = reqwest::get(format!("{}/metrics", server.http))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = metrics(&server).await;
     let exported: BTreeSet<String> = m
         .lines()
         .filter_map(|l| l.strip_prefix("# TYPE "))

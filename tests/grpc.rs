@@ -71,15 +71,6 @@ async fn http_npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
     read_npy(&rep.bytes().await.unwrap()).0
 }
 
-async fn metrics(server: &Server) -> String {
-    reqwest::get(format!("{}/metrics", server.http))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
-}
-
 fn frame(seq: u64, l: &[u8], r: &[u8]) -> pb::StreamRequest {
     pb::StreamRequest {
         message: Some(pb::stream_request::Message::Frame(pb::Frame {

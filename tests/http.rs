@@ -509,12 +509,7 @@ async fn bad_input_gets_a_4xx_with_the_reason_and_the_server_keeps_serving() {
     // ... and the server still answers
     let rep = post(&server, ok, form(&l, &r)).await;
     assert_eq!(rep.status, 200);
-    let m = reqwest::get(format!("{}/metrics", server.http))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = metrics(&server).await;
     assert!(
         metric(
             &m,
