@@ -62,11 +62,11 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     )))
 }
 
-/// Runs every shape bucket once per head before the server reports ready, so the first client does
-/// not pay for ONNX Runtime's (or TensorRT's) first-run cost; then once more with every stage at its
-/// largest batch, so ONNX Runtime's memory arena reaches its working size before ready and the
-/// server's memory stays flat under load afterwards (the arena grows in doublings, so a first large
-/// batch in the middle of serving would show as a step of hundreds of MB).
+/// Runs every head at each warm-up size before the server reports ready, with every stage at its
+/// largest batch: the first client does not pay for ONNX Runtime's (or TensorRT's) first-run cost,
+/// and ONNX Runtime's memory arena reaches its working size before ready, so the server's memory
+/// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
+/// middle of serving would show as a step of hundreds of MB).
 pub async fn warm_up(
     service: &Service,
     sizes: &[(u32, u32)],
@@ -78,38 +78,26 @@ pub async fn warm_up(
             height: h,
             pixels: vec![0.5; (w * h * 3) as usize],
         };
-        let mut single = Vec::new();
-        let mut peak = Vec::new();
+        let mut queries = Vec::new();
         if let Some(rules) = service.capabilities.binary {
-            single.push(DepthParams {
-                mode: Some("quantized".into()),
-                levels: Some(3),
-                ..Default::default()
-            });
             // FeatNet's largest batch of pairs, carrying together SegNet's largest batch of planes
             let pairs = batching.featnet_max_batch;
             let planes = batching.segnet_max_batch.div_ceil(pairs) as u32;
             let levels = (planes + 1).clamp(2, rules.max_levels());
-            for _ in 0..pairs {
-                peak.push(DepthParams {
-                    mode: Some("quantized".into()),
-                    levels: Some(levels),
-                    ..Default::default()
-                });
-            }
+            queries.extend((0..pairs).map(|_| DepthParams {
+                mode: Some("quantized".into()),
+                levels: Some(levels),
+                ..Default::default()
+            }));
         }
         if let Some(rules) = service.capabilities.continuous {
             // the smallest legal range: exercises SegNet logits and the continuous head at this size
-            let q = DepthParams {
+            queries.extend((0..batching.regnet_max_batch).map(|_| DepthParams {
                 mode: Some("selective".into()),
                 min: Some(0.0),
                 max: Some(rules.range_multiple as f64),
                 ..Default::default()
-            };
-            single.push(q.clone());
-            for _ in 0..batching.regnet_max_batch {
-                peak.push(q.clone());
-            }
+            }));
         }
         let run = |q: DepthParams| {
             let img = img.clone();
@@ -119,20 +107,15 @@ pub async fn warm_up(
                     .execute("warmup", &request, img.clone(), img, Duration::ZERO, false)
                     .await
                     .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
-                anyhow::Ok(request.mode)
+                anyhow::Ok(())
             }
         };
-        for q in single {
-            let t = Instant::now();
-            let mode = run(q).await?;
-            tracing::info!(size = %format!("{h}x{w}"), mode = mode.as_str(), ms = t.elapsed().as_millis() as u64, "warmed up");
-        }
         let t = Instant::now();
-        let n = peak.len();
-        for r in futures::future::join_all(peak.into_iter().map(run)).await {
+        let n = queries.len();
+        for r in futures::future::join_all(queries.into_iter().map(run)).await {
             r?;
         }
-        tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at peak batch");
+        tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
     }
     Ok(())
 }
