@@ -134,12 +134,16 @@ def cmd_train(a: argparse.Namespace) -> int:
     r = Recipe()
     for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
               "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
-              "continuous_samples", "full_range_every", "binary_only_steps"):
+              "continuous_samples", "full_range_every", "binary_only_steps", "uniform_planes", "init_from", "warmup_steps", "stop_at"):
         v = getattr(a, k, None)
         if v is not None:
             setattr(r, k, v)
     if a.crop:
         r.crop_height, r.crop_width = (int(x) for x in a.crop.lower().split("x"))
+    if a.validation_size:
+        r.validation_size = tuple(int(x) for x in a.validation_size.lower().split("x"))
+    if a.scene_scales:
+        r.scene_scales = tuple(float(x) for x in a.scene_scales.split(","))
     result = train(r, a.out, resume=a.resume, progress=not a.no_progress)
     print(json.dumps({"step": result["step"], "best": result["best"]}, default=str))
     return 0
@@ -221,6 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--continuous-samples", type=int)
     s.add_argument("--full-range-every", type=int)
     s.add_argument("--binary-only-steps", type=int, help="steps of phase 1 (binary BCE only)")
+    s.add_argument("--scene-scales", help="comma-separated canvas scales (x crop) to render pairs at, e.g. 1,1.5,2")
+    s.add_argument("--uniform-planes", type=float, help="fraction of planes per sample drawn uniformly over the range")
+    s.add_argument("--init-from", help="start from this checkpoint's weights (fresh optimizer and step count)")
+    s.add_argument("--warmup-steps", type=int)
+    s.add_argument("--stop-at", type=int, help="end at this step (the lr schedule still spans --steps)")
+    s.add_argument("--validation-size", help="HxW of the held-out synthetic scenes that pick the checkpoint")
     s.add_argument("--validate-every", type=int)
     s.add_argument("--validation-scenes", type=int)
     s.add_argument("--patience", type=int)

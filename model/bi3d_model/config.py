@@ -34,6 +34,12 @@ class ModelConfig:
     # peak is on the "closer" side for k < 0 and the "farther" side for k > 0), and mean |left - right|.
     # 0 disables it (the paper); the small config uses it so that little training learns matching.
     segnet_correlation: int = 0
+    # Wide matching cues: band edges in feature columns, e.g. (4, 8, 16, 32, 64) gives, on each side of the
+    # plane, the best cosine similarity over residual offsets in (4, 8], (8, 16], (16, 32], (32, 64]
+    # (sampled every max(1, lo // 8) columns). They say on which side, and how far, the best match lies
+    # when it is beyond the local cost curve: without them a pixel far from the plane has no visible match
+    # and the answer is a guess. () disables them (the paper).
+    segnet_wide_bands: tuple[int, ...] = ()
     # SegRefine hidden width
     segrefine_channels: int = 8
     # DispRefine (StereoNet refinement)
@@ -114,7 +120,12 @@ SMALL = ModelConfig(
     disprefine_channels=16,
     regnet_channels=8,
     segnet_correlation=4,
+    segnet_wide_bands=(4, 8, 16, 32, 64),
 )
+
+# `small` without the wide cues: the architecture the shipped model's first two training stages ran on
+# (its weights start the wide model, see `train --init-from`).
+SMALL_LOCAL = dataclasses.replace(SMALL, name="small-local", segnet_wide_bands=())
 
 # For unit tests and smoke training only.
 TINY = ModelConfig(
@@ -131,7 +142,7 @@ TINY = ModelConfig(
     regnet_channels=4,
 )
 
-CONFIGS: dict[str, ModelConfig] = {c.name: c for c in (PAPER, SMALL, TINY)}
+CONFIGS: dict[str, ModelConfig] = {c.name: c for c in (PAPER, SMALL, SMALL_LOCAL, TINY)}
 
 
 def get_config(name: str) -> ModelConfig:

@@ -31,7 +31,11 @@ class SegNet2D(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         k = int(cfg.segnet_correlation)
-        cin = 2 * cfg.feat_channels + ((2 * k + 2) if k else 0)
+        self.wide_bands = tuple(int(b) for b in cfg.segnet_wide_bands)
+        if self.wide_bands and (not k or list(self.wide_bands) != sorted(set(self.wide_bands)) or self.wide_bands[0] < k):
+            raise ValueError("segnet_wide_bands must be increasing, start at or beyond segnet_correlation, and need it")
+        self.wide_channels = 2 * (len(self.wide_bands) - 1) if self.wide_bands else 0
+        cin = 2 * cfg.feat_channels + ((2 * k + 2) if k else 0) + self.wide_channels
         self.correlation = k
         self.feat_channels = cfg.feat_channels
         e = cfg.segnet_encoder
@@ -74,7 +78,40 @@ class SegNet2D(nn.Module):
         diff = (left - right).abs().mean(1, keepdim=True)
         scale = left.abs().mean(1, keepdim=True) + right.abs().mean(1, keepdim=True) + eps
         cues.append(diff / scale)
+        if self.wide_bands:
+            reach = self.wide_bands[-1]
+            wide = F.pad(right, (reach, reach))
+            wn = wide / (wide.norm(dim=1, keepdim=True) + eps)
+            for sign in (-1, 1):  # -1: offsets on the "closer" side, +1: the "farther" side
+                for lo, hi in zip(self.wide_bands[:-1], self.wide_bands[1:]):
+                    step = max(1, lo // 8)
+                    best = None
+                    for o in range(lo + step, hi + 1, step):
+                        a = reach + sign * o
+                        c_o = (ln * wn[..., a : a + width]).sum(1, keepdim=True)
+                        best = c_o if best is None else torch.maximum(best, c_o)
+                    cues.append(best)
         return torch.cat(cues, 1)
+
+    def adapt_state_dict(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A SegNet state dict trained without the wide cues -> one for this module: the input convolutions
+        (conv1 and the canvas skip of deconv1_1) get zero weights for the new channels, so the network
+        computes exactly what it did and fine-tuning learns to use them."""
+        out = dict(state)
+        narrow = self.conv1[0].weight.shape[1] - self.wide_channels
+        for key, keep_tail in (("conv1.0.weight", 0), ("deconv1_1.0.weight", self.deconv1_1[0].weight.shape[1] - self.conv1[0].weight.shape[1])):
+            w = state.get(key)
+            target = dict(self.named_parameters())[key]
+            if w is None or w.shape == target.shape:
+                continue
+            if w.shape[1] != target.shape[1] - self.wide_channels:
+                raise ValueError(f"{key}: cannot adapt {tuple(w.shape)} to {tuple(target.shape)}")
+            new = torch.zeros_like(target)
+            new[:, :narrow] = w[:, :narrow]
+            if keep_tail:
+                new[:, -keep_tail:] = w[:, -keep_tail:]
+            out[key] = new
+        return out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.correlation:

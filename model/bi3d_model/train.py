@@ -66,38 +66,82 @@ class Recipe:
     bf16_trunk: bool = True
     # Also report accuracy on the real dev pairs at each validation (monitoring only).
     monitor_dev: bool = True
+    # Each training pair is rendered on a canvas this many times the crop (chosen per pair, uniformly from
+    # the list) and a crop-sized window is cut from it, so the network also sees surfaces as large as a
+    # full-resolution image shows them (a 960x540 frame is ~2.8 crops high). (1.0,): render at crop size.
+    scene_scales: tuple[float, ...] = (1.0,)
+    # Fraction of the planes per sample drawn uniformly over [0, max] (the rest sit near the ground truth
+    # of a random pixel): the far-from-every-match cases where false "closer" answers come from.
+    uniform_planes: float = 0.25
+    # Held-out synthetic scenes for checkpoint selection, rendered at this size (HxW).
+    validation_size: tuple[int, int] = (192, 384)
+    # Start a new run from this checkpoint's weights (architectures may differ by the wide SegNet cues,
+    # which start at zero weight); the optimizer and the step count start fresh.
+    init_from: str = ""
+    # End the run at this step although the learning-rate schedule spans `steps` (0: at `steps`); how a
+    # run that was stopped by hand, or by max_hours, is reproduced.
+    stop_at: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["continuous_planes"] = list(self.continuous_planes)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
         return d
 
 
 class SyntheticStereo(IterableDataset):
-    """Endless stream of generated pairs; each worker takes its own disjoint seed sequence."""
+    """Endless stream of generated pairs; each worker takes its own disjoint seed sequence.
 
-    def __init__(self, height: int, width: int, max_disparity: float, seed: int, start: int = 0) -> None:
-        self.gen = SceneGenerator(height, width, max_disparity)
+    With `scales`, pair i is rendered on a canvas `scale` times the crop (scale drawn per pair) and a
+    random crop-sized window is cut out; cutting the same columns from both views keeps the disparity."""
+
+    def __init__(
+        self, height: int, width: int, max_disparity: float, seed: int, start: int = 0, scales: tuple[float, ...] = (1.0,)
+    ) -> None:
+        self.height, self.width = height, width
+        self.max_disparity = max_disparity
         self.seed = seed
         self.start = start
+        self.scales = tuple(scales)
+        self._gens: dict[tuple[int, int], SceneGenerator] = {}
+
+    def _generator(self, h: int, w: int) -> SceneGenerator:
+        if (h, w) not in self._gens:
+            self._gens[(h, w)] = SceneGenerator(h, w, self.max_disparity)
+        return self._gens[(h, w)]
+
+    def pair(self, i: int) -> dict[str, np.ndarray]:
+        seed = self.seed * 100_000_000 + i
+        h, w = self.height, self.width
+        if self.scales == (1.0,):
+            s = self._generator(h, w).sample(seed)
+        else:
+            rng = np.random.default_rng([seed, 7])
+            z = float(self.scales[int(rng.integers(0, len(self.scales)))])
+            ch, cw = max(h, round(h * z)), max(w, round(w * z))
+            s = self._generator(ch, cw).sample(seed)
+            y0 = int(rng.integers(0, ch - h + 1))
+            x0 = int(rng.integers(0, cw - w + 1))
+            s = {k: v[y0 : y0 + h, x0 : x0 + w] for k, v in s.items()}
+        return {
+            "left": normalize(s["left"]),
+            "right": normalize(s["right"]),
+            "disparity": np.ascontiguousarray(s["disparity"], np.float32),
+        }
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         i = self.start + wid
         while True:
-            s = self.gen.sample(self.seed * 100_000_000 + i)
+            yield self.pair(i)
             i += nw
-            yield {
-                "left": normalize(s["left"]),
-                "right": normalize(s["right"]),
-                "disparity": s["disparity"].astype(np.float32),
-            }
 
 
 def normalize(img: np.ndarray) -> np.ndarray:
     """RGB [H,W,3] in [0,1] -> [3,H,W] in [-1,1] (mean 0.5, std 0.5, as the manifest says)."""
-    return ((img.transpose(2, 0, 1) - 0.5) / 0.5).astype(np.float32)
+    return np.ascontiguousarray((img.transpose(2, 0, 1) - 0.5) / 0.5, np.float32)
 
 
 def sample_plane_shifts(
@@ -249,7 +293,7 @@ def train_step(
         guide = model.featnethr(left)
     feats = feats.float()
     guide = guide.float()
-    shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen)
+    shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen, 1.0 - r.uniform_planes)
     loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk)
     if r.continuous_samples > 0 and step >= r.binary_only_steps:
         c = min(r.continuous_samples, b)
@@ -329,7 +373,7 @@ def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]], dev: list[di
     return v
 
 
-def dev_pairs(max_side: int = 640) -> list[dict[str, np.ndarray]]:
+def dev_pairs(max_side: int = 1024) -> list[dict[str, np.ndarray]]:
     """The real dev pairs (../shared/data/dev) padded to the model's multiple, for monitoring."""
     from .pipeline import load_image
 
@@ -356,12 +400,9 @@ def dev_pairs(max_side: int = 640) -> list[dict[str, np.ndarray]]:
     return out
 
 
-VALIDATION_SIZE = (192, 384)
-
-
 def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]]:
-    """Held-out synthetic scenes (seeds never used for training), at a fixed size except for tiny tests."""
-    size = VALIDATION_SIZE if r.config != "tiny" else (r.crop_height, r.crop_width)
+    """Held-out synthetic scenes (seeds never used for training), at the recipe's size except for tiny tests."""
+    size = tuple(r.validation_size) if r.config != "tiny" else (r.crop_height, r.crop_width)
     gen = SceneGenerator(*size, cfg.max_disparity)
     return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
 
@@ -394,6 +435,17 @@ def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
     return model, ck
 
 
+def init_state(model: Bi3DJoint, path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """The weights of checkpoint `path`, fitted to `model` (see SegNet2D.adapt_state_dict)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if ck.get("format") != "bi3d-serve-checkpoint":
+        raise ValueError(f"{path}: not a bi3d-serve training checkpoint")
+    state = ck["state_dict"]
+    seg = {k[len("segnet."):]: v for k, v in state.items() if k.startswith("segnet.")}
+    seg = model.segnet.adapt_state_dict(seg)
+    return {**{k: v for k, v in state.items() if not k.startswith("segnet.")}, **{f"segnet.{k}": v for k, v in seg.items()}}
+
+
 def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     from tqdm import tqdm
 
@@ -415,8 +467,19 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         step = int(ck["step"])
         best = ck.get("best", {})
         history = ck.get("history", [])
+        before = {**Recipe().to_dict(), **ck.get("recipe", {})}  # fields newer than the checkpoint: defaults
+        if [before["validation_size"], before["validation_scenes"]] != [list(recipe.validation_size), recipe.validation_scenes]:
+            # a different held-out set: its scores do not compare with the old best, so selection restarts
+            best = {}
+        if before != recipe.to_dict():
+            # a new stage (e.g. fine-tuning under other data settings): record where it started
+            history.append({"stage_from_step": step, "recipe": recipe.to_dict()})
+    elif recipe.init_from:
+        model.load_state_dict(init_state(model, recipe.init_from))
+        history.append({"init_from": str(recipe.init_from)})
     (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
-    data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch)
+    data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch,
+                           scales=recipe.scene_scales)
     loader = DataLoader(
         data,
         batch_size=recipe.batch,
@@ -433,7 +496,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     stale = 0 if not best else int(best.get("stale", 0))
     t_last = time.time()
     for batch in loader:
-        if step >= recipe.steps:
+        if step >= recipe.steps or (recipe.stop_at and step >= recipe.stop_at):
             break
         for g in opt.param_groups:
             g["lr"] = lr_at(step, recipe)
@@ -450,7 +513,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         bar.update(1)
         if step % recipe.checkpoint_every == 0:
             save_checkpoint(last, model, opt, step, recipe, best, history)
-        if step % recipe.validate_every == 0 or step == recipe.steps:
+        if step % recipe.validate_every == 0 or step == recipe.steps or step == recipe.stop_at:
             v = validate(model, val, dev)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})

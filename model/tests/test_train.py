@@ -42,3 +42,38 @@ def test_train_writes_checkpoints_and_resumes(tmp_path):
     out = train(r, tmp_path, resume=True, progress=False)
     assert out["step"] == 6
     assert len(out["history"]) == 3
+
+
+def test_scaled_pairs_are_crops_of_a_larger_render():
+    from bi3d_model.synth import SceneGenerator
+
+    data = SyntheticStereo(96, 192, 192.0, seed=5, scales=(2.0,))
+    p = data.pair(3)
+    assert p["left"].shape == (3, 96, 192) and p["disparity"].shape == (96, 192)
+    assert np.array_equal(p["left"], data.pair(3)["left"])  # a pure function of the index
+    # the same columns of both views, cut from the 192x384 render of the same seed: disparity unchanged
+    full = SceneGenerator(192, 384, 192.0).sample(5 * 100_000_000 + 3)
+    disp = full["disparity"]
+    hits = [(y, x) for y in range(0, 97) for x in range(0, 193)
+            if np.array_equal(disp[y, x : x + 192], p["disparity"][0])
+            and np.array_equal(disp[y : y + 96, x : x + 192], p["disparity"])]
+    assert len(hits) >= 1
+    y, x = hits[0]
+    norm = lambda a: np.ascontiguousarray((a.transpose(2, 0, 1) - 0.5) / 0.5, np.float32)  # noqa: E731
+    assert np.array_equal(norm(full["left"][y : y + 96, x : x + 192]), p["left"])
+    assert np.array_equal(norm(full["right"][y : y + 96, x : x + 192]), p["right"])
+
+
+def test_resume_under_a_new_validation_set_restarts_selection(tmp_path):
+    from bi3d_model.train import train
+
+    r = Recipe(config="tiny", steps=2, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
+               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0,
+               monitor_dev=False)
+    first = train(r, tmp_path, progress=False)
+    assert first["best"]["step"] == 2
+    r.steps, r.validation_scenes, r.scene_scales, r.uniform_planes = 4, 3, (1.0, 1.5), 0.5
+    out = train(r, tmp_path, resume=True, progress=False)
+    stages = [h for h in out["history"] if "stage_from_step" in h]
+    assert len(stages) == 1 and stages[0]["stage_from_step"] == 2 and stages[0]["recipe"]["scene_scales"] == [1.0, 1.5]
+    assert out["best"]["step"] == 4  # the step-2 score was on another held-out set, so it does not compete
