@@ -105,8 +105,8 @@ class ModelConfig:
 PAPER = ModelConfig(name="paper")
 
 # Reduced widths for CPU serving: 16-ch features with one dilated block and a 3-level pyramid, 4-ch guide,
-# SegNet at ~1/8 of the paper's width. Measured on 2 cores (ONNX Runtime 1.31, fp32): a KITTI-size
-# (384x1248) binary query takes ~90 ms; see the README's benchmark table.
+# SegNet at ~1/8 of the paper's width, plus local and wide matching cues. Latency on 2 cores: the README's
+# benchmark table.
 SMALL = ModelConfig(
     name="small",
     feat_channels=16,
