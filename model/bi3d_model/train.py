@@ -407,7 +407,9 @@ def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]
     return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
 
 
-def save_checkpoint(path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe, best: dict, history: list) -> None:
+def save_checkpoint(
+    path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe, best: dict, history: list, stages: list | None = None
+) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
@@ -420,6 +422,8 @@ def save_checkpoint(path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe
             "recipe": recipe.to_dict(),
             "best": best,
             "history": history,
+            # how the run got here: one entry per stage (a resume under another recipe, a start from weights)
+            "stages": stages or [],
         },
         tmp,
     )
@@ -459,6 +463,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     step = 0
     best: dict[str, Any] = {}
     history: list[dict[str, Any]] = []
+    stages: list[dict[str, Any]] = []
     last = out / "last.pt"
     if resume and last.exists():
         ck = torch.load(last, map_location="cpu", weights_only=False)
@@ -467,16 +472,17 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         step = int(ck["step"])
         best = ck.get("best", {})
         history = ck.get("history", [])
+        stages = ck.get("stages", [])
         before = {**Recipe().to_dict(), **ck.get("recipe", {})}  # fields newer than the checkpoint: defaults
         if [before["validation_size"], before["validation_scenes"]] != [list(recipe.validation_size), recipe.validation_scenes]:
             # a different held-out set: its scores do not compare with the old best, so selection restarts
             best = {}
         if before != recipe.to_dict():
             # a new stage (e.g. fine-tuning under other data settings): record where it started
-            history.append({"stage_from_step": step, "recipe": recipe.to_dict()})
+            stages.append({"from_step": step, "recipe": recipe.to_dict()})
     elif recipe.init_from:
         model.load_state_dict(init_state(model, recipe.init_from))
-        history.append({"init_from": str(recipe.init_from)})
+        stages.append({"from_step": 0, "init_from": str(recipe.init_from), "recipe": recipe.to_dict()})
     (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
     data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch,
                            scales=recipe.scene_scales)
@@ -512,7 +518,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
                         pairs_s=f"{rate:.1f}", refresh=False)
         bar.update(1)
         if step % recipe.checkpoint_every == 0:
-            save_checkpoint(last, model, opt, step, recipe, best, history)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
         if step % recipe.validate_every == 0 or step == recipe.steps or step == recipe.stop_at:
             v = validate(model, val, dev)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
@@ -525,11 +531,11 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
             elif not best or score > best["score"]:
                 best = {"score": score, "step": step, **v, "stale": 0}
                 stale = 0
-                save_checkpoint(out / "best.pt", model, None, step, recipe, best, history)
+                save_checkpoint(out / "best.pt", model, None, step, recipe, best, history, stages)
             else:
                 stale += 1
                 best["stale"] = stale
-            save_checkpoint(last, model, opt, step, recipe, best, history)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
             (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
             bar.write(json.dumps({k: round(x, 4) if isinstance(x, float) else x for k, x in v.items()}))
             if recipe.patience and stale >= recipe.patience:
@@ -537,7 +543,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
                 break
         if recipe.max_hours and (time.time() - started) / 3600 > recipe.max_hours:
             bar.write(f"time limit of {recipe.max_hours} h reached at step {step}")
-            save_checkpoint(last, model, opt, step, recipe, best, history)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
             break
     bar.close()
-    return {"step": step, "best": best, "history": history}
+    return {"step": step, "best": best, "history": history, "stages": stages}

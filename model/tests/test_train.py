@@ -74,6 +74,7 @@ def test_resume_under_a_new_validation_set_restarts_selection(tmp_path):
     assert first["best"]["step"] == 2
     r.steps, r.validation_scenes, r.scene_scales, r.uniform_planes = 4, 3, (1.0, 1.5), 0.5
     out = train(r, tmp_path, resume=True, progress=False)
-    stages = [h for h in out["history"] if "stage_from_step" in h]
-    assert len(stages) == 1 and stages[0]["stage_from_step"] == 2 and stages[0]["recipe"]["scene_scales"] == [1.0, 1.5]
+    stages = out["stages"]
+    assert len(stages) == 1 and stages[0]["from_step"] == 2 and stages[0]["recipe"]["scene_scales"] == [1.0, 1.5]
+    assert all("step" in h for h in out["history"])  # history holds validations only
     assert out["best"]["step"] == 4  # the step-2 score was on another held-out set, so it does not compete
