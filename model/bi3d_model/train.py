@@ -430,10 +430,15 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
-def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if ck.get("format") != "bi3d-serve-checkpoint":
         raise ValueError(f"{path}: not a bi3d-serve training checkpoint (use `convert` for NVlabs checkpoints)")
+    return ck
+
+
+def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
+    ck = read_checkpoint(path)
     model = Bi3DJoint(ModelConfig.from_dict(ck["config"]), ck.get("regularization", "2d"))
     model.load_state_dict(ck["state_dict"])
     return model, ck
@@ -441,10 +446,7 @@ def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
 
 def init_state(model: Bi3DJoint, path: str | os.PathLike) -> dict[str, torch.Tensor]:
     """The weights of checkpoint `path`, fitted to `model` (see SegNet2D.adapt_state_dict)."""
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    if ck.get("format") != "bi3d-serve-checkpoint":
-        raise ValueError(f"{path}: not a bi3d-serve training checkpoint")
-    state = ck["state_dict"]
+    state = read_checkpoint(path)["state_dict"]
     seg = {k[len("segnet."):]: v for k, v in state.items() if k.startswith("segnet.")}
     seg = model.segnet.adapt_state_dict(seg)
     return {**{k: v for k, v in state.items() if not k.startswith("segnet.")}, **{f"segnet.{k}": v for k, v in seg.items()}}
