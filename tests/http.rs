@@ -244,27 +244,19 @@ async fn modes_agree_with_each_other() {
             d + 12,
             away.len()
         );
-        if agree <= 0.9999 {
-            failures.push(format!(
-                "plane {d}: binary vs quantized{{{d}}} agree on only {agree}"
-            ));
-        }
-        if agree_n <= 0.98 {
-            failures.push(format!(
-                "plane {d}: multi-plane quantized agrees with binary on only {agree_n}"
-            ));
-        }
-        // The continuous head of the shipped model is trained far less than its binary head (see the
-        // model card), so the bar is lower than for the two views of the binary head above.
-        if agree_full <= 0.8 {
-            failures.push(format!(
-                "plane {d}: full disparity agrees with binary on only {agree_full}"
-            ));
-        }
-        if truth <= 0.85 {
-            failures.push(format!(
-                "plane {d}: the mask matches ground truth on only {truth}"
-            ));
+        // each check: (measured agreement, the bar it must exceed, what it compares)
+        let checks = [
+            (agree, 0.9999, format!("binary vs quantized{{{d}}}")),
+            (agree_n, 0.98, format!("binary vs quantized{{3,{d},{}}}", d + 12)),
+            // The continuous head of the shipped model is trained far less than its binary head (see
+            // the model card), so the bar is lower than for the two views of the binary head above.
+            (agree_full, 0.8, "binary vs full disparity".to_string()),
+            (truth, 0.85, "the mask vs ground truth".to_string()),
+        ];
+        for (value, bar, what) in checks {
+            if value <= bar {
+                failures.push(format!("plane {d}: {what} agree on only {value} (bar {bar})"));
+            }
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");

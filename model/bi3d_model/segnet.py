@@ -71,24 +71,23 @@ class SegNet2D(nn.Module):
         left, right = x[:, :c], x[:, c:]
         eps = 1e-6
         width = x.shape[3]
-        padded = F.pad(right, (k, k))
+        # Right features normalised once and padded once (zero columns stay zero, as if normalised after
+        # padding) with room for the widest offset; every cue below is a slice of this one tensor.
+        reach = max(k, self.wide_bands[-1] if self.wide_bands else 0)
         ln = left / (left.norm(dim=1, keepdim=True) + eps)
-        pn = padded / (padded.norm(dim=1, keepdim=True) + eps)
-        cues = [(ln * pn[..., k + o : k + o + width]).sum(1, keepdim=True) for o in range(-k, k + 1)]
+        rn = F.pad(right / (right.norm(dim=1, keepdim=True) + eps), (reach, reach))
+        cues = [(ln * rn[..., reach + o : reach + o + width]).sum(1, keepdim=True) for o in range(-k, k + 1)]
         diff = (left - right).abs().mean(1, keepdim=True)
         scale = left.abs().mean(1, keepdim=True) + right.abs().mean(1, keepdim=True) + eps
         cues.append(diff / scale)
         if self.wide_bands:
-            reach = self.wide_bands[-1]
-            wide = F.pad(right, (reach, reach))
-            wn = wide / (wide.norm(dim=1, keepdim=True) + eps)
             for sign in (-1, 1):  # -1: offsets on the "closer" side, +1: the "farther" side
                 for lo, hi in zip(self.wide_bands[:-1], self.wide_bands[1:]):
                     step = max(1, lo // 8)
                     best = None
                     for o in range(lo + step, hi + 1, step):
                         a = reach + sign * o
-                        c_o = (ln * wn[..., a : a + width]).sum(1, keepdim=True)
+                        c_o = (ln * rn[..., a : a + width]).sum(1, keepdim=True)
                         best = c_o if best is None else torch.maximum(best, c_o)
                     cues.append(best)
         return torch.cat(cues, 1)

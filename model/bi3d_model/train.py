@@ -115,6 +115,8 @@ class SyntheticStereo(IterableDataset):
         seed = self.seed * 100_000_000 + i
         h, w = self.height, self.width
         if self.scales == (1.0,):
+            # Crop-size scenes only: render straight at crop size and draw nothing else from the seed, so a
+            # recipe without scene_scales sees exactly the sample stream the first training stage saw.
             s = self._generator(h, w).sample(seed)
         else:
             rng = np.random.default_rng([seed, 7])
