@@ -134,7 +134,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     r = Recipe()
     for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
               "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
-              "continuous_samples", "full_range_every", "binary_only_steps", "uniform_planes", "init_from", "warmup_steps", "stop_at"):
+              "continuous_samples", "full_range_every", "binary_only_steps", "uniform_planes", "init_from", "warmup_steps", "stop_at",
+              "low_contrast"):
         v = getattr(a, k, None)
         if v is not None:
             setattr(r, k, v)
@@ -227,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--binary-only-steps", type=int, help="steps of phase 1 (binary BCE only)")
     s.add_argument("--scene-scales", help="comma-separated canvas scales (x crop) to render pairs at, e.g. 1,1.5,2")
     s.add_argument("--uniform-planes", type=float, help="fraction of planes per sample drawn uniformly over the range")
+    s.add_argument("--low-contrast", type=float, help="share of surfaces with their texture contrast cut to 5-40 %%")
     s.add_argument("--init-from", help="start from this checkpoint's weights (fresh optimizer and step count)")
     s.add_argument("--warmup-steps", type=int)
     s.add_argument("--stop-at", type=int, help="end at this step (the lr schedule still spans --steps)")

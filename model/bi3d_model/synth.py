@@ -218,6 +218,7 @@ class SceneGenerator:
         surfaces: tuple[int, int] = (4, 14),
         photometric: bool = True,
         natural_fraction: float = 0.5,
+        low_contrast: float = 0.0,
     ) -> None:
         self.height = height
         self.width = width
@@ -225,6 +226,8 @@ class SceneGenerator:
         self.surfaces = surfaces
         self.photometric = photometric
         self.natural_fraction = natural_fraction
+        # share of surfaces whose texture contrast is cut to 5-40 % (plain walls, boxes, painted panels)
+        self.low_contrast = low_contrast
 
     # -- scene -------------------------------------------------------------------------------------------
     def _disparity_level(self, rng: np.random.Generator, far: float, near: float) -> float:
@@ -280,6 +283,10 @@ class SceneGenerator:
         poly = np.stack([np.cos(angles), np.sin(angles), radius * rng.uniform(0.5, 1.0, m)], 1)
         axes = (radius * rng.uniform(0.5, 1.3), radius * rng.uniform(0.3, 1.0), rng.uniform(0, math.pi))
         tex, aff = self._texture(rng, float(rng.uniform(0.5, 2.0)))
+        if self.low_contrast and rng.random() < self.low_contrast:  # no draw at 0: older streams unchanged
+            alpha = float(math.exp(rng.uniform(math.log(0.05), math.log(0.4))))
+            mean = tex.mean(axis=(0, 1), keepdims=True)
+            tex = (mean + alpha * (tex - mean)).astype(np.float32)
         shade = (float(rng.uniform(0.7, 1.1)), float(rng.normal(0, 0.3 / size)), float(rng.normal(0, 0.3 / size)))
         return Surface(kind, cx, cy, radius, harmonics, poly, axes, c, a, b, q, tex, aff, shade)
 

@@ -73,6 +73,9 @@ class Recipe:
     # Fraction of the planes per sample drawn uniformly over [0, max] (the rest sit near the ground truth
     # of a random pixel): the far-from-every-match cases where false "closer" answers come from.
     uniform_planes: float = 0.25
+    # Share of surfaces whose texture contrast is cut to 5-40 % (SceneGenerator.low_contrast): plain walls
+    # and boxes, where a match far from the plane is ambiguous and the answer must come from context.
+    low_contrast: float = 0.0
     # Held-out synthetic scenes for checkpoint selection, rendered at this size (HxW).
     validation_size: tuple[int, int] = (192, 384)
     # Start a new run from this checkpoint's weights (architectures may differ by the wide SegNet cues,
@@ -97,18 +100,26 @@ class SyntheticStereo(IterableDataset):
     random crop-sized window is cut out; cutting the same columns from both views keeps the disparity."""
 
     def __init__(
-        self, height: int, width: int, max_disparity: float, seed: int, start: int = 0, scales: tuple[float, ...] = (1.0,)
+        self,
+        height: int,
+        width: int,
+        max_disparity: float,
+        seed: int,
+        start: int = 0,
+        scales: tuple[float, ...] = (1.0,),
+        low_contrast: float = 0.0,
     ) -> None:
         self.height, self.width = height, width
         self.max_disparity = max_disparity
         self.seed = seed
         self.start = start
         self.scales = tuple(scales)
+        self.low_contrast = low_contrast
         self._gens: dict[tuple[int, int], SceneGenerator] = {}
 
     def _generator(self, h: int, w: int) -> SceneGenerator:
         if (h, w) not in self._gens:
-            self._gens[(h, w)] = SceneGenerator(h, w, self.max_disparity)
+            self._gens[(h, w)] = SceneGenerator(h, w, self.max_disparity, low_contrast=self.low_contrast)
         return self._gens[(h, w)]
 
     def pair(self, i: int) -> dict[str, np.ndarray]:
@@ -489,7 +500,8 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         stages.append({"from_step": 0, "init_from": str(recipe.init_from), "recipe": recipe.to_dict()})
     (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
     data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch,
-                           scales=recipe.scene_scales)
+                           scales=recipe.scene_scales,
+                           low_contrast=recipe.low_contrast)
     loader = DataLoader(
         data,
         batch_size=recipe.batch,

@@ -54,3 +54,22 @@ def test_seeded_and_ranged():
     assert np.percentile(disp, 10) < 10 and disp.max() > 100  # both far and near content
     left = a["left"]
     assert left.dtype == np.float32 and left.shape == (96, 192, 3) and 0 <= left.min() and left.max() <= 1
+
+
+def _local_contrast(img: np.ndarray) -> float:
+    """Median absolute difference between horizontal neighbours: how much texture a matcher has to go on."""
+    return float(np.median(np.abs(np.diff(img.mean(-1), axis=1))))
+
+
+def test_low_contrast_surfaces_flatten_texture_and_keep_geometry():
+    plain = SceneGenerator(96, 192, 192.0, photometric=False)
+    flat = SceneGenerator(96, 192, 192.0, photometric=False, low_contrast=1.0)
+    lower = 0
+    for seed in range(8):
+        a, b = plain.sample(seed), flat.sample(seed)
+        # every surface's texture contrast cut to 5-40 %: far less texture, still a true second view
+        lower += _local_contrast(b["left"]) < 0.6 * _local_contrast(a["left"])
+        warped = _warp_right_to_left(b["right"], b["disparity"])
+        vis = _interior(occlusion_mask(b["disparity"], b["disparity_right"]))
+        assert np.median(np.abs(warped - b["left"]).mean(-1)[vis]) < 0.01
+    assert lower >= 7, lower
