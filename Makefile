@@ -77,14 +77,21 @@ load-bench: $(ORT_LIB)
 ## Stage 2: crops cut from scenes rendered up to 2.5x the crop (surfaces as large as full-resolution
 ## frames show them), half the planes far from the ground truth, checkpoint picked on larger held-out
 ## scenes; stopped at step 3,200 (best 3,000).
-## Stage 3 (config small): the wide matching cues added at zero weight, fine-tuned from stage 2's best.
+## Stage 3 (config small): the wide matching cues added at zero weight, fine-tuned from stage 2's best;
+## stopped at step 800, then resumed on a longer schedule for 100 steps (stopped at 900).
+## Stage 4: the same run resumed with 30 % of the surfaces low-contrast (plain walls, boxes).
+DATA3 = --scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16 \
+	--binary-only-steps 0 --lr 4e-4 --warmup-steps 100
 STAGE2 = --steps 4200 --stop-at 3200 --scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16
-STAGE3 = --init-from runs/small-synth/best.pt --steps 1200 --stop-at 800 --binary-only-steps 0 --lr 4e-4 --warmup-steps 100 \
-	--scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16
+STAGE3 = --init-from runs/small-synth/best.pt --steps 1200 --stop-at 800 $(DATA3)
+STAGE3B = --resume --steps 1600 --stop-at 900 $(DATA3)
+STAGE4 = --resume --steps 1900 --low-contrast 0.3 $(DATA3)
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume $(STAGE2)
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3)
+	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3B)
+	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE4)
 	$(PY) -m bi3d_model export --weights runs/small-wide/best.pt --out $(MODEL) --name bi3d-small-synth
 	$(MAKE) eval-default
 
