@@ -481,7 +481,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     stages: list[dict[str, Any]] = []
     last = out / "last.pt"
     if resume and last.exists():
-        ck = torch.load(last, map_location="cpu", weights_only=False)
+        ck = read_checkpoint(last)
         model.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
