@@ -80,9 +80,9 @@ load-bench: $(ORT_LIB)
 ## Stage 3 (config small): the wide matching cues added at zero weight, fine-tuned from stage 2's best;
 ## stopped at step 800, then resumed on a longer schedule for 100 steps (stopped at 900).
 ## Stage 4: the same run resumed with 30 % of the surfaces low-contrast (plain walls, boxes).
-DATA3 = --scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16 \
-	--binary-only-steps 0 --lr 4e-4 --warmup-steps 100
-STAGE2 = --steps 4200 --stop-at 3200 --scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16
+DATA2 = --scene-scales 1,1.5,2,2.5 --uniform-planes 0.5 --validation-size 288x480 --validation-scenes 16
+DATA3 = $(DATA2) --binary-only-steps 0 --lr 4e-4 --warmup-steps 100
+STAGE2 = --steps 4200 --stop-at 3200 $(DATA2)
 STAGE3 = --init-from runs/small-synth/best.pt --steps 1200 --stop-at 800 $(DATA3)
 STAGE3B = --resume --steps 1600 --stop-at 900 $(DATA3)
 STAGE4 = --resume --steps 1900 --low-contrast 0.3 $(DATA3)
