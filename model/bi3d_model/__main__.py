@@ -53,6 +53,19 @@ def cmd_export(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_upgrade(a: argparse.Namespace) -> int:
+    from .export import upgrade_bundle
+
+    try:
+        m = upgrade_bundle(a.bundle, a.out or a.bundle)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"bundle": a.out or a.bundle, "format_version": m["format_version"],
+                      "trunks": m["trunks"]}, indent=2))
+    return 0
+
+
 def cmd_convert(a: argparse.Namespace) -> int:
     from .config import get_config
     from .convert import ConversionError, convert
@@ -177,6 +190,11 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--description")
     s.add_argument("--licence")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("upgrade", help="format-1 bundle -> format 2 (matching cost once per pair), same weights")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--out", help="default: upgrade in place")
+    s.set_defaults(func=cmd_upgrade)
 
     s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")
     s.add_argument("--binary")

@@ -20,7 +20,7 @@ import torch
 from .bi3d import Bi3DBinary, Bi3DContinuous, Bi3DJoint, count_parameters
 from .config import ModelConfig
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
-from .serving import FeatNetGraph, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+from .serving import FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
 
 OPSET = 17
 
@@ -109,6 +109,54 @@ def _export(
     return info
 
 
+def _append_pair_cost(featnet_path: Path, cost: PairCostGraph, c: int, h: int, w: int) -> dict:
+    """Append the per-pair matching cost to an exported FeatNet graph: the features stay outputs and
+    `pair_cost` [R, D, h, w] joins them, so one FeatNet run per pair produces everything SegNet needs of
+    the pair. Works on any FeatNet graph (also one taken from an existing bundle, see `upgrade_bundle`)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cost_path = Path(tmp) / "pair_cost.onnx"
+        axes = {"left_features": {0: "R", 2: "h", 3: "w"}, "right_features": {0: "R", 2: "h", 3: "w"}, "pair_cost": {0: "R", 2: "h", 3: "w"}}
+        _export(cost, (torch.randn(2, c, h, w), torch.randn(2, c, h, w)), cost_path, ["left_features", "right_features"], ["pair_cost"], axes, fixed={"pair_cost": {1: cost.d_hi - cost.d_lo + 1}})
+        cost_model = onnx.compose.add_prefix(onnx.load(str(cost_path)), "pair_cost/", rename_inputs=False, rename_outputs=False)
+    feat_model = onnx.load(str(featnet_path))
+    outputs = [o.name for o in feat_model.graph.output] + ["pair_cost"]
+    merged = onnx.compose.merge_models(
+        feat_model, cost_model, io_map=[("left_features", "left_features"), ("right_features", "right_features")], outputs=outputs
+    )
+    onnx.checker.check_model(merged)
+    onnx.save(merged, str(featnet_path))
+    info = _io(merged)
+    info["file"] = featnet_path.name
+    info["sha256"] = hashlib.sha256(featnet_path.read_bytes()).hexdigest()
+    info["bytes"] = featnet_path.stat().st_size
+    return info
+
+
+def _export_segnet(graph: SegNetGraph, path: Path, c: int, h: int, w: int) -> dict:
+    """Export a SegNet graph (with its `pair_cost` input when it gathers the cues from it)."""
+    feats, rfeats = torch.randn(2, c, h, w), torch.randn(2, c, h, w)
+    planes = torch.tensor([0, 1, 1], dtype=torch.int64), torch.tensor([0, 5, graph.max_shift], dtype=torch.int64)
+    args: tuple = (feats, rfeats, *planes)
+    names = ["left_features", "right_features", "plane_request", "plane_shift"]
+    if graph.uses_cost:
+        with torch.no_grad():
+            args = args + (matching_cost(feats, rfeats, graph.d_lo, graph.d_hi),)
+        names.append("pair_cost")
+    axes = {
+        "left_features": {0: "R", 2: "h", 3: "w"},
+        "right_features": {0: "R", 2: "h", 3: "w"},
+        "plane_request": {0: "P"},
+        "plane_shift": {0: "P"},
+        "pair_cost": {0: "R", 2: "h", 3: "w"},
+        "logits": {0: "P", 2: "h", 3: "w"},
+    }
+    info = _export(graph, args, path, names, ["logits"], axes)
+    info["stage"] = "segnet"
+    return info
+
+
 def _example(cfg: ModelConfig) -> tuple[int, int]:
     """Smallest legal image size: export traces here and tests check other sizes."""
     m = cfg.min_input_size
@@ -127,7 +175,8 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
     c = cfg.feat_channels
     img = torch.randn(1, 3, hh, ww)
     graphs: dict[str, dict] = {}
-    trunks: dict[str, dict[str, str]] = {}
+    trunks: dict[str, dict[str, Any]] = {}
+    trunk_pair: dict[str, list[str]] = {}
     shared = spec.shared_trunk
 
     def trunk(kind: str, featnet, featnethr, segnet) -> None:
@@ -146,25 +195,17 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
                 FeatNetGraph(featnet, featnethr), (img, img.clone()), out / f"{fname}.onnx", ["left", "right"], outs, axes
             )
             graphs[fname]["stage"] = "featnet"
-            feats = torch.randn(2, c, h, w)
-            planes = torch.tensor([0, 1, 1], dtype=torch.int64), torch.tensor([0, 5, cfg.max_shift], dtype=torch.int64)
-            axes = {
-                "left_features": {0: "R", 2: "h", 3: "w"},
-                "right_features": {0: "R", 2: "h", 3: "w"},
-                "plane_request": {0: "P"},
-                "plane_shift": {0: "P"},
-                "logits": {0: "P", 2: "h", 3: "w"},
-            }
-            graphs[sname] = _export(
-                SegNetGraph(segnet, cfg.max_shift),
-                (feats, torch.randn(2, c, h, w), *planes),
-                out / f"{sname}.onnx",
-                ["left_features", "right_features", "plane_request", "plane_shift"],
-                ["logits"],
-                axes,
-            )
-            graphs[sname]["stage"] = "segnet"
+            seg_graph = SegNetGraph(segnet, cfg.max_shift)
+            pair = ["pair_cost"] if seg_graph.uses_cost else []
+            if pair:
+                graphs[fname] = _append_pair_cost(out / f"{fname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
+                graphs[fname]["stage"] = "featnet"
+            graphs[sname] = _export_segnet(seg_graph, out / f"{sname}.onnx", c, h, w)
+            trunk_pair[fname] = pair
         trunks[kind] = {"featnet": fname, "segnet": sname}
+        if trunk_pair[fname]:
+            # FeatNet outputs that SegNet takes per request, beside the features (bundle format 2)
+            trunks[kind]["pair_inputs"] = trunk_pair[fname]
 
     heads: dict[str, dict[str, Any]] = {}
     modes: list[str] = []
@@ -297,3 +338,56 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
         manifest["provenance"]["seed"] = seed_note
     write_manifest(out, manifest)
     return manifest
+
+
+def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
+    """A format-1 bundle of a config with matching cues -> format 2 with the same weights: SegNet's
+    weights are read back from its ONNX initializers (SegNet has no batch norm, so they are the module's
+    parameters exactly), its graph is exported anew to gather the cues from the per-pair cost, and the
+    existing FeatNet graph gets the cost appended. SegRefine and RegNet are copied as they are. For
+    bundles whose PyTorch checkpoint is not at hand (the shipped one); outputs equal the old bundle's
+    within float rounding (tests/test_export.py)."""
+    import shutil
+
+    from onnx import numpy_helper
+
+    from .segnet import SegNet2D
+
+    src, out = Path(src), Path(out_dir)
+    m = read_manifest(src)
+    if m["format_version"] != 1:
+        raise ValueError(f"{src}: format_version {m['format_version']}: only format 1 bundles need upgrading")
+    cfg = ModelConfig.from_dict(m["architecture"]["config"])
+    if not cfg.segnet_correlation:
+        raise ValueError(f"{src}: config {cfg.name!r} has no matching cues; format 1 serves it as it is")
+    out.mkdir(parents=True, exist_ok=True)
+    if out.resolve() != src.resolve():
+        for g in m["graphs"].values():
+            shutil.copyfile(src / g["file"], out / g["file"])
+    s, c = cfg.feature_stride, cfg.feat_channels
+    hh, ww = _example(cfg)
+    h, w = hh // s, ww // s
+    done: set[str] = set()
+    for kind, t in m["trunks"].items():
+        if t["segnet"] in done:
+            t["pair_inputs"] = ["pair_cost"]
+            continue
+        seg_file = out / m["graphs"][t["segnet"]]["file"]
+        init = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in onnx.load(str(seg_file)).graph.initializer}
+        segnet = SegNet2D(cfg)
+        state = {k[len("segnet."):]: v for k, v in init.items() if k.startswith("segnet.")}
+        segnet.load_state_dict(state, strict=True)
+        segnet.eval()
+        graph = SegNetGraph(segnet, cfg.max_shift)
+        cost = PairCostGraph(segnet, cfg.max_shift)
+        feat_spec = _append_pair_cost(out / m["graphs"][t["featnet"]]["file"], cost, c, h, w)
+        feat_spec["stage"] = "featnet"
+        m["graphs"][t["featnet"]] = feat_spec
+        seg_spec = _export_segnet(graph, seg_file, c, h, w)
+        m["graphs"][t["segnet"]] = seg_spec
+        t["pair_inputs"] = ["pair_cost"]
+        done.add(t["segnet"])
+    m["format_version"] = FORMAT_VERSION
+    m["provenance"]["upgraded"] = f"format 1 -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}): matching cost once per pair, same weights"
+    write_manifest(out, m)
+    return m

@@ -8,7 +8,10 @@ from pathlib import Path
 from typing import Any
 
 FORMAT = "bi3d-bundle"
-FORMAT_VERSION = 1
+# 2: a trunk may list `pair_inputs`, FeatNet outputs that SegNet takes per request (the per-pair
+# matching cost); a reader of 2 reads 1 too.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def write_manifest(bundle_dir: str | os.PathLike, manifest: dict[str, Any]) -> None:
@@ -20,6 +23,6 @@ def read_manifest(bundle_dir: str | os.PathLike) -> dict[str, Any]:
     m = json.loads((Path(bundle_dir) / "manifest.json").read_text())
     if m.get("format") != FORMAT:
         raise ValueError(f"{bundle_dir}: not a {FORMAT} (format={m.get('format')!r})")
-    if m.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{bundle_dir}: format_version {m.get('format_version')} is not {FORMAT_VERSION}")
+    if m.get("format_version") not in READABLE_VERSIONS:
+        raise ValueError(f"{bundle_dir}: format_version {m.get('format_version')} is not one of {READABLE_VERSIONS}")
     return m

@@ -144,6 +144,8 @@ class Bundle:
             "plane_request": np.zeros(len(shifts), np.int64),
             "plane_shift": np.asarray(shifts, np.int64),
         }
+        for name in self.manifest["trunks"][trunk].get("pair_inputs", []):
+            feeds[name] = feats[name]
         return self._run(g, feeds)[0]
 
     def binary_confidence(self, p: Prepared, planes: list[int], timings: dict[str, float] | None = None) -> np.ndarray:

@@ -92,6 +92,47 @@ class SegNet2D(nn.Module):
                     cues.append(best)
         return torch.cat(cues, 1)
 
+    # -- the same cues from a per-pair matching cost (serving) -------------------------------------------
+    def cue_offsets(self) -> tuple[list[int], list[tuple[int, int]]]:
+        """Residual offsets o (columns) of every cosine cue, in the order `matching_cues` computes them:
+        the local -K..K first, then each wide band's sampled offsets (closer side first). With the band
+        groups as (start, end) index ranges into that list, whose maximum is the band's cue."""
+        k = self.correlation
+        offsets = list(range(-k, k + 1))
+        groups: list[tuple[int, int]] = []
+        for sign in (-1, 1):
+            for lo, hi in zip(self.wide_bands[:-1], self.wide_bands[1:]):
+                step = max(1, lo // 8)
+                start = len(offsets)
+                offsets += [sign * o for o in range(lo + step, hi + 1, step)]
+                groups.append((start, len(offsets)))
+        return offsets, groups
+
+    def cost_range(self, max_shift: int) -> tuple[int, int]:
+        """Disparities (feature columns) d_lo..d_hi the per-pair cost must hold so that every plane shift
+        0..max_shift finds each cue offset: d = shift - o."""
+        offsets, _ = self.cue_offsets()
+        return -max(offsets), max_shift - min(offsets)
+
+    def cues_from_cost(self, x: torch.Tensor, cosine: torch.Tensor) -> torch.Tensor:
+        """The canvas [P, 2C, h, W] and the gathered cosine cues [P, len(cue_offsets), h, W] (zero where a
+        column has no match) -> the same [P, cue channels, h, W] that `matching_cues(x)` computes."""
+        c = self.feat_channels
+        k = self.correlation
+        left, right = x[:, :c], x[:, c:]
+        eps = 1e-6
+        diff = (left - right).abs().mean(1, keepdim=True)
+        scale = left.abs().mean(1, keepdim=True) + right.abs().mean(1, keepdim=True) + eps
+        cues = [cosine[:, : 2 * k + 1], diff / scale]
+        _, groups = self.cue_offsets()
+        for a, b in groups:
+            cues.append(cosine[:, a:b].amax(1, keepdim=True))
+        return torch.cat(cues, 1)
+
+    def forward_cues(self, x: torch.Tensor, cues: torch.Tensor) -> torch.Tensor:
+        """The network on a canvas whose matching cues were computed elsewhere (`cues_from_cost`)."""
+        return self._unet(torch.cat([x, cues], 1))
+
     def adapt_state_dict(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """A SegNet state dict trained without the wide cues -> one for this module: the input convolutions
         (conv1 and the canvas skip of deconv1_1) get zero weights for the new channels, so the network
@@ -115,6 +156,9 @@ class SegNet2D(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.correlation:
             x = torch.cat([x, self.matching_cues(x)], 1)
+        return self._unet(x)
+
+    def _unet(self, x: torch.Tensor) -> torch.Tensor:
         c1 = self.conv1_1(self.conv1(x))
         c2 = self.conv2_1(self.conv2(c1))
         c3 = self.conv3_1(self.conv3(c2))

@@ -66,16 +66,84 @@ def plane_sweep_canvas(
     return torch.cat([left, shifted], 1)
 
 
+COST_BLOCK = 32  # feature columns per matrix product in `matching_cost`; feature widths are multiples of 32
+
+
+def matching_cost(left_features: torch.Tensor, right_features: torch.Tensor, d_lo: int, d_hi: int) -> torch.Tensor:
+    """Per-pair matching cost [R, D, h, w], D = d_hi - d_lo + 1: channel j is the cosine similarity of left
+    feature column x with right feature column x - d at d = d_hi - j (0 where x - d is outside the image).
+
+    One batched matrix product per block of COST_BLOCK left columns against the right columns any of them
+    can meet (compute-bound, unlike D sliced products), with only contiguous copies around it: the
+    overlapping right windows are concatenated block slices, and the diagonals d come out of the products
+    by the skew of a reshape (row x of a [B, win] block read with stride win + 1).
+    """
+    eps = 1e-6
+    r, c, h, w = left_features.shape
+    nd = d_hi - d_lo + 1
+    b = COST_BLOCK
+    nb = w // b
+    win = b + nd - 1
+    spans = -(-win // b)  # blocks one window spans
+    ln = left_features / (left_features.norm(dim=1, keepdim=True) + eps)
+    rn = right_features / (right_features.norm(dim=1, keepdim=True) + eps)
+    # padded column p = x - d + d_hi: left block k (columns kB..kB+B-1) meets padded columns kB..kB+win-1;
+    # channels last, so a window is a run of whole [B, C] blocks
+    rp = F.pad(rn, (d_hi, spans * b - win - d_lo)).permute(0, 2, 3, 1)  # [R, h, (nb + spans - 1) B, C]
+    rb = rp.reshape(r, h, -1, b, c)
+    windows = torch.cat([rb[:, :, k : k + nb] for k in range(spans)], 3)  # [R, h, nb, spans B, C]
+    if spans * b != win:
+        windows = windows[:, :, :, :win]
+    # one zero row after each left block: the products [B + 1, win] then hold the B x (win + 1) that the
+    # skew below reads without a pad
+    lb = F.pad(ln.reshape(r, c, h, nb, b).permute(0, 2, 3, 4, 1), (0, 0, 0, 1))  # [R, h, nb, B + 1, C]
+    prod = torch.matmul(lb, windows.transpose(3, 4))  # [R, h, nb, B + 1, win]: x against p
+    # [x, p] with p = x + j, j = d_hi - d: flat x * win + x + j = x * (win + 1) + j
+    flat = prod.reshape(r, h, nb, (b + 1) * win)[..., : b * (win + 1)]
+    diag = flat.reshape(r, h, nb, b, win + 1)[..., :nd]  # [R, h, nb, B, D], j = d_hi - d
+    return diag.permute(0, 4, 1, 2, 3).reshape(r, nd, h, w)
+
+
+class PairCostGraph(nn.Module):
+    """(left_features, right_features) -> pair_cost [R, D, h, w]: what SegNet's matching cues need of a
+    pair, computed once per pair. Merged into the FeatNet graph at export."""
+
+    def __init__(self, segnet: SegNet2D, max_shift: int) -> None:
+        super().__init__()
+        self.d_lo, self.d_hi = segnet.cost_range(max_shift)
+
+    def forward(self, left_features, right_features):
+        return matching_cost(left_features, right_features, self.d_lo, self.d_hi)
+
+
 class SegNetGraph(nn.Module):
+    """Planes of many requests in one run. With matching cues the cosine cues are gathered from the
+    request's `pair_cost` (one Gather per run) instead of being recomputed for every plane."""
+
     def __init__(self, segnet: SegNet2D, max_shift: int) -> None:
         super().__init__()
         self.segnet = segnet
         self.max_shift = max_shift
+        self.uses_cost = bool(segnet.correlation)
+        if self.uses_cost:
+            self.d_lo, self.d_hi = segnet.cost_range(max_shift)
+            offsets, _ = segnet.cue_offsets()
+            self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
 
-    def forward(self, left_features, right_features, plane_request, plane_shift):
+    def forward(self, left_features, right_features, plane_request, plane_shift, pair_cost=None):
         w = left_features.shape[3]
         canvas = plane_sweep_canvas(left_features, right_features, plane_request, plane_shift, self.max_shift)
-        return self.segnet(canvas)[..., :w]
+        if not self.uses_cost:
+            return self.segnet(canvas)[..., :w]
+        nd = self.d_hi - self.d_lo + 1
+        _, _, h, _ = pair_cost.shape
+        shift = plane_shift.clamp(0, self.max_shift)
+        # cue o of plane p is pair_cost[request p, d = shift p - o], at channel d_hi - d
+        index = plane_request.unsqueeze(1) * nd + (self.d_hi - shift.unsqueeze(1) + self.offsets.unsqueeze(0))
+        cosine = pair_cost.reshape(-1, h, w).index_select(0, index.reshape(-1)).reshape(index.shape[0], -1, h, w)
+        cosine = F.pad(cosine, (0, self.max_shift))  # canvas columns beyond the left image: no match
+        cues = self.segnet.cues_from_cost(canvas, cosine)
+        return self.segnet.forward_cues(canvas, cues)[..., :w]
 
 
 class SegRefineGraph(nn.Module):

@@ -6,7 +6,16 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from bi3d_model.serving import FeatNetGraph, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+from bi3d_model.export import BundleSpec, export_bundle
+from bi3d_model.serving import (
+    FeatNetGraph,
+    PairCostGraph,
+    RegNet2DGraph,
+    RegNet3DGraph,
+    SegNetGraph,
+    SegRefineGraph,
+    matching_cost,
+)
 
 TOL = 1e-4
 
@@ -29,10 +38,15 @@ def test_manifest_describes_graphs(small_bundle):
     assert m["modes"] == ["binary", "quantized", "selective", "full"]
     assert m["input"]["pad"]["multiple"] == 96
     assert m["feature_stride"] == 3 and m["max_disparity"] == 192
+    assert m["format_version"] == 2
     seg = m["graphs"]["segnet"]
-    assert [i["name"] for i in seg["inputs"]] == ["left_features", "right_features", "plane_request", "plane_shift"]
+    assert [i["name"] for i in seg["inputs"]] == ["left_features", "right_features", "plane_request", "plane_shift", "pair_cost"]
     assert seg["inputs"][2]["dtype"] == "int64" and seg["inputs"][2]["shape"] == ["P"]
-    assert [o["name"] for o in m["graphs"]["featnet"]["outputs"]] == ["left_features", "right_features", "left_guide"]
+    outs = m["graphs"]["featnet"]["outputs"]
+    assert [o["name"] for o in outs] == ["left_features", "right_features", "left_guide", "pair_cost"]
+    # the matching cost holds every disparity a plane 0..64 meets at the cue offsets -64..64 columns
+    assert outs[3]["shape"] == ["R", 193, "h", "w"]
+    assert m["trunks"]["binary"]["pair_inputs"] == ["pair_cost"] == m["trunks"]["continuous"]["pair_inputs"]
     assert m["graphs"]["regnet"]["outputs"][0]["shape"] == ["R", 1, "H", "W"]
     for g in m["graphs"].values():
         assert (small_bundle / g["file"]).exists()
@@ -46,6 +60,25 @@ def test_featnet_graph_matches_torch(small_bundle, small_model):
     got = _session(small_bundle / "featnet.onnx").run(None, {"left": left.numpy(), "right": right.numpy()})
     for n, g, w in zip(("left_features", "right_features", "left_guide"), got, want):
         _check(f"featnet.{n}", g, w.detach().numpy())
+    with torch.no_grad():
+        cost = PairCostGraph(small_model.segnet, small_model.cfg.max_shift)(want[0], want[1]).numpy()
+    _check("featnet.pair_cost", got[3], cost)
+
+
+def test_matching_cost_is_the_cosine_at_every_disparity():
+    torch.manual_seed(8)
+    lf, rf = torch.randn(2, 6, 3, 64), torch.randn(2, 6, 3, 64)
+    d_lo, d_hi = -5, 40
+    got = matching_cost(lf, rf, d_lo, d_hi)
+    assert got.shape == (2, d_hi - d_lo + 1, 3, 64)
+    ln = lf / (lf.norm(dim=1, keepdim=True) + 1e-6)
+    rn = rf / (rf.norm(dim=1, keepdim=True) + 1e-6)
+    for j in range(d_hi - d_lo + 1):
+        d = d_hi - j
+        want = torch.zeros(2, 3, 64)
+        for x in range(max(0, d), min(64, 64 + d)):
+            want[..., x] = (ln[..., x] * rn[..., x - d]).sum(1)
+        _check(f"cost d={d}", got[:, j].numpy(), want.numpy(), 1e-5)
 
 
 def test_segnet_graph_matches_torch_and_reference_canvas(small_bundle, small_model):
@@ -56,18 +89,72 @@ def test_segnet_graph_matches_torch_and_reference_canvas(small_bundle, small_mod
     req = torch.tensor([0, 1, 1, 0, 1])
     shift = torch.tensor([0, 3, 64, 17, 40])
     with torch.no_grad():
-        want = SegNetGraph(small_model.segnet, 64)(lf, rf, req, shift).numpy()
         # the in-graph shift must equal the reference canvas of each request/plane
         ref = []
         for r, s in zip(req.tolist(), shift.tolist()):
             psv = compute_cost_volume(lf[r : r + 1], rf[r : r + 1], [s], 64)[:, 0]
             ref.append(small_model.segnet(psv)[..., :128].numpy())
         ref = np.concatenate(ref)
-    got = _session(small_bundle / "segnet.onnx").run(
-        None, {"left_features": lf.numpy(), "right_features": rf.numpy(), "plane_request": req.numpy(), "plane_shift": shift.numpy()}
-    )[0]
+        cost = PairCostGraph(small_model.segnet, 64)(lf, rf)
+        want = SegNetGraph(small_model.segnet, 64)(lf, rf, req, shift, cost).numpy()
+    feeds = {"left_features": lf.numpy(), "right_features": rf.numpy(), "plane_request": req.numpy(), "plane_shift": shift.numpy()}
+    got = _session(small_bundle / "segnet.onnx").run(None, {**feeds, "pair_cost": cost.numpy()})[0]
     _check("segnet.logits vs torch", got, want)
+    # the cues gathered from the per-pair cost equal SegNet's own per-plane cues on the reference canvas
     _check("segnet.logits vs reference canvas", got, ref)
+
+
+def test_upgraded_format1_bundle_serves_the_same_numbers(tmp_path, small_model):
+    """A format-1 bundle (cues computed per plane inside SegNet) upgraded to format 2 without its torch
+    weights gives the same logits, from the same FeatNet graph plus the appended cost."""
+    from bi3d_model.export import _export, read_manifest, upgrade_bundle, write_manifest
+    from bi3d_model.pipeline import Bundle
+
+    old = tmp_path / "v1"
+    export_bundle(BundleSpec.from_joint(small_model, "v1", "random", "n/a"), old)
+    # make it format 1: the FeatNet graph without the cost, SegNet computing its cues per plane
+    m = read_manifest(old)
+    featnet = FeatNetGraph(small_model.featnet, small_model.featnethr)
+    img = torch.randn(1, 3, 192, 288)
+    axes = {k: {0: "R", 2: "H", 3: "W"} for k in ("left", "right", "left_guide")}
+    axes.update({k: {0: "R", 2: "h", 3: "w"} for k in ("left_features", "right_features")})
+    m["graphs"]["featnet"].update(_export(featnet, (img, img), old / "featnet.onnx", ["left", "right"], ["left_features", "right_features", "left_guide"], axes))
+    legacy = _LegacySegNet(small_model.segnet)
+    f = torch.randn(2, 16, 64, 96)
+    planes = torch.tensor([0, 1, 1]), torch.tensor([0, 5, 64])
+    axes = {"left_features": {0: "R", 2: "h", 3: "w"}, "right_features": {0: "R", 2: "h", 3: "w"}, "plane_request": {0: "P"}, "plane_shift": {0: "P"}, "logits": {0: "P", 2: "h", 3: "w"}}
+    m["graphs"]["segnet"].update(_export(legacy, (f, f.clone(), *planes), old / "segnet.onnx", ["left_features", "right_features", "plane_request", "plane_shift"], ["logits"], axes))
+    for t in m["trunks"].values():
+        t.pop("pair_inputs")
+    m["format_version"] = 1
+    write_manifest(old, m)
+
+    new = tmp_path / "v2"
+    upgraded = upgrade_bundle(old, new)
+    assert upgraded["format_version"] == 2 and upgraded["trunks"]["binary"]["pair_inputs"] == ["pair_cost"]
+    a, b = Bundle(old), Bundle(new)
+    rng = np.random.default_rng(9)
+    left = rng.random((200, 300, 3), dtype=np.float32)
+    right = np.roll(left, -12, axis=1)
+    pa, pb = a.prepare(left, right), b.prepare(left, right)
+    fa, fb = a.features("binary", pa), b.features("binary", pb)
+    shifts = [0, 4, 17, 64]
+    _check("upgraded logits", b.plane_logits("binary", fb, shifts), a.plane_logits("binary", fa, shifts))
+    _check("upgraded quantized confidence", b.binary_confidence(pb, [3, 12, 51]), a.binary_confidence(pa, [3, 12, 51]))
+
+
+class _LegacySegNet(torch.nn.Module):
+    """The format-1 SegNet graph: canvas in the graph and every cue recomputed for each plane."""
+
+    def __init__(self, segnet) -> None:
+        super().__init__()
+        self.segnet = segnet
+
+    def forward(self, left_features, right_features, plane_request, plane_shift):
+        from bi3d_model.serving import plane_sweep_canvas
+
+        w = left_features.shape[3]
+        return self.segnet(plane_sweep_canvas(left_features, right_features, plane_request, plane_shift, 64))[..., :w]
 
 
 def test_segrefine_graph_matches_torch(small_bundle, small_model):

@@ -11,7 +11,9 @@ use serde::Deserialize;
 use super::EngineError;
 
 pub const FORMAT: &str = "bi3d-bundle";
-pub const FORMAT_VERSION: u32 = 1;
+/// The newest bundle format this server reads; it reads every version from 1 up to it.
+/// 2: a trunk may list `pair_inputs`, FeatNet outputs that SegNet takes per pair (the matching cost).
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct Manifest {
@@ -83,6 +85,9 @@ impl GraphSpec {
 pub struct TrunkSpec {
     pub featnet: String,
     pub segnet: String,
+    /// FeatNet outputs `[R, C, h, w]` that SegNet also takes, computed once per pair (format 2).
+    #[serde(default)]
+    pub pair_inputs: Vec<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -152,11 +157,11 @@ impl Bundle {
                 format!("format is {:?}, expected {FORMAT:?}", m.format),
             ));
         }
-        if m.format_version != FORMAT_VERSION {
+        if !(1..=FORMAT_VERSION).contains(&m.format_version) {
             return Err(bad(
                 d,
                 format!(
-                    "format_version {} is not supported (this server reads {FORMAT_VERSION})",
+                    "format_version {} is not supported (this server reads 1 to {FORMAT_VERSION})",
                     m.format_version
                 ),
             ));
@@ -239,6 +244,21 @@ impl Bundle {
                 ],
                 &["logits"],
             )?;
+            if !t.pair_inputs.is_empty() && m.format_version < 2 {
+                return Err(bad(d, format!("trunk {tname}: pair_inputs need format_version 2")));
+            }
+            for name in &t.pair_inputs {
+                need(f, &t.featnet, &[], &[name])?;
+                need(s, &t.segnet, &[name], &[])?;
+                let spec = f.outputs.iter().find(|o| &o.name == name).expect("checked");
+                let fixed = spec.shape.get(1).and_then(|v| v.as_u64()).is_some_and(|c| c > 0);
+                if spec.shape.len() != 4 || !fixed {
+                    return Err(bad(
+                        d,
+                        format!("graph {}: pair input {name} must be [R, C, h, w] with a fixed C, manifest says {:?}", t.featnet, spec.shape),
+                    ));
+                }
+            }
         }
         if let Some(h) = &m.heads.binary {
             let t = m
@@ -301,6 +321,17 @@ impl Bundle {
             binary: self.manifest.heads.binary.as_ref().map(HeadSpec::rules),
             continuous: self.manifest.heads.continuous.as_ref().map(HeadSpec::rules),
         }
+    }
+
+    /// Channels of a per-pair FeatNet output (validated at load: `[R, C, h, w]` with a fixed C).
+    pub fn pair_channels(&self, featnet: &str, name: &str) -> usize {
+        self.manifest.graphs[featnet]
+            .outputs
+            .iter()
+            .find(|o| o.name == name)
+            .and_then(|o| o.shape.get(1))
+            .and_then(|v| v.as_u64())
+            .unwrap_or(0) as usize
     }
 
     pub fn graph_path(&self, name: &str) -> PathBuf {

@@ -114,6 +114,24 @@ impl Engine {
                     .map(|v| v as usize)
             })
             .collect();
+        let pair_outputs: Vec<Vec<(String, usize)>> = featnet_graphs
+            .iter()
+            .map(|g| {
+                let names = m
+                    .trunks
+                    .values()
+                    .find(|t| &t.featnet == g)
+                    .map(|t| t.pair_inputs.clone())
+                    .unwrap_or_default();
+                names
+                    .into_iter()
+                    .map(|name| {
+                        let c = bundle.pair_channels(g, &name);
+                        (name, c)
+                    })
+                    .collect()
+            })
+            .collect();
         let n = batching.sessions_per_stage;
         let mut feat_runners = Vec::new();
         let mut seg_runners = Vec::new();
@@ -132,6 +150,7 @@ impl Engine {
                 stride,
                 channels,
                 guide_channels: guide_channels.clone(),
+                pair_outputs: pair_outputs.clone(),
             });
             let mut ss = Vec::new();
             let mut rs = Vec::new();

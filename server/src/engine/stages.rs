@@ -37,6 +37,17 @@ pub struct Features {
     pub right: Vec<f32>,
     /// `[G, H, W]` guide features for SegRefine, when the trunk feeds the binary head.
     pub guide: Option<(usize, Vec<f32>)>,
+    /// Per-pair tensors SegNet takes besides the features (the trunk's `pair_inputs`, e.g. the
+    /// matching cost), computed once per pair by FeatNet.
+    pub pair: Vec<PairInput>,
+}
+
+/// One per-pair FeatNet output that SegNet consumes, `[channels, h, w]`.
+#[derive(Debug)]
+pub struct PairInput {
+    pub name: String,
+    pub channels: usize,
+    pub data: Vec<f32>,
 }
 
 type Reply<T> = oneshot::Sender<Result<(T, JobTiming), StageError>>;
@@ -152,6 +163,8 @@ pub struct FeatRunner {
     pub stride: usize,
     pub channels: usize,
     pub guide_channels: Vec<Option<usize>>,
+    /// Per graph: the outputs SegNet takes per pair, with their channel counts.
+    pub pair_outputs: Vec<Vec<(String, usize)>>,
 }
 
 impl FeatRunner {
@@ -199,11 +212,22 @@ impl FeatRunner {
                 .collect(),
             None => vec![None; r],
         };
+        let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
+        for (name, pc) in &self.pair_outputs[graph] {
+            for (slot, data) in pairs.iter_mut().zip(extract(name, pc * h * w)?) {
+                slot.push(PairInput {
+                    name: name.clone(),
+                    channels: *pc,
+                    data,
+                });
+            }
+        }
         Ok(lf
             .into_iter()
             .zip(rf)
             .zip(guides)
-            .map(|((left, right), guide)| Features {
+            .zip(pairs)
+            .map(|(((left, right), guide), pair)| Features {
                 channels: c,
                 h,
                 w,
@@ -212,6 +236,7 @@ impl FeatRunner {
                 left,
                 right,
                 guide,
+                pair,
             })
             .collect())
     }
@@ -309,15 +334,35 @@ impl SegRunner {
             }
         }
         let p = plane_request.len();
+        // The per-pair tensors (matching cost), packed like the features.
+        let pair: Vec<(String, usize, Vec<f32>)> = f0
+            .pair
+            .iter()
+            .enumerate()
+            .map(|(k, t0)| {
+                let mut data = Vec::with_capacity(r * t0.data.len());
+                for f in &uniq {
+                    data.extend_from_slice(&f.pair[k].data);
+                }
+                (t0.name.clone(), t0.channels, data)
+            })
+            .collect();
         let logits: Vec<f32> = {
-            let outputs = self.segnet[graph]
-                .run(ort::inputs![
-                    "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
-                    "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
-                    "plane_request" => TensorRef::from_array_view(([p], &plane_request[..])).map_err(ort_error)?,
-                    "plane_shift" => TensorRef::from_array_view(([p], &plane_shift[..])).map_err(ort_error)?,
-                ])
-                .map_err(ort_error)?;
+            let mut inputs = ort::inputs![
+                "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
+                "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
+                "plane_request" => TensorRef::from_array_view(([p], &plane_request[..])).map_err(ort_error)?,
+                "plane_shift" => TensorRef::from_array_view(([p], &plane_shift[..])).map_err(ort_error)?,
+            ];
+            for (name, pc, data) in &pair {
+                inputs.push((
+                    name.clone().into(),
+                    TensorRef::from_array_view(([r, *pc, h, w], &data[..]))
+                        .map_err(ort_error)?
+                        .into(),
+                ));
+            }
+            let outputs = self.segnet[graph].run(inputs).map_err(ort_error)?;
             let (_, data) = outputs["logits"]
                 .try_extract_tensor::<f32>()
                 .map_err(ort_error)?;
