@@ -5,21 +5,33 @@ SHELL := /bin/bash
 ORT_VERSION := 1.31.1
 ORT_DIR := .cache/onnxruntime
 ORT_LIB := $(ORT_DIR)/libonnxruntime.so.$(ORT_VERSION)
+ORT_OV_VERSION := 1.24.1
+ORT_OV_DIR := .cache/onnxruntime-openvino
+ORT_OV_LIB := $(ORT_OV_DIR)/libonnxruntime.so.$(ORT_OV_VERSION)
+# what the provider loads: ORT, its provider bridge, OpenVINO core + CPU plugin + ONNX frontend, TBB
+# (ORT's library itself is moved into place last, so an interrupted unpack leaves no target behind)
+ORT_OV_FILES := libonnxruntime_providers_shared.so libonnxruntime_providers_openvino.so libopenvino.so.2541 \
+  libopenvino_intel_cpu_plugin.so libopenvino_onnx_frontend.so.2541 libopenvino_auto_plugin.so \
+  libopenvino_hetero_plugin.so libtbb.so.12 libtbbmalloc.so
+# `make run` serves on OpenVINO (bf16 where the CPU has AMX / AVX512-BF16) on x86-64, on ONNX
+# Runtime's CPU provider elsewhere; EP=cpu (or cuda, tensorrt) picks another.
+EP ?= $(if $(filter x86_64,$(shell uname -m)),openvino,cpu)
+RUN_LIB = $(if $(filter openvino,$(EP)),$(ORT_OV_LIB),$(ORT_LIB))
 VENV := model/.venv
 PY := $(VENV)/bin/python
 MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: run test ort model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: run test ort ort-openvino model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
-run: $(ORT_LIB)
+run: $(RUN_LIB)
 	$(CARGO) build --release -p bi3d-server
-	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-server --model $(MODEL) $(ARGS)
+	ORT_DYLIB_PATH=$(CURDIR)/$(RUN_LIB) ./target/release/bi3d-server --model $(MODEL) --execution-provider $(EP) $(ARGS)
 
 ## Every test: Rust unit + end-to-end, the model package (pytest), deployment checks.
-test: $(ORT_LIB) model-env
+test: $(ORT_LIB) $(ORT_OV_LIB) model-env
 	$(MAKE) rust-test
 	$(MAKE) model-test
 	$(MAKE) deploy-check
@@ -36,6 +48,20 @@ $(ORT_LIB):
 	mv $(ORT_LIB).tmp $(ORT_LIB)
 	rm -rf $(ORT_DIR)/wheel
 
+## ONNX Runtime 1.24.1 with its OpenVINO execution provider and OpenVINO's CPU libraries, unpacked from
+## the onnxruntime-openvino==$(ORT_OV_VERSION) wheel on PyPI (the libraries find each other through $$ORIGIN).
+ort-openvino: $(ORT_OV_LIB)
+$(ORT_OV_LIB):
+	mkdir -p $(ORT_OV_DIR)/wheel
+	$(PYTHON) -m pip download --quiet --no-deps --only-binary=:all: --dest $(ORT_OV_DIR)/wheel onnxruntime-openvino==$(ORT_OV_VERSION)
+	$(PYTHON) -c "import glob, zipfile, shutil; \
+	w = sorted(glob.glob('$(ORT_OV_DIR)/wheel/onnxruntime_openvino-$(ORT_OV_VERSION)-*.whl'))[0]; \
+	z = zipfile.ZipFile(w); \
+	[shutil.copyfileobj(z.open('onnxruntime/capi/' + n), open('$(ORT_OV_DIR)/' + n, 'wb')) for n in '$(ORT_OV_FILES)'.split()]; \
+	shutil.copyfileobj(z.open('onnxruntime/capi/libonnxruntime.so.$(ORT_OV_VERSION)'), open('$(ORT_OV_LIB).tmp', 'wb'))"
+	mv $(ORT_OV_LIB).tmp $(ORT_OV_LIB)
+	rm -rf $(ORT_OV_DIR)/wheel
+
 ## The model package's virtualenv (torch from PyPI is large: installed once, reused).
 model-env: $(VENV)/.installed
 $(VENV)/.installed: model/requirements.txt model/pyproject.toml
@@ -47,7 +73,7 @@ $(VENV)/.installed: model/requirements.txt model/pyproject.toml
 model-test: model-env
 	cd model && .venv/bin/python -m pytest -q
 
-rust-test: $(ORT_LIB) model-env
+rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env
 	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --workspace --release
 
 ## Dockerfiles (hadolint), Kubernetes objects of base and overlays (schema), dashboard, alert rules.

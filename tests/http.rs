@@ -247,7 +247,11 @@ async fn modes_agree_with_each_other() {
         // each check: (measured agreement, the bar it must exceed, what it compares)
         let checks = [
             (agree, 0.9999, format!("binary vs quantized{{{d}}}")),
-            (agree_n, 0.98, format!("binary vs quantized{{3,{d},{}}}", d + 12)),
+            (
+                agree_n,
+                0.98,
+                format!("binary vs quantized{{3,{d},{}}}", d + 12),
+            ),
             // The continuous head of the shipped model is trained far less than its binary head (see
             // the model card), so the bar is lower than for the two views of the binary head above.
             (agree_full, 0.8, "binary vs full disparity".to_string()),
@@ -255,7 +259,9 @@ async fn modes_agree_with_each_other() {
         ];
         for (value, bar, what) in checks {
             if value <= bar {
-                failures.push(format!("plane {d}: {what} agree on only {value} (bar {bar})"));
+                failures.push(format!(
+                    "plane {d}: {what} agree on only {value} (bar {bar})"
+                ));
             }
         }
     }

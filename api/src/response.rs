@@ -95,6 +95,10 @@ pub struct ModelSummary {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub continuous: Option<HeadSummary>,
     pub execution_provider: String,
+    /// Arithmetic precision in effect: "f32" or "bf16".
+    pub inference_precision: String,
+    /// The ONNX Runtime library's version.
+    pub onnxruntime: String,
     pub provenance: serde_json::Value,
     pub metrics: serde_json::Value,
     pub limits: Limits,

@@ -109,28 +109,17 @@ def _export(
     return info
 
 
-def _append_pair_cost(featnet_path: Path, cost: PairCostGraph, c: int, h: int, w: int) -> dict:
-    """Append the per-pair matching cost to an exported FeatNet graph: the features stay outputs and
-    `pair_cost` [R, D, h, w] joins them, so one FeatNet run per pair produces everything SegNet needs of
-    the pair. Works on any FeatNet graph (also one taken from an existing bundle, see `upgrade_bundle`)."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        cost_path = Path(tmp) / "pair_cost.onnx"
-        axes = {"left_features": {0: "R", 2: "h", 3: "w"}, "right_features": {0: "R", 2: "h", 3: "w"}, "pair_cost": {0: "R", 2: "h", 3: "w"}}
-        _export(cost, (torch.randn(2, c, h, w), torch.randn(2, c, h, w)), cost_path, ["left_features", "right_features"], ["pair_cost"], axes, fixed={"pair_cost": {1: cost.d_hi - cost.d_lo + 1}})
-        cost_model = onnx.compose.add_prefix(onnx.load(str(cost_path)), "pair_cost/", rename_inputs=False, rename_outputs=False)
-    feat_model = onnx.load(str(featnet_path))
-    outputs = [o.name for o in feat_model.graph.output] + ["pair_cost"]
-    merged = onnx.compose.merge_models(
-        feat_model, cost_model, io_map=[("left_features", "left_features"), ("right_features", "right_features")], outputs=outputs
+def _export_pair_cost(path: Path, cost: PairCostGraph, c: int, h: int, w: int) -> dict:
+    """The per-pair matching cost graph (left_features, right_features) -> pair_cost [R, D, h, w]. The
+    server runs it in the FeatNet stage right after FeatNet, once per pair; it is a graph of its own so
+    that a provider can run it where it is fastest (OpenVINO's CPU plugin moves these reshapes and
+    transposes at half the speed of ONNX Runtime's kernels, so the server keeps it on the latter)."""
+    axes = {"left_features": {0: "R", 2: "h", 3: "w"}, "right_features": {0: "R", 2: "h", 3: "w"}, "pair_cost": {0: "R", 2: "h", 3: "w"}}
+    info = _export(
+        cost, (torch.randn(2, c, h, w), torch.randn(2, c, h, w)), path, ["left_features", "right_features"], ["pair_cost"], axes,
+        fixed={"pair_cost": {1: cost.d_hi - cost.d_lo + 1}},
     )
-    onnx.checker.check_model(merged)
-    onnx.save(merged, str(featnet_path))
-    info = _io(merged)
-    info["file"] = featnet_path.name
-    info["sha256"] = hashlib.sha256(featnet_path.read_bytes()).hexdigest()
-    info["bytes"] = featnet_path.stat().st_size
+    info["stage"] = "featnet"
     return info
 
 
@@ -198,13 +187,15 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             seg_graph = SegNetGraph(segnet, cfg.max_shift)
             pair = ["pair_cost"] if seg_graph.uses_cost else []
             if pair:
-                graphs[fname] = _append_pair_cost(out / f"{fname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
-                graphs[fname]["stage"] = "featnet"
+                pname = f"paircost{suffix}"
+                graphs[pname] = _export_pair_cost(out / f"{pname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
+                trunk_pair[pname] = pair
             graphs[sname] = _export_segnet(seg_graph, out / f"{sname}.onnx", c, h, w)
             trunk_pair[fname] = pair
         trunks[kind] = {"featnet": fname, "segnet": sname}
         if trunk_pair[fname]:
-            # FeatNet outputs that SegNet takes per request, beside the features (bundle format 2)
+            # the per-pair graph run after FeatNet, and its outputs SegNet takes (bundle format 2)
+            trunks[kind]["pair_graph"] = f"paircost{suffix}"
             trunks[kind]["pair_inputs"] = trunk_pair[fname]
 
     heads: dict[str, dict[str, Any]] = {}
@@ -344,7 +335,7 @@ def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[s
     """A format-1 bundle of a config with matching cues -> format 2 with the same weights: SegNet's
     weights are read back from its ONNX initializers (SegNet has no batch norm, so they are the module's
     parameters exactly), its graph is exported anew to gather the cues from the per-pair cost, and the
-    existing FeatNet graph gets the cost appended. SegRefine and RegNet are copied as they are. For
+    cost graph joins the bundle. FeatNet, SegRefine and RegNet are copied as they are. For
     bundles whose PyTorch checkpoint is not at hand (the shipped one); outputs equal the old bundle's
     within float rounding (tests/test_export.py)."""
     import shutil
@@ -367,9 +358,10 @@ def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[s
     s, c = cfg.feature_stride, cfg.feat_channels
     hh, ww = _example(cfg)
     h, w = hh // s, ww // s
-    done: set[str] = set()
+    done: dict[str, str] = {}  # segnet graph -> its pair cost graph
     for kind, t in m["trunks"].items():
         if t["segnet"] in done:
+            t["pair_graph"] = done[t["segnet"]]
             t["pair_inputs"] = ["pair_cost"]
             continue
         seg_file = out / m["graphs"][t["segnet"]]["file"]
@@ -379,14 +371,12 @@ def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[s
         segnet.load_state_dict(state, strict=True)
         segnet.eval()
         graph = SegNetGraph(segnet, cfg.max_shift)
-        cost = PairCostGraph(segnet, cfg.max_shift)
-        feat_spec = _append_pair_cost(out / m["graphs"][t["featnet"]]["file"], cost, c, h, w)
-        feat_spec["stage"] = "featnet"
-        m["graphs"][t["featnet"]] = feat_spec
-        seg_spec = _export_segnet(graph, seg_file, c, h, w)
-        m["graphs"][t["segnet"]] = seg_spec
+        pname = t["segnet"].replace("segnet", "paircost")
+        m["graphs"][pname] = _export_pair_cost(out / f"{pname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
+        m["graphs"][t["segnet"]] = _export_segnet(graph, seg_file, c, h, w)
+        done[t["segnet"]] = pname
+        t["pair_graph"] = pname
         t["pair_inputs"] = ["pair_cost"]
-        done.add(t["segnet"])
     m["format_version"] = FORMAT_VERSION
     m["provenance"]["upgraded"] = f"format 1 -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}): matching cost once per pair, same weights"
     write_manifest(out, m)

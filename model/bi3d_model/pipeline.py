@@ -131,10 +131,16 @@ class Bundle:
 
     # -- stages -------------------------------------------------------------------------------------------
     def features(self, trunk: str, p: Prepared) -> dict[str, np.ndarray]:
-        g = self.manifest["trunks"][trunk]["featnet"]
+        t = self.manifest["trunks"][trunk]
+        g = t["featnet"]
         outs = self._run(g, {"left": p.left, "right": p.right})
         names = [o["name"] for o in self.manifest["graphs"][g]["outputs"]]
-        return dict(zip(names, outs))
+        feats = dict(zip(names, outs))
+        if "pair_graph" in t:  # the per-pair matching cost, once per pair (bundle format 2)
+            pg = t["pair_graph"]
+            outs = self._run(pg, feats)
+            feats.update(zip([o["name"] for o in self.manifest["graphs"][pg]["outputs"]], outs))
+        return feats
 
     def plane_logits(self, trunk: str, feats: dict[str, np.ndarray], shifts: list[int]) -> np.ndarray:
         g = self.manifest["trunks"][trunk]["segnet"]

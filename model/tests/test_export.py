@@ -42,11 +42,13 @@ def test_manifest_describes_graphs(small_bundle):
     seg = m["graphs"]["segnet"]
     assert [i["name"] for i in seg["inputs"]] == ["left_features", "right_features", "plane_request", "plane_shift", "pair_cost"]
     assert seg["inputs"][2]["dtype"] == "int64" and seg["inputs"][2]["shape"] == ["P"]
-    outs = m["graphs"]["featnet"]["outputs"]
-    assert [o["name"] for o in outs] == ["left_features", "right_features", "left_guide", "pair_cost"]
+    assert [o["name"] for o in m["graphs"]["featnet"]["outputs"]] == ["left_features", "right_features", "left_guide"]
+    cost = m["graphs"]["paircost"]
+    assert [i["name"] for i in cost["inputs"]] == ["left_features", "right_features"]
     # the matching cost holds every disparity a plane 0..64 meets at the cue offsets -64..64 columns
-    assert outs[3]["shape"] == ["R", 193, "h", "w"]
-    assert m["trunks"]["binary"]["pair_inputs"] == ["pair_cost"] == m["trunks"]["continuous"]["pair_inputs"]
+    assert [o["name"] for o in cost["outputs"]] == ["pair_cost"] and cost["outputs"][0]["shape"] == ["R", 193, "h", "w"]
+    for t in m["trunks"].values():
+        assert t["pair_graph"] == "paircost" and t["pair_inputs"] == ["pair_cost"]
     assert m["graphs"]["regnet"]["outputs"][0]["shape"] == ["R", 1, "H", "W"]
     for g in m["graphs"].values():
         assert (small_bundle / g["file"]).exists()
@@ -62,7 +64,8 @@ def test_featnet_graph_matches_torch(small_bundle, small_model):
         _check(f"featnet.{n}", g, w.detach().numpy())
     with torch.no_grad():
         cost = PairCostGraph(small_model.segnet, small_model.cfg.max_shift)(want[0], want[1]).numpy()
-    _check("featnet.pair_cost", got[3], cost)
+    got_cost = _session(small_bundle / "paircost.onnx").run(None, {"left_features": got[0], "right_features": got[1]})[0]
+    _check("paircost.pair_cost", got_cost, cost)
 
 
 def test_matching_cost_is_the_cosine_at_every_disparity():
@@ -106,19 +109,14 @@ def test_segnet_graph_matches_torch_and_reference_canvas(small_bundle, small_mod
 
 def test_upgraded_format1_bundle_serves_the_same_numbers(tmp_path, small_model):
     """A format-1 bundle (cues computed per plane inside SegNet) upgraded to format 2 without its torch
-    weights gives the same logits, from the same FeatNet graph plus the appended cost."""
+    weights gives the same logits, from the same FeatNet graph plus the per-pair cost graph."""
     from bi3d_model.export import _export, read_manifest, upgrade_bundle, write_manifest
     from bi3d_model.pipeline import Bundle
 
     old = tmp_path / "v1"
     export_bundle(BundleSpec.from_joint(small_model, "v1", "random", "n/a"), old)
-    # make it format 1: the FeatNet graph without the cost, SegNet computing its cues per plane
+    # make it format 1: no cost graph, SegNet computing its cues per plane
     m = read_manifest(old)
-    featnet = FeatNetGraph(small_model.featnet, small_model.featnethr)
-    img = torch.randn(1, 3, 192, 288)
-    axes = {k: {0: "R", 2: "H", 3: "W"} for k in ("left", "right", "left_guide")}
-    axes.update({k: {0: "R", 2: "h", 3: "w"} for k in ("left_features", "right_features")})
-    m["graphs"]["featnet"].update(_export(featnet, (img, img), old / "featnet.onnx", ["left", "right"], ["left_features", "right_features", "left_guide"], axes))
     legacy = _LegacySegNet(small_model.segnet)
     f = torch.randn(2, 16, 64, 96)
     planes = torch.tensor([0, 1, 1]), torch.tensor([0, 5, 64])
@@ -126,12 +124,16 @@ def test_upgraded_format1_bundle_serves_the_same_numbers(tmp_path, small_model):
     m["graphs"]["segnet"].update(_export(legacy, (f, f.clone(), *planes), old / "segnet.onnx", ["left_features", "right_features", "plane_request", "plane_shift"], ["logits"], axes))
     for t in m["trunks"].values():
         t.pop("pair_inputs")
+        t.pop("pair_graph")
+    m["graphs"].pop("paircost")
+    (old / "paircost.onnx").unlink()
     m["format_version"] = 1
     write_manifest(old, m)
 
     new = tmp_path / "v2"
     upgraded = upgrade_bundle(old, new)
     assert upgraded["format_version"] == 2 and upgraded["trunks"]["binary"]["pair_inputs"] == ["pair_cost"]
+    assert (new / "paircost.onnx").exists() and upgraded["trunks"]["continuous"]["pair_graph"] == "paircost"
     a, b = Bundle(old), Bundle(new)
     rng = np.random.default_rng(9)
     left = rng.random((200, 300, 3), dtype=np.float32)

@@ -14,6 +14,9 @@ pub enum ExecutionProvider {
     Cuda,
     /// TensorRT with CUDA for the nodes TensorRT does not take; fails start-up if it cannot be registered.
     Tensorrt,
+    /// Intel OpenVINO on the CPU (bf16 on AMX / AVX512-BF16 CPUs, see --inference-precision); needs
+    /// the onnxruntime-openvino library (`make ort-openvino`); fails start-up if it cannot be registered.
+    Openvino,
 }
 
 impl ExecutionProvider {
@@ -22,6 +25,28 @@ impl ExecutionProvider {
             ExecutionProvider::Cpu => "cpu",
             ExecutionProvider::Cuda => "cuda",
             ExecutionProvider::Tensorrt => "tensorrt",
+            ExecutionProvider::Openvino => "openvino",
+        }
+    }
+}
+
+/// Arithmetic precision of inference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum InferencePrecision {
+    /// bf16 with OpenVINO where the CPU has AMX or AVX512-BF16, f32 otherwise (and on every other provider).
+    Auto,
+    /// bf16 matrix arithmetic (OpenVINO only): 2-4x faster planes, logits within a few hundredths.
+    Bf16,
+    /// Full f32.
+    F32,
+}
+
+impl InferencePrecision {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            InferencePrecision::Auto => "auto",
+            InferencePrecision::Bf16 => "bf16",
+            InferencePrecision::F32 => "f32",
         }
     }
 }
@@ -53,8 +78,10 @@ pub struct Config {
     #[arg(long, env = "BI3D_MODEL")]
     pub model: Option<PathBuf>,
 
-    /// ONNX Runtime shared library (libonnxruntime.so.1.31.x). Default: ORT_DYLIB_PATH, then the
-    /// project's copy installed by `make ort` (.cache/onnxruntime/), then /opt/onnxruntime/lib.
+    /// ONNX Runtime shared library. Default: ORT_DYLIB_PATH, then the project's copy: for the
+    /// openvino provider libonnxruntime.so.1.24.1 of onnxruntime-openvino (`make ort-openvino`,
+    /// .cache/onnxruntime-openvino/, /opt/onnxruntime-openvino/lib), for the others
+    /// libonnxruntime.so.1.31.1 (`make ort`, .cache/onnxruntime/, /opt/onnxruntime/lib).
     #[arg(long, env = "BI3D_ORT_LIB")]
     pub ort_lib: Option<PathBuf>,
 
@@ -66,6 +93,20 @@ pub struct Config {
         default_value = "cpu"
     )]
     pub execution_provider: ExecutionProvider,
+
+    /// Precision: auto picks bf16 for OpenVINO on CPUs with AMX / AVX512-BF16 and f32 everywhere
+    /// else; bf16 needs --execution-provider openvino.
+    #[arg(
+        long,
+        env = "BI3D_INFERENCE_PRECISION",
+        value_enum,
+        default_value = "auto"
+    )]
+    pub inference_precision: InferencePrecision,
+
+    /// OpenVINO: inference streams per session (0: OpenVINO's default).
+    #[arg(long, env = "BI3D_OPENVINO_STREAMS", default_value_t = 0)]
+    pub openvino_streams: u8,
 
     /// GPU device id for the CUDA and TensorRT providers.
     #[arg(long, env = "BI3D_DEVICE_ID", default_value_t = 0)]
@@ -175,7 +216,7 @@ pub struct Config {
     pub log_format: LogFormat,
 
     /// Log filter (tracing EnvFilter syntax), e.g. "info,bi3d_server=debug".
-    #[arg(long, env = "BI3D_LOG", default_value = "info")]
+    #[arg(long, env = "BI3D_LOG", default_value = "info,ort=warn")]
     pub log: String,
 }
 

@@ -39,18 +39,38 @@ pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
 pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<Arc<Service>> {
     let dir = config.model_dir()?;
     let bundle = Bundle::load(&dir)?;
-    let lib = runtime::locate_library(config.ort_lib.as_deref())?;
+    let provider = config.execution_provider;
+    let precision = runtime::resolve_precision(
+        provider,
+        config.inference_precision,
+        runtime::cpu_has_bf16(),
+    )?;
+    let lib = runtime::locate_library(config.ort_lib.as_deref(), provider)?;
     let env = runtime::init_environment(&lib, config.intra_threads)?;
-    tracing::info!(library = %lib.display(), provider = config.execution_provider.as_str(), "ONNX Runtime loaded");
+    let version = runtime::library_version();
+    tracing::info!(
+        library = %lib.display(),
+        version = %version,
+        provider = provider.as_str(),
+        precision = precision.as_str(),
+        "ONNX Runtime loaded"
+    );
     let name = bundle.manifest.name.clone();
     let engine = Engine::start(
         bundle,
         &env,
-        &SessionConfig::from_config(config),
+        &SessionConfig::from_config(config, precision),
         &BatchConfig::from_config(config),
         metrics.clone(),
     )?;
-    metrics.model_info(&name, config.execution_provider.as_str());
+    metrics.model_info(&name, provider.as_str(), precision.as_str(), &version);
+    tracing::info!(
+        provider = provider.as_str(),
+        precision = precision.as_str(),
+        "every graph runs on the {} provider in {}",
+        provider.as_str(),
+        precision.as_str()
+    );
     tracing::info!(model = %name, dir = %dir.display(), "model bundle loaded");
     Ok(Arc::new(Service::new(
         Arc::new(engine),

@@ -113,6 +113,7 @@ pub struct TransportLabels {
 pub struct ModelLabels {
     pub model: String,
     pub execution_provider: String,
+    pub precision: String,
     pub version: String,
     pub onnxruntime: String,
 }
@@ -331,13 +332,14 @@ impl Metrics {
         s
     }
 
-    pub fn model_info(&self, model: &str, provider: &str) {
+    pub fn model_info(&self, model: &str, provider: &str, precision: &str, onnxruntime: &str) {
         self.model_info
             .get_or_create(&ModelLabels {
                 model: model.to_string(),
                 execution_provider: provider.to_string(),
+                precision: precision.to_string(),
                 version: env!("CARGO_PKG_VERSION").to_string(),
-                onnxruntime: crate::engine::ORT_VERSION.to_string(),
+                onnxruntime: onnxruntime.to_string(),
             })
             .set(1);
     }
@@ -458,7 +460,7 @@ mod tests {
     #[test]
     fn exported_names_match_what_is_encoded() {
         let m = Metrics::new();
-        m.model_info("m", "cpu");
+        m.model_info("m", "cpu", "f32", "1.31.1");
         m.request_done("binary", "http", 0.01, 1, 0.005);
         m.request_failed("binary", "http", "bad_request");
         m.request_stage("decode", Duration::from_millis(1));

@@ -89,6 +89,8 @@ impl Service {
             binary: head(&m.heads.binary, true),
             continuous: head(&m.heads.continuous, false),
             execution_provider: engine.provider.as_str().to_string(),
+            inference_precision: engine.precision.as_str().to_string(),
+            onnxruntime: crate::engine::runtime::library_version(),
             provenance: m.provenance.clone(),
             metrics: m.metrics.clone(),
             limits: Limits {

@@ -85,7 +85,10 @@ impl GraphSpec {
 pub struct TrunkSpec {
     pub featnet: String,
     pub segnet: String,
-    /// FeatNet outputs `[R, C, h, w]` that SegNet also takes, computed once per pair (format 2).
+    /// The per-pair graph run right after FeatNet on its features (format 2: the matching cost).
+    #[serde(default)]
+    pub pair_graph: Option<String>,
+    /// Its outputs `[R, C, h, w]` that SegNet also takes, computed once per pair (format 2).
     #[serde(default)]
     pub pair_inputs: Vec<String>,
 }
@@ -244,19 +247,36 @@ impl Bundle {
                 ],
                 &["logits"],
             )?;
-            if !t.pair_inputs.is_empty() && m.format_version < 2 {
-                return Err(bad(d, format!("trunk {tname}: pair_inputs need format_version 2")));
+            if (t.pair_graph.is_some() || !t.pair_inputs.is_empty()) && m.format_version < 2 {
+                return Err(bad(
+                    d,
+                    format!("trunk {tname}: pair_graph and pair_inputs need format_version 2"),
+                ));
             }
-            for name in &t.pair_inputs {
-                need(f, &t.featnet, &[], &[name])?;
-                need(s, &t.segnet, &[name], &[])?;
-                let spec = f.outputs.iter().find(|o| &o.name == name).expect("checked");
-                let fixed = spec.shape.get(1).and_then(|v| v.as_u64()).is_some_and(|c| c > 0);
-                if spec.shape.len() != 4 || !fixed {
-                    return Err(bad(
-                        d,
-                        format!("graph {}: pair input {name} must be [R, C, h, w] with a fixed C, manifest says {:?}", t.featnet, spec.shape),
-                    ));
+            if t.pair_graph.is_some() != !t.pair_inputs.is_empty() {
+                return Err(bad(
+                    d,
+                    format!("trunk {tname}: pair_graph and pair_inputs come together"),
+                ));
+            }
+            if let Some(pg) = &t.pair_graph {
+                let p = graph(pg, &format!("trunk {tname}"))?;
+                need(p, pg, &["left_features", "right_features"], &[])?;
+                for name in &t.pair_inputs {
+                    need(p, pg, &[], &[name])?;
+                    need(s, &t.segnet, &[name], &[])?;
+                    let spec = p.outputs.iter().find(|o| &o.name == name).expect("checked");
+                    let fixed = spec
+                        .shape
+                        .get(1)
+                        .and_then(|v| v.as_u64())
+                        .is_some_and(|c| c > 0);
+                    if spec.shape.len() != 4 || !fixed {
+                        return Err(bad(
+                            d,
+                            format!("graph {pg}: pair input {name} must be [R, C, h, w] with a fixed C, manifest says {:?}", spec.shape),
+                        ));
+                    }
                 }
             }
         }
@@ -323,9 +343,9 @@ impl Bundle {
         }
     }
 
-    /// Channels of a per-pair FeatNet output (validated at load: `[R, C, h, w]` with a fixed C).
-    pub fn pair_channels(&self, featnet: &str, name: &str) -> usize {
-        self.manifest.graphs[featnet]
+    /// Channels of a per-pair graph's output (validated at load: `[R, C, h, w]` with a fixed C).
+    pub fn pair_channels(&self, pair_graph: &str, name: &str) -> usize {
+        self.manifest.graphs[pair_graph]
             .outputs
             .iter()
             .find(|o| o.name == name)

@@ -17,7 +17,7 @@ pub use runtime::ORT_VERSION;
 pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
 
 use crate::batch::{JobTiming, Policy, Stage, StageError};
-use crate::config::{Config, ExecutionProvider};
+use crate::config::{Config, ExecutionProvider, InferencePrecision};
 use crate::metrics::Metrics;
 use stages::{FeatJob, FeatRunner, RegJob, RegRunner, SegJob, SegRunner};
 
@@ -63,6 +63,7 @@ impl BatchConfig {
 pub struct Engine {
     pub bundle: Bundle,
     pub provider: ExecutionProvider,
+    pub precision: InferencePrecision,
     featnet: Stage<FeatJob>,
     segnet: Stage<SegJob>,
     regnet: Option<Stage<RegJob>>,
@@ -114,24 +115,39 @@ impl Engine {
                     .map(|v| v as usize)
             })
             .collect();
-        let pair_outputs: Vec<Vec<(String, usize)>> = featnet_graphs
+        // The per-pair graph of each FeatNet graph (the matching cost) and the outputs SegNet takes.
+        let pair_graphs: Vec<Option<&bundle::TrunkSpec>> = featnet_graphs
             .iter()
             .map(|g| {
-                let names = m
-                    .trunks
+                m.trunks
                     .values()
-                    .find(|t| &t.featnet == g)
-                    .map(|t| t.pair_inputs.clone())
-                    .unwrap_or_default();
-                names
-                    .into_iter()
-                    .map(|name| {
-                        let c = bundle.pair_channels(g, &name);
-                        (name, c)
-                    })
-                    .collect()
+                    .find(|t| &t.featnet == g && t.pair_graph.is_some())
             })
             .collect();
+        let pair_outputs: Vec<Vec<(String, usize)>> = pair_graphs
+            .iter()
+            .map(|t| match t {
+                Some(t) => {
+                    let pg = t.pair_graph.as_deref().expect("found with a pair graph");
+                    t.pair_inputs
+                        .iter()
+                        .map(|name| (name.clone(), bundle.pair_channels(pg, name)))
+                        .collect()
+                }
+                None => Vec::new(),
+            })
+            .collect();
+        // OpenVINO's CPU plugin runs the matching cost's reshapes and transposes at half the speed of
+        // ONNX Runtime's own kernels (measured: 90 vs 42 ms at 1248x384), so with OpenVINO that one
+        // graph stays on ONNX Runtime's CPU provider; every other provider runs it itself.
+        let pair_sessions_cfg = match sessions.provider {
+            ExecutionProvider::Openvino => runtime::SessionConfig {
+                provider: ExecutionProvider::Cpu,
+                precision: InferencePrecision::F32,
+                ..sessions.clone()
+            },
+            _ => sessions.clone(),
+        };
         let n = batching.sessions_per_stage;
         let mut feat_runners = Vec::new();
         let mut seg_runners = Vec::new();
@@ -145,7 +161,19 @@ impl Engine {
                     sessions,
                 )?);
             }
+            let mut ps = Vec::new();
+            for t in &pair_graphs {
+                ps.push(match t.and_then(|t| t.pair_graph.as_deref()) {
+                    Some(pg) => Some(runtime::build_session(
+                        env,
+                        &bundle.graph_path(pg),
+                        &pair_sessions_cfg,
+                    )?),
+                    None => None,
+                });
+            }
             feat_runners.push(FeatRunner {
+                pair_sessions: ps,
                 sessions: fs,
                 stride,
                 channels,
@@ -225,6 +253,7 @@ impl Engine {
                 .collect(),
             bundle,
             provider: sessions.provider,
+            precision: sessions.precision,
             featnet,
             segnet,
             regnet,

@@ -9,20 +9,50 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 
 use super::EngineError;
-use crate::config::{Config, ExecutionProvider};
+use crate::config::{Config, ExecutionProvider, InferencePrecision};
 
-/// The ONNX Runtime version the server is built against (ort 2.0.0-rc.15, api-31).
+/// The ONNX Runtime versions the server is built for (ort 2.0.0-rc.15 with api-24): 1.31.1 (the
+/// `onnxruntime` wheel: CPU, and the GPU build for CUDA/TensorRT) and 1.24.1 (the
+/// `onnxruntime-openvino` wheel, whose library carries the OpenVINO provider).
 pub const ORT_VERSION: &str = "1.31.1";
-const LIB_NAMES: &[&str] = &[
-    "libonnxruntime.so.1.31.1",
-    "libonnxruntime.so.1",
-    "libonnxruntime.so",
-];
+pub const ORT_OPENVINO_VERSION: &str = "1.24.1";
 
-/// Where the library is looked for, in order: `--ort-lib`, `ORT_DYLIB_PATH`, the project's copy
-/// (`make ort` puts it in `.cache/onnxruntime/` of the checkout), next to the executable, and
-/// `/opt/onnxruntime/lib` (the container images).
-pub fn locate_library(flag: Option<&Path>) -> Result<PathBuf, EngineError> {
+/// Where a provider's library is looked for and how to get it.
+struct LibrarySource {
+    names: &'static [&'static str],
+    /// folder of the project's copy, relative to the checkout
+    cache: &'static str,
+    /// folder in the container images
+    system: &'static str,
+    how: &'static str,
+}
+
+fn source(provider: ExecutionProvider) -> LibrarySource {
+    match provider {
+        ExecutionProvider::Openvino => LibrarySource {
+            names: &["libonnxruntime.so.1.24.1"],
+            cache: ".cache/onnxruntime-openvino",
+            system: "/opt/onnxruntime-openvino/lib",
+            how: "Install the project's copy with `make ort-openvino` (it unpacks the onnxruntime-openvino==1.24.1 wheel's \
+                  libonnxruntime.so.1.24.1, its OpenVINO provider and OpenVINO's CPU libraries from PyPI into .cache/onnxruntime-openvino/)",
+        },
+        _ => LibrarySource {
+            names: &["libonnxruntime.so.1.31.1", "libonnxruntime.so.1", "libonnxruntime.so"],
+            cache: ".cache/onnxruntime",
+            system: "/opt/onnxruntime/lib",
+            how: "Install the project's copy with `make ort` (it unpacks libonnxruntime.so.1.31.1 from the onnxruntime==1.31.1 wheel \
+                  on PyPI into .cache/onnxruntime/)",
+        },
+    }
+}
+
+/// Where the library is looked for, in order: `--ort-lib`, `ORT_DYLIB_PATH`, the project's copy for
+/// the provider (`make ort` / `make ort-openvino` put it in `.cache/` of the checkout), next to the
+/// executable, and `/opt/…/lib` (the container images).
+pub fn locate_library(
+    flag: Option<&Path>,
+    provider: ExecutionProvider,
+) -> Result<PathBuf, EngineError> {
     if let Some(p) = flag {
         return if p.is_file() {
             Ok(p.to_path_buf())
@@ -44,18 +74,19 @@ pub fn locate_library(flag: Option<&Path>) -> Result<PathBuf, EngineError> {
             )))
         };
     }
-    let mut dirs: Vec<PathBuf> = vec![PathBuf::from(".cache/onnxruntime")];
+    let src = source(provider);
+    let mut dirs: Vec<PathBuf> = vec![PathBuf::from(src.cache)];
     if let Ok(exe) = std::env::current_exe() {
         if let Some(parent) = exe.parent() {
             dirs.push(parent.to_path_buf());
         }
         for dir in exe.ancestors().skip(1).take(4) {
-            dirs.push(dir.join(".cache/onnxruntime"));
+            dirs.push(dir.join(src.cache));
         }
     }
-    dirs.push(PathBuf::from("/opt/onnxruntime/lib"));
+    dirs.push(PathBuf::from(src.system));
     for d in &dirs {
-        for n in LIB_NAMES {
+        for n in src.names {
             let p = d.join(n);
             if p.is_file() {
                 return Ok(p);
@@ -63,12 +94,66 @@ pub fn locate_library(flag: Option<&Path>) -> Result<PathBuf, EngineError> {
         }
     }
     Err(EngineError::Runtime(format!(
-        "ONNX Runtime {ORT_VERSION} was not found (looked for {} in {}). Install the project's copy with `make ort` \
-         (it unpacks libonnxruntime.so.{ORT_VERSION} from the onnxruntime=={ORT_VERSION} wheel on PyPI into .cache/onnxruntime/), \
-         or pass --ort-lib / set ORT_DYLIB_PATH to the library file",
-        LIB_NAMES[0],
-        dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+        "ONNX Runtime for the {} provider was not found (looked for {} in {}). {}, or pass --ort-lib / set ORT_DYLIB_PATH \
+         to the library file",
+        provider.as_str(),
+        src.names[0],
+        dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
+        src.how,
     )))
+}
+
+/// The version of the loaded library, from its build string (`git-branch=rel-1.24.1, …`).
+pub fn library_version() -> String {
+    let info = ort::info();
+    info.split("rel-")
+        .nth(1)
+        .map(|v| {
+            v.chars()
+                .take_while(|c| c.is_ascii_digit() || *c == '.')
+                .collect::<String>()
+        })
+        .filter(|v| !v.is_empty())
+        .unwrap_or_else(|| "unknown".to_string())
+}
+
+/// Whether this CPU does bf16 matrix arithmetic in hardware (AMX-BF16 or AVX512-BF16), read from
+/// the kernel's CPU flags.
+pub fn cpu_has_bf16() -> bool {
+    cpu_flags_have_bf16(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
+}
+
+fn cpu_flags_have_bf16(cpuinfo: &str) -> bool {
+    cpuinfo
+        .lines()
+        .find(|l| l.starts_with("flags"))
+        .is_some_and(|l| {
+            l.split_whitespace()
+                .any(|f| f == "amx_bf16" || f == "avx512_bf16")
+        })
+}
+
+/// The precision in effect for a provider and what was asked: `auto` is bf16 only for OpenVINO on
+/// a CPU with bf16 hardware; an explicit bf16 on another provider is an error, not a silent f32.
+pub fn resolve_precision(
+    provider: ExecutionProvider,
+    asked: InferencePrecision,
+    has_bf16: bool,
+) -> Result<InferencePrecision, EngineError> {
+    match (provider, asked) {
+        (ExecutionProvider::Openvino, InferencePrecision::Auto) => Ok(if has_bf16 {
+            InferencePrecision::Bf16
+        } else {
+            InferencePrecision::F32
+        }),
+        (_, InferencePrecision::Auto) => Ok(InferencePrecision::F32),
+        (ExecutionProvider::Openvino, p) => Ok(p),
+        (_, InferencePrecision::F32) => Ok(InferencePrecision::F32),
+        (p, InferencePrecision::Bf16) => Err(EngineError::Runtime(format!(
+            "--inference-precision bf16 needs --execution-provider openvino (the {} provider computes in f32)",
+            p.as_str()
+        ))),
+    }
 }
 
 /// Loads the library and builds the process's only ONNX Runtime environment.
@@ -107,6 +192,11 @@ pub fn init_environment(lib: &Path, intra_threads: usize) -> Result<Environment,
 #[derive(Debug, Clone)]
 pub struct SessionConfig {
     pub provider: ExecutionProvider,
+    /// The precision in effect (resolved, never `Auto`).
+    pub precision: InferencePrecision,
+    /// OpenVINO: its own threads per session, and streams (0: its default).
+    pub openvino_threads: usize,
+    pub openvino_streams: u8,
     pub device_id: i32,
     pub disallow_cpu_fallback: bool,
     pub trt_cache_dir: PathBuf,
@@ -114,9 +204,17 @@ pub struct SessionConfig {
 }
 
 impl SessionConfig {
-    pub fn from_config(c: &Config) -> Self {
+    pub fn from_config(c: &Config, precision: InferencePrecision) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         SessionConfig {
             provider: c.execution_provider,
+            precision,
+            openvino_threads: if c.intra_threads == 0 {
+                cores
+            } else {
+                c.intra_threads
+            },
+            openvino_streams: c.openvino_streams,
             device_id: c.device_id,
             disallow_cpu_fallback: c.disallow_cpu_fallback,
             trt_cache_dir: c.trt_cache_dir.clone(),
@@ -186,6 +284,29 @@ pub fn build_session(
                 .map_err(e)
                 .map_err(ort_err("TensorRT execution provider for", path))?;
         }
+        ExecutionProvider::Openvino => {
+            use ort::ep::ArbitrarilyConfigurableExecutionProvider;
+            let hint = match cfg.precision {
+                InferencePrecision::Bf16 => "bf16",
+                _ => "f32",
+            };
+            let mut ov = ep::OpenVINO::default()
+                .with_device_type("CPU")
+                .with_num_threads(cfg.openvino_threads);
+            if cfg.openvino_streams > 0 {
+                ov = ov.with_num_streams(cfg.openvino_streams);
+            }
+            // The `precision` option alone does not turn bf16 on for the CPU device; the plugin's
+            // own INFERENCE_PRECISION_HINT does.
+            ov = ov.with_arbitrary_config(
+                "load_config",
+                format!(r#"{{"CPU":{{"INFERENCE_PRECISION_HINT":"{hint}"}}}}"#),
+            );
+            b = b
+                .with_execution_providers([ov.build().error_on_failure()])
+                .map_err(e)
+                .map_err(ort_err("OpenVINO execution provider for", path))?;
+        }
     }
     if cfg.disallow_cpu_fallback && cfg.provider != ExecutionProvider::Cpu {
         b = b
@@ -196,4 +317,32 @@ pub fn build_session(
     b.commit_from_file(path)
         .map_err(|x| x.to_string())
         .map_err(ort_err("cannot load graph", path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn precision_auto_is_bf16_only_for_openvino_on_bf16_hardware() {
+        use ExecutionProvider::*;
+        use InferencePrecision::*;
+        assert_eq!(resolve_precision(Openvino, Auto, true).unwrap(), Bf16);
+        assert_eq!(resolve_precision(Openvino, Auto, false).unwrap(), F32);
+        assert_eq!(resolve_precision(Cpu, Auto, true).unwrap(), F32);
+        assert_eq!(resolve_precision(Openvino, F32, true).unwrap(), F32);
+        assert_eq!(resolve_precision(Openvino, Bf16, false).unwrap(), Bf16);
+        let e = resolve_precision(Cpu, Bf16, true).unwrap_err().to_string();
+        assert!(e.contains("needs --execution-provider openvino"), "{e}");
+    }
+
+    #[test]
+    fn bf16_hardware_is_read_from_the_cpu_flags() {
+        assert!(cpu_flags_have_bf16(
+            "processor: 0\nflags\t\t: fpu sse avx512f amx_bf16 amx_tile\n"
+        ));
+        assert!(cpu_flags_have_bf16("flags : fpu avx512_bf16\n"));
+        assert!(!cpu_flags_have_bf16("flags : fpu avx512f avx512_vnni\n"));
+        assert!(!cpu_flags_have_bf16(""));
+    }
 }

@@ -7,6 +7,7 @@
 //!   confidences get SegRefine on their planes in a second run with the same packing.
 //! - RegNet: continuous head per request (requests with the same plane count and size batch).
 
+use std::borrow::Cow;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -33,21 +34,71 @@ pub struct Features {
     pub w: usize,
     pub height: usize,
     pub width: usize,
-    pub left: Vec<f32>,
-    pub right: Vec<f32>,
+    pub left: Slab,
+    pub right: Slab,
     /// `[G, H, W]` guide features for SegRefine, when the trunk feeds the binary head.
-    pub guide: Option<(usize, Vec<f32>)>,
+    pub guide: Option<(usize, Slab)>,
     /// Per-pair tensors SegNet takes besides the features (the trunk's `pair_inputs`, e.g. the
     /// matching cost), computed once per pair by FeatNet.
     pub pair: Vec<PairInput>,
 }
 
-/// One per-pair FeatNet output that SegNet consumes, `[channels, h, w]`.
+/// One per-pair output that SegNet consumes, `[channels, h, w]`.
 #[derive(Debug)]
 pub struct PairInput {
     pub name: String,
     pub channels: usize,
-    pub data: Vec<f32>,
+    pub data: Slab,
+}
+
+/// Pair `index` of a stage's batch output, kept in ONNX Runtime's memory: the matching cost is tens
+/// of MB a pair, and a copy into a fresh allocation costs more in page faults than the copy itself.
+pub struct Slab {
+    batch: Arc<ort::value::DynValue>,
+    index: usize,
+    len: usize,
+}
+
+impl Slab {
+    /// Splits output `name` of a run over `r` pairs into one slab per pair, `per` values each.
+    fn split(
+        outputs: &mut ort::session::SessionOutputs,
+        name: &str,
+        r: usize,
+        per: usize,
+    ) -> Result<Vec<Slab>, StageError> {
+        let value = outputs
+            .remove(name)
+            .ok_or_else(|| StageError::Runtime(format!("the graph has no output {name}")))?;
+        let (shape, data) = value.try_extract_tensor::<f32>().map_err(ort_error)?;
+        if data.len() != r * per {
+            return Err(StageError::Runtime(format!(
+                "output {name} has shape {shape:?}, expected {r}x{per}"
+            )));
+        }
+        let batch = Arc::new(value);
+        Ok((0..r)
+            .map(|index| Slab {
+                batch: batch.clone(),
+                index,
+                len: per,
+            })
+            .collect())
+    }
+
+    pub fn data(&self) -> &[f32] {
+        let (_, all) = self
+            .batch
+            .try_extract_tensor::<f32>()
+            .expect("checked to be f32 of the batch's size in split");
+        &all[self.index * self.len..(self.index + 1) * self.len]
+    }
+}
+
+impl std::fmt::Debug for Slab {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Slab(pair {}, {} values)", self.index, self.len)
+    }
 }
 
 type Reply<T> = oneshot::Sender<Result<(T, JobTiming), StageError>>;
@@ -163,7 +214,9 @@ pub struct FeatRunner {
     pub stride: usize,
     pub channels: usize,
     pub guide_channels: Vec<Option<usize>>,
-    /// Per graph: the outputs SegNet takes per pair, with their channel counts.
+    /// Per graph: the per-pair graph run right after it (the matching cost), and its outputs that
+    /// SegNet takes, with their channel counts.
+    pub pair_sessions: Vec<Option<Session>>,
     pub pair_outputs: Vec<Vec<(String, usize)>>,
 }
 
@@ -186,42 +239,48 @@ impl FeatRunner {
         let c = self.channels;
         let guide_c = self.guide_channels[graph];
         let session = &mut self.sessions[graph];
-        let outputs = session
+        let mut outputs = session
             .run(ort::inputs![
                 "left" => TensorRef::from_array_view(([r, 3, hh, ww], &left[..])).map_err(ort_error)?,
                 "right" => TensorRef::from_array_view(([r, 3, hh, ww], &right[..])).map_err(ort_error)?,
             ])
             .map_err(ort_error)?;
-        let extract = |name: &str, per: usize| -> Result<Vec<Vec<f32>>, StageError> {
-            let (shape, data) = outputs[name]
+        let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
+        if let Some(pair_session) = self.pair_sessions[graph].as_mut() {
+            let lf = outputs["left_features"]
                 .try_extract_tensor::<f32>()
+                .map_err(ort_error)?
+                .1;
+            let rf = outputs["right_features"]
+                .try_extract_tensor::<f32>()
+                .map_err(ort_error)?
+                .1;
+            let mut pair_out = pair_session
+                .run(ort::inputs![
+                    "left_features" => TensorRef::from_array_view(([r, c, h, w], lf)).map_err(ort_error)?,
+                    "right_features" => TensorRef::from_array_view(([r, c, h, w], rf)).map_err(ort_error)?,
+                ])
                 .map_err(ort_error)?;
-            if data.len() != per * r {
-                return Err(StageError::Runtime(format!(
-                    "featnet output {name} has shape {shape:?}, expected {r}x{per}"
-                )));
+            for (name, pc) in &self.pair_outputs[graph] {
+                let slabs = Slab::split(&mut pair_out, name, r, pc * h * w)?;
+                for (slot, data) in pairs.iter_mut().zip(slabs) {
+                    slot.push(PairInput {
+                        name: name.clone(),
+                        channels: *pc,
+                        data,
+                    });
+                }
             }
-            Ok(data.chunks(per).map(|c| c.to_vec()).collect())
-        };
-        let lf = extract("left_features", c * h * w)?;
-        let rf = extract("right_features", c * h * w)?;
-        let guides = match guide_c {
-            Some(g) => extract("left_guide", g * hh * ww)?
+        }
+        let lf = Slab::split(&mut outputs, "left_features", r, c * h * w)?;
+        let rf = Slab::split(&mut outputs, "right_features", r, c * h * w)?;
+        let guides: Vec<Option<(usize, Slab)>> = match guide_c {
+            Some(g) => Slab::split(&mut outputs, "left_guide", r, g * hh * ww)?
                 .into_iter()
                 .map(|v| Some((g, v)))
                 .collect(),
-            None => vec![None; r],
+            None => (0..r).map(|_| None).collect(),
         };
-        let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
-        for (name, pc) in &self.pair_outputs[graph] {
-            for (slot, data) in pairs.iter_mut().zip(extract(name, pc * h * w)?) {
-                slot.push(PairInput {
-                    name: name.clone(),
-                    channels: *pc,
-                    data,
-                });
-            }
-        }
         Ok(lf
             .into_iter()
             .zip(rf)
@@ -290,6 +349,24 @@ pub struct SegRunner {
     pub segrefine: Vec<Option<Session>>,
 }
 
+/// One tensor of the distinct feature sets of a batch, concatenated; borrowed when there is one set
+/// (the matching cost of a pair is tens of MB, so the common single-request batch copies nothing).
+fn concat<'a>(
+    uniq: &[&'a Arc<Features>],
+    part: impl Fn(&'a Features) -> &'a [f32],
+) -> Cow<'a, [f32]> {
+    match uniq {
+        [one] => Cow::Borrowed(part(one)),
+        many => {
+            let mut v = Vec::with_capacity(many.iter().map(|f| part(f).len()).sum());
+            for f in many {
+                v.extend_from_slice(part(f));
+            }
+            Cow::Owned(v)
+        }
+    }
+}
+
 /// Packs the distinct feature sets of a batch: index per job, and the concatenated tensors.
 fn pack_features<'a>(
     feats: impl Iterator<Item = &'a Arc<Features>>,
@@ -319,12 +396,8 @@ impl SegRunner {
         let (c, h, w, hh, ww) = (f0.channels, f0.h, f0.w, f0.height, f0.width);
         let (req_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.features));
         let r = uniq.len();
-        let mut lf = Vec::with_capacity(r * c * h * w);
-        let mut rf = Vec::with_capacity(r * c * h * w);
-        for f in &uniq {
-            lf.extend_from_slice(&f.left);
-            rf.extend_from_slice(&f.right);
-        }
+        let lf = concat(&uniq, |f| f.left.data());
+        let rf = concat(&uniq, |f| f.right.data());
         let mut plane_request = Vec::new();
         let mut plane_shift = Vec::new();
         for (q, &ri) in jobs.iter().zip(&req_of_job) {
@@ -335,16 +408,16 @@ impl SegRunner {
         }
         let p = plane_request.len();
         // The per-pair tensors (matching cost), packed like the features.
-        let pair: Vec<(String, usize, Vec<f32>)> = f0
+        let pair: Vec<(&str, usize, Cow<'_, [f32]>)> = f0
             .pair
             .iter()
             .enumerate()
             .map(|(k, t0)| {
-                let mut data = Vec::with_capacity(r * t0.data.len());
-                for f in &uniq {
-                    data.extend_from_slice(&f.pair[k].data);
-                }
-                (t0.name.clone(), t0.channels, data)
+                (
+                    t0.name.as_str(),
+                    t0.channels,
+                    concat(&uniq, |f| f.pair[k].data.data()),
+                )
             })
             .collect();
         let logits: Vec<f32> = {
@@ -356,7 +429,7 @@ impl SegRunner {
             ];
             for (name, pc, data) in &pair {
                 inputs.push((
-                    name.clone().into(),
+                    name.to_string().into(),
                     TensorRef::from_array_view(([r, *pc, h, w], &data[..]))
                         .map_err(ort_error)?
                         .into(),
@@ -395,7 +468,7 @@ impl SegRunner {
                     ));
                 };
                 g = *gc;
-                guide.extend_from_slice(data);
+                guide.extend_from_slice(data.data());
             }
             let mut sel_logits = Vec::new();
             let mut sel_req = Vec::new();
@@ -521,7 +594,7 @@ impl RegRunner {
             d_min.push(q.job.d_min);
             d_step.push(q.job.d_step);
             if self.wants_features {
-                feats.extend_from_slice(&q.job.features.left);
+                feats.extend_from_slice(q.job.features.left.data());
             }
         }
         let mut inputs = ort::inputs![

@@ -140,6 +140,7 @@ impl Depth for DepthService {
             max_levels: s.binary.as_ref().and_then(|b| b.max_levels).unwrap_or(0),
             shared_trunk: s.shared_trunk,
             execution_provider: s.execution_provider.clone(),
+            inference_precision: s.inference_precision.clone(),
             summary_json: serde_json::to_string(s).unwrap_or_default(),
         }))
     }
