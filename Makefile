@@ -124,7 +124,7 @@ train-default: model-env
 
 eval-default: model-env
 	$(PY) -m bi3d_model synth --held-out --count 16 --height 384 --width 640 --out runs/synth-heldout
-	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs ../shared/data/dev --json runs/eval-dev.json --write-metrics --metrics-key dev
+	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs tests/data --json runs/eval-dev.json --write-metrics --metrics-key dev
 	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout --json runs/eval-synth.json --write-metrics --metrics-key synthetic_heldout
 
 fmt:

@@ -176,6 +176,10 @@ async fn outputs_match_the_python_reference() {
             &["--mode", "quantized", "--planes", "5,10,20"],
         ),
         (
+            "mode=quantized&levels=16&cdf=paper",
+            &["--mode", "quantized", "--levels", "16", "--cdf", "paper"],
+        ),
+        (
             "mode=selective&min=4&max=20",
             &["--mode", "selective", "--min", "4", "--max", "20"],
         ),

@@ -167,9 +167,45 @@ impl Capabilities {
 pub struct DepthRequest {
     pub mode: Mode,
     pub plan: PlanePlan,
+    /// How quantized depth reads the plane confidences (`cdf=`).
+    pub cdf: Cdf,
     pub format: OutputFormat,
     pub calibration: Option<Calibration>,
     pub timeout_ms: Option<u64>,
+}
+
+/// How the quantized head turns the confidences of "closer than d_i" into bins.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Cdf {
+    /// The default: confidences made non-increasing over ascending planes first (a running minimum
+    /// from the nearest plane: a pixel farther than d_i is farther than every plane beyond), then the
+    /// CDF bins. Chosen by measurement over the raw form, pool-adjacent-violators and the running
+    /// maximum from the far end (README, "Quantized depth").
+    #[default]
+    Monotone,
+    /// The paper's eqs. 5-6 on the raw confidences (a non-monotone pixel can land in a far-off bin).
+    Paper,
+}
+
+impl Cdf {
+    pub fn parse(s: &str) -> Result<Cdf, RequestError> {
+        match s {
+            "monotone" => Ok(Cdf::Monotone),
+            "paper" => Ok(Cdf::Paper),
+            other => Err(RequestError::BadParameter {
+                name: "cdf".into(),
+                expected: "monotone or paper",
+                value: other.to_string(),
+            }),
+        }
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Cdf::Monotone => "monotone",
+            Cdf::Paper => "paper",
+        }
+    }
 }
 
 /// Parameters as sent, typed but not yet checked against each other or against the model.
@@ -196,6 +232,8 @@ pub struct DepthParams {
     pub focal_px: Option<f64>,
     pub baseline_m: Option<f64>,
     pub timeout_ms: Option<u64>,
+    /// quantized: `monotone` (default) or `paper`
+    pub cdf: Option<String>,
 }
 
 /// Every query parameter [`DepthParams::from_pairs`] accepts.
@@ -214,6 +252,7 @@ pub const PARAMETERS: &[&str] = &[
     "focal_px",
     "baseline_m",
     "timeout_ms",
+    "cdf",
 ];
 
 fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
@@ -289,6 +328,7 @@ impl DepthParams {
                 "min_depth_m" => p.min_depth_m = Some(parse_f64(name, v)?),
                 "max_depth_m" => p.max_depth_m = Some(parse_f64(name, v)?),
                 "focal_px" => p.focal_px = Some(parse_f64(name, v)?),
+                "cdf" => p.cdf = Some(v.to_string()),
                 "baseline_m" => p.baseline_m = Some(parse_f64(name, v)?),
                 "timeout_ms" => {
                     p.timeout_ms =
@@ -362,10 +402,11 @@ impl DepthParams {
             ("max", self.max.is_some()),
             ("min_depth_m", self.min_depth_m.is_some()),
             ("max_depth_m", self.max_depth_m.is_some()),
+            ("cdf", self.cdf.is_some()),
         ];
         let allowed: &[&str] = match mode {
             Mode::Binary => &["disparity", "depth_m"],
-            Mode::Quantized => &["levels", "planes", "depths_m"],
+            Mode::Quantized => &["levels", "planes", "depths_m", "cdf"],
             Mode::Selective => &["min", "max", "min_depth_m", "max_depth_m"],
             Mode::Full => &[],
         };
@@ -483,9 +524,14 @@ impl DepthParams {
                 value: "0".into(),
             });
         }
+        let cdf = match &self.cdf {
+            None => Cdf::default(),
+            Some(c) => Cdf::parse(c)?,
+        };
         Ok(DepthRequest {
             mode,
             plan,
+            cdf,
             format,
             calibration: cal,
             timeout_ms: self.timeout_ms,
@@ -600,6 +646,21 @@ mod tests {
             PlanePlan::Quantized {
                 planes_px: vec![18, 36, 72]
             }
+        );
+        assert_eq!(parse("mode=quantized&levels=4").unwrap().cdf, Cdf::Monotone);
+        assert_eq!(
+            parse("mode=quantized&levels=4&cdf=paper").unwrap().cdf,
+            Cdf::Paper
+        );
+        let e = parse("mode=quantized&levels=4&cdf=cummax").unwrap_err();
+        assert_eq!(e.code(), "bad_parameter");
+        assert!(e.to_string().contains("monotone or paper"), "{e}");
+        // only quantized reads it: elsewhere it would be silently meaningless
+        assert_eq!(
+            parse("mode=binary&disparity=9&cdf=paper")
+                .unwrap_err()
+                .code(),
+            "bad_parameter"
         );
         let e = parse("mode=binary&depth_m=10").unwrap_err();
         assert_eq!(e.code(), "bad_calibration");

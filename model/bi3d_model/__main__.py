@@ -97,7 +97,7 @@ def cmd_infer(a: argparse.Namespace) -> int:
         if a.planes is None and a.levels is None:
             print("error: quantized mode needs --levels or --planes", file=sys.stderr)
             return 2
-        kw["levels"], kw["planes"] = a.levels, a.planes
+        kw["levels"], kw["planes"], kw["cdf"] = a.levels, a.planes, a.cdf
     elif a.mode == "selective":
         if a.min is None or a.max is None:
             print("error: selective mode needs --min and --max", file=sys.stderr)
@@ -212,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--disparity", type=float)
     s.add_argument("--levels", type=int)
     s.add_argument("--planes", type=_planes)
+    s.add_argument("--cdf", choices=["monotone", "paper"], default="monotone", help="quantized: how confidences become bins")
     s.add_argument("--min", type=float)
     s.add_argument("--max", type=float)
     s.add_argument("--out", required=True)

@@ -3,8 +3,9 @@
 Used by the tests (the server must match it within 1e-3), by evaluation and by `infer`. Mode definitions
 follow DESIGN.md exactly:
 - binary: C_d = P(disparity > d); mask = C_d >= 0.5.
-- quantized (planes d_1 < ... < d_N): S_i = C_{d_i}; prepend ones (d = 0), append zeros (d = max);
-  F = 1 - S; bin probabilities F_{i+1} - F_i; label = argmax; disparity = bin midpoint.
+- quantized (planes d_1 < ... < d_N): S_i = C_{d_i}, made non-increasing (running minimum from d_1;
+  cdf="paper" skips that); prepend ones (d = 0), append zeros (d = max); F = 1 - S; bin probabilities
+  F_{i+1} - F_i; label = argmax; disparity = bin midpoint.
 - selective [d_min, d_max]: continuous disparity in range; pixels whose confidence never crosses 0.5 are
   labelled closer (C >= 0.5 throughout) or farther (C < 0.5 throughout) and get no disparity (NaN).
 - full: selective over [0, max_disparity]; every pixel gets a disparity.
@@ -208,7 +209,7 @@ class Bundle:
         conf = self.binary_confidence(p, [plane], t)[0]
         return Result("binary", [plane], confidence=conf, labels=(conf >= 0.5).astype(np.uint8), timings_ms=t)
 
-    def quantized(self, p: Prepared, levels: int | None = None, planes: list[float] | None = None) -> Result:
+    def quantized(self, p: Prepared, levels: int | None = None, planes: list[float] | None = None, cdf: str = "monotone") -> Result:
         rules = self.rules("binary")
         if planes is not None:
             used = rules.explicit_planes(list(planes))
@@ -218,7 +219,7 @@ class Bundle:
             raise ValueError("quantized needs levels or planes")
         t: dict[str, float] = {}
         conf = self.binary_confidence(p, used, t)
-        labels, disp = quantize(conf, used, rules.max_disparity)
+        labels, disp = quantize(conf, used, rules.max_disparity, cdf)
         return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t)
 
     def selective(self, p: Prepared, lo: float, hi: float) -> Result:
@@ -247,7 +248,7 @@ class Bundle:
         if mode == "binary":
             return self.binary(p, float(kw["disparity"]))
         if mode == "quantized":
-            return self.quantized(p, kw.get("levels"), kw.get("planes"))
+            return self.quantized(p, kw.get("levels"), kw.get("planes"), kw.get("cdf") or "monotone")
         if mode == "selective":
             return self.selective(p, float(kw["min"]), float(kw["max"]))
         if mode == "full":
@@ -255,10 +256,21 @@ class Bundle:
         raise ValueError(f"unknown mode {mode!r}")
 
 
-def quantize(conf: np.ndarray, planes: list[int], max_disparity: int) -> tuple[np.ndarray, np.ndarray]:
-    """CDF bins (paper eq. 5-6): conf [N,H,W] of "closer than d_i" -> (level index [H,W], bin-midpoint disparity)."""
+CDF_MODES = ("monotone", "paper")
+
+
+def quantize(conf: np.ndarray, planes: list[int], max_disparity: int, cdf: str = "monotone") -> tuple[np.ndarray, np.ndarray]:
+    """CDF bins (paper eq. 5-6): conf [N,H,W] of "closer than d_i" -> (level index [H,W], bin-midpoint disparity).
+
+    cdf="monotone" (the default, as the server's) first makes the confidences non-increasing over the
+    ascending planes with a running minimum from the nearest plane; cdf="paper" uses them raw."""
+    if cdf not in CDF_MODES:
+        raise ValueError(f"cdf must be one of {CDF_MODES}, got {cdf!r}")
     n, h, w = conf.shape
-    s = np.concatenate([np.ones((1, h, w), np.float32), conf.astype(np.float32), np.zeros((1, h, w), np.float32)])
+    conf = conf.astype(np.float32)
+    if cdf == "monotone":
+        conf = np.minimum.accumulate(conf, axis=0)
+    s = np.concatenate([np.ones((1, h, w), np.float32), conf, np.zeros((1, h, w), np.float32)])
     cdf = 1.0 - s
     pdf = cdf[1:] - cdf[:-1]
     labels = np.argmax(pdf, axis=0).astype(np.uint8)

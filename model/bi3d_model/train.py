@@ -387,10 +387,10 @@ def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]], dev: list[di
 
 
 def dev_pairs(max_side: int = 1024) -> list[dict[str, np.ndarray]]:
-    """The real dev pairs (../shared/data/dev) padded to the model's multiple, for monitoring."""
+    """The real dev pairs (tests/data of the repository) padded to the model's multiple, for monitoring."""
     from .pipeline import load_image
 
-    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "dev"
+    root = Path(__file__).resolve().parents[2] / "tests" / "data"
     out = []
     if not root.exists():
         return out

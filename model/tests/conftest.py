@@ -10,7 +10,7 @@ from bi3d_model.bi3d import Bi3DJoint
 from bi3d_model.config import SMALL, TINY
 from bi3d_model.export import BundleSpec, export_bundle
 
-DEV = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "dev"
+DEV = Path(__file__).resolve().parents[2] / "tests" / "data"
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -49,7 +49,7 @@ def test_binary_equals_reference(bundle, small_model, pair):
 
 def test_quantized_equals_reference(bundle, small_model, pair):
     p = bundle.prepare(*pair)
-    r = bundle.quantized(p, levels=8)
+    r = bundle.quantized(p, levels=8, cdf="paper")
     assert r.planes == [24, 48, 72, 96, 120, 144, 168]
     conf = _reference_confidence(small_model, p, r.planes)
     assert np.abs(r.confidence - conf).max() <= 1e-4
@@ -108,6 +108,14 @@ def test_quantize_and_labels_by_hand():
     conf = np.array([[[0.9]], [[0.8]], [[0.1]]], np.float32)  # closer than 24 and 48, not 96
     labels, disp = quantize(conf, [24, 48, 96], 192)
     assert labels[0, 0] == 2 and disp[0, 0] == 72.0
+    # a pixel "farther" than 48 yet "closer" than 96: the paper's argmax puts it in the far-off bin
+    # 96-144; made monotone it is farther than 96 too and lands in 0-24 (the same case as the Rust test)
+    conf = np.array([[[0.45, 0.9]], [[0.1, 0.8]], [[0.95, 0.6]], [[0.05, 0.1]]], np.float32)
+    paper, _ = quantize(conf, [24, 48, 96, 144], 192, "paper")
+    mono, disp = quantize(conf, [24, 48, 96, 144], 192)
+    assert paper.tolist() == [[3, 3]] and mono.tolist() == [[0, 3]] and disp.tolist() == [[12.0, 120.0]]
+    with pytest.raises(ValueError, match="cdf"):
+        quantize(conf, [24, 48, 96, 144], 192, "cummax")
     lab = range_labels(np.array([[0.6, 0.1, 0.2]]), np.array([[0.9, 0.4, 0.8]]))
     assert lab.tolist() == [[LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE]]
 

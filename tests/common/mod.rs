@@ -14,25 +14,17 @@ pub fn repo() -> PathBuf {
 }
 
 pub fn dev_pair(name: &str) -> (PathBuf, PathBuf) {
-    let d = repo().join("../shared/data/dev").join(name);
+    let d = repo().join("tests/data").join(name);
     assert!(
         d.join("left.png").exists(),
-        "dev pair {} is missing (../shared/data/dev)",
+        "dev pair {} is missing (tests/data)",
         d.display()
     );
     (d.join("left.png"), d.join("right.png"))
 }
 
 pub fn dev_gt(name: &str) -> (Vec<f32>, usize, usize) {
-    read_npy(
-        &std::fs::read(
-            repo()
-                .join("../shared/data/dev")
-                .join(name)
-                .join("disp.npy"),
-        )
-        .unwrap(),
-    )
+    read_npy(&std::fs::read(repo().join("tests/data").join(name).join("disp.npy")).unwrap())
 }
 
 pub fn model_dir() -> PathBuf {

@@ -1,7 +1,7 @@
 //! Latency per mode on one stereo pair, in-process (no network): decode, FeatNet, planes, head, encode,
 //! and a least-squares fit of total time = fixed + per-plane x planes over the binary/quantized runs.
 //!
-//! `bi3d-bench --model models/bi3d-small-synth --pair ../shared/data/dev/flyingthings3d_TRAIN_A_0000_0006`
+//! `bi3d-bench --model models/bi3d-small-synth --pair tests/data/flyingthings3d_TRAIN_A_0000_0006`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -19,10 +19,7 @@ struct Args {
     #[arg(long)]
     model: Option<PathBuf>,
     /// A folder with left.png and right.png.
-    #[arg(
-        long,
-        default_value = "../shared/data/dev/flyingthings3d_TRAIN_A_0000_0006"
-    )]
+    #[arg(long, default_value = "tests/data/flyingthings3d_TRAIN_A_0000_0006")]
     pair: PathBuf,
     /// Timed repetitions per mode (the table shows the median).
     #[arg(long, default_value_t = 5)]

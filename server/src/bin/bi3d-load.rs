@@ -19,7 +19,7 @@ struct Args {
     #[arg(long, default_value = "http://127.0.0.1:8000")]
     url: String,
     /// A folder with left.png and right.png.
-    #[arg(long, default_value = "../shared/data/dev/middlebury2001_tsukuba")]
+    #[arg(long, default_value = "tests/data/middlebury2001_tsukuba")]
     pair: PathBuf,
     /// Concurrent clients (closed loop: each sends its next request when the last one is answered).
     #[arg(long, default_value_t = 8)]

@@ -2,7 +2,7 @@
 //! reports throughput. Takes the dev-pair layout (`<pair>/left.png`, `<pair>/right.png`) or KITTI's
 //! `image_2/` + `image_3/` folders.
 //!
-//! `bi3d-stream --url http://127.0.0.1:8001 --pairs ../shared/data/dev --params 'mode=quantized&levels=8' --out /tmp/out`
+//! `bi3d-stream --url http://127.0.0.1:8001 --pairs tests/data --params 'mode=quantized&levels=8' --out /tmp/out`
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -122,6 +122,7 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
         max: p.max,
         min_depth_m: p.min_depth_m,
         max_depth_m: p.max_depth_m,
+        cdf: p.cdf,
         calibration: match (p.focal_px, p.baseline_m) {
             (Some(f), Some(b)) => Some(pb::Calibration {
                 focal_px: f,

@@ -7,12 +7,23 @@ pub const LABEL_FARTHER: u8 = 0;
 pub const LABEL_IN_RANGE: u8 = 1;
 pub const LABEL_CLOSER: u8 = 2;
 
+use bi3d_api::request::Cdf;
+
 /// Quantized depth (paper eqs. 5-6): confidences `[N, P]` of "closer than d_i" for N ascending planes
 /// over P pixels -> per pixel the argmax bin of the CDF F = 1 - S with S_0 = 1 (d = 0) and
-/// S_{N+1} = 0 (d = max), and that bin's midpoint disparity.
-pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32]) -> (Vec<u8>, Vec<f32>) {
+/// S_{N+1} = 0 (d = max), and that bin's midpoint disparity. With `Cdf::Monotone` S is first made
+/// non-increasing over the planes (S_i = min(S_i, S_{i-1})), so every bin mass is >= 0.
+pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32], cdf: Cdf) -> (Vec<u8>, Vec<f32>) {
     assert_eq!(midpoints.len(), planes + 1, "one midpoint per bin");
     let px = conf.len() / planes.max(1);
+    let monotone;
+    let conf = match cdf {
+        Cdf::Paper => conf,
+        Cdf::Monotone => {
+            monotone = running_min(conf, planes, px);
+            &monotone[..]
+        }
+    };
     let mut labels = Vec::with_capacity(px);
     let mut disp = Vec::with_capacity(px);
     for p in 0..px {
@@ -41,6 +52,19 @@ pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32]) -> (Vec<u8>, Vec
     (labels, disp)
 }
 
+/// `[N, P]` -> each plane's confidence no larger than any nearer plane's (exact: min only picks).
+pub fn running_min(conf: &[f32], planes: usize, px: usize) -> Vec<f32> {
+    let mut out = conf.to_vec();
+    for k in 1..planes {
+        let (prev, cur) = out.split_at_mut(k * px);
+        let prev = &prev[(k - 1) * px..];
+        for (c, p) in cur[..px].iter_mut().zip(prev) {
+            *c = c.min(*p);
+        }
+    }
+    out
+}
+
 /// Selective labels from the minimum and maximum confidence over the range: closer if it never drops
 /// below 0.5, farther if it never reaches 0.5.
 pub fn range_labels(cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
@@ -67,12 +91,32 @@ mod tests {
         // two pixels, planes 24, 48, 96: pixel 0 closer than 24 and 48 only; pixel 1 farther than all
         let conf = [0.9, 0.1, 0.8, 0.2, 0.1, 0.05];
         let mids = [12.0, 36.0, 72.0, 144.0];
-        let (l, d) = quantize(&conf, 3, &mids);
-        assert_eq!(l, vec![2, 0]);
-        assert_eq!(d, vec![72.0, 12.0]);
-        // one plane: closer iff C > 0.5 (ties go to the farther bin, as numpy's argmax does)
-        let (l, _) = quantize(&[0.7, 0.3, 0.5], 1, &[5.0, 100.0]);
-        assert_eq!(l, vec![1, 0, 0]);
+        for cdf in [Cdf::Paper, Cdf::Monotone] {
+            let (l, d) = quantize(&conf, 3, &mids, cdf);
+            assert_eq!(l, vec![2, 0]);
+            assert_eq!(d, vec![72.0, 12.0]);
+            // one plane: closer iff C > 0.5 (ties go to the farther bin, as numpy's argmax does)
+            let (l, _) = quantize(&[0.7, 0.3, 0.5], 1, &[5.0, 100.0], cdf);
+            assert_eq!(l, vec![1, 0, 0]);
+        }
+    }
+
+    #[test]
+    fn a_pixel_closer_than_a_far_plane_but_farther_than_a_nearer_one() {
+        // planes 24, 48, 96, 144: pixel 0 is "farther" than 48 (0.1) yet "closer" than 96 (0.95): the
+        // paper's argmax puts it in the far-off bin 96-144 (mass 0.95 - 0.05 = 0.9 against 0.55 for
+        // 0-24); made monotone it is farther than 96 too and lands in bin 0-24. Pixel 1 is monotone.
+        let conf = [0.45, 0.9, 0.1, 0.8, 0.95, 0.6, 0.05, 0.1];
+        let mids = [12.0, 36.0, 72.0, 120.0, 168.0];
+        let (paper, _) = quantize(&conf, 4, &mids, Cdf::Paper);
+        let (mono, d) = quantize(&conf, 4, &mids, Cdf::Monotone);
+        assert_eq!(paper, vec![3, 3]);
+        assert_eq!(mono, vec![0, 3]);
+        assert_eq!(d, vec![12.0, 120.0]);
+        assert_eq!(
+            running_min(&conf, 4, 2),
+            vec![0.45, 0.9, 0.1, 0.8, 0.1, 0.6, 0.05, 0.1]
+        );
     }
 
     #[test]

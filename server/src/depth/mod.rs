@@ -133,7 +133,7 @@ pub async fn estimate(
                 .flat_map(|i| crop.apply(&plane_out[i * hw..(i + 1) * hw]))
                 .collect();
             let mids = bin_midpoints(planes_px, rules.max_disparity);
-            let (levels, disparity) = heads::quantize(&cropped, n, &mids);
+            let (levels, disparity) = heads::quantize(&cropped, n, &mids, request.cdf);
             timings.head = t.elapsed();
             (DepthMap::Quantized { levels, disparity }, None)
         }

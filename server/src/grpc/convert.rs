@@ -54,6 +54,7 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         focal_px,
         baseline_m,
         timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
+        cdf: p.cdf.clone(),
     })
 }
 
