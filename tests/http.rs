@@ -184,6 +184,20 @@ async fn outputs_match_the_python_reference() {
             &["--mode", "selective", "--min", "4", "--max", "20"],
         ),
         ("mode=full", &["--mode", "full"]),
+        ("mode=full&cdf=paper", &["--mode", "full", "--cdf", "paper"]),
+        (
+            "mode=selective&min=4&max=20&cdf=paper",
+            &[
+                "--mode",
+                "selective",
+                "--min",
+                "4",
+                "--max",
+                "20",
+                "--cdf",
+                "paper",
+            ],
+        ),
     ];
     for (q, args) in cases {
         let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;

@@ -174,16 +174,19 @@ pub struct DepthRequest {
     pub timeout_ms: Option<u64>,
 }
 
-/// How the quantized head turns the confidences of "closer than d_i" into bins.
+/// How the heads read the confidences of "closer than d_i" over the planes (quantized bins, selective
+/// labels, continuous depth).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Cdf {
     /// The default: confidences made non-increasing over ascending planes first (a running minimum
     /// from the nearest plane: a pixel farther than d_i is farther than every plane beyond), then the
-    /// CDF bins. Chosen by measurement over the raw form, pool-adjacent-violators and the running
-    /// maximum from the far end (README, "Quantized depth").
+    /// CDF bins, or for selective/full the area under that curve and labels read off it. Chosen by
+    /// measurement over the raw form, pool-adjacent-violators and the running maximum from the far
+    /// end (README, "Monotone confidences").
     #[default]
     Monotone,
-    /// The paper's eqs. 5-6 on the raw confidences (a non-monotone pixel can land in a far-off bin).
+    /// The paper's heads on the raw confidences: eqs. 5-6 for quantized (a non-monotone pixel can land
+    /// in a far-off bin), AUC + DispRefine for selective/full.
     Paper,
 }
 
@@ -232,7 +235,7 @@ pub struct DepthParams {
     pub focal_px: Option<f64>,
     pub baseline_m: Option<f64>,
     pub timeout_ms: Option<u64>,
-    /// quantized: `monotone` (default) or `paper`
+    /// quantized, selective, full: `monotone` (default) or `paper`
     pub cdf: Option<String>,
 }
 
@@ -407,8 +410,8 @@ impl DepthParams {
         let allowed: &[&str] = match mode {
             Mode::Binary => &["disparity", "depth_m"],
             Mode::Quantized => &["levels", "planes", "depths_m", "cdf"],
-            Mode::Selective => &["min", "max", "min_depth_m", "max_depth_m"],
-            Mode::Full => &[],
+            Mode::Selective => &["min", "max", "min_depth_m", "max_depth_m", "cdf"],
+            Mode::Full => &["cdf"],
         };
         if let Some((name, _)) = present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
             return Err(RequestError::BadParameter {

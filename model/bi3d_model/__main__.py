@@ -103,6 +103,8 @@ def cmd_infer(a: argparse.Namespace) -> int:
             print("error: selective mode needs --min and --max", file=sys.stderr)
             return 2
         kw["min"], kw["max"] = a.min, a.max
+    if a.mode in ("selective", "full"):
+        kw["cdf"] = a.cdf
     try:
         r = b.infer(a.mode, left, right, **kw)
     except (PlaneError, ValueError) as e:
@@ -212,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--disparity", type=float)
     s.add_argument("--levels", type=int)
     s.add_argument("--planes", type=_planes)
-    s.add_argument("--cdf", choices=["monotone", "paper"], default="monotone", help="quantized: how confidences become bins")
+    s.add_argument("--cdf", choices=["monotone", "paper"], default="monotone", help="quantized, selective, full: monotone confidence curve (default) or the paper's raw one")
     s.add_argument("--min", type=float)
     s.add_argument("--max", type=float)
     s.add_argument("--out", required=True)

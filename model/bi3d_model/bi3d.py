@@ -108,10 +108,14 @@ class Bi3DContinuous(nn.Module):
         if regularization == "3d":
             self.refinenet3d = refinenet3d or RegNet3D(cfg)
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, d_min: int, d_max: int, step: int | None = None):
+    def forward(
+        self, left: torch.Tensor, right: torch.Tensor, d_min: int, d_max: int, step: int | None = None, monotone: bool = False
+    ):
         """Padded images -> (confidence volume [B,L,H,W] at 1-px steps d_min..d_max, disparity [B,1,H,W] px).
 
-        `step` (default: the stride, as trained) spaces the planes; levels are then step/stride px apart."""
+        `step` (default: the stride, as trained) spaces the planes; levels are then step/stride px apart.
+        monotone: the served default head instead of the paper's: the plane logits made non-increasing
+        (cumulative minimum) and the disparity their area under the curve, without DispRefine."""
         stride = self.cfg.feature_stride
         step = step or stride
         if d_min % stride or d_max % stride or d_max <= d_min or step % stride or (d_max - d_min) % step:
@@ -126,10 +130,14 @@ class Bi3DContinuous(nn.Module):
         logits = self.segnet(psv)[..., :w].reshape(b, 1, n, fl.shape[2], w)
         if self.regularization == "3d":
             logits = torch.cat([logits[:, :, :1], self.refinenet3d(fl, logits[:, :, 1:])], 2)
+        if monotone:
+            logits = torch.cummin(logits, 2).values
         vol = F.interpolate(logits, size=(stride * n, hh, ww), mode="trilinear", align_corners=False)
         prob = torch.sigmoid(vol)[:, 0, 1:-1]
         levels = prob.shape[1]
         delta = step / stride
+        if monotone:
+            return prob, prob.sum(1, keepdim=True) * delta + (d_min - 0.5 * delta)
         disp_norm = prob.mean(1, keepdim=True)
         disp_norm = self.refinenet(torch.cat([disp_norm, left], 1))
         disp = disp_norm * levels * delta + (d_min - 0.5 * delta)

@@ -19,6 +19,7 @@ import torch
 
 from .bi3d import Bi3DBinary, Bi3DContinuous, Bi3DJoint, count_parameters
 from .config import ModelConfig
+from .summary import macs_per_pixel
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
 from .serving import FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
 
@@ -248,25 +249,28 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "confidence_max": {0: "R", 2: "H", 3: "W"},
         }
         if three_d:
-            graph = RegNet3DGraph(cfg, m.refinenet, m.refinenet3d)
             args = args + (torch.randn(1, c, h, w),)
             names.append("left_features")
-        else:
-            graph = RegNet2DGraph(cfg, m.refinenet, None)
-        graphs["regnet"] = _export(
-            graph,
-            args,
-            out / "regnet.onnx",
-            names,
-            ["disparity", "confidence_min", "confidence_max"],
-            axes,
-            fixed={k: {1: 1} for k in ("disparity", "confidence_min", "confidence_max")},
-        )
-        graphs["regnet"]["stage"] = "regnet"
+        # the default head (monotone curve, its AUC) and the paper's (raw curve, AUC + DispRefine)
+        for gname, monotone in (("regnet", True), ("regnet_paper", False)):
+            cls = RegNet3DGraph if three_d else RegNet2DGraph
+            graph = cls(cfg, m.refinenet, m.refinenet3d if three_d else None, monotone=monotone)
+            graphs[gname] = _export(
+                graph,
+                args,
+                out / f"{gname}.onnx",
+                names,
+                ["disparity", "confidence_min", "confidence_max"],
+                axes,
+                fixed={k: {1: 1} for k in ("disparity", "confidence_min", "confidence_max")},
+            )
+            graphs[gname]["stage"] = "regnet"
         step_multiple = cfg.regnet_plane_multiple * s if three_d else s
         heads["continuous"] = {
             "trunk": "continuous",
             "graph": "regnet",
+            # cdf=paper: the paper's head on the raw confidences, for comparison
+            "paper_graph": "regnet_paper",
             "regularization": m.regularization,
             "plane_step": s,
             # (d_max - d_min) must be a multiple of this; RegNet3D halves the plane axis 4 times.
@@ -276,7 +280,8 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "coarser_steps": not three_d,
             "min_disparity": 0,
             "max_disparity": cfg.max_disparity,
-            "output": "disparity px (AUC + DispRefine), clamped to [d_min - 0.5, d_max + 0.5]",
+            "output": "disparity px: area under the monotone plane-confidence curve, in [d_min - 0.5, d_max + 0.5]; "
+            "paper_graph: AUC of the raw curve + DispRefine",
         }
         modes += ["selective", "full"]
 
@@ -316,7 +321,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
         "trunks": trunks,
         "heads": heads,
         "modes": modes,
-        "architecture": {"config": cfg.to_dict(), "parameters": params},
+        "architecture": {"config": cfg.to_dict(), "parameters": params, "macs": macs_per_pixel(cfg)},
         "provenance": {
             "config": cfg.name,
             "weights": spec.weights,
@@ -331,53 +336,45 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
     return manifest
 
 
-def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
-    """A format-1 bundle of a config with matching cues -> format 2 with the same weights: SegNet's
-    weights are read back from its ONNX initializers (SegNet has no batch norm, so they are the module's
-    parameters exactly), its graph is exported anew to gather the cues from the per-pair cost, and the
-    cost graph joins the bundle. FeatNet, SegRefine and RegNet are copied as they are. For
-    bundles whose PyTorch checkpoint is not at hand (the shipped one); outputs equal the old bundle's
-    within float rounding (tests/test_export.py)."""
-    import shutil
-
+def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
+    """The PyTorch model of a shared-trunk bundle, from its graphs' initializers: the networks have no
+    batch norm, so every parameter is exported under its module name as it is (`featnet.*`,
+    `featnethr.*`, `segnet.*`, `segrefine.*`, `disprefine.*`, `regnet3d.*`). Strict: a missing or
+    extra tensor is an error. For re-exporting a bundle whose checkpoint is not at hand, and for
+    starting a training run from a shipped model."""
     from onnx import numpy_helper
 
-    from .segnet import SegNet2D
-
-    src, out = Path(src), Path(out_dir)
-    m = read_manifest(src)
-    if m["format_version"] != 1:
-        raise ValueError(f"{src}: format_version {m['format_version']}: only format 1 bundles need upgrading")
+    d = Path(bundle_dir)
+    m = read_manifest(d)
+    if not m.get("shared_trunk"):
+        raise ValueError(f"{d}: only shared-trunk bundles hold one joint model")
     cfg = ModelConfig.from_dict(m["architecture"]["config"])
-    if not cfg.segnet_correlation:
-        raise ValueError(f"{src}: config {cfg.name!r} has no matching cues; format 1 serves it as it is")
-    out.mkdir(parents=True, exist_ok=True)
-    if out.resolve() != src.resolve():
-        for g in m["graphs"].values():
-            shutil.copyfile(src / g["file"], out / g["file"])
-    s, c = cfg.feature_stride, cfg.feat_channels
-    hh, ww = _example(cfg)
-    h, w = hh // s, ww // s
-    done: dict[str, str] = {}  # segnet graph -> its pair cost graph
-    for kind, t in m["trunks"].items():
-        if t["segnet"] in done:
-            t["pair_graph"] = done[t["segnet"]]
-            t["pair_inputs"] = ["pair_cost"]
-            continue
-        seg_file = out / m["graphs"][t["segnet"]]["file"]
-        init = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in onnx.load(str(seg_file)).graph.initializer}
-        segnet = SegNet2D(cfg)
-        state = {k[len("segnet."):]: v for k, v in init.items() if k.startswith("segnet.")}
-        segnet.load_state_dict(state, strict=True)
-        segnet.eval()
-        graph = SegNetGraph(segnet, cfg.max_shift)
-        pname = t["segnet"].replace("segnet", "paircost")
-        m["graphs"][pname] = _export_pair_cost(out / f"{pname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
-        m["graphs"][t["segnet"]] = _export_segnet(graph, seg_file, c, h, w)
-        done[t["segnet"]] = pname
-        t["pair_graph"] = pname
-        t["pair_inputs"] = ["pair_cost"]
-    m["format_version"] = FORMAT_VERSION
-    m["provenance"]["upgraded"] = f"format 1 -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}): matching cost once per pair, same weights"
+    model = Bi3DJoint(cfg, m["heads"]["continuous"].get("regularization") or "2d")
+    wanted = set(model.state_dict())
+    state: dict[str, torch.Tensor] = {}
+    for g in m["graphs"].values():
+        for init in onnx.load(str(d / g["file"])).graph.initializer:
+            if init.name in wanted:
+                state[init.name] = torch.from_numpy(numpy_helper.to_array(init).copy())
+    model.load_state_dict(state, strict=True)
+    return model.eval()
+
+
+def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
+    """A bundle exported by an older version of this package -> the current format and graphs, with the
+    same weights (`joint_from_bundle`): the per-pair matching cost, the monotone continuous head and
+    its paper variant. Name, description, provenance and measured metrics carry over; outputs of the
+    graphs that did not change equal the old bundle's within float rounding (tests/test_export.py)."""
+    src, out = Path(src), Path(out_dir)
+    old = read_manifest(src)
+    model = joint_from_bundle(src)
+    prov = old.get("provenance", {})
+    spec = BundleSpec.from_joint(model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""))
+    m = export_bundle(spec, out, seed_note=prov.get("seed"))
+    m["provenance"] = {**prov, **{k: v for k, v in m["provenance"].items() if k == "exporter"}}
+    m["provenance"]["upgraded"] = (
+        f"format {old['format_version']} -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}), same weights"
+    )
+    m["metrics"] = old.get("metrics", {})
     write_manifest(out, m)
     return m

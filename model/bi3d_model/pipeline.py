@@ -6,8 +6,10 @@ follow DESIGN.md exactly:
 - quantized (planes d_1 < ... < d_N): S_i = C_{d_i}, made non-increasing (running minimum from d_1;
   cdf="paper" skips that); prepend ones (d = 0), append zeros (d = max); F = 1 - S; bin probabilities
   F_{i+1} - F_i; label = argmax; disparity = bin midpoint.
-- selective [d_min, d_max]: continuous disparity in range; pixels whose confidence never crosses 0.5 are
-  labelled closer (C >= 0.5 throughout) or farther (C < 0.5 throughout) and get no disparity (NaN).
+- selective [d_min, d_max]: continuous disparity in range (the area under the plane-confidence curve made
+  monotone, as quantized); pixels whose curve never crosses 0.5 are labelled closer (C >= 0.5
+  throughout) or farther (C < 0.5 throughout) and get no disparity (NaN). cdf="paper": the raw curve
+  and DispRefine (the head's paper graph).
 - full: selective over [0, max_disparity]; every pixel gets a disparity.
 """
 
@@ -173,10 +175,17 @@ class Bundle:
         return p.crop(conf[:, 0])
 
     def continuous(
-        self, p: Prepared, d_min: int, d_max: int, timings: dict[str, float] | None = None, step: int | None = None
+        self,
+        p: Prepared,
+        d_min: int,
+        d_max: int,
+        timings: dict[str, float] | None = None,
+        step: int | None = None,
+        cdf: str = "monotone",
     ):
         """-> (disparity [H,W], confidence_min [H,W], confidence_max [H,W]); planes every `step` px
-        (default: the head's plane step)."""
+        (default: the head's plane step). cdf="paper" runs the head's paper graph (raw confidences,
+        DispRefine) where the bundle has one."""
         t = timings if timings is not None else {}
         head = self.manifest["heads"]["continuous"]
         t0 = time.perf_counter()
@@ -186,8 +195,11 @@ class Bundle:
         shifts = [d // self.stride for d in range(d_min, d_max + 1, step)]
         logits = self.plane_logits(head["trunk"], feats, shifts)  # [N,1,h,w]
         t2 = time.perf_counter()
+        if cdf not in CDF_MODES:
+            raise ValueError(f"cdf must be one of {CDF_MODES}, got {cdf!r}")
+        graph = head.get("paper_graph", head["graph"]) if cdf == "paper" else head["graph"]
         disp, cmin, cmax = self._run(
-            head["graph"],
+            graph,
             {
                 "logits": logits[:, 0][None],
                 "left_image": p.left,
@@ -222,16 +234,16 @@ class Bundle:
         labels, disp = quantize(conf, used, rules.max_disparity, cdf)
         return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t)
 
-    def selective(self, p: Prepared, lo: float, hi: float) -> Result:
+    def selective(self, p: Prepared, lo: float, hi: float, cdf: str = "monotone") -> Result:
         d_min, d_max = self.rules("continuous").selective_range(lo, hi)
-        return self._continuous_result("selective", p, d_min, d_max)
+        return self._continuous_result("selective", p, d_min, d_max, cdf)
 
-    def full(self, p: Prepared) -> Result:
-        return self._continuous_result("full", p, 0, self.max_disparity)
+    def full(self, p: Prepared, cdf: str = "monotone") -> Result:
+        return self._continuous_result("full", p, 0, self.max_disparity, cdf)
 
-    def _continuous_result(self, mode: str, p: Prepared, d_min: int, d_max: int) -> Result:
+    def _continuous_result(self, mode: str, p: Prepared, d_min: int, d_max: int, cdf: str = "monotone") -> Result:
         t: dict[str, float] = {}
-        disp, cmin, cmax = self.continuous(p, d_min, d_max, t)
+        disp, cmin, cmax = self.continuous(p, d_min, d_max, t, cdf=cdf)
         labels = range_labels(cmin, cmax)
         out = disp.astype(np.float32).copy()
         if mode == "selective":
@@ -249,10 +261,11 @@ class Bundle:
             return self.binary(p, float(kw["disparity"]))
         if mode == "quantized":
             return self.quantized(p, kw.get("levels"), kw.get("planes"), kw.get("cdf") or "monotone")
+        cdf = kw.get("cdf") or "monotone"
         if mode == "selective":
-            return self.selective(p, float(kw["min"]), float(kw["max"]))
+            return self.selective(p, float(kw["min"]), float(kw["max"]), cdf)
         if mode == "full":
-            return self.full(p)
+            return self.full(p, cdf)
         raise ValueError(f"unknown mode {mode!r}")
 
 

@@ -158,15 +158,40 @@ class SegRefineGraph(nn.Module):
         return torch.sigmoid(self.segrefine(torch.cat([up, guide], 1)))
 
 
+def running_min(x: torch.Tensor, max_len: int) -> torch.Tensor:
+    """Prefix minimum along dim 1 (exact: a log-step scan of element-wise minima, ONNX-exportable with a
+    dynamic length up to `max_len`): x'_k = min(x_0..x_k)."""
+    n = x.shape[1]
+    s = 1
+    while s < max_len:
+        shifted = F.pad(x, (0, 0, 0, 0, s, 0), value=float("inf"))[:, :n]
+        x = torch.minimum(x, shifted)
+        s *= 2
+    return x
+
+
 class RegNetGraph(nn.Module):
     """Continuous head: optional RegNet3D, trilinear up-sampling of the logit volume by the stride along the
-    plane axis (1-px levels for the trained step), AUC d = delta * sum_k P_k + d_min - delta/2 (paper eq. 3
-    with bins of delta = d_step / stride px) and DispRefine on the normalised AUC."""
+    plane axis (1-px levels for the trained step), then the disparity from the area under the curve
+    d = delta * sum_k P_k + d_min - delta/2 (paper eq. 3 with bins of delta = d_step / stride px).
 
-    def __init__(self, cfg: ModelConfig, disprefine: DispRefine, regnet3d: RegNet3D | None) -> None:
+    monotone (the default graph): the plane logits are first made non-increasing over the ascending
+    planes (prefix minimum; sigmoid and the interpolation keep it), so the curve is a CDF, the AUC is the
+    disparity it implies, and the selective labels read the same curve (closer: its last level >= 0.5,
+    farther: its first < 0.5). Measured on the dev pairs and the synthetic held-out set, DispRefine on
+    top of that AUC made it worse (README), so this graph has none.
+    refine (the paper graph, `cdf=paper`): raw logits, DispRefine on the normalised AUC, as the paper."""
+
+    def __init__(
+        self, cfg: ModelConfig, disprefine: DispRefine | None, regnet3d: RegNet3D | None, monotone: bool = True
+    ) -> None:
         super().__init__()
         self.plane_step = cfg.feature_stride
-        self.disprefine = disprefine
+        self.max_planes = cfg.max_shift + 1
+        self.monotone = monotone
+        self.disprefine = None if monotone else disprefine
+        if not monotone and disprefine is None:
+            raise ValueError("the paper head needs DispRefine")
         self.regnet3d = regnet3d
 
     def _forward(self, logits, left_image, d_min, d_step, left_features):
@@ -174,14 +199,19 @@ class RegNetGraph(nn.Module):
         vol = logits.unsqueeze(1)
         if self.regnet3d is not None:
             vol = torch.cat([vol[:, :, :1], self.regnet3d(left_features, vol[:, :, 1:])], 2)
+        if self.monotone:
+            vol = running_min(vol[:, 0], self.max_planes).unsqueeze(1)
         size = left_image.shape[2:]
         up = F.interpolate(vol, size=(self.plane_step * n, size[0], size[1]), mode="trilinear", align_corners=False)
         prob = torch.sigmoid(up[:, 0, 1:-1])  # [R, L, H, W], level k is disparity d_min + k
         levels = prob.shape[1]
-        disp_norm = self.disprefine(torch.cat([prob.mean(1, keepdim=True), left_image], 1))
         delta = (d_step / self.plane_step).reshape(-1, 1, 1, 1)
         lo = d_min.reshape(-1, 1, 1, 1) - 0.5 * delta
         span = levels * delta
+        if self.monotone:
+            disp = prob.sum(1, keepdim=True) * delta + lo
+            return disp, prob[:, -1:], prob[:, :1]
+        disp_norm = self.disprefine(torch.cat([prob.mean(1, keepdim=True), left_image], 1))
         disp = torch.minimum(torch.maximum(disp_norm * span + lo, lo), lo + span)
         return disp, prob.amin(1, keepdim=True), prob.amax(1, keepdim=True)
 

@@ -46,6 +46,28 @@ def conv_macs(module: nn.Module, *inputs: torch.Tensor) -> int:
     return total
 
 
+def macs_per_pixel(cfg: ModelConfig) -> dict[str, float]:
+    """Convolution MACs per pixel of each stage, for throughput figures (the bundle's manifest carries
+    them, so a benchmark can turn seconds into FLOP/s without the networks): every layer's output is
+    the input area over a power of two, so MACs are exactly proportional to the area a stage sees.
+
+    featnet: per input pixel and view; segnet: per canvas pixel (h x (w + max_shift) features) and plane;
+    segrefine: per input pixel and plane; disprefine: per input pixel and request."""
+    hp = cfg.min_input_size
+    wp = hp + cfg.pad_multiple
+    s = cfg.feature_stride
+    h, w = hp // s, wp // s
+    canvas = h * (w + cfg.max_shift)
+    segnet = SegNet2D(cfg)
+    return {
+        "featnet_per_pixel": conv_macs(FeatNet(cfg), torch.zeros(1, 3, hp, wp)) / (hp * wp),
+        "featnethr_per_pixel": conv_macs(FeatNetHR(cfg), torch.zeros(1, 3, hp, wp)) / (hp * wp),
+        "segnet_per_canvas_pixel": conv_macs(segnet, torch.zeros(1, 2 * cfg.feat_channels, h, w + cfg.max_shift)) / canvas,
+        "segrefine_per_pixel": conv_macs(SegRefine(cfg), torch.zeros(1, 1 + cfg.guide_channels, hp, wp)) / (hp * wp),
+        "disprefine_per_pixel": conv_macs(DispRefine(cfg), torch.zeros(1, 4, hp, wp)) / (hp * wp),
+    }
+
+
 def summarize(cfg: ModelConfig, variant: str, height: int, width: int) -> dict[str, Any]:
     """Per-module params and MACs at a padded input size, and pipeline totals for the variant's modes."""
     if variant not in ("binary", "continuous2d", "continuous3d"):

@@ -55,10 +55,11 @@ def test_binary_plus_continuous_3d_combine_into_one_bundle(checkpoints, tmp_path
     with torch.no_grad():
         _, want = models["binary"](torch.from_numpy(p.left), torch.from_numpy(p.right), [24])
     assert np.abs(conf[0] - p.crop(want[0, 0].numpy())).max() <= 1e-4
-    d, _, _ = bundle.continuous(p, 0, 48)
-    with torch.no_grad():
-        _, disp = models["continuous3d"](torch.from_numpy(p.left), torch.from_numpy(p.right), 0, 48)
-    assert np.abs(d - p.crop(disp[0, 0].numpy())).max() <= 1e-3
+    for cdf in ("monotone", "paper"):
+        d, _, _ = bundle.continuous(p, 0, 48, cdf=cdf)
+        with torch.no_grad():
+            _, disp = models["continuous3d"](torch.from_numpy(p.left), torch.from_numpy(p.right), 0, 48, monotone=cdf == "monotone")
+        assert np.abs(d - p.crop(disp[0, 0].numpy())).max() <= 1e-3, cdf
 
 
 def test_continuous_2d_alone(checkpoints, tmp_path):

@@ -178,17 +178,49 @@ def test_regnet2d_graph_matches_torch(small_bundle, small_model):
     img = torch.rand(1, 3, 288, 384) * 2 - 1
     d_min = torch.tensor([12.0])
     d_step = torch.tensor([3.0])
-    with torch.no_grad():
-        want = RegNet2DGraph(small_model.cfg, small_model.disprefine, None)(logits, img, d_min, d_step)
-    got = _session(small_bundle / "regnet.onnx").run(
-        None, {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy()}
-    )
+    feeds = {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy()}
     levels = 3 * 9 - 2
-    # disparity is AUC x levels: compare it in the graph's normalised unit (px / levels)
-    _check("regnet.disparity / levels", got[0] / levels, want[0].numpy() / levels)
-    _check("regnet.confidence_min", got[1], want[1].numpy())
-    _check("regnet.confidence_max", got[2], want[2].numpy())
-    assert got[0].min() >= 12 - 0.5 - 1e-4 and got[0].max() <= 12 + levels - 0.5 + 1e-4
+    for graph, monotone in (("regnet", True), ("regnet_paper", False)):
+        with torch.no_grad():
+            want = RegNet2DGraph(small_model.cfg, small_model.disprefine, None, monotone=monotone)(logits, img, d_min, d_step)
+        got = _session(small_bundle / f"{graph}.onnx").run(None, feeds)
+        # disparity is AUC x levels: compare it in the graph's normalised unit (px / levels)
+        _check(f"{graph}.disparity / levels", got[0] / levels, want[0].numpy() / levels)
+        _check(f"{graph}.confidence_min", got[1], want[1].numpy())
+        _check(f"{graph}.confidence_max", got[2], want[2].numpy())
+        assert got[0].min() >= 12 - 0.5 - 1e-4 and got[0].max() <= 12 + levels - 0.5 + 1e-4
+
+
+def test_running_min_is_the_prefix_minimum_at_any_length():
+    from bi3d_model.serving import running_min
+
+    torch.manual_seed(10)
+    for n in (1, 2, 5, 16, 65):
+        x = torch.randn(2, n, 3, 4)
+        assert torch.equal(running_min(x, 65), torch.cummin(x, 1).values), n
+
+
+def test_continuous_head_reads_the_monotone_curve(small_model):
+    """Hand-made logits over planes 0, 3, ..., 24: pixel (0, 0) is "closer" than 0..6 px, "farther" than
+    9 px, but "closer" again at 12..24 px (a far surface answered closer). The monotone head puts it at
+    ~9 px and does not call it closer than the range; the paper's raw curve does both wrong."""
+    n, h, w = 9, 32, 32
+    logits = torch.full((1, n, h, w), -8.0)  # everywhere: farther than every plane
+    logits[0, :3] = 8.0  # closer than 0, 3, 6 px (and so is the pixel below)
+    logits[0, 4:, 0, 0] = 8.0  # pixel (0, 0) only: "closer" again from 12 px on
+    img = torch.zeros(1, 3, 3 * h, 3 * w)
+    d_min, d_step = torch.tensor([0.0]), torch.tensor([3.0])
+    with torch.no_grad():
+        disp, cmin, cmax = RegNet2DGraph(small_model.cfg, None, None)(logits, img, d_min, d_step)
+        disp_raw, cmin_raw, _ = RegNet2DGraph(small_model.cfg, small_model.disprefine, None, monotone=False)(logits, img, d_min, d_step)
+    # the AUC of a step from 1 to 0 between 6 and 9 px is ~7.5 px; both pixels get it
+    assert abs(float(disp[0, 0, 0, 0]) - 7.5) < 1.0 and abs(float(disp[0, 0, 20, 20]) - 7.5) < 1.0
+    # labels: neither is closer than the range (the curve's end is < 0.5), neither is farther
+    assert float(cmin[0, 0, 0, 0]) < 0.5 and float(cmax[0, 0, 0, 0]) >= 0.5
+    # the far "closer" answers moved nothing: the pixel reads like its monotone neighbour, while the
+    # raw curve's area (7 of 9 planes "closer") would put it past 15 px
+    assert abs(float(disp[0, 0, 0, 0]) - float(disp[0, 0, 20, 20])) < 0.5
+    assert float(cmin_raw[0, 0, 0, 0]) < 0.5 and disp_raw.shape == disp.shape
 
 
 def test_regnet3d_graph_matches_torch(tiny3d_bundle, tiny3d_model):
@@ -201,6 +233,9 @@ def test_regnet3d_graph_matches_torch(tiny3d_bundle, tiny3d_model):
     d_step = torch.tensor([3.0])
     with torch.no_grad():
         want = RegNet3DGraph(tiny3d_model.cfg, tiny3d_model.disprefine, tiny3d_model.regnet3d)(logits, img, d_min, d_step, lf)
+        want_paper = RegNet3DGraph(tiny3d_model.cfg, tiny3d_model.disprefine, tiny3d_model.regnet3d, monotone=False)(
+            logits, img, d_min, d_step, lf
+        )
     got = _session(tiny3d_bundle / "regnet.onnx").run(
         None,
         {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy(), "left_features": lf.numpy()},
@@ -208,3 +243,8 @@ def test_regnet3d_graph_matches_torch(tiny3d_bundle, tiny3d_model):
     levels = 3 * n - 2
     _check("regnet3d.disparity / levels", got[0] / levels, want[0].numpy() / levels)
     _check("regnet3d.confidence_min", got[1], want[1].numpy())
+    paper = _session(tiny3d_bundle / "regnet_paper.onnx").run(
+        None,
+        {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy(), "left_features": lf.numpy()},
+    )
+    _check("regnet3d_paper.disparity / levels", paper[0] / levels, want_paper[0].numpy() / levels)

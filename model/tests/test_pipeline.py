@@ -64,26 +64,30 @@ def test_quantized_equals_reference(bundle, small_model, pair):
     assert np.allclose(r.disparity[decided], mids[labels][decided])
 
 
-def test_full_equals_reference(bundle, small_model, pair):
+@pytest.mark.parametrize("cdf", ["monotone", "paper"])
+def test_full_equals_reference(bundle, small_model, pair, cdf):
     p = bundle.prepare(*pair)
-    r = bundle.full(p)
+    r = bundle.full(p, cdf)
     assert r.planes == list(range(0, 193, 3))
     with torch.no_grad():
-        _, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 0, 192)
+        _, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 0, 192, monotone=cdf == "monotone")
     want = p.crop(disp[0, 0].numpy())
     assert r.disparity.shape == (H, W)
     assert np.isfinite(r.disparity).all()
     assert np.abs(r.disparity - want).max() <= 1e-3
 
 
-def test_selective_equals_reference_and_labels_out_of_range(bundle, small_model, pair):
+@pytest.mark.parametrize("cdf", ["monotone", "paper"])
+def test_selective_equals_reference_and_labels_out_of_range(bundle, small_model, pair, cdf):
     p = bundle.prepare(*pair)
-    r = bundle.selective(p, 17, 61)
+    r = bundle.selective(p, 17, 61, cdf)
     assert (r.planes[0], r.planes[-1]) == (15, 63)
     with torch.no_grad():
-        prob, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 15, 63)
+        prob, disp = small_model.continuous_model()(
+            torch.from_numpy(p.left), torch.from_numpy(p.right), 15, 63, monotone=cdf == "monotone"
+        )
     want = p.crop(disp[0, 0].numpy())
-    d, cmin, cmax = bundle.continuous(p, 15, 63)
+    d, cmin, cmax = bundle.continuous(p, 15, 63, cdf=cdf)
     assert np.abs(d - want).max() <= 1e-3
     assert np.abs(cmin - p.crop(prob.amin(1)[0].numpy())).max() <= 1e-4
     assert np.abs(cmax - p.crop(prob.amax(1)[0].numpy())).max() <= 1e-4
@@ -99,7 +103,7 @@ def test_coarser_plane_step_equals_reference(bundle, small_model, pair):
     p = bundle.prepare(*pair)
     d, _, _ = bundle.continuous(p, 12, 60, step=6)
     with torch.no_grad():
-        _, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 12, 60, step=6)
+        _, disp = small_model.continuous_model()(torch.from_numpy(p.left), torch.from_numpy(p.right), 12, 60, step=6, monotone=True)
     assert np.abs(d - p.crop(disp[0, 0].numpy())).max() <= 1e-3
     assert d.min() >= 12 - 1 - 1e-4 and d.max() <= 60 + 1 + 1e-4
 

@@ -27,9 +27,19 @@ struct Args {
     /// ONNX Runtime intra-op threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     intra_threads: usize,
-    /// Execution provider (cpu, cuda, tensorrt).
+    /// Execution provider (cpu, openvino, cuda, tensorrt).
     #[arg(long, default_value = "cpu")]
     execution_provider: String,
+    /// Inference precision (auto, bf16, f32).
+    #[arg(long, default_value = "auto")]
+    inference_precision: String,
+    /// ONNX Runtime library (default: as the server finds it for the provider).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// The peak the per-plane throughput is measured against, GFLOP/s (default: this machine's
+    /// measured matrix-product peak for the precision, 330 f32 / 2000 bf16 on 2 cores with AMX).
+    #[arg(long)]
+    peak_gflops: Option<f64>,
     /// Also time full mode (65 planes and the continuous head; slow on a CPU).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     full: bool,
@@ -58,7 +68,12 @@ fn main() -> anyhow::Result<()> {
         "none".into(),
         "--execution-provider".into(),
         a.execution_provider.clone(),
+        "--inference-precision".into(),
+        a.inference_precision.clone(),
     ];
+    if let Some(l) = &a.ort_lib {
+        argv.extend(["--ort-lib".into(), l.display().to_string()]);
+    }
     argv.extend([
         "--intra-threads".into(),
         a.intra_threads.to_string(),
@@ -164,10 +179,11 @@ fn main() -> anyhow::Result<()> {
         rows.push((name.clone(), planes, row));
     }
     println!(
-        "model {} on {} ({w}x{h}), provider {}, {} intra-op threads, median of {} runs",
+        "model {} on {} ({w}x{h}), provider {} {}, {} intra-op threads, median of {} runs",
         service.summary.name,
         a.pair.display(),
         a.execution_provider,
+        service.summary.inference_precision,
         if a.intra_threads == 0 {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -195,6 +211,34 @@ fn main() -> anyhow::Result<()> {
     let b = (n * sxy - sx * sy) / (n * sxx - sx * sx);
     let a0 = (sy - b * sx) / n;
     println!("fit over binary and quantized: total ≈ {a0:.1} ms fixed + {b:.1} ms per plane");
+    // Throughput of a plane (SegNet + SegRefine) from the manifest's MACs per pixel and the fit.
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(
+        config.model_dir()?.join("manifest.json"),
+    )?)?;
+    let macs = &manifest["architecture"]["macs"];
+    if let (Some(seg), Some(refine)) = (
+        macs["segnet_per_canvas_pixel"].as_f64(),
+        macs["segrefine_per_pixel"].as_f64(),
+    ) {
+        let (hp, wp) = service.engine.bundle.padded_size(h as u32, w as u32);
+        let stride = manifest["feature_stride"].as_f64().unwrap_or(1.0);
+        let shift = manifest["max_shift"].as_f64().unwrap_or(0.0);
+        let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);
+        let plane_macs = seg * fh * (fw + shift) + refine * hp as f64 * wp as f64;
+        let gflops = 2.0 * plane_macs / (b * 1e-3) / 1e9;
+        let peak = a
+            .peak_gflops
+            .unwrap_or(match service.summary.inference_precision.as_str() {
+                "bf16" => 2000.0,
+                _ => 330.0,
+            });
+        println!(
+            "per plane: {:.2} GFLOP (SegNet + SegRefine at {hp}x{wp}) in {b:.1} ms = {gflops:.0} GFLOP/s, {:.0} % of the {peak:.0} GFLOP/s {} peak",
+            2.0 * plane_macs / 1e9,
+            100.0 * gflops / peak,
+            service.summary.inference_precision
+        );
+    }
     drop(service);
     Ok(())
 }

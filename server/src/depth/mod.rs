@@ -10,11 +10,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bi3d_api::planes::bin_midpoints;
+use bi3d_api::request::Cdf;
 use bi3d_api::{DepthRequest, Mode, PlanePlan};
 
 use crate::batch::StageError;
 use crate::codec::decode::{to_network_input, Crop, RgbImage};
-use crate::engine::{Engine, Head, PairTensor};
+use crate::engine::{Engine, Head, PairTensor, RangeLogits};
 
 /// What a request produced, at the input's size.
 #[derive(Debug)]
@@ -146,16 +147,15 @@ pub async fn estimate(
             },
             Head::Continuous,
         ) => {
+            let range = RangeLogits {
+                logits: plane_out,
+                planes: n,
+                d_min: *d_min_px as f32,
+                d_step: *step_px as f32,
+                cdf: request.cdf,
+            };
             let (out, t_head) = engine
-                .continuous(
-                    &features,
-                    plane_out,
-                    n,
-                    *d_min_px as f32,
-                    *step_px as f32,
-                    left_image,
-                    deadline,
-                )
+                .continuous(&features, range, left_image, deadline)
                 .await?;
             timings.head = t_head.wall;
             timings.queue += t_head.queue;
@@ -228,16 +228,15 @@ pub async fn estimate_adaptive(
     );
     let (logits, t_planes) = range_out?;
     let (fence, _) = fence_out?;
+    let range = RangeLogits {
+        logits,
+        planes: planes.len(),
+        d_min: plan.d_min_px as f32,
+        d_step: plan.step_px as f32,
+        cdf: Cdf::Monotone,
+    };
     let (out, t_head) = engine
-        .continuous(
-            &features_c,
-            logits,
-            planes.len(),
-            plan.d_min_px as f32,
-            plan.step_px as f32,
-            left_image,
-            deadline,
-        )
+        .continuous(&features_c, range, left_image, deadline)
         .await?;
     let mut disparity = crop.apply(&out.disparity);
     let labels = heads::range_labels(

@@ -105,6 +105,9 @@ pub struct HeadSpec {
     pub range_multiple: Option<u32>,
     #[serde(default)]
     pub regularization: Option<String>,
+    /// The paper's head (raw confidences + DispRefine), served for `cdf=paper`; same inputs/outputs.
+    #[serde(default)]
+    pub paper_graph: Option<String>,
 }
 
 impl HeadSpec {
@@ -311,6 +314,20 @@ impl Bundle {
                 &["logits", "left_image", "d_min"],
                 &["disparity", "confidence_min", "confidence_max"],
             )?;
+            if let Some(pg) = &h.paper_graph {
+                let main = graph(&h.graph, "continuous head")?;
+                let paper = graph(pg, "continuous head's paper graph")?;
+                let names =
+                    |ts: &[TensorSpec]| ts.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
+                if names(&main.inputs) != names(&paper.inputs)
+                    || names(&main.outputs) != names(&paper.outputs)
+                {
+                    return Err(bad(
+                        d,
+                        format!("graph {pg} must take and give what {} does", h.graph),
+                    ));
+                }
+            }
             let rm = h.range_multiple.unwrap_or(h.plane_step);
             if rm == 0 || rm % h.plane_step != 0 {
                 return Err(bad(

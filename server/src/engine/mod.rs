@@ -19,6 +19,7 @@ pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
 use crate::batch::{JobTiming, Policy, Stage, StageError};
 use crate::config::{Config, ExecutionProvider, InferencePrecision};
 use crate::metrics::Metrics;
+use bi3d_api::request::Cdf;
 use stages::{FeatJob, FeatRunner, RegJob, RegRunner, SegJob, SegRunner};
 
 #[derive(Debug, Error)]
@@ -71,6 +72,18 @@ pub struct Engine {
     featnet_index: BTreeMap<String, usize>,
     segnet_index: BTreeMap<String, usize>,
     segnet_chunk: usize,
+}
+
+/// The SegNet logits of a range's uniform planes, for the continuous head.
+#[derive(Debug)]
+pub struct RangeLogits {
+    /// `[N, h, w]`, planes d_min, d_min + d_step, ...
+    pub logits: Vec<f32>,
+    pub planes: usize,
+    pub d_min: f32,
+    pub d_step: f32,
+    /// Monotone curve and its AUC (default), or the paper's head graph.
+    pub cdf: Cdf,
 }
 
 /// Stage timing of one request part, summed over its jobs.
@@ -204,8 +217,17 @@ impl Engine {
             });
             if let Some(h) = &m.heads.continuous {
                 let g = &m.graphs[&h.graph];
+                let paper = match &h.paper_graph {
+                    Some(pg) => Some(runtime::build_session(
+                        env,
+                        &bundle.graph_path(pg),
+                        sessions,
+                    )?),
+                    None => None,
+                };
                 reg_runners.push(RegRunner {
                     session: runtime::build_session(env, &bundle.graph_path(&h.graph), sessions)?,
+                    paper,
                     wants_features: g.has_input("left_features"),
                     takes_step: g.has_input("d_step"),
                 });
@@ -348,13 +370,23 @@ impl Engine {
     pub async fn continuous(
         &self,
         features: &Arc<Features>,
-        logits: Vec<f32>,
-        planes: usize,
-        d_min: f32,
-        d_step: f32,
+        range: RangeLogits,
         left_image: Arc<[f32]>,
         deadline: Option<Instant>,
     ) -> Result<(ContinuousOutput, PartTiming), StageError> {
+        let RangeLogits {
+            logits,
+            planes,
+            d_min,
+            d_step,
+            cdf,
+        } = range;
+        let paper = cdf == Cdf::Paper;
+        if paper && !self.paper_head() {
+            return Err(StageError::Runtime(
+                "this bundle's continuous head has no paper graph".into(),
+            ));
+        }
         let t0 = Instant::now();
         let stage = self
             .regnet
@@ -363,6 +395,7 @@ impl Engine {
         let (tx, rx) = oneshot::channel();
         stage.submit(RegJob {
             logits,
+            paper,
             planes,
             d_min,
             d_step,
@@ -390,6 +423,16 @@ impl Engine {
             (Some(b), Some(c)) => m.trunks[&b.trunk].featnet == m.trunks[&c.trunk].featnet,
             _ => false,
         }
+    }
+
+    /// Whether the continuous head has the paper's graph (`cdf=paper`).
+    pub fn paper_head(&self) -> bool {
+        self.bundle
+            .manifest
+            .heads
+            .continuous
+            .as_ref()
+            .is_some_and(|h| h.paper_graph.is_some())
     }
 
     /// Whether the continuous head accepts plane spacings coarser than its trained step (a `d_step` input).

@@ -550,6 +550,8 @@ pub struct ContinuousOutput {
 pub struct RegJob {
     /// `[N, h, w]` logits of the uniform planes d_min, d_min + step, ...
     pub logits: Vec<f32>,
+    /// Run the head's paper graph (raw curve + DispRefine) instead of the monotone AUC.
+    pub paper: bool,
     pub planes: usize,
     pub d_min: f32,
     /// Plane spacing, px (the trained plane step or a multiple of it).
@@ -564,13 +566,15 @@ pub struct RegJob {
 stage_job!(
     RegJob,
     ContinuousOutput,
-    (usize, usize, usize),
-    |j| (j.planes, j.features.height, j.features.width),
+    (bool, usize, usize, usize),
+    |j| (j.paper, j.planes, j.features.height, j.features.width),
     |_j| 1
 );
 
 pub struct RegRunner {
     pub session: Session,
+    /// The head's paper graph (`cdf=paper`), when the bundle has one; same inputs and outputs.
+    pub paper: Option<Session>,
     /// RegNet3D graphs also take the left features.
     pub wants_features: bool,
     /// Graphs with a `d_step` input accept plane spacings other than the trained one.
@@ -618,7 +622,16 @@ impl RegRunner {
                     .into(),
             ));
         }
-        let outputs = self.session.run(inputs).map_err(ort_error)?;
+        let session = match (j0.paper, self.paper.as_mut()) {
+            (false, _) => &mut self.session,
+            (true, Some(s)) => s,
+            (true, None) => {
+                return Err(StageError::Runtime(
+                    "this bundle's continuous head has no paper graph".into(),
+                ))
+            }
+        };
+        let outputs = session.run(inputs).map_err(ort_error)?;
         let per = hh * ww;
         let split = |name: &str| -> Result<Vec<Vec<f32>>, StageError> {
             let (_, d) = outputs[name]
