@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: run test ort ort-openvino model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: run test ort ort-openvino bench-paper model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -80,10 +80,34 @@ rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env
 deploy-check:
 	deploy/check.sh
 
-## Latency per mode on a dev pair (decode, FeatNet, planes, head, encode; fixed + per-plane fit).
-bench: $(ORT_LIB)
+## Latency per mode (decode, FeatNet, planes, head, encode; fixed + per-plane fit; per-plane GFLOP/s) on a
+## KITTI-size frame (1242x375, generated) and the 960x540 dev pair, for ONNX Runtime's CPU provider in f32
+## and OpenVINO in bf16 and f32; StereoSGBM and the same networks in PyTorch eager on the same frame.
+BENCH_KITTI := runs/bench/kitti/synth_1000000000
+BENCH_DEV := tests/data/flyingthings3d_TRAIN_A_0000_0006
+BENCH_BIN = ./target/release/bi3d-bench --model $(MODEL) $(ARGS)
+bench: $(ORT_LIB) $(ORT_OV_LIB) model-env
 	$(CARGO) build --release -p bi3d-server
-	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) ./target/release/bi3d-bench --model $(MODEL) $(ARGS)
+	test -f $(BENCH_KITTI)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 375 --width 1242 --out runs/bench/kitti
+	for pair in $(BENCH_KITTI) $(BENCH_DEV); do \
+	  $(BENCH_BIN) --pair $$pair --ort-lib $(ORT_LIB) --execution-provider cpu --full false; \
+	  $(BENCH_BIN) --pair $$pair --ort-lib $(ORT_OV_LIB) --execution-provider openvino --inference-precision bf16; \
+	  $(BENCH_BIN) --pair $$pair --ort-lib $(ORT_OV_LIB) --execution-provider openvino --inference-precision f32 --full false; \
+	  $(PY) -m bi3d_model bench-sgbm --pair $$pair; \
+	done
+	$(PY) -m bi3d_model bench-eager --bundle $(MODEL) --pair $(BENCH_KITTI)
+
+## The paper's architecture (36 M parameters, random weights, seed 0) at 576x384: the server on both providers
+## against the same network in PyTorch eager run the reference demo's way, in one sitting.
+PAPER_BUNDLE := runs/bench/paper-seed0
+BENCH_PAPER_PAIR := runs/bench/paper/synth_1000000000
+bench-paper: $(ORT_LIB) $(ORT_OV_LIB) model-env
+	$(CARGO) build --release -p bi3d-server
+	test -f $(PAPER_BUNDLE)/manifest.json || $(PY) -m bi3d_model export --config paper --seed 0 --out $(PAPER_BUNDLE)
+	test -f $(BENCH_PAPER_PAIR)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 384 --width 576 --out runs/bench/paper
+	./target/release/bi3d-bench --model $(PAPER_BUNDLE) --pair $(BENCH_PAPER_PAIR) --ort-lib $(ORT_LIB) --execution-provider cpu --repeat 3
+	./target/release/bi3d-bench --model $(PAPER_BUNDLE) --pair $(BENCH_PAPER_PAIR) --ort-lib $(ORT_OV_LIB) --execution-provider openvino --inference-precision bf16 --repeat 3
+	$(PY) -m bi3d_model bench-eager --bundle $(PAPER_BUNDLE) --pair $(BENCH_PAPER_PAIR) --repeat 3
 
 ## Batching on vs off under load: starts the server twice on port 18080, drives it with bi3d-load.
 LOAD_ARGS ?= --duration 60 --mix binary,quantized4

@@ -193,6 +193,22 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--licence")
     s.set_defaults(func=cmd_export)
 
+    s = sub.add_parser("bench-eager", help="time the bundle's networks in PyTorch eager, the reference demo's way")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--pair", required=True, help="a folder with left.png and right.png")
+    s.add_argument("--repeat", type=int, default=3)
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--levels", type=int, default=8)
+    s.add_argument("--no-full", action="store_true")
+    s.set_defaults(func=lambda a: __import__("bi3d_model.bench", fromlist=["bench_command"]).bench_command(a))
+
+    s = sub.add_parser("bench-sgbm", help="time OpenCV StereoSGBM on a pair (the benchmark's yardstick)")
+    s.add_argument("--pair", required=True)
+    s.add_argument("--repeat", type=int, default=5)
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--num-disparities", type=int, default=192)
+    s.set_defaults(func=lambda a: __import__("bi3d_model.bench", fromlist=["sgbm_command"]).sgbm_command(a))
+
     s = sub.add_parser("upgrade", help="format-1 bundle -> format 2 (matching cost once per pair), same weights")
     s.add_argument("--bundle", required=True)
     s.add_argument("--out", help="default: upgrade in place")

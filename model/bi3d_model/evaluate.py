@@ -84,7 +84,7 @@ def _timed(f: Callable[[], Any], repeat: int = 1) -> tuple[Any, float]:
     return out, best * 1e3
 
 
-def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
+def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, cdf: str = "monotone") -> dict[str, Any]:
     rules = bundle.rules("binary")
     md = bundle.max_disparity
     p = bundle.prepare(left, right)
@@ -98,16 +98,16 @@ def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.nda
     res["miou"] = {}
     for levels in (4, 8, 16):
         used = rules.uniform_levels(levels)
-        r, ms = _timed(lambda: bundle.quantized(p, levels=levels))
+        r, ms = _timed(lambda: bundle.quantized(p, levels=levels, cdf=cdf))
         res["miou"][str(levels)] = miou(r.labels, gt, used)
         res["runtime_ms"][f"quantized{levels}"] = ms
-    full, ms = _timed(lambda: bundle.full(p))
+    full, ms = _timed(lambda: bundle.full(p, cdf))
     res["runtime_ms"]["full"] = ms
     res.update(disparity_metrics(full.disparity, gt, md))
     v = gt[np.isfinite(gt)]
     lo, hi = float(np.percentile(v, 10)), float(np.percentile(v, 90))
     if hi > lo:
-        sel, ms = _timed(lambda: bundle.selective(p, lo, max(hi, lo + 1)))
+        sel, ms = _timed(lambda: bundle.selective(p, lo, max(hi, lo + 1), cdf))
         res["runtime_ms"]["selective"] = ms
         res["selective_range"] = [sel.planes[0], sel.planes[-1]]
     return res
@@ -213,7 +213,7 @@ def format_table(results: dict[str, Any]) -> str:
                 f"{a['p25'] * 100:6.1f} {a['p50'] * 100:6.1f} {a['p75'] * 100:6.1f} {m['4'] * 100:6.1f} "
                 f"{m['8'] * 100:6.1f} {m['16'] * 100:6.1f} {rt:8.0f}")
 
-    methods = [("bi3d", "bi3d"), ("sgbm", "sgbm"), ("sgbm_tuned", "sgbm*")]
+    methods = [("bi3d", "bi3d"), ("bi3d_paper", "paper"), ("sgbm", "sgbm"), ("sgbm_tuned", "sgbm*")]
     for name in results["bi3d"]["pairs"]:
         for key, label in methods:
             if key in results:
@@ -222,6 +222,8 @@ def format_table(results: dict[str, Any]) -> str:
     for key, label in methods:
         if key in results:
             lines.append(row("MEAN", label, results[key]["mean"]))
+    if "bi3d_paper" in results:
+        lines.append("paper: the same weights read the paper's way (cdf=paper: raw confidences, AUC + DispRefine), as served before")
     if "sgbm" in results:
         lines.append("sgbm: StereoSGBM over the same 0..max_disparity range; sgbm*: range tuned per pair (meta.json)")
     rt = results["bi3d"]["mean"]["runtime_ms"]
@@ -229,12 +231,15 @@ def format_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def evaluate(bundle_dir: str, pair_folders: list[str], threads: int | None = None, sgbm: bool = True) -> dict[str, Any]:
+def evaluate(
+    bundle_dir: str, pair_folders: list[str], threads: int | None = None, sgbm: bool = True, paper: bool = True
+) -> dict[str, Any]:
     from .pipeline import Bundle, load_image
 
     bundle = Bundle(bundle_dir, threads=threads)
     rules = bundle.rules("binary")
     per_bi3d: dict[str, Any] = {}
+    per_paper: dict[str, Any] = {}
     per_sgbm: dict[str, Any] = {}
     per_sgbm_tuned: dict[str, Any] = {}
     for folder in pair_folders:
@@ -244,6 +249,8 @@ def evaluate(bundle_dir: str, pair_folders: list[str], threads: int | None = Non
             gt = np.load(pair / "disp.npy").astype(np.float32)
             name = pair.name
             per_bi3d[name] = evaluate_pair_bundle(bundle, left, right, gt)
+            if paper:
+                per_paper[name] = evaluate_pair_bundle(bundle, left, right, gt, cdf="paper")
             if sgbm:
                 # Same search range as Bi3D (0..max_disparity), and the per-pair range from meta.json
                 # (a user who knows the scene's range in advance) when the pair has one.
@@ -257,6 +264,8 @@ def evaluate(bundle_dir: str, pair_folders: list[str], threads: int | None = Non
         "bundle": bundle.manifest["name"],
         "bi3d": {"pairs": per_bi3d, "mean": summarize(per_bi3d)},
     }
+    if paper:
+        out["bi3d_paper"] = {"pairs": per_paper, "mean": summarize(per_paper)}
     if sgbm:
         out["sgbm"] = {"pairs": per_sgbm, "mean": summarize(per_sgbm), "num_disparities": bundle.max_disparity}
         out["sgbm_tuned"] = {"pairs": per_sgbm_tuned, "mean": summarize(per_sgbm_tuned),
@@ -275,7 +284,7 @@ def evaluate_command(a) -> int:
         m = read_manifest(a.bundle)
         key = a.metrics_key or Path(a.pairs[0]).name
         entry: dict[str, Any] = {"pairs": a.pairs, "bi3d": results["bi3d"]["mean"]}
-        for method in ("sgbm", "sgbm_tuned"):
+        for method in ("bi3d_paper", "sgbm", "sgbm_tuned"):
             if method in results:
                 entry[method] = results[method]["mean"]
         entry["per_pair"] = {

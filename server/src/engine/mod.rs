@@ -150,10 +150,11 @@ impl Engine {
                 None => Vec::new(),
             })
             .collect();
-        // OpenVINO's CPU plugin runs the matching cost's reshapes and transposes at half the speed of
-        // ONNX Runtime's own kernels (measured: 90 vs 42 ms at 1248x384), so with OpenVINO that one
-        // graph stays on ONNX Runtime's CPU provider; every other provider runs it itself.
-        let pair_sessions_cfg = match sessions.provider {
+        // OpenVINO's CPU plugin runs memory-bound graphs slower than ONNX Runtime's own kernels: the
+        // matching cost's reshapes and transposes (90 vs 42 ms at 1248x384) and the continuous head's
+        // full-resolution volume (65 planes: 883 vs 550 ms), so with OpenVINO those two graphs stay on
+        // ONNX Runtime's CPU provider (in f32); every other provider runs them itself.
+        let memory_bound_cfg = match sessions.provider {
             ExecutionProvider::Openvino => runtime::SessionConfig {
                 provider: ExecutionProvider::Cpu,
                 precision: InferencePrecision::F32,
@@ -180,7 +181,7 @@ impl Engine {
                     Some(pg) => Some(runtime::build_session(
                         env,
                         &bundle.graph_path(pg),
-                        &pair_sessions_cfg,
+                        &memory_bound_cfg,
                     )?),
                     None => None,
                 });
@@ -221,12 +222,16 @@ impl Engine {
                     Some(pg) => Some(runtime::build_session(
                         env,
                         &bundle.graph_path(pg),
-                        sessions,
+                        &memory_bound_cfg,
                     )?),
                     None => None,
                 };
                 reg_runners.push(RegRunner {
-                    session: runtime::build_session(env, &bundle.graph_path(&h.graph), sessions)?,
+                    session: runtime::build_session(
+                        env,
+                        &bundle.graph_path(&h.graph),
+                        &memory_bound_cfg,
+                    )?,
                     paper,
                     wants_features: g.has_input("left_features"),
                     takes_step: g.has_input("d_step"),
