@@ -209,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--num-disparities", type=int, default=192)
     s.set_defaults(func=lambda a: __import__("bi3d_model.bench", fromlist=["sgbm_command"]).sgbm_command(a))
 
+    s = sub.add_parser("checkpoint-from-bundle", help="a training checkpoint with a bundle's weights, for train --init-from")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=lambda a: print(__import__("bi3d_model.train", fromlist=["checkpoint_from_bundle"]).checkpoint_from_bundle(a.bundle, a.out)) or 0)
+
     s = sub.add_parser("upgrade", help="format-1 bundle -> format 2 (matching cost once per pair), same weights")
     s.add_argument("--bundle", required=True)
     s.add_argument("--out", help="default: upgrade in place")

@@ -457,6 +457,25 @@ def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
     return model, ck
 
 
+def checkpoint_from_bundle(bundle_dir: str | os.PathLike, path: str | os.PathLike) -> dict[str, Any]:
+    """A training checkpoint holding a bundle's weights exactly (`export.joint_from_bundle`), with no
+    optimizer state: what `train --init-from` starts a new stage from when the run that made the bundle
+    is not at hand (model/checkpoints/ keeps the shipped model's)."""
+    from .export import joint_from_bundle
+    from .manifest import read_manifest
+
+    model = joint_from_bundle(bundle_dir)
+    m = read_manifest(bundle_dir)
+    recipe = Recipe()
+    recipe.config = model.cfg.name
+    recipe.regularization = model.regularization
+    stage = {"from_bundle": m["name"], "weights": m.get("provenance", {}).get("weights", "")}
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(p, model, None, 0, recipe, {}, [], [stage])
+    return stage
+
+
 def init_state(model: Bi3DJoint, path: str | os.PathLike) -> dict[str, torch.Tensor]:
     """The weights of checkpoint `path`, fitted to `model` (see SegNet2D.adapt_state_dict)."""
     state = read_checkpoint(path)["state_dict"]

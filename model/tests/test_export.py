@@ -248,3 +248,18 @@ def test_regnet3d_graph_matches_torch(tiny3d_bundle, tiny3d_model):
         {"logits": logits.numpy(), "left_image": img.numpy(), "d_min": d_min.numpy(), "d_step": d_step.numpy(), "left_features": lf.numpy()},
     )
     _check("regnet3d_paper.disparity / levels", paper[0] / levels, want_paper[0].numpy() / levels)
+
+
+def test_a_bundle_gives_back_its_exact_weights_as_a_training_checkpoint(small_bundle, small_model, tmp_path):
+    from bi3d_model.export import joint_from_bundle
+    from bi3d_model.train import checkpoint_from_bundle, load_joint
+
+    model = joint_from_bundle(small_bundle)
+    want = small_model.state_dict()
+    assert set(model.state_dict()) == set(want)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, want[k]), k
+    checkpoint_from_bundle(small_bundle, tmp_path / "ck.pt")
+    again, ck = load_joint(tmp_path / "ck.pt")
+    assert ck["stages"][0]["from_bundle"] == "test-small" and ck["optimizer"] is None
+    assert all(torch.equal(v, want[k]) for k, v in again.state_dict().items())
