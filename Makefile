@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: run test ort ort-openvino bench-paper model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -121,6 +121,23 @@ load-bench: $(ORT_LIB)
 	  for c in 1 8; do ./target/release/bi3d-load --url http://127.0.0.1:18080 --clients $$c --label "$$label" $(LOAD_ARGS); done; \
 	  kill $$pid; wait $$pid || true; \
 	done
+
+## Thread and batch layout by measurement: both providers x sessions per stage x SegNet batch, 1 and 8
+## clients (closed loop, binary + quantized 4 on the KITTI-size frame), one server start per layout.
+LAYOUT_ARGS ?= --duration 15 --mix binary,quantized4
+layout-bench: $(ORT_LIB) $(ORT_OV_LIB) model-env
+	$(CARGO) build --release -p bi3d-server
+	test -f $(BENCH_KITTI)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 375 --width 1242 --out runs/bench/kitti
+	for ep in "cpu|$(ORT_LIB)" "openvino|$(ORT_OV_LIB)"; do for sessions in 1 2; do for batch in 4 16; do \
+	  name=$${ep%%|*}; lib=$${ep#*|}; \
+	  ./target/release/bi3d-server --model $(MODEL) --http-addr 127.0.0.1:18081 --grpc-addr off --log warn \
+	    --execution-provider $$name --ort-lib $$lib --sessions-per-stage $$sessions --segnet-max-batch $$batch \
+	    --warmup 375x1242 & pid=$$!; \
+	  until curl -sf 127.0.0.1:18081/readyz >/dev/null; do sleep 0.5; done; \
+	  for c in 1 8; do ./target/release/bi3d-load --url http://127.0.0.1:18081 --pair $(BENCH_KITTI) --clients $$c \
+	    --label "$$name sessions=$$sessions segnet-batch=$$batch" $(LAYOUT_ARGS); done; \
+	  kill $$pid; wait $$pid || true; \
+	done; done; done
 
 ## Reproduce the shipped default model: train on synthetic stereo, export, evaluate, fill metrics.
 ## Stage 1 (config small-local: no wide cues): crop-sized scenes, 2,400 steps.

@@ -202,6 +202,12 @@ async fn outputs_match_the_python_reference() {
     for (q, args) in cases {
         let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;
         assert_eq!(rep.status, 200);
+        let cdf = match q {
+            _ if q.starts_with("mode=binary") => "",
+            _ if q.contains("cdf=paper") => "paper",
+            _ => "monotone",
+        };
+        assert_eq!(header(&rep, "x-bi3d-cdf"), cdf, "{q}");
         let (ours, _, _) = read_npy(&rep.body);
         let reference = python_infer(&l, &r, args);
         let d = max_abs_diff(&ours, &reference);
@@ -667,40 +673,14 @@ async fn image_variants_and_operational_endpoints() {
 #[test]
 fn a_gpu_provider_that_cannot_register_fails_start_up() {
     // the CPU build of ONNX Runtime has no CUDA provider: start-up must fail loudly, not fall back
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
-        .args([
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "off",
-            "--execution-provider",
-            "cuda",
-            "--model",
-        ])
-        .arg(model_dir())
-        .env("ORT_DYLIB_PATH", ort_lib())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = start_up_error(&["--execution-provider", "cuda"]);
     assert!(err.contains("CUDA"), "{err}");
     // and a missing ONNX Runtime library is an error that says how to get one
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
-        .args([
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "off",
-            "--ort-lib",
-            "/nonexistent/libonnxruntime.so",
-            "--model",
-        ])
-        .arg(model_dir())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr)
-        .contains("--ort-lib /nonexistent/libonnxruntime.so: no such file"));
+    let err = start_up_error(&["--ort-lib", "/nonexistent/libonnxruntime.so"]);
+    assert!(
+        err.contains("--ort-lib /nonexistent/libonnxruntime.so: no such file"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -5,10 +5,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use common::*;
-use reqwest::multipart::{Form, Part};
 
 fn openvino_lib() -> PathBuf {
     let p = std::env::var_os("BI3D_TEST_ORT_OPENVINO")
@@ -33,26 +32,6 @@ fn openvino_server(precision: &str) -> Server {
         "--ort-lib",
         lib,
     ])
-}
-
-async fn npy(server: &Server, query: &str, left: &Path, right: &Path) -> Vec<f32> {
-    let form = Form::new()
-        .part(
-            "left",
-            Part::bytes(std::fs::read(left).unwrap()).file_name("l.png"),
-        )
-        .part(
-            "right",
-            Part::bytes(std::fs::read(right).unwrap()).file_name("r.png"),
-        );
-    let r = reqwest::Client::new()
-        .post(format!("{}/depth?{query}&format=npy", server.http))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 200, "{query}");
-    read_npy(&r.bytes().await.unwrap()).0
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -88,8 +67,8 @@ async fn bf16_agrees_with_f32_on_the_dev_pairs() {
         let (l, r) = dev_pair(pair);
         for d in fences {
             let q = format!("mode=binary&disparity={d}");
-            let a = npy(&f32_server, &q, &l, &r).await;
-            let b = npy(&bf16, &q, &l, &r).await;
+            let a = depth_npy(&f32_server, &q, &l, &r).await;
+            let b = depth_npy(&bf16, &q, &l, &r).await;
             assert_eq!(a.len(), b.len());
             let same = a
                 .iter()
@@ -104,8 +83,8 @@ async fn bf16_agrees_with_f32_on_the_dev_pairs() {
             total += a.len();
         }
         if pair.starts_with("middlebury") {
-            let a = npy(&f32_server, "mode=full", &l, &r).await;
-            let b = npy(&bf16, "mode=full", &l, &r).await;
+            let a = depth_npy(&f32_server, "mode=full", &l, &r).await;
+            let b = depth_npy(&bf16, "mode=full", &l, &r).await;
             let mean = a
                 .iter()
                 .zip(&b)
@@ -129,40 +108,15 @@ async fn bf16_agrees_with_f32_on_the_dev_pairs() {
 #[test]
 fn openvino_where_it_cannot_register_fails_start_up() {
     // ONNX Runtime's CPU build has no OpenVINO provider: start-up must fail and say so
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
-        .args([
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "off",
-            "--execution-provider",
-            "openvino",
-            "--ort-lib",
-        ])
-        .arg(ort_lib())
-        .arg("--model")
-        .arg(model_dir())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let lib = ort_lib();
+    let err = start_up_error(&[
+        "--execution-provider",
+        "openvino",
+        "--ort-lib",
+        lib.to_str().unwrap(),
+    ]);
     assert!(err.contains("OpenVINO"), "{err}");
     // bf16 on a provider that computes in f32 is refused, not silently ignored
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
-        .args([
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "off",
-            "--inference-precision",
-            "bf16",
-            "--model",
-        ])
-        .arg(model_dir())
-        .env("ORT_DYLIB_PATH", ort_lib())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = start_up_error(&["--inference-precision", "bf16"]);
     assert!(err.contains("needs --execution-provider openvino"), "{err}");
 }

@@ -58,6 +58,9 @@ pub struct DepthSummary {
     pub label_fractions: Option<LabelFractions>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub disparity: Option<DisparityStats>,
+    /// quantized, selective, full: how the plane confidences were read, "monotone" or "paper".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cdf: Option<String>,
     pub timings: StageTimings,
 }
 

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use bi3d_api::request::Capabilities;
 use bi3d_api::response::{HeadSummary, Limits, StageTimings};
-use bi3d_api::{DepthRequest, DepthSummary, ModelSummary, OutputFormat};
+use bi3d_api::{DepthRequest, DepthSummary, Mode, ModelSummary, OutputFormat};
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
@@ -209,10 +209,12 @@ impl Service {
         let max_disp = self.summary.max_disparity_px;
         let format = request.format;
         let calibration = request.calibration;
+        let cdf = (request.mode != Mode::Binary).then(|| request.cdf.as_str().to_string());
         let pre = timings.clone();
         let (result, summary, rendered) = tokio::task::spawn_blocking(move || {
             let timings = pre;
             let mut summary = render::summarize(&result, &model, calibration, timings.clone());
+            summary.cdf = cdf;
             let rendered = render_output.then(|| {
                 let rgb8 = if format == OutputFormat::Color {
                     left.to_rgb8()

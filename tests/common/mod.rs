@@ -307,3 +307,41 @@ pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
         .filter_map(|l| l.rsplit(' ').next().and_then(|v| v.parse::<f64>().ok()))
         .sum()
 }
+
+/// POST /depth with `query&format=npy` and a pair of image files; asserts 200 and returns the array.
+pub async fn depth_npy(server: &Server, query: &str, left: &Path, right: &Path) -> Vec<f32> {
+    use reqwest::multipart::{Form, Part};
+    let form = Form::new()
+        .part(
+            "left",
+            Part::bytes(std::fs::read(left).unwrap()).file_name("l.png"),
+        )
+        .part(
+            "right",
+            Part::bytes(std::fs::read(right).unwrap()).file_name("r.png"),
+        );
+    let r = reqwest::Client::new()
+        .post(format!("{}/depth?{query}&format=npy", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200, "{query}");
+    read_npy(&r.bytes().await.unwrap()).0
+}
+
+/// Runs the server on the shipped bundle with `args` until it exits, which it must do with a failure
+/// (a start-up it has to refuse); returns what it wrote to stderr. `ORT_DYLIB_PATH` is the CPU
+/// library unless `args` say otherwise.
+pub fn start_up_error(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_bi3d-server"))
+        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "off"])
+        .args(args)
+        .arg("--model")
+        .arg(model_dir())
+        .env("ORT_DYLIB_PATH", ort_lib())
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "the server started with {args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}

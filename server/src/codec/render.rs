@@ -202,6 +202,7 @@ pub fn summarize(
         level_fractions,
         label_fractions,
         disparity,
+        cdf: None,
         timings,
     }
 }

@@ -162,6 +162,14 @@ impl Engine {
             },
             _ => sessions.clone(),
         };
+        // a session for a graph the bundle may have (the pair cost, the paper head), on ONNX Runtime's
+        // kernels under OpenVINO as above
+        let optional_session =
+            |graph: Option<&str>| -> Result<Option<ort::session::Session>, EngineError> {
+                graph
+                    .map(|g| runtime::build_session(env, &bundle.graph_path(g), &memory_bound_cfg))
+                    .transpose()
+            };
         let n = batching.sessions_per_stage;
         let mut feat_runners = Vec::new();
         let mut seg_runners = Vec::new();
@@ -177,14 +185,7 @@ impl Engine {
             }
             let mut ps = Vec::new();
             for t in &pair_graphs {
-                ps.push(match t.and_then(|t| t.pair_graph.as_deref()) {
-                    Some(pg) => Some(runtime::build_session(
-                        env,
-                        &bundle.graph_path(pg),
-                        &memory_bound_cfg,
-                    )?),
-                    None => None,
-                });
+                ps.push(optional_session(t.and_then(|t| t.pair_graph.as_deref()))?);
             }
             feat_runners.push(FeatRunner {
                 pair_sessions: ps,
@@ -218,14 +219,7 @@ impl Engine {
             });
             if let Some(h) = &m.heads.continuous {
                 let g = &m.graphs[&h.graph];
-                let paper = match &h.paper_graph {
-                    Some(pg) => Some(runtime::build_session(
-                        env,
-                        &bundle.graph_path(pg),
-                        &memory_bound_cfg,
-                    )?),
-                    None => None,
-                };
+                let paper = optional_session(h.paper_graph.as_deref())?;
                 reg_runners.push(RegRunner {
                     session: runtime::build_session(
                         env,

@@ -261,6 +261,9 @@ fn respond(s: &Service, answer: Answer) -> Response {
     if let Some([a, b]) = summary.range_px {
         put("x-bi3d-range", format!("{a},{b}"));
     }
+    if let Some(cdf) = &summary.cdf {
+        put("x-bi3d-cdf", cdf.clone());
+    }
     put("x-bi3d-decode-ms", format!("{:.3}", t.decode_ms));
     put("x-bi3d-featnet-ms", format!("{:.3}", t.featnet_ms));
     put("x-bi3d-planes-ms", format!("{:.3}", t.planes_ms));
