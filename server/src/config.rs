@@ -158,8 +158,9 @@ pub struct Config {
     #[arg(long, env = "BI3D_FEATNET_MAX_BATCH", default_value_t = 4)]
     pub featnet_max_batch: usize,
 
-    /// SegNet(+SegRefine) batch size, in planes (of any requests).
-    #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", default_value_t = 16)]
+    /// SegNet(+SegRefine) batch size, in planes (of any requests). 4 measured best or equal on both
+    /// CPU providers at 1 and 8 clients (README, "Thread and batch layout").
+    #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", default_value_t = 4)]
     pub segnet_max_batch: usize,
 
     /// RegNet batch size, in requests.
@@ -170,8 +171,9 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_BATCH_WAIT_US", default_value_t = 2000)]
     pub max_batch_wait_us: u64,
 
-    /// ONNX Runtime sessions (worker threads) per stage.
-    #[arg(long, env = "BI3D_SESSIONS_PER_STAGE", default_value_t = 1)]
+    /// ONNX Runtime sessions (worker threads) per stage (0: by measurement, 2 on OpenVINO, whose own
+    /// threads leave room for a second run, 1 on every other provider).
+    #[arg(long, env = "BI3D_SESSIONS_PER_STAGE", default_value_t = 0)]
     pub sessions_per_stage: usize,
 
     /// Capacity of each stage queue (images for FeatNet, planes for SegNet, requests for RegNet).

@@ -55,7 +55,11 @@ impl BatchConfig {
             segnet_max_batch: c.segnet_max_batch.max(1),
             regnet_max_batch: c.regnet_max_batch.max(1),
             max_wait: Duration::from_micros(c.max_batch_wait_us),
-            sessions_per_stage: c.sessions_per_stage.max(1),
+            sessions_per_stage: match (c.sessions_per_stage, c.execution_provider) {
+                (0, ExecutionProvider::Openvino) => 2,
+                (0, _) => 1,
+                (n, _) => n,
+            },
             queue_capacity: c.queue_capacity.max(1),
         }
     }
