@@ -21,14 +21,8 @@ fn form(pair: &str) -> Form {
 }
 
 async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
-    let r = reqwest::Client::new()
-        .post(format!("{}/depth?{q}&format=npy", server.http))
-        .multipart(form(pair))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200, "{q}");
-    read_npy(&r.bytes().await.unwrap()).0
+    let (l, r) = dev_pair(pair);
+    depth_npy(server, q, &l, &r).await
 }
 
 /// Batches of a stage larger than one item, from the batch-size histogram.

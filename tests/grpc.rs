@@ -11,7 +11,6 @@ use bi3d_server::grpc::convert::read_f32;
 use bi3d_server::grpc::DepthClient;
 use common::*;
 use futures::StreamExt;
-use reqwest::multipart::{Form, Part};
 use tokio_stream::wrappers::ReceiverStream;
 
 const TSUKUBA: &str = "middlebury2001_tsukuba";
@@ -54,21 +53,6 @@ fn params(mode: pb::Mode) -> pb::DepthParams {
         mode: mode as i32,
         ..Default::default()
     }
-}
-
-async fn http_npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
-    let (l, r) = png(pair);
-    let form = Form::new()
-        .part("left", Part::bytes(l).file_name("l.png"))
-        .part("right", Part::bytes(r).file_name("r.png"));
-    let rep = reqwest::Client::new()
-        .post(format!("{}/depth?{q}&format=npy", server.http))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(rep.status(), 200);
-    read_npy(&rep.bytes().await.unwrap()).0
 }
 
 fn frame(seq: u64, l: &[u8], r: &[u8]) -> pb::StreamRequest {
@@ -149,7 +133,8 @@ async fn unary_estimate_matches_http_for_every_mode() {
         .unwrap();
         assert_eq!(arr.shape, vec![288, 384]);
         assert_eq!(arr.dtype, pb::ElementType::Float32 as i32);
-        let http = http_npy(&server, q, TSUKUBA).await;
+        let (lp, rp) = dev_pair(TSUKUBA);
+        let http = depth_npy(&server, q, &lp, &rp).await;
         let d = max_abs_diff(&read_f32(arr), &http);
         assert!(d <= 1e-5, "{q}: gRPC and HTTP differ by {d}");
         assert!(!resp.planes_px.is_empty());

@@ -167,7 +167,7 @@ impl Capabilities {
 pub struct DepthRequest {
     pub mode: Mode,
     pub plan: PlanePlan,
-    /// How quantized depth reads the plane confidences (`cdf=`).
+    /// How the quantized, selective and full heads read the plane confidences (`cdf=`).
     pub cdf: Cdf,
     pub format: OutputFormat,
     pub calibration: Option<Calibration>,
@@ -658,7 +658,7 @@ mod tests {
         let e = parse("mode=quantized&levels=4&cdf=cummax").unwrap_err();
         assert_eq!(e.code(), "bad_parameter");
         assert!(e.to_string().contains("monotone or paper"), "{e}");
-        // only quantized reads it: elsewhere it would be silently meaningless
+        // binary (one plane) has no curve to read: there it would be silently meaningless
         assert_eq!(
             parse("mode=binary&disparity=9&cdf=paper")
                 .unwrap_err()

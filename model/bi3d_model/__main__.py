@@ -97,13 +97,13 @@ def cmd_infer(a: argparse.Namespace) -> int:
         if a.planes is None and a.levels is None:
             print("error: quantized mode needs --levels or --planes", file=sys.stderr)
             return 2
-        kw["levels"], kw["planes"], kw["cdf"] = a.levels, a.planes, a.cdf
+        kw["levels"], kw["planes"] = a.levels, a.planes
     elif a.mode == "selective":
         if a.min is None or a.max is None:
             print("error: selective mode needs --min and --max", file=sys.stderr)
             return 2
         kw["min"], kw["max"] = a.min, a.max
-    if a.mode in ("selective", "full"):
+    if a.mode != "binary":
         kw["cdf"] = a.cdf
     try:
         r = b.infer(a.mode, left, right, **kw)

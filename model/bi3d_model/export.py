@@ -190,7 +190,6 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             if pair:
                 pname = f"paircost{suffix}"
                 graphs[pname] = _export_pair_cost(out / f"{pname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
-                trunk_pair[pname] = pair
             graphs[sname] = _export_segnet(seg_graph, out / f"{sname}.onnx", c, h, w)
             trunk_pair[fname] = pair
         trunks[kind] = {"featnet": fname, "segnet": sname}
@@ -371,7 +370,7 @@ def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[s
     prov = old.get("provenance", {})
     spec = BundleSpec.from_joint(model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""))
     m = export_bundle(spec, out, seed_note=prov.get("seed"))
-    m["provenance"] = {**prov, **{k: v for k, v in m["provenance"].items() if k == "exporter"}}
+    m["provenance"] = {**prov, "exporter": m["provenance"]["exporter"]}
     m["provenance"]["upgraded"] = (
         f"format {old['format_version']} -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}), same weights"
     )

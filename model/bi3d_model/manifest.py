@@ -8,8 +8,9 @@ from pathlib import Path
 from typing import Any
 
 FORMAT = "bi3d-bundle"
-# 2: a trunk may list `pair_inputs`, FeatNet outputs that SegNet takes per request (the per-pair
-# matching cost); a reader of 2 reads 1 too.
+# 2: a trunk may name a `pair_graph` run after FeatNet once per pair (the matching cost) and the
+# `pair_inputs` of it SegNet takes; the continuous head may name a `paper_graph` (cdf="paper").
+# A reader of 2 reads 1 too.
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 

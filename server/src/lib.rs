@@ -26,7 +26,7 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
 use crate::codec::decode::RgbImage;
-use crate::config::Config;
+use crate::config::{Config, ExecutionProvider};
 use crate::engine::runtime::{self, SessionConfig};
 use crate::engine::{BatchConfig, Bundle, Engine};
 use crate::metrics::Metrics;
@@ -64,10 +64,16 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         metrics.clone(),
     )?;
     metrics.model_info(&name, provider.as_str(), precision.as_str(), &version);
+    let exceptions = match provider {
+        ExecutionProvider::Openvino => {
+            " (the matching cost and the continuous head on ONNX Runtime's CPU kernels in f32)"
+        }
+        _ => "",
+    };
     tracing::info!(
         provider = provider.as_str(),
         precision = precision.as_str(),
-        "every graph runs on the {} provider in {}",
+        "the graphs run on the {} provider in {}{exceptions}",
         provider.as_str(),
         precision.as_str()
     );

@@ -12,7 +12,8 @@ use super::EngineError;
 
 pub const FORMAT: &str = "bi3d-bundle";
 /// The newest bundle format this server reads; it reads every version from 1 up to it.
-/// 2: a trunk may list `pair_inputs`, FeatNet outputs that SegNet takes per pair (the matching cost).
+/// 2: a trunk may name a `pair_graph` run after FeatNet once per pair (the matching cost) and the
+/// `pair_inputs` of it SegNet takes; the continuous head may name a `paper_graph` (`cdf=paper`).
 pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Deserialize)]

@@ -13,7 +13,6 @@ use thiserror::Error;
 use tokio::sync::oneshot;
 
 pub use bundle::Bundle;
-pub use runtime::ORT_VERSION;
 pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
 
 use crate::batch::{JobTiming, Policy, Stage, StageError};

@@ -11,13 +11,10 @@ use ort::session::Session;
 use super::EngineError;
 use crate::config::{Config, ExecutionProvider, InferencePrecision};
 
-/// The ONNX Runtime versions the server is built for (ort 2.0.0-rc.15 with api-24): 1.31.1 (the
-/// `onnxruntime` wheel: CPU, and the GPU build for CUDA/TensorRT) and 1.24.1 (the
-/// `onnxruntime-openvino` wheel, whose library carries the OpenVINO provider).
-pub const ORT_VERSION: &str = "1.31.1";
-pub const ORT_OPENVINO_VERSION: &str = "1.24.1";
-
-/// Where a provider's library is looked for and how to get it.
+/// Where a provider's library is looked for and how to get it. The server is built for (ort
+/// 2.0.0-rc.15 with api-24) ONNX Runtime 1.31.1, the `onnxruntime` wheel's (CPU, and the GPU build for
+/// CUDA/TensorRT), and 1.24.1, the `onnxruntime-openvino` wheel's, whose library carries the OpenVINO
+/// provider; the version in effect is read from the loaded library (`library_version`).
 struct LibrarySource {
     names: &'static [&'static str],
     /// folder of the project's copy, relative to the checkout
