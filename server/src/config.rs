@@ -4,51 +4,17 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
+use std::time::Duration;
+
 use clap::{Parser, ValueEnum};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ExecutionProvider {
-    /// ONNX Runtime's CPU kernels.
-    Cpu,
-    /// CUDA (cuDNN); fails start-up if it cannot be registered.
-    Cuda,
-    /// TensorRT with CUDA for the nodes TensorRT does not take; fails start-up if it cannot be registered.
-    Tensorrt,
-    /// Intel OpenVINO on the CPU (bf16 on AMX / AVX512-BF16 CPUs, see --inference-precision); needs
-    /// the onnxruntime-openvino library (`make ort-openvino`); fails start-up if it cannot be registered.
-    Openvino,
-}
+pub use crate::engine::runtime::{ExecutionProvider, InferencePrecision};
+use crate::engine::runtime::SessionConfig;
+use crate::engine::BatchConfig;
 
-impl ExecutionProvider {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            ExecutionProvider::Cpu => "cpu",
-            ExecutionProvider::Cuda => "cuda",
-            ExecutionProvider::Tensorrt => "tensorrt",
-            ExecutionProvider::Openvino => "openvino",
-        }
-    }
-}
-
-/// Arithmetic precision of inference.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum InferencePrecision {
-    /// bf16 with OpenVINO where the CPU has AMX or AVX512-BF16, f32 otherwise (and on every other provider).
-    Auto,
-    /// bf16 matrix arithmetic (OpenVINO only): 2-4x faster planes, logits within a few hundredths.
-    Bf16,
-    /// Full f32.
-    F32,
-}
-
-impl InferencePrecision {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            InferencePrecision::Auto => "auto",
-            InferencePrecision::Bf16 => "bf16",
-            InferencePrecision::F32 => "f32",
-        }
-    }
+/// Sizes and counts that must be at least 1: zero is refused on the command line, never clamped.
+fn positive() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(1..)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -134,20 +100,20 @@ pub struct Config {
 
     /// Largest image accepted, in pixels (width x height) of each view; larger uploads get 413
     /// before any pixel is decoded.
-    #[arg(long, env = "BI3D_MAX_PIXELS", default_value_t = 4096 * 2160)]
+    #[arg(long, env = "BI3D_MAX_PIXELS", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 4096 * 2160)]
     pub max_pixels: u64,
 
     /// Largest request body (both images and the form), bytes. axum's 2 MB default is too small.
-    #[arg(long, env = "BI3D_MAX_BODY_BYTES", default_value_t = 64 << 20)]
+    #[arg(long, env = "BI3D_MAX_BODY_BYTES", value_parser = positive(), default_value_t = 64 << 20)]
     pub max_body_bytes: usize,
 
     /// Largest gRPC message, bytes (tonic's 4 MiB default is too small for raw frames).
-    #[arg(long, env = "BI3D_GRPC_MAX_MESSAGE_BYTES", default_value_t = 64 << 20)]
+    #[arg(long, env = "BI3D_GRPC_MAX_MESSAGE_BYTES", value_parser = positive(), default_value_t = 64 << 20)]
     pub grpc_max_message_bytes: usize,
 
     /// Requests admitted at once (HTTP and gRPC frames together); the next gets 429 /
     /// RESOURCE_EXHAUSTED with Retry-After.
-    #[arg(long, env = "BI3D_MAX_INFLIGHT", default_value_t = 64)]
+    #[arg(long, env = "BI3D_MAX_INFLIGHT", value_parser = positive(), default_value_t = 64)]
     pub max_inflight: usize,
 
     /// Default per-request deadline in milliseconds when the client sets none (0: none).
@@ -155,16 +121,16 @@ pub struct Config {
     pub default_timeout_ms: u64,
 
     /// FeatNet batch size, in image pairs.
-    #[arg(long, env = "BI3D_FEATNET_MAX_BATCH", default_value_t = 4)]
+    #[arg(long, env = "BI3D_FEATNET_MAX_BATCH", value_parser = positive(), default_value_t = 4)]
     pub featnet_max_batch: usize,
 
     /// SegNet(+SegRefine) batch size, in planes (of any requests). 4 measured best or equal on both
     /// CPU providers at 1 and 8 clients (README, "Thread and batch layout").
-    #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", default_value_t = 4)]
+    #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", value_parser = positive(), default_value_t = 4)]
     pub segnet_max_batch: usize,
 
     /// RegNet batch size, in requests.
-    #[arg(long, env = "BI3D_REGNET_MAX_BATCH", default_value_t = 2)]
+    #[arg(long, env = "BI3D_REGNET_MAX_BATCH", value_parser = positive(), default_value_t = 2)]
     pub regnet_max_batch: usize,
 
     /// How long a batch waits for more work after its first item, microseconds (0: run at once).
@@ -177,7 +143,7 @@ pub struct Config {
     pub sessions_per_stage: usize,
 
     /// Capacity of each stage queue (images for FeatNet, planes for SegNet, requests for RegNet).
-    #[arg(long, env = "BI3D_QUEUE_CAPACITY", default_value_t = 1024)]
+    #[arg(long, env = "BI3D_QUEUE_CAPACITY", value_parser = positive(), default_value_t = 1024)]
     pub queue_capacity: usize,
 
     /// Image sizes (HxW) to warm up before /readyz turns ready; each is padded like a request.
@@ -190,15 +156,15 @@ pub struct Config {
     pub warmup: Vec<String>,
 
     /// gRPC: frames in flight per stream when the client does not say.
-    #[arg(long, env = "BI3D_STREAM_INFLIGHT", default_value_t = 4)]
+    #[arg(long, env = "BI3D_STREAM_INFLIGHT", value_parser = positive(), default_value_t = 4)]
     pub stream_inflight: usize,
 
     /// gRPC: most frames in flight a stream may ask for.
-    #[arg(long, env = "BI3D_STREAM_MAX_INFLIGHT", default_value_t = 32)]
+    #[arg(long, env = "BI3D_STREAM_MAX_INFLIGHT", value_parser = positive(), default_value_t = 32)]
     pub stream_max_inflight: usize,
 
     /// gRPC: open streams at once; more get RESOURCE_EXHAUSTED.
-    #[arg(long, env = "BI3D_MAX_STREAMS", default_value_t = 64)]
+    #[arg(long, env = "BI3D_MAX_STREAMS", value_parser = positive(), default_value_t = 64)]
     pub max_streams: usize,
 
     /// gRPC HTTP/2 keepalive ping interval, seconds (0: off).
@@ -223,6 +189,43 @@ pub struct Config {
 }
 
 impl Config {
+    /// The session options of every graph, at the resolved `precision`.
+    pub fn session_options(&self, precision: InferencePrecision) -> SessionConfig {
+        let c = self;
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        SessionConfig {
+            provider: c.execution_provider,
+            precision,
+            openvino_threads: if c.intra_threads == 0 {
+                cores
+            } else {
+                c.intra_threads
+            },
+            openvino_streams: c.openvino_streams,
+            device_id: c.device_id,
+            disallow_cpu_fallback: c.disallow_cpu_fallback,
+            trt_cache_dir: c.trt_cache_dir.clone(),
+            trt_fp16: c.trt_fp16,
+        }
+    }
+
+    /// The batching options of the three stages (`sessions_per_stage` 0 resolved per provider).
+    pub fn batch_options(&self) -> BatchConfig {
+        let c = self;
+        BatchConfig {
+            featnet_max_batch: c.featnet_max_batch,
+            segnet_max_batch: c.segnet_max_batch,
+            regnet_max_batch: c.regnet_max_batch,
+            max_wait: Duration::from_micros(c.max_batch_wait_us),
+            sessions_per_stage: match (c.sessions_per_stage, c.execution_provider) {
+                (0, ExecutionProvider::Openvino) => 2,
+                (0, _) => 1,
+                (n, _) => n,
+            },
+            queue_capacity: c.queue_capacity,
+        }
+    }
+
     /// The gRPC address, or None when disabled.
     pub fn grpc_socket(&self) -> anyhow::Result<Option<SocketAddr>> {
         if self.grpc_addr.eq_ignore_ascii_case("off") || self.grpc_addr.is_empty() {

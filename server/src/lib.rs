@@ -14,6 +14,7 @@ pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
+pub mod render;
 pub mod service;
 pub mod telemetry;
 
@@ -27,8 +28,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::codec::decode::RgbImage;
 use crate::config::{Config, ExecutionProvider};
-use crate::engine::runtime::{self, SessionConfig};
-use crate::engine::{BatchConfig, Bundle, Engine};
+use crate::engine::runtime;
+use crate::engine::{Bundle, Engine};
 use crate::metrics::Metrics;
 use crate::service::Service;
 
@@ -59,8 +60,8 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     let engine = Engine::start(
         bundle,
         &env,
-        &SessionConfig::from_config(config, precision),
-        &BatchConfig::from_config(config),
+        &config.session_options(precision),
+        &config.batch_options(),
         metrics.clone(),
     )?;
     metrics.model_info(&name, provider.as_str(), precision.as_str(), &version);
@@ -218,7 +219,7 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
     let warm = {
         let service = service.clone();
         let sizes = config.warmup_sizes()?;
-        let batching = engine::BatchConfig::from_config(&config);
+        let batching = config.batch_options();
         tokio::spawn(async move {
             // warm-up calls the service directly, before readiness and admission
             let r = warm_up(&service, &sizes, &batching).await;

@@ -13,7 +13,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::codec::decode::RgbImage;
-use crate::codec::render::{self, Rendered};
+use crate::render::{self, Rendered};
 use crate::depth::adaptive::AdaptivePlan;
 use crate::depth::{self, DepthResult};
 use crate::engine::Engine;

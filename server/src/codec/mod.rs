@@ -1,5 +1,5 @@
-//! Decoding uploads into network inputs and encoding results.
+//! Bytes <-> pixels: decoding uploads (PNG, JPEG, raw arrays) into RGB images with size limits, and
+//! encoding arrays as PNG and `.npy`. Nothing here knows the model or the results.
 
 pub mod decode;
 pub mod encode;
-pub mod render;

@@ -5,6 +5,7 @@
 
 pub mod adaptive;
 pub mod heads;
+pub mod input;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -14,7 +15,8 @@ use bi3d_api::request::Cdf;
 use bi3d_api::{DepthRequest, Mode, PlanePlan};
 
 use crate::batch::StageError;
-use crate::codec::decode::{to_network_input, Crop, RgbImage};
+use crate::codec::decode::RgbImage;
+use input::{to_network_input, Crop};
 use crate::engine::{Engine, Head, PairTensor, RangeLogits};
 
 /// What a request produced, at the input's size.

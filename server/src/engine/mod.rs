@@ -13,10 +13,10 @@ use thiserror::Error;
 use tokio::sync::oneshot;
 
 pub use bundle::Bundle;
+pub use runtime::{ExecutionProvider, InferencePrecision};
 pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
 
 use crate::batch::{JobTiming, Policy, Stage, StageError};
-use crate::config::{Config, ExecutionProvider, InferencePrecision};
 use crate::metrics::Metrics;
 use bi3d_api::request::Cdf;
 use stages::{FeatJob, FeatRunner, RegJob, RegRunner, SegJob, SegRunner};
@@ -43,26 +43,11 @@ pub struct BatchConfig {
     pub segnet_max_batch: usize,
     pub regnet_max_batch: usize,
     pub max_wait: Duration,
+    /// Sessions (worker threads) per stage, resolved (at least 1).
     pub sessions_per_stage: usize,
     pub queue_capacity: usize,
 }
 
-impl BatchConfig {
-    pub fn from_config(c: &Config) -> Self {
-        BatchConfig {
-            featnet_max_batch: c.featnet_max_batch.max(1),
-            segnet_max_batch: c.segnet_max_batch.max(1),
-            regnet_max_batch: c.regnet_max_batch.max(1),
-            max_wait: Duration::from_micros(c.max_batch_wait_us),
-            sessions_per_stage: match (c.sessions_per_stage, c.execution_provider) {
-                (0, ExecutionProvider::Openvino) => 2,
-                (0, _) => 1,
-                (n, _) => n,
-            },
-            queue_capacity: c.queue_capacity.max(1),
-        }
-    }
-}
 
 pub struct Engine {
     pub bundle: Bundle,

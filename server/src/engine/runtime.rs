@@ -9,7 +9,54 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 
 use super::EngineError;
-use crate::config::{Config, ExecutionProvider, InferencePrecision};
+
+/// Where the graphs run (`--execution-provider`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExecutionProvider {
+    /// ONNX Runtime's CPU kernels.
+    Cpu,
+    /// CUDA (cuDNN); fails start-up if it cannot be registered.
+    Cuda,
+    /// TensorRT with CUDA for the nodes TensorRT does not take; fails start-up if it cannot be registered.
+    Tensorrt,
+    /// Intel OpenVINO on the CPU (bf16 on AMX / AVX512-BF16 CPUs, see --inference-precision); needs
+    /// the onnxruntime-openvino library (`make ort-openvino`); fails start-up if it cannot be registered.
+    Openvino,
+}
+
+impl ExecutionProvider {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ExecutionProvider::Cpu => "cpu",
+            ExecutionProvider::Cuda => "cuda",
+            ExecutionProvider::Tensorrt => "tensorrt",
+            ExecutionProvider::Openvino => "openvino",
+        }
+    }
+}
+
+/// Arithmetic precision of inference.
+/// The precision the graphs run in (`--inference-precision`; `auto`: bf16 where the CPU has it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InferencePrecision {
+    /// bf16 with OpenVINO where the CPU has AMX or AVX512-BF16, f32 otherwise (and on every other provider).
+    Auto,
+    /// bf16 matrix arithmetic (OpenVINO only): 2-4x faster planes, logits within a few hundredths.
+    Bf16,
+    /// Full f32.
+    F32,
+}
+
+impl InferencePrecision {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            InferencePrecision::Auto => "auto",
+            InferencePrecision::Bf16 => "bf16",
+            InferencePrecision::F32 => "f32",
+        }
+    }
+}
+
 
 /// Where a provider's library is looked for and how to get it. The server is built for (ort
 /// 2.0.0-rc.15 with api-24) ONNX Runtime 1.31.1, the `onnxruntime` wheel's (CPU, and the GPU build for
@@ -200,25 +247,6 @@ pub struct SessionConfig {
     pub trt_fp16: bool,
 }
 
-impl SessionConfig {
-    pub fn from_config(c: &Config, precision: InferencePrecision) -> Self {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        SessionConfig {
-            provider: c.execution_provider,
-            precision,
-            openvino_threads: if c.intra_threads == 0 {
-                cores
-            } else {
-                c.intra_threads
-            },
-            openvino_streams: c.openvino_streams,
-            device_id: c.device_id,
-            disallow_cpu_fallback: c.disallow_cpu_fallback,
-            trt_cache_dir: c.trt_cache_dir.clone(),
-            trt_fp16: c.trt_fp16,
-        }
-    }
-}
 
 fn ort_err(what: &str, path: &Path) -> impl FnOnce(String) -> EngineError {
     let context = format!("{what} {}", path.display());

@@ -3,7 +3,7 @@
 use bi3d_api::response::{DisparityStats, LabelFractions, PlaneStat, StageTimings};
 use bi3d_api::{Calibration, DepthSummary, Mode, OutputFormat};
 
-use super::encode;
+use crate::codec::encode;
 use crate::depth::heads::{LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE};
 use crate::depth::{DepthMap, DepthResult};
 
