@@ -10,7 +10,7 @@
 //! - selective `[A, B]`: `d_min` = A snapped down, `d_max` = B snapped up, then `d_max − d_min` grown
 //!   to the head's range multiple (RegNet3D needs multiples of 48 px), upwards first, then downwards.
 
-use crate::RequestError;
+use crate::{Mode, RequestError};
 
 /// The plane rules of one head of a bundle, read from its manifest.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,37 +20,62 @@ pub struct PlaneRules {
     pub range_multiple: u32,
 }
 
-/// The planes one request will test, all multiples of the plane step, ascending.
+/// Uniform planes `d_min, d_min + step, …, d_max` for the continuous head (step: the head's plane
+/// step, or a multiple of it when a plane budget is spread over a wider range).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlaneRange {
+    pub d_min_px: u32,
+    pub d_max_px: u32,
+    pub step_px: u32,
+}
+
+impl PlaneRange {
+    /// The planes of the range, ascending.
+    pub fn planes(&self) -> Vec<u32> {
+        (self.d_min_px..=self.d_max_px)
+            .step_by(self.step_px.max(1) as usize)
+            .collect()
+    }
+}
+
+/// What a request runs: its mode and the planes it tests, all multiples of the plane step,
+/// ascending. One value, so a mode and a plan cannot disagree.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PlanePlan {
     /// One geo-fence plane.
     Binary { plane_px: u32 },
     /// N planes, N+1 levels.
     Quantized { planes_px: Vec<u32> },
-    /// Uniform planes `d_min, d_min + step, …, d_max` for the continuous head (step: the head's plane
-    /// step, or a multiple of it when a plane budget is spread over a wider range).
-    Range {
-        d_min_px: u32,
-        d_max_px: u32,
-        step_px: u32,
-        full: bool,
-    },
+    /// Continuous depth inside the range, every pixel outside labelled closer / farther.
+    Selective(PlaneRange),
+    /// Continuous depth over the whole range `[0, max]`.
+    Full(PlaneRange),
 }
 
 impl PlanePlan {
+    pub fn mode(&self) -> Mode {
+        match self {
+            PlanePlan::Binary { .. } => Mode::Binary,
+            PlanePlan::Quantized { .. } => Mode::Quantized,
+            PlanePlan::Selective(_) => Mode::Selective,
+            PlanePlan::Full(_) => Mode::Full,
+        }
+    }
+
     /// The disparities of the planes SegNet will run, ascending.
     pub fn planes(&self) -> Vec<u32> {
         match self {
             PlanePlan::Binary { plane_px } => vec![*plane_px],
             PlanePlan::Quantized { planes_px } => planes_px.clone(),
-            PlanePlan::Range {
-                d_min_px,
-                d_max_px,
-                step_px,
-                ..
-            } => (*d_min_px..=*d_max_px)
-                .step_by((*step_px).max(1) as usize)
-                .collect(),
+            PlanePlan::Selective(r) | PlanePlan::Full(r) => r.planes(),
+        }
+    }
+
+    /// The continuous head's range (selective, full).
+    pub fn range(&self) -> Option<&PlaneRange> {
+        match self {
+            PlanePlan::Selective(r) | PlanePlan::Full(r) => Some(r),
+            _ => None,
         }
     }
 }
@@ -343,19 +368,17 @@ mod tests {
             bin_midpoints(&[24, 36, 54, 96, 144], 192),
             vec![12.0, 30.0, 45.0, 75.0, 120.0, 168.0]
         );
-        let plan = PlanePlan::Range {
+        let plan = PlanePlan::Selective(PlaneRange {
             d_min_px: 15,
             d_max_px: 27,
             step_px: 3,
-            full: false,
-        };
+        });
         assert_eq!(plan.planes(), vec![15, 18, 21, 24, 27]);
-        let plan = PlanePlan::Range {
+        let plan = PlanePlan::Full(PlaneRange {
             d_min_px: 12,
             d_max_px: 60,
             step_px: 12,
-            full: false,
-        };
+        });
         assert_eq!(plan.planes(), vec![12, 24, 36, 48, 60]);
     }
 }

@@ -4,6 +4,7 @@
 use std::fmt;
 
 use crate::planes::fmt_num;
+use crate::planes::PlaneRange;
 use crate::{Calibration, PlanePlan, PlaneRules, RequestError};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -41,16 +42,72 @@ impl Mode {
         matches!(self, Mode::Selective | Mode::Full)
     }
 
-    pub fn formats(&self) -> &'static [OutputFormat] {
-        use OutputFormat::*;
-        match self {
-            Mode::Binary => &[Png, Confidence, Color, Npy, Json],
-            Mode::Quantized => &[Png, Color, Npy, Json],
-            Mode::Selective => &[Png, Labels, Color, Npy, Json],
-            Mode::Full => &[Png, Color, Npy, Json],
-        }
+    /// The formats this mode answers in (from [`ENCODINGS`]), in the table's order.
+    pub fn formats(&self) -> Vec<OutputFormat> {
+        ENCODINGS
+            .iter()
+            .filter(|(m, _, _)| m == self)
+            .map(|(_, f, _)| *f)
+            .collect()
+    }
+
+    /// How this mode encodes `format`, or None when it does not answer in it.
+    pub fn encoding(&self, format: OutputFormat) -> Option<Encoding> {
+        ENCODINGS
+            .iter()
+            .find(|(m, f, _)| m == self && *f == format)
+            .map(|(_, _, e)| *e)
     }
 }
+
+/// What the bytes of an answer hold, for one mode and format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Encoding {
+    /// 8-bit mask, 255 = closer than the plane.
+    Mask,
+    /// 8-bit 255·P(closer).
+    Confidence8,
+    /// The left view with the pixels closer than the plane tinted.
+    FenceOverlay,
+    /// 8-bit level index (0 = farther than every plane).
+    Levels,
+    /// Levels colour-mapped.
+    LevelColors,
+    /// 16-bit KITTI disparity (value = d·256, 0 = none).
+    Disparity16,
+    /// Disparity colour-mapped (selective: closer white, farther black).
+    DisparityColors,
+    /// 8-bit labels: 0 = farther than the range, 1 = inside, 2 = closer.
+    Labels,
+    /// float32 H×W `.npy`: binary confidence, quantized bin-midpoint disparity, selective/full
+    /// disparity.
+    Npy,
+    /// The JSON summary alone.
+    Json,
+}
+
+/// The one table of answers: which formats each mode takes and what each holds. Validation
+/// ([`Mode::formats`], [`Mode::encoding`]) and the server's rendering both read it.
+pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
+    (Mode::Binary, OutputFormat::Png, Encoding::Mask),
+    (Mode::Binary, OutputFormat::Confidence, Encoding::Confidence8),
+    (Mode::Binary, OutputFormat::Color, Encoding::FenceOverlay),
+    (Mode::Binary, OutputFormat::Npy, Encoding::Npy),
+    (Mode::Binary, OutputFormat::Json, Encoding::Json),
+    (Mode::Quantized, OutputFormat::Png, Encoding::Levels),
+    (Mode::Quantized, OutputFormat::Color, Encoding::LevelColors),
+    (Mode::Quantized, OutputFormat::Npy, Encoding::Npy),
+    (Mode::Quantized, OutputFormat::Json, Encoding::Json),
+    (Mode::Selective, OutputFormat::Png, Encoding::Disparity16),
+    (Mode::Selective, OutputFormat::Labels, Encoding::Labels),
+    (Mode::Selective, OutputFormat::Color, Encoding::DisparityColors),
+    (Mode::Selective, OutputFormat::Npy, Encoding::Npy),
+    (Mode::Selective, OutputFormat::Json, Encoding::Json),
+    (Mode::Full, OutputFormat::Png, Encoding::Disparity16),
+    (Mode::Full, OutputFormat::Color, Encoding::DisparityColors),
+    (Mode::Full, OutputFormat::Npy, Encoding::Npy),
+    (Mode::Full, OutputFormat::Json, Encoding::Json),
+];
 
 impl fmt::Display for Mode {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -137,6 +194,10 @@ fn join<'a>(items: impl Iterator<Item = &'a str>) -> String {
 pub struct Capabilities {
     pub binary: Option<PlaneRules>,
     pub continuous: Option<PlaneRules>,
+    /// The continuous head accepts plane spacings coarser than its trained step (adaptive ranges).
+    pub coarser_steps: bool,
+    /// The continuous head has the paper's graph, so `cdf=paper` works for selective and full.
+    pub paper_cdf: bool,
 }
 
 impl Capabilities {
@@ -165,13 +226,21 @@ impl Capabilities {
 /// A validated request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthRequest {
-    pub mode: Mode,
+    /// The mode and its planes, as one value.
     pub plan: PlanePlan,
     /// How the quantized, selective and full heads read the plane confidences (`cdf=`).
     pub cdf: Cdf,
     pub format: OutputFormat,
+    /// What `format` holds for this mode (from [`ENCODINGS`]).
+    pub encoding: Encoding,
     pub calibration: Option<Calibration>,
     pub timeout_ms: Option<u64>,
+}
+
+impl DepthRequest {
+    pub fn mode(&self) -> Mode {
+        self.plan.mode()
+    }
 }
 
 /// How the heads read the confidences of "closer than d_i" over the planes (quantized bins, selective
@@ -386,13 +455,13 @@ impl DepthParams {
             None => OutputFormat::Png,
             Some(f) => OutputFormat::parse(f)?,
         };
-        if !mode.formats().contains(&format) {
+        let Some(encoding) = mode.encoding(format) else {
             return Err(RequestError::FormatNotForMode {
                 format: format.to_string(),
                 mode: mode.to_string(),
                 allowed: join(mode.formats().iter().map(|f| f.as_str())),
             });
-        }
+        };
         let cal = self.calibration()?;
         // each mode takes only its own plane parameters
         let present = [
@@ -506,19 +575,17 @@ impl DepthParams {
                     (lo, hi)
                 };
                 let (d_min, d_max) = rules.selective_range(lo, hi)?;
-                PlanePlan::Range {
+                PlanePlan::Selective(PlaneRange {
                     d_min_px: d_min,
                     d_max_px: d_max,
                     step_px: rules.plane_step,
-                    full: false,
-                }
+                })
             }
-            Mode::Full => PlanePlan::Range {
+            Mode::Full => PlanePlan::Full(PlaneRange {
                 d_min_px: 0,
                 d_max_px: rules.max_disparity,
                 step_px: rules.plane_step,
-                full: true,
-            },
+            }),
         };
         if self.timeout_ms == Some(0) {
             return Err(RequestError::BadParameter {
@@ -531,11 +598,18 @@ impl DepthParams {
             None => Cdf::default(),
             Some(c) => Cdf::parse(c)?,
         };
+        if cdf == Cdf::Paper && mode.uses_continuous_head() && !caps.paper_cdf {
+            return Err(RequestError::BadParameter {
+                name: "cdf".into(),
+                expected: "monotone for this model (its continuous head has no paper graph)",
+                value: "paper".into(),
+            });
+        }
         Ok(DepthRequest {
-            mode,
             plan,
             cdf,
             format,
+            encoding,
             calibration: cal,
             timeout_ms: self.timeout_ms,
         })
@@ -574,6 +648,8 @@ mod tests {
     const CAPS: Capabilities = Capabilities {
         binary: Some(RULES),
         continuous: Some(RULES),
+        coarser_steps: true,
+        paper_cdf: true,
     };
 
     fn parse(q: &str) -> Result<DepthRequest, RequestError> {
@@ -607,22 +683,20 @@ mod tests {
         let r = parse("mode=selective&min=17&max=61&format=labels").unwrap();
         assert_eq!(
             r.plan,
-            PlanePlan::Range {
+            PlanePlan::Selective(PlaneRange {
                 d_min_px: 15,
                 d_max_px: 63,
-                step_px: 3,
-                full: false
-            }
+                step_px: 3
+            })
         );
         let r = parse("mode=full&format=npy&timeout_ms=500").unwrap();
         assert_eq!(
             r.plan,
-            PlanePlan::Range {
+            PlanePlan::Full(PlaneRange {
                 d_min_px: 0,
                 d_max_px: 192,
-                step_px: 3,
-                full: true
-            }
+                step_px: 3
+            })
         );
         assert_eq!(r.timeout_ms, Some(500));
     }
@@ -636,12 +710,11 @@ mod tests {
             .unwrap();
         assert_eq!(
             r.plan,
-            PlanePlan::Range {
+            PlanePlan::Selective(PlaneRange {
                 d_min_px: 18,
                 d_max_px: 72,
-                step_px: 3,
-                full: false
-            }
+                step_px: 3
+            })
         );
         let r = parse("mode=quantized&depths_m=20,5,10&focal_px=720&baseline_m=0.5").unwrap();
         assert_eq!(
@@ -727,8 +800,8 @@ mod tests {
     #[test]
     fn capabilities_limit_modes() {
         let caps = Capabilities {
-            binary: Some(RULES),
             continuous: None,
+            ..CAPS
         };
         let e = DepthParams {
             mode: Some("full".into()),
@@ -738,5 +811,35 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.code(), "mode_not_supported");
         assert!(e.to_string().contains("binary, quantized"));
+    }
+
+    #[test]
+    fn paper_cdf_needs_the_paper_graph() {
+        let caps = Capabilities {
+            paper_cdf: false,
+            ..CAPS
+        };
+        let p = |q: &str| {
+            let pairs: Vec<(&str, &str)> = q.split('&').filter_map(|kv| kv.split_once('=')).collect();
+            DepthParams::from_pairs(pairs).unwrap().validate(&caps)
+        };
+        let e = p("mode=full&cdf=paper").unwrap_err();
+        assert_eq!(e.code(), "bad_parameter");
+        assert!(e.to_string().contains("no paper graph"), "{e}");
+        // quantized reads the binary head, which always has the paper's bins
+        assert!(p("mode=quantized&levels=4&cdf=paper").is_ok());
+        assert!(p("mode=full").is_ok());
+    }
+
+    #[test]
+    fn every_mode_offers_json_and_the_table_decides_validation() {
+        for m in Mode::ALL {
+            assert!(m.formats().contains(&OutputFormat::Json));
+            for f in OutputFormat::ALL {
+                assert_eq!(m.encoding(f).is_some(), m.formats().contains(&f));
+            }
+        }
+        assert_eq!(Mode::Binary.encoding(OutputFormat::Labels), None);
+        assert_eq!(Mode::Selective.encoding(OutputFormat::Labels), Some(Encoding::Labels));
     }
 }

@@ -1,9 +1,13 @@
 //! bi3d-serve: Bi3D stereo depth (binary, quantized, selective, full, adaptive) over HTTP and gRPC
 //! on ONNX Runtime.
 //!
-//! Layers, outermost first: `http` / `grpc` (transports) -> `service` (admission, deadlines,
-//! metrics) -> `depth` (mode pipelines) -> `engine` (bundle, sessions, batched stages in `batch`).
-//! `codec` decodes uploads and encodes results.
+//! Layers, outermost first, each using only the ones after it (`tools/layers.py` checks it):
+//! `http` / `grpc` (transports: translate the wire format, nothing else) -> `config` (the command
+//! line, turned into each part's options) -> `service` (admission, the one request pipeline, the
+//! request guard that owns every request's metrics) -> `render` (results to bytes and summaries) and
+//! `error` (the one error table) -> `depth` (input preparation, mode pipelines, heads, adaptive
+//! control) -> `engine` (bundle, sessions, batched stages) -> `batch` (batching policy and workers)
+//! -> `codec` (bytes <-> pixels) -> `metrics` (a leaf). This file wires them together.
 
 pub mod batch;
 pub mod codec;
@@ -19,19 +23,17 @@ pub mod service;
 pub mod telemetry;
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
-use bi3d_api::{DepthParams, DepthRequest};
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
-use crate::codec::decode::RgbImage;
 use crate::config::{Config, ExecutionProvider};
 use crate::engine::runtime;
 use crate::engine::{Bundle, Engine};
 use crate::metrics::Metrics;
-use crate::service::Service;
+use crate::service::{Service, ServiceLimits};
 
 /// The bundle served when `--model` is not given (shipped in `models/`).
 pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
@@ -82,69 +84,13 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     Ok(Arc::new(Service::new(
         Arc::new(engine),
         metrics,
-        config.max_inflight,
-        config.max_pixels,
-        config.max_body_bytes,
-        config.default_timeout_ms,
+        ServiceLimits {
+            max_inflight: config.max_inflight,
+            max_pixels: config.max_pixels,
+            max_body_bytes: config.max_body_bytes,
+            default_timeout_ms: config.default_timeout_ms,
+        },
     )))
-}
-
-/// Runs every head at each warm-up size before the server reports ready, with every stage at its
-/// largest batch: the first client does not pay for ONNX Runtime's (or TensorRT's) first-run cost,
-/// and ONNX Runtime's memory arena reaches its working size before ready, so the server's memory
-/// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
-/// middle of serving would show as a step of hundreds of MB).
-pub async fn warm_up(
-    service: &Service,
-    sizes: &[(u32, u32)],
-    batching: &engine::BatchConfig,
-) -> anyhow::Result<()> {
-    for &(h, w) in sizes {
-        let img = RgbImage {
-            width: w,
-            height: h,
-            pixels: vec![0.5; (w * h * 3) as usize],
-        };
-        let mut queries = Vec::new();
-        if let Some(rules) = service.capabilities.binary {
-            // FeatNet's largest batch of pairs, carrying together SegNet's largest batch of planes
-            let pairs = batching.featnet_max_batch;
-            let planes = batching.segnet_max_batch.div_ceil(pairs) as u32;
-            let levels = (planes + 1).clamp(2, rules.max_levels());
-            queries.extend((0..pairs).map(|_| DepthParams {
-                mode: Some("quantized".into()),
-                levels: Some(levels),
-                ..Default::default()
-            }));
-        }
-        if let Some(rules) = service.capabilities.continuous {
-            // the smallest legal range: exercises SegNet logits and the continuous head at this size
-            queries.extend((0..batching.regnet_max_batch).map(|_| DepthParams {
-                mode: Some("selective".into()),
-                min: Some(0.0),
-                max: Some(rules.range_multiple as f64),
-                ..Default::default()
-            }));
-        }
-        let run = |q: DepthParams| {
-            let img = img.clone();
-            async move {
-                let request: DepthRequest = q.validate(&service.capabilities)?;
-                service
-                    .execute("warmup", &request, img.clone(), img, Duration::ZERO, false)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
-                anyhow::Ok(())
-            }
-        };
-        let t = Instant::now();
-        let n = queries.len();
-        for r in futures::future::join_all(queries.into_iter().map(run)).await {
-            r?;
-        }
-        tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
-    }
-    Ok(())
 }
 
 /// Resolves on SIGTERM or Ctrl-C.
@@ -222,7 +168,7 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
         let batching = config.batch_options();
         tokio::spawn(async move {
             // warm-up calls the service directly, before readiness and admission
-            let r = warm_up(&service, &sizes, &batching).await;
+            let r = service.warm_up(&sizes, &batching).await;
             service.set_ready(r.is_ok());
             r
         })
@@ -256,8 +202,8 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
     if drained.is_err() {
         tracing::warn!("grace period over with work still in flight; exiting");
     }
-    let engine = service.engine.clone();
-    tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+    let s = service.clone();
+    tokio::task::spawn_blocking(move || s.shutdown()).await?;
     tracing::info!("stopped");
     Ok(())
 }

@@ -1,73 +1,90 @@
-//! From a depth result to what the client asked for: the bytes of a format and the JSON summary.
+//! From a depth result to what the client asked for: the bytes of its format and the JSON summary.
+//! The one place results are rendered, above `depth`; the bytes themselves come from `codec::encode`.
 
 use bi3d_api::response::{DisparityStats, LabelFractions, PlaneStat, StageTimings};
-use bi3d_api::{Calibration, DepthSummary, Mode, OutputFormat};
+use bi3d_api::{Calibration, DepthSummary, Encoding, Mode};
 
 use crate::codec::encode;
 use crate::depth::heads::{LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE};
 use crate::depth::{DepthMap, DepthResult};
 
+#[derive(Debug)]
 pub struct Rendered {
     pub body: Vec<u8>,
     pub content_type: &'static str,
 }
 
-/// Encodes `result` in `format` (already validated for its mode). `left_rgb8` is the left view, for
-/// the binary overlay picture.
+/// Encodes `result` as `encoding` says (the table `bi3d_api::request::ENCODINGS`, which validation
+/// also read). `left_rgb8` is the left view, for the binary overlay picture. An encoding that does not
+/// fit the result's map is an error, never a panic (validation makes it unreachable; a unit test walks
+/// the whole table).
 pub fn render(
     result: &DepthResult,
-    format: OutputFormat,
+    encoding: Encoding,
     left_rgb8: &[u8],
     max_disparity: u32,
     summary: &DepthSummary,
-) -> Rendered {
+) -> Result<Rendered, String> {
     let (w, h) = (result.width, result.height);
-    let body = match (&result.map, format) {
-        (_, OutputFormat::Json) => serde_json::to_vec_pretty(summary).expect("summary serialises"),
-        (DepthMap::Binary { confidence }, OutputFormat::Png) => encode::png_gray8(
-            w,
-            h,
-            confidence
-                .iter()
-                .map(|&c| if c >= 0.5 { 255 } else { 0 })
-                .collect(),
+    let (body, content_type) = match (encoding, &result.map) {
+        (Encoding::Json, _) => (
+            serde_json::to_vec_pretty(summary).expect("summary serialises"),
+            "application/json",
         ),
-        (DepthMap::Binary { confidence }, OutputFormat::Confidence) => encode::png_gray8(
-            w,
-            h,
-            confidence
-                .iter()
-                .map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8)
-                .collect(),
+        (Encoding::Npy, map) => {
+            let values = match map {
+                DepthMap::Binary { confidence } => confidence,
+                DepthMap::Quantized { disparity, .. } | DepthMap::Continuous { disparity, .. } => {
+                    disparity
+                }
+            };
+            (encode::npy_f32(&[h, w], values), "application/x-npy")
+        }
+        (Encoding::Mask, DepthMap::Binary { confidence }) => (
+            encode::png_gray8(
+                w,
+                h,
+                confidence
+                    .iter()
+                    .map(|&c| if c >= 0.5 { 255 } else { 0 })
+                    .collect(),
+            ),
+            PNG,
         ),
-        (DepthMap::Binary { confidence }, OutputFormat::Color) => {
+        (Encoding::Confidence8, DepthMap::Binary { confidence }) => (
+            encode::png_gray8(
+                w,
+                h,
+                confidence
+                    .iter()
+                    .map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8)
+                    .collect(),
+            ),
+            PNG,
+        ),
+        (Encoding::FenceOverlay, DepthMap::Binary { confidence }) => {
             let closer: Vec<bool> = confidence.iter().map(|&c| c >= 0.5).collect();
-            encode::png_rgb8(w, h, encode::fence_overlay(left_rgb8, &closer))
+            (
+                encode::png_rgb8(w, h, encode::fence_overlay(left_rgb8, &closer)),
+                PNG,
+            )
         }
-        (DepthMap::Binary { confidence }, OutputFormat::Npy) => {
-            encode::npy_f32(&[h, w], confidence)
+        (Encoding::Levels, DepthMap::Quantized { levels, .. }) => {
+            (encode::png_gray8(w, h, levels.clone()), PNG)
         }
-        (DepthMap::Quantized { levels, .. }, OutputFormat::Png) => {
-            encode::png_gray8(w, h, levels.clone())
-        }
-        (DepthMap::Quantized { levels, .. }, OutputFormat::Color) => {
+        (Encoding::LevelColors, DepthMap::Quantized { levels, .. }) => {
             let top = result.planes.len().max(1) as f32;
             let v: Vec<f32> = levels.iter().map(|&l| l as f32).collect();
-            encode::png_rgb8(w, h, encode::colorize(&v, 0.0, top))
+            (encode::png_rgb8(w, h, encode::colorize(&v, 0.0, top)), PNG)
         }
-        (DepthMap::Quantized { disparity, .. }, OutputFormat::Npy) => {
-            encode::npy_f32(&[h, w], disparity)
+        (Encoding::Disparity16, DepthMap::Continuous { disparity, .. }) => (
+            encode::png_gray16(w, h, encode::kitti_disparity(disparity)),
+            PNG,
+        ),
+        (Encoding::Labels, DepthMap::Continuous { labels, .. }) => {
+            (encode::png_gray8(w, h, labels.clone()), PNG)
         }
-        (DepthMap::Continuous { disparity, .. }, OutputFormat::Png) => {
-            encode::png_gray16(w, h, encode::kitti_disparity(disparity))
-        }
-        (DepthMap::Continuous { disparity, .. }, OutputFormat::Npy) => {
-            encode::npy_f32(&[h, w], disparity)
-        }
-        (DepthMap::Continuous { labels, .. }, OutputFormat::Labels) => {
-            encode::png_gray8(w, h, labels.clone())
-        }
-        (DepthMap::Continuous { disparity, labels }, OutputFormat::Color) => {
+        (Encoding::DisparityColors, DepthMap::Continuous { disparity, labels }) => {
             let [lo, hi] = match result.mode {
                 Mode::Selective => result
                     .range
@@ -84,19 +101,19 @@ pub fn render(
                     _ => {}
                 }
             }
-            encode::png_rgb8(w, h, rgb)
+            (encode::png_rgb8(w, h, rgb), PNG)
         }
-        (map, f) => unreachable!(
-            "format {f} was validated for mode {:?}: {:?}",
-            result.mode,
-            std::mem::discriminant(map)
-        ),
+        (e, _) => {
+            return Err(format!(
+                "a {} result has no {e:?} encoding",
+                result.mode
+            ))
+        }
     };
-    Rendered {
-        body,
-        content_type: format.content_type(),
-    }
+    Ok(Rendered { body, content_type })
 }
+
+const PNG: &str = "image/png";
 
 fn robust_range(d: &[f32]) -> [f32; 2] {
     let mut v: Vec<f32> = d.iter().copied().filter(|x| x.is_finite()).collect();
@@ -204,5 +221,63 @@ pub fn summarize(
         disparity,
         cdf: None,
         timings,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth::Timings;
+    use bi3d_api::request::ENCODINGS;
+
+    fn result(mode: Mode) -> DepthResult {
+        let (w, h) = (4, 2);
+        let map = match mode {
+            Mode::Binary => DepthMap::Binary {
+                confidence: vec![0.2, 0.8, 0.5, 0.0, 1.0, 0.4, 0.6, 0.9],
+            },
+            Mode::Quantized => DepthMap::Quantized {
+                levels: vec![0, 1, 2, 3, 3, 2, 1, 0],
+                disparity: vec![12.0; 8],
+            },
+            Mode::Selective | Mode::Full => DepthMap::Continuous {
+                disparity: vec![20.0, f32::NAN, 30.0, 40.0, 50.0, 60.0, f32::NAN, 45.0],
+                labels: vec![1, 0, 1, 1, 1, 1, 2, 1],
+            },
+        };
+        DepthResult {
+            mode,
+            width: w,
+            height: h,
+            planes: vec![24, 48, 96],
+            range: mode.uses_continuous_head().then_some([18, 63]),
+            map,
+            timings: Timings::default(),
+        }
+    }
+
+    #[test]
+    fn every_row_of_the_table_renders_and_says_its_content_type() {
+        for &(mode, format, encoding) in ENCODINGS {
+            let r = result(mode);
+            let summary = summarize(&r, "m", None, StageTimings::default());
+            let rgb = vec![128u8; r.width * r.height * 3];
+            let out = render(&r, encoding, &rgb, 192, &summary)
+                .unwrap_or_else(|e| panic!("{mode} {format}: {e}"));
+            assert_eq!(out.content_type, format.content_type(), "{mode} {format}");
+            assert!(!out.body.is_empty());
+            if out.content_type == PNG {
+                let img = image::load_from_memory(&out.body).unwrap();
+                assert_eq!((img.width(), img.height()), (4, 2), "{mode} {format}");
+            }
+        }
+    }
+
+    #[test]
+    fn an_encoding_of_another_mode_is_an_error_not_a_panic() {
+        let r = result(Mode::Binary);
+        let summary = summarize(&r, "m", None, StageTimings::default());
+        let e = render(&r, Encoding::Labels, &[], 192, &summary).unwrap_err();
+        assert!(e.contains("binary"), "{e}");
     }
 }

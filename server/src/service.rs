@@ -1,27 +1,133 @@
-//! The transport-independent service: admission, deadlines, running a request through the
-//! pipelines, rendering, and the metrics of every request. HTTP and gRPC decode their own inputs and
-//! then call [`Service::execute`].
+//! The transport-independent service: one request pipeline that HTTP, unary gRPC, stream frames and
+//! adaptive frames all go through ([`Service::call`]: admission, decoding, the deadline, the mode
+//! pipelines, rendering), and the request guard that owns every request's metrics and its one log
+//! line from the moment a transport hands it over to its end. Transports parse their own wire format
+//! and translate the answer back; they never record a metric.
 
+use std::future::Future;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bi3d_api::request::Capabilities;
 use bi3d_api::response::{HeadSummary, Limits, StageTimings};
-use bi3d_api::{DepthRequest, DepthSummary, Mode, ModelSummary, OutputFormat};
+use bi3d_api::{
+    Calibration, DepthParams, DepthRequest, DepthSummary, Encoding, Mode, ModelSummary,
+};
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::codec::decode::RgbImage;
-use crate::render::{self, Rendered};
-use crate::depth::adaptive::AdaptivePlan;
+use crate::depth::adaptive::{Adaptive, AdaptivePlan, AdaptivePolicy};
 use crate::depth::{self, DepthResult};
-use crate::engine::Engine;
+use crate::engine::{BatchConfig, Engine};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
+use crate::render::{self, Rendered};
+
+/// The transport a request came by (the `transport` label of the request metrics).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    Http,
+    Grpc,
+}
+
+impl Transport {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Http => "http",
+            Transport::Grpc => "grpc",
+        }
+    }
+}
+
+/// What a request runs.
+#[derive(Debug, Clone)]
+pub enum Work {
+    /// A validated request of one of the four modes.
+    Depth(Arc<DepthRequest>),
+    /// One adaptive stream frame: selective depth over the plan's range plus its fence plane.
+    Adaptive {
+        plan: AdaptivePlan,
+        calibration: Option<Calibration>,
+    },
+}
+
+impl Work {
+    /// The `mode` label.
+    pub fn mode_label(&self) -> &'static str {
+        match self {
+            Work::Depth(r) => r.mode().as_str(),
+            Work::Adaptive { .. } => "adaptive",
+        }
+    }
+}
+
+/// How the answer leaves the service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    /// Encoded as the request's format says (adaptive frames: 16-bit PNG disparity).
+    Encoded,
+    /// Not encoded: the transport sends the arrays itself (gRPC raw arrays).
+    Arrays,
+}
+
+/// What happens when every slot is taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admit {
+    /// Refuse at once (429 / RESOURCE_EXHAUSTED): unary calls.
+    Refuse,
+    /// Wait for a slot: stream frames apply backpressure instead of failing.
+    Wait,
+}
+
+/// How a transport hands a request to the service.
+#[derive(Debug, Clone, Copy)]
+pub struct Call {
+    pub transport: Transport,
+    pub output: Output,
+    pub admit: Admit,
+}
+
+/// A decoded pair and what decoding it cost.
+pub struct Pair {
+    pub left: RgbImage,
+    pub right: RgbImage,
+    pub decode: Duration,
+}
+
+/// Decodes a pair on the blocking pool (image decoding is CPU work) and times it.
+pub async fn decode_pair<F>(decode: F) -> Result<Pair, ServiceError>
+where
+    F: FnOnce() -> Result<(RgbImage, RgbImage), ServiceError> + Send + 'static,
+{
+    let t = Instant::now();
+    let (left, right) = tokio::task::spawn_blocking(decode)
+        .await
+        .map_err(|e| ServiceError::Internal(format!("decoding failed: {e}")))??;
+    Ok(Pair {
+        left,
+        right,
+        decode: t.elapsed(),
+    })
+}
+
+/// A finished request.
+pub struct Answer {
+    pub result: DepthResult,
+    pub summary: DepthSummary,
+    /// The encoded answer (`Output::Encoded`).
+    pub encoded: Option<Rendered>,
+    /// Adaptive frames: confidence of "closer than the fence", `[H·W]`.
+    pub fence: Option<Vec<f32>>,
+    decode: Duration,
+    encode: Duration,
+    /// decode + run + encode
+    total: Duration,
+}
 
 pub struct Service {
-    pub engine: Arc<Engine>,
+    engine: Arc<Engine>,
     pub metrics: Arc<Metrics>,
     ready: AtomicBool,
     admission: Arc<Semaphore>,
@@ -33,35 +139,109 @@ pub struct Service {
     pub capabilities: Capabilities,
 }
 
-/// Holding one admits one request; dropping it frees the slot and lowers the in-flight gauge.
-pub struct Admission {
+/// Admission limits of the service.
+#[derive(Debug, Clone, Copy)]
+pub struct ServiceLimits {
+    pub max_inflight: usize,
+    pub max_pixels: u64,
+    pub max_body_bytes: usize,
+    /// 0: no default deadline.
+    pub default_timeout_ms: u64,
+}
+
+/// Holds one admitted request's slot and its in-flight gauge.
+struct Slot {
     _permit: OwnedSemaphorePermit,
     gauge: Gauge,
 }
 
-impl Drop for Admission {
+impl Drop for Slot {
     fn drop(&mut self) {
         self.gauge.dec();
     }
 }
 
-/// A finished request.
-pub struct Answer {
-    pub result: DepthResult,
-    pub summary: DepthSummary,
-    /// `None` when the transport encodes itself (gRPC raw arrays).
-    pub rendered: Option<Rendered>,
+/// One request's metric lifecycle: created when a transport hands the request over, it records
+/// exactly one outcome — success with its stage times, a failure with its reason, or, when dropped
+/// unfinished (the client went away and the transport dropped the future), a cancellation — and
+/// logs it once, inside the request's span (which carries the request id).
+struct RequestGuard<'a> {
+    metrics: &'a Metrics,
+    transport: Transport,
+    mode: &'static str,
+    started: Instant,
+    slot: Option<Slot>,
+    finished: bool,
+}
+
+impl<'a> RequestGuard<'a> {
+    fn new(metrics: &'a Metrics, transport: Transport, mode: &'static str) -> Self {
+        RequestGuard {
+            metrics,
+            transport,
+            mode,
+            started: Instant::now(),
+            slot: None,
+            finished: false,
+        }
+    }
+
+    fn succeeded(&mut self, a: &Answer) {
+        self.finished = true;
+        let m = self.metrics;
+        let t = &a.result.timings;
+        m.request_stage("decode", a.decode);
+        m.request_stage("featnet", t.featnet);
+        m.request_stage("planes", t.planes);
+        m.request_stage("head", t.head);
+        m.request_stage("encode", a.encode);
+        m.request_done(
+            self.mode,
+            self.transport.as_str(),
+            a.total.as_secs_f64(),
+            a.result.planes.len(),
+            t.planes.as_secs_f64(),
+        );
+        tracing::info!(
+            mode = self.mode,
+            transport = self.transport.as_str(),
+            planes = a.result.planes.len(),
+            ms = ms(self.started.elapsed()),
+            "answered"
+        );
+    }
+
+    fn failed(&mut self, e: ServiceError) -> ServiceError {
+        self.finished = true;
+        self.metrics
+            .request_failed(self.mode, self.transport.as_str(), e.reason());
+        let (mode, transport, code) = (self.mode, self.transport.as_str(), e.code());
+        if e.http_status().is_server_error() {
+            tracing::warn!(mode, transport, code, error = %e, "request failed");
+        } else {
+            tracing::info!(mode, transport, code, error = %e, "request refused");
+        }
+        e
+    }
+}
+
+impl Drop for RequestGuard<'_> {
+    fn drop(&mut self) {
+        if !self.finished {
+            self.metrics
+                .request_failed(self.mode, self.transport.as_str(), "cancelled");
+            tracing::info!(
+                mode = self.mode,
+                transport = self.transport.as_str(),
+                ms = ms(self.started.elapsed()),
+                "the client went away before the answer; its queued work is dropped"
+            );
+        }
+    }
 }
 
 impl Service {
-    pub fn new(
-        engine: Arc<Engine>,
-        metrics: Arc<Metrics>,
-        max_inflight: usize,
-        max_pixels: u64,
-        max_body_bytes: usize,
-        default_timeout_ms: u64,
-    ) -> Service {
+    pub fn new(engine: Arc<Engine>, metrics: Arc<Metrics>, limits: ServiceLimits) -> Service {
         let bundle = &engine.bundle;
         let m = &bundle.manifest;
         let capabilities = bundle.capabilities();
@@ -94,23 +274,28 @@ impl Service {
             provenance: m.provenance.clone(),
             metrics: m.metrics.clone(),
             limits: Limits {
-                max_pixels,
-                max_body_bytes: max_body_bytes as u64,
+                max_pixels: limits.max_pixels,
+                max_body_bytes: limits.max_body_bytes as u64,
             },
         };
         Service {
             engine,
             metrics,
             ready: AtomicBool::new(false),
-            admission: Arc::new(Semaphore::new(max_inflight.max(1))),
-            max_inflight: max_inflight.max(1),
-            max_pixels,
-            max_body_bytes,
-            default_timeout: (default_timeout_ms > 0)
-                .then(|| Duration::from_millis(default_timeout_ms)),
+            admission: Arc::new(Semaphore::new(limits.max_inflight)),
+            max_inflight: limits.max_inflight,
+            max_pixels: limits.max_pixels,
+            max_body_bytes: limits.max_body_bytes,
+            default_timeout: (limits.default_timeout_ms > 0)
+                .then(|| Duration::from_millis(limits.default_timeout_ms)),
             summary,
             capabilities,
         }
+    }
+
+    /// The served bundle (manifest, graphs, padding rules).
+    pub fn bundle(&self) -> &crate::engine::Bundle {
+        &self.engine.bundle
     }
 
     pub fn is_ready(&self) -> bool {
@@ -122,78 +307,126 @@ impl Service {
         self.metrics.set_ready(ready);
     }
 
-    /// Admits one request or refuses at once (never queues without bound).
-    pub fn admit(&self, transport: &'static str) -> Result<Admission, ServiceError> {
+    /// Checks a request's parameters against the model.
+    pub fn validate(&self, params: &DepthParams) -> Result<Arc<DepthRequest>, ServiceError> {
+        Ok(Arc::new(params.validate(&self.capabilities)?))
+    }
+
+    /// The controller of an adaptive stream, for a policy validated by `bi3d_api::adaptive::policy`.
+    pub fn adaptive(&self, policy: AdaptivePolicy) -> Result<Adaptive, ServiceError> {
+        let rules = self.capabilities.continuous.ok_or_else(|| {
+            bi3d_api::RequestError::Planes(
+                "adaptive depth needs a model with a continuous head".into(),
+            )
+        })?;
+        Ok(Adaptive::new(
+            policy,
+            &rules,
+            self.capabilities.coarser_steps,
+        )?)
+    }
+
+    /// The request pipeline. `work` is what the transport parsed (or why it could not), `input` reads
+    /// and decodes the pair once the request is admitted. Every outcome, including a refusal before
+    /// admission and a client that goes away, is recorded once by the request's guard.
+    pub async fn call<F>(
+        &self,
+        call: Call,
+        work: Result<Work, ServiceError>,
+        input: F,
+    ) -> Result<Answer, ServiceError>
+    where
+        F: Future<Output = Result<Pair, ServiceError>>,
+    {
+        let mode = work.as_ref().map_or("unknown", Work::mode_label);
+        let mut guard = RequestGuard::new(&self.metrics, call.transport, mode);
+        let work = match work {
+            Ok(w) => w,
+            Err(e) => return Err(guard.failed(e)),
+        };
+        match self.admit(call.transport, call.admit).await {
+            Ok(slot) => guard.slot = Some(slot),
+            Err(e) => return Err(guard.failed(e)),
+        }
+        let pair = match input.await {
+            Ok(p) => p,
+            Err(e) => return Err(guard.failed(e)),
+        };
+        match self.execute(&work, pair, call.output).await {
+            Ok(answer) => {
+                guard.succeeded(&answer);
+                Ok(answer)
+            }
+            Err(e) => Err(guard.failed(e)),
+        }
+    }
+
+    /// A slot for one request: at once or refused (`Admit::Refuse`), or when one frees (`Admit::Wait`).
+    async fn admit(&self, transport: Transport, admit: Admit) -> Result<Slot, ServiceError> {
         if !self.is_ready() {
             return Err(ServiceError::Unavailable(
                 "the model is warming up or the server is shutting down".into(),
             ));
         }
-        match self.admission.clone().try_acquire_owned() {
-            Ok(permit) => {
-                let gauge = self.metrics.inflight(transport);
-                gauge.inc();
-                Ok(Admission {
-                    _permit: permit,
-                    gauge,
-                })
-            }
-            Err(_) => Err(ServiceError::Overloaded(format!(
-                "{} requests in flight, the configured maximum (--max-inflight)",
-                self.max_inflight
-            ))),
-        }
-    }
-
-    /// Admits one stream frame, waiting for a slot: streams apply backpressure instead of failing.
-    pub async fn admit_wait(&self, transport: &'static str) -> Result<Admission, ServiceError> {
-        if !self.is_ready() {
-            return Err(ServiceError::Unavailable(
-                "the server is shutting down".into(),
-            ));
-        }
-        let permit = self
-            .admission
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(|_| ServiceError::Unavailable("closed".into()))?;
-        let gauge = self.metrics.inflight(transport);
+        let permit = match admit {
+            Admit::Refuse => self.admission.clone().try_acquire_owned().map_err(|_| {
+                ServiceError::Overloaded(format!(
+                    "{} requests in flight, the configured maximum (--max-inflight)",
+                    self.max_inflight
+                ))
+            })?,
+            Admit::Wait => self
+                .admission
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(|_| ServiceError::Unavailable("the server is shutting down".into()))?,
+        };
+        let gauge = self.metrics.inflight(transport.as_str());
         gauge.inc();
-        Ok(Admission {
+        Ok(Slot {
             _permit: permit,
             gauge,
         })
     }
 
-    /// Requests currently admitted.
-    pub fn inflight(&self) -> usize {
-        self.max_inflight
-            .saturating_sub(self.admission.available_permits())
+    fn deadline(&self, work: &Work) -> Option<Duration> {
+        match work {
+            Work::Depth(r) => r.timeout_ms.map(Duration::from_millis),
+            Work::Adaptive { .. } => None,
+        }
+        .or(self.default_timeout)
     }
 
-    pub fn deadline(&self, request: &DepthRequest) -> Option<Duration> {
-        request
-            .timeout_ms
-            .map(Duration::from_millis)
-            .or(self.default_timeout)
-    }
-
-    /// Runs a validated request on decoded images. `render` = false leaves encoding to the caller.
-    pub async fn execute(
+    /// Runs admitted work on a decoded pair: the mode pipeline under the deadline, then the summary
+    /// and the encoding on the blocking pool. Unmetered: [`Service::call`] records it.
+    async fn execute(
         &self,
-        transport: &'static str,
-        request: &DepthRequest,
-        left: RgbImage,
-        right: RgbImage,
-        decode_time: Duration,
-        render_output: bool,
+        work: &Work,
+        pair: Pair,
+        output: Output,
     ) -> Result<Answer, ServiceError> {
         let started = Instant::now();
-        let timeout = self.deadline(request);
+        let timeout = self.deadline(work);
         let deadline = timeout.map(|t| started + t);
-        let run = depth::estimate(&self.engine, request, &left, &right, deadline);
-        let result = match timeout {
+        let Pair {
+            left,
+            right,
+            decode,
+        } = pair;
+        let run = async {
+            match work {
+                Work::Depth(r) => depth::estimate(&self.engine, r, &left, &right, deadline)
+                    .await
+                    .map(|result| (result, None)),
+                Work::Adaptive { plan, .. } => {
+                    depth::estimate_adaptive(&self.engine, plan, &left, &right, deadline)
+                        .await
+                        .map(|f| (f.result, Some(f.fence_confidence)))
+                }
+            }
+        };
+        let (result, fence) = match timeout {
             Some(t) => tokio::time::timeout(t, run)
                 .await
                 .map_err(|_| ServiceError::Timeout(t))?,
@@ -203,127 +436,120 @@ impl Service {
             ServiceError::Timeout(_) => ServiceError::Timeout(timeout.unwrap_or_default()),
             other => other,
         })?;
+        drop(right);
+        let (encoding, cdf, calibration) = match work {
+            Work::Depth(r) => (
+                r.encoding,
+                (r.mode() != Mode::Binary).then(|| r.cdf.as_str().to_string()),
+                r.calibration,
+            ),
+            Work::Adaptive { calibration, .. } => (Encoding::Disparity16, None, *calibration),
+        };
+        let encoding = (output == Output::Encoded).then_some(encoding);
         let t_enc = Instant::now();
-        let mut timings = stage_timings(decode_time, &result);
         let model = self.summary.name.clone();
         let max_disp = self.summary.max_disparity_px;
-        let format = request.format;
-        let calibration = request.calibration;
-        let cdf = (request.mode != Mode::Binary).then(|| request.cdf.as_str().to_string());
-        let pre = timings.clone();
-        let (result, summary, rendered) = tokio::task::spawn_blocking(move || {
-            let timings = pre;
-            let mut summary = render::summarize(&result, &model, calibration, timings.clone());
+        let timings = stage_timings(decode, &result);
+        let (result, mut summary, encoded) = tokio::task::spawn_blocking(move || {
+            let mut summary = render::summarize(&result, &model, calibration, timings);
             summary.cdf = cdf;
-            let rendered = render_output.then(|| {
-                let rgb8 = if format == OutputFormat::Color {
+            // JSON is serialised below, once the timings are final
+            let encoded = encoding.filter(|e| *e != Encoding::Json).map(|e| {
+                let rgb8 = if e == Encoding::FenceOverlay {
                     left.to_rgb8()
                 } else {
                     Vec::new()
                 };
-                render::render(&result, format, &rgb8, max_disp, &summary)
+                render::render(&result, e, &rgb8, max_disp, &summary)
             });
-            summary.timings = timings.clone();
-            (result, summary, rendered)
+            (result, summary, encoded)
         })
         .await
         .map_err(|e| ServiceError::Internal(format!("encoding failed: {e}")))?;
+        let mut encoded = encoded.transpose().map_err(ServiceError::Internal)?;
         let encode = t_enc.elapsed();
-        timings.encode_ms = ms(encode);
-        timings.total_ms = ms(decode_time + started.elapsed());
-        let mut summary = summary;
-        summary.timings = timings;
-        let mode = request.mode.as_str();
-        self.metrics.request_stage("decode", decode_time);
-        self.metrics
-            .request_stage("featnet", result.timings.featnet);
-        self.metrics.request_stage("planes", result.timings.planes);
-        self.metrics.request_stage("head", result.timings.head);
-        self.metrics.request_stage("encode", encode);
-        self.metrics.request_done(
-            mode,
-            transport,
-            (decode_time + started.elapsed()).as_secs_f64(),
-            result.planes.len(),
-            result.timings.planes.as_secs_f64(),
-        );
-        // JSON re-render with the final timings
-        let rendered = match rendered {
-            Some(r) if format == OutputFormat::Json => Some(Rendered {
+        let total = decode + started.elapsed();
+        summary.timings.encode_ms = ms(encode);
+        summary.timings.total_ms = ms(total);
+        if encoding == Some(Encoding::Json) {
+            encoded = Some(Rendered {
                 body: serde_json::to_vec_pretty(&summary).expect("summary serialises"),
-                content_type: r.content_type,
-            }),
-            other => other,
-        };
+                content_type: "application/json",
+            });
+        }
         Ok(Answer {
             result,
             summary,
-            rendered,
+            encoded,
+            fence,
+            decode,
+            encode,
+            total,
         })
     }
 
-    /// One adaptive stream frame: selective depth on the plan's range plus its fence plane. Returns the
-    /// answer and the fence confidence (`[H·W]`).
-    pub async fn execute_adaptive(
-        &self,
-        plan: &AdaptivePlan,
-        left: RgbImage,
-        right: RgbImage,
-        decode_time: Duration,
-        png: bool,
-        calibration: Option<bi3d_api::Calibration>,
-    ) -> Result<(Answer, Vec<f32>), ServiceError> {
-        let started = Instant::now();
-        let timeout = self.default_timeout;
-        let run = depth::estimate_adaptive(
-            &self.engine,
-            plan,
-            &left,
-            &right,
-            timeout.map(|t| started + t),
-        );
-        let frame = match timeout {
-            Some(t) => tokio::time::timeout(t, run)
-                .await
-                .map_err(|_| ServiceError::Timeout(t))?,
-            None => run.await,
-        }?;
-        let result = frame.result;
-        let t_enc = Instant::now();
-        let mut timings = stage_timings(decode_time, &result);
-        let mut summary =
-            render::summarize(&result, &self.summary.name, calibration, timings.clone());
-        let rendered = png.then(|| {
-            render::render(
-                &result,
-                OutputFormat::Png,
-                &[],
-                self.summary.max_disparity_px,
-                &summary,
-            )
-        });
-        timings.encode_ms = ms(t_enc.elapsed());
-        timings.total_ms = ms(decode_time + started.elapsed());
-        summary.timings = timings;
-        self.metrics.request_done(
-            "adaptive",
-            "grpc",
-            (decode_time + started.elapsed()).as_secs_f64(),
-            result.planes.len(),
-            result.timings.planes.as_secs_f64(),
-        );
-        Ok((
-            Answer {
-                result,
-                summary,
-                rendered,
-            },
-            frame.fence_confidence,
-        ))
+    /// Runs every head at each warm-up size before the server reports ready, with every stage at its
+    /// largest batch: the first client does not pay for ONNX Runtime's (or TensorRT's) first-run cost,
+    /// and ONNX Runtime's memory arena reaches its working size before ready, so the server's memory
+    /// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
+    /// middle of serving would show as a step of hundreds of MB). Outside admission and the request
+    /// metrics.
+    pub async fn warm_up(&self, sizes: &[(u32, u32)], batching: &BatchConfig) -> anyhow::Result<()> {
+        for &(h, w) in sizes {
+            let img = RgbImage {
+                width: w,
+                height: h,
+                pixels: vec![0.5; (w * h * 3) as usize],
+            };
+            let mut queries = Vec::new();
+            if let Some(rules) = self.capabilities.binary {
+                // FeatNet's largest batch of pairs, carrying together SegNet's largest batch of planes
+                let pairs = batching.featnet_max_batch;
+                let planes = batching.segnet_max_batch.div_ceil(pairs) as u32;
+                let levels = (planes + 1).clamp(2, rules.max_levels());
+                queries.extend((0..pairs).map(|_| DepthParams {
+                    mode: Some("quantized".into()),
+                    levels: Some(levels),
+                    ..Default::default()
+                }));
+            }
+            if let Some(rules) = self.capabilities.continuous {
+                // the smallest legal range: exercises SegNet logits and the continuous head at this size
+                queries.extend((0..batching.regnet_max_batch).map(|_| DepthParams {
+                    mode: Some("selective".into()),
+                    min: Some(0.0),
+                    max: Some(rules.range_multiple as f64),
+                    ..Default::default()
+                }));
+            }
+            let run = |q: DepthParams| {
+                let img = img.clone();
+                async move {
+                    let work = Work::Depth(self.validate(&q)?);
+                    let pair = Pair {
+                        left: img.clone(),
+                        right: img,
+                        decode: Duration::ZERO,
+                    };
+                    self.execute(&work, pair, Output::Arrays)
+                        .await
+                        .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
+                    anyhow::Ok(())
+                }
+            };
+            let t = Instant::now();
+            let n = queries.len();
+            for r in futures::future::join_all(queries.into_iter().map(run)).await {
+                r?;
+            }
+            tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
+        }
+        Ok(())
     }
 
-    pub fn record_failure(&self, mode: &'static str, transport: &'static str, err: &ServiceError) {
-        self.metrics.request_failed(mode, transport, err.reason());
+    /// Stops the engine's stages after they have run what is queued (blocking).
+    pub fn shutdown(&self) {
+        self.engine.shutdown();
     }
 }
 

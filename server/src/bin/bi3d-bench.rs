@@ -9,6 +9,7 @@ use std::time::Instant;
 use bi3d_api::{DepthParams, OutputFormat};
 use bi3d_server::codec::decode::decode_encoded;
 use bi3d_server::config::Config;
+use bi3d_server::service::{Admit, Call, Output, Pair, Transport, Work};
 use bi3d_server::metrics::Metrics;
 use clap::Parser;
 
@@ -89,6 +90,9 @@ fn main() -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     let service = bi3d_server::build_service(&config, std::sync::Arc::new(Metrics::new()))?;
+    // in-process: the requests go through the service's pipeline (unwarmed: the first run of each
+    // mode is not counted)
+    service.set_ready(true);
     let left_bytes = std::fs::read(a.pair.join("left.png"))?;
     let right_bytes = std::fs::read(a.pair.join("right.png"))?;
     let t = Instant::now();
@@ -141,15 +145,25 @@ fn main() -> anyhow::Result<()> {
     let mut rows = Vec::new();
     let mut fit = Vec::new();
     for (name, params) in &modes {
-        let request = params.validate(&service.capabilities)?;
+        let request = service.validate(params)?;
         assert_eq!(request.format, OutputFormat::Png);
         let planes = request.plan.planes().len();
         let mut samples = Vec::new();
         for i in 0..=a.repeat {
             let (l, r) = (left.clone(), right.clone());
             let t = Instant::now();
+            let pair = Pair {
+                left: l,
+                right: r,
+                decode: decode_once,
+            };
+            let call = Call {
+                transport: Transport::Http,
+                output: Output::Encoded,
+                admit: Admit::Refuse,
+            };
             let ans = rt
-                .block_on(service.execute("bench", &request, l, r, decode_once, true))
+                .block_on(service.call(call, Ok(Work::Depth(request.clone())), async { Ok(pair) }))
                 .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
             let wall = t.elapsed();
             let tm = &ans.summary.timings;
@@ -220,7 +234,7 @@ fn main() -> anyhow::Result<()> {
         macs["segnet_per_canvas_pixel"].as_f64(),
         macs["segrefine_per_pixel"].as_f64(),
     ) {
-        let (hp, wp) = service.engine.bundle.padded_size(h as u32, w as u32);
+        let (hp, wp) = service.bundle().padded_size(h as u32, w as u32);
         let stride = manifest["feature_stride"].as_f64().unwrap_or(1.0);
         let shift = manifest["max_shift"].as_f64().unwrap_or(0.0);
         let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);

@@ -4,24 +4,10 @@
 //! the fence with the same plane budget (so a coarser plane step); after `hold_frames` consecutive clear
 //! frames it shrinks back. A plain state machine, so its policy is unit-tested here.
 
+pub use bi3d_api::adaptive::AdaptivePolicy;
 use bi3d_api::{PlaneRules, RequestError};
 
 use super::heads::{LABEL_FARTHER, LABEL_IN_RANGE};
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct AdaptivePolicy {
-    /// Near range, px (large disparities are near).
-    pub near_min_px: f64,
-    pub near_max_px: f64,
-    /// The fence plane, px; farther than the near range (smaller than near_min).
-    pub fence_px: f64,
-    pub plane_budget: u32,
-    pub trigger_fraction: f64,
-    /// 0: not used.
-    pub trigger_area_px: u32,
-    pub hold_frames: u32,
-    pub release_fraction: f64,
-}
 
 /// One frame's plan: the selective range, its plane spacing and the fence plane.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -60,19 +46,8 @@ impl Adaptive {
     ) -> Result<Adaptive, RequestError> {
         let p = &policy;
         let bad = |m: String| RequestError::Planes(m);
-        if !(p.fence_px < p.near_min_px && p.near_min_px < p.near_max_px) {
-            return Err(bad(format!(
-                "adaptive needs fence < near_min < near_max (px; nearer is larger), got fence {} near [{}, {}]",
-                p.fence_px, p.near_min_px, p.near_max_px
-            )));
-        }
-        if !(0.0..=1.0).contains(&p.trigger_fraction) || !(0.0..=1.0).contains(&p.release_fraction)
-        {
-            return Err(bad(
-                "trigger_fraction and release_fraction are fractions of the image, in [0, 1]"
-                    .into(),
-            ));
-        }
+        // the order of fence and near range and the fractions were checked with the config
+        // (`bi3d_api::adaptive::policy`); what is left depends on how the planes snap
         let budget = p.plane_budget;
         let plan = |lo: f64, extended: bool| -> Result<AdaptivePlan, RequestError> {
             let (d_min, d_max, step) = if coarser_steps {
@@ -325,8 +300,11 @@ mod tests {
     #[test]
     fn bad_policies_are_refused() {
         let mut p = policy();
-        p.fence_px = 40.0;
-        assert!(Adaptive::new(p, &RULES, true).is_err());
+        p.fence_px = 29.0; // snaps to 30, the near range's first plane
+        assert!(Adaptive::new(p, &RULES, true)
+            .unwrap_err()
+            .to_string()
+            .contains("inside the near range"));
         // without coarser steps the wide range [12, 60] needs 17 planes > 11
         assert!(Adaptive::new(policy(), &RULES, false)
             .unwrap_err()

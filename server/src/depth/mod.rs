@@ -12,12 +12,12 @@ use std::time::{Duration, Instant};
 
 use bi3d_api::planes::bin_midpoints;
 use bi3d_api::request::Cdf;
-use bi3d_api::{DepthRequest, Mode, PlanePlan};
+use bi3d_api::{DepthRequest, Mode, PlanePlan, PlaneRange};
 
 use crate::batch::StageError;
 use crate::codec::decode::RgbImage;
 use input::{to_network_input, Crop};
-use crate::engine::{Engine, Head, PairTensor, RangeLogits};
+use crate::engine::{ContinuousOutput, Engine, Head, PairTensor, RangeLogits};
 
 /// What a request produced, at the input's size.
 #[derive(Debug)]
@@ -75,15 +75,25 @@ fn prepare(engine: &Engine, left: &RgbImage, right: &RgbImage) -> (PairTensor, C
     (pair, crop)
 }
 
-/// Selective labels for the cropped head outputs; pixels outside the range lose their disparity.
-fn label_range(disparity: &mut [f32], cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
-    let labels = heads::range_labels(cmin, cmax);
+/// The continuous head's outputs cropped to the image: disparity and labels. Selective labels each
+/// pixel in range, closer or farther, and pixels outside the range lose their disparity; full depth
+/// has every pixel in range.
+fn continuous_map(crop: &Crop, out: ContinuousOutput, full: bool) -> (Vec<f32>, Vec<u8>) {
+    let mut disparity = crop.apply(&out.disparity);
+    if full {
+        let labels = vec![heads::LABEL_IN_RANGE; disparity.len()];
+        return (disparity, labels);
+    }
+    let labels = heads::range_labels(
+        &crop.apply(&out.confidence_min),
+        &crop.apply(&out.confidence_max),
+    );
     for (d, &l) in disparity.iter_mut().zip(&labels) {
         if l != heads::LABEL_IN_RANGE {
             *d = f32::NAN;
         }
     }
-    labels
+    (disparity, labels)
 }
 
 /// Runs one request through the engine. Dropping the returned future (client gone) stops its
@@ -97,7 +107,7 @@ pub async fn estimate(
 ) -> Result<DepthResult, StageError> {
     let bundle = &engine.bundle;
     let (pair, crop) = prepare(engine, left, right);
-    let mode = request.mode;
+    let mode = request.mode();
     let rules = bundle
         .capabilities()
         .rules(mode)
@@ -106,10 +116,9 @@ pub async fn estimate(
     let planes = request.plan.planes();
     let stride = bundle.manifest.feature_stride;
     let shifts: Vec<i64> = planes.iter().map(|&d| (d / stride) as i64).collect();
-    let head = if mode.uses_continuous_head() {
-        Head::Continuous
-    } else {
-        Head::Binary
+    let head = match request.plan {
+        PlanePlan::Binary { .. } | PlanePlan::Quantized { .. } => Head::Binary,
+        PlanePlan::Selective(_) | PlanePlan::Full(_) => Head::Continuous,
     };
     let left_image = pair.left.clone();
 
@@ -123,14 +132,14 @@ pub async fn estimate(
     };
     let n = planes.len();
     let hw = crop.padded_height * crop.padded_width;
-    let (map, range) = match (&request.plan, head) {
-        (PlanePlan::Binary { .. }, Head::Binary) => {
+    let (map, range) = match &request.plan {
+        PlanePlan::Binary { .. } => {
             let t = Instant::now();
             let confidence = crop.apply(&plane_out[..hw]);
             timings.head = t.elapsed();
             (DepthMap::Binary { confidence }, None)
         }
-        (PlanePlan::Quantized { planes_px }, Head::Binary) => {
+        PlanePlan::Quantized { planes_px } => {
             let t = Instant::now();
             let cropped: Vec<f32> = (0..n)
                 .flat_map(|i| crop.apply(&plane_out[i * hw..(i + 1) * hw]))
@@ -140,20 +149,12 @@ pub async fn estimate(
             timings.head = t.elapsed();
             (DepthMap::Quantized { levels, disparity }, None)
         }
-        (
-            PlanePlan::Range {
-                d_min_px,
-                d_max_px,
-                step_px,
-                full,
-            },
-            Head::Continuous,
-        ) => {
+        PlanePlan::Selective(r) | PlanePlan::Full(r) => {
             let range = RangeLogits {
                 logits: plane_out,
                 planes: n,
-                d_min: *d_min_px as f32,
-                d_step: *step_px as f32,
+                d_min: r.d_min_px as f32,
+                d_step: r.step_px as f32,
                 cdf: request.cdf,
             };
             let (out, t_head) = engine
@@ -161,20 +162,13 @@ pub async fn estimate(
                 .await?;
             timings.head = t_head.wall;
             timings.queue += t_head.queue;
-            let mut disparity = crop.apply(&out.disparity);
-            let cmin = crop.apply(&out.confidence_min);
-            let cmax = crop.apply(&out.confidence_max);
-            let labels = if *full {
-                vec![heads::LABEL_IN_RANGE; disparity.len()]
-            } else {
-                label_range(&mut disparity, &cmin, &cmax)
-            };
+            let full = matches!(request.plan, PlanePlan::Full(_));
+            let (disparity, labels) = continuous_map(&crop, out, full);
             (
                 DepthMap::Continuous { disparity, labels },
-                Some([*d_min_px, *d_max_px]),
+                Some([r.d_min_px, r.d_max_px]),
             )
         }
-        _ => return Err(StageError::Runtime("plan and head disagree".into())),
     };
     Ok(DepthResult {
         mode,
@@ -214,11 +208,10 @@ pub async fn estimate_adaptive(
     } else {
         engine.features(Head::Binary, pair, deadline).await?.0
     };
-    let range = PlanePlan::Range {
+    let range = PlaneRange {
         d_min_px: plan.d_min_px,
         d_max_px: plan.d_max_px,
         step_px: plan.step_px,
-        full: false,
     };
     let planes = range.planes();
     let shifts: Vec<i64> = planes.iter().map(|&d| (d / stride) as i64).collect();
@@ -240,16 +233,7 @@ pub async fn estimate_adaptive(
     let (out, t_head) = engine
         .continuous(&features_c, range, left_image, deadline)
         .await?;
-    let mut disparity = crop.apply(&out.disparity);
-    let labels = heads::range_labels(
-        &crop.apply(&out.confidence_min),
-        &crop.apply(&out.confidence_max),
-    );
-    for (d, &l) in disparity.iter_mut().zip(&labels) {
-        if l != heads::LABEL_IN_RANGE {
-            *d = f32::NAN;
-        }
-    }
+    let (disparity, labels) = continuous_map(&crop, out, false);
     let mut all_planes = vec![plan.fence_px];
     all_planes.extend(&planes);
     Ok(AdaptiveFrame {

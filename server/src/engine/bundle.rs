@@ -355,9 +355,13 @@ impl Bundle {
     }
 
     pub fn capabilities(&self) -> Capabilities {
+        let m = &self.manifest;
+        let continuous = m.heads.continuous.as_ref();
         Capabilities {
-            binary: self.manifest.heads.binary.as_ref().map(HeadSpec::rules),
-            continuous: self.manifest.heads.continuous.as_ref().map(HeadSpec::rules),
+            binary: m.heads.binary.as_ref().map(HeadSpec::rules),
+            continuous: continuous.map(HeadSpec::rules),
+            coarser_steps: continuous.is_some_and(|h| m.graphs[&h.graph].has_input("d_step")),
+            paper_cdf: continuous.is_some_and(|h| h.paper_graph.is_some()),
         }
     }
 

@@ -2,10 +2,11 @@
 
 use bi3d_api::proto as pb;
 use bi3d_api::response::StageTimings;
-use bi3d_api::{DepthParams, DepthSummary, Mode, RequestError};
+use bi3d_api::{DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage};
-use crate::depth::{DepthMap, DepthResult};
+use crate::depth::DepthMap;
+use crate::service::Answer;
 use crate::error::ServiceError;
 
 pub fn mode_name(m: i32) -> Result<&'static str, RequestError> {
@@ -34,6 +35,7 @@ pub fn mode_enum(m: Mode) -> pb::Mode {
 /// `params` -> the same typed parameters an HTTP query gives. `output = PNG` maps to `format=png`,
 /// raw arrays to `format=npy` (the same float32 content).
 pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
+    check_output(p)?;
     let list = |v: &Vec<f64>| (!v.is_empty()).then(|| v.clone());
     let (focal_px, baseline_m) = match &p.calibration {
         Some(c) => (Some(c.focal_px), Some(c.baseline_m)),
@@ -60,6 +62,17 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
 
 pub fn png_output(p: &pb::DepthParams) -> bool {
     p.output == pb::OutputEncoding::Png as i32
+}
+
+/// `params.output` must be a value the proto defines.
+fn check_output(p: &pb::DepthParams) -> Result<(), RequestError> {
+    pb::OutputEncoding::try_from(p.output)
+        .map(|_| ())
+        .map_err(|_| RequestError::BadParameter {
+            name: "params.output".into(),
+            expected: "OUTPUT_ENCODING_UNSPECIFIED, OUTPUT_ENCODING_RAW or OUTPUT_ENCODING_PNG",
+            value: p.output.to_string(),
+        })
 }
 
 pub fn image(
@@ -153,12 +166,9 @@ pub fn timings(t: &StageTimings) -> pb::Timings {
 }
 
 /// The response of one estimate: arrays, or the PNG the HTTP API would send.
-pub fn response(
-    result: &DepthResult,
-    summary: &DepthSummary,
-    png: Option<Vec<u8>>,
-    step_px: u32,
-) -> pb::EstimateResponse {
+pub fn response(answer: &Answer, step_px: u32) -> pb::EstimateResponse {
+    let (result, summary) = (&answer.result, &answer.summary);
+    let png = answer.encoded.as_ref().map(|e| e.body.clone());
     let (h, w) = (result.height, result.width);
     let mut r = pb::EstimateResponse {
         mode: mode_enum(result.mode) as i32,

@@ -5,7 +5,7 @@ pub mod convert;
 mod stream;
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use bi3d_api::proto as pb;
 use tokio::net::TcpListener;
@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status};
 
 use crate::config::Config;
 use crate::error::ServiceError;
-use crate::service::Service;
+use crate::service::{decode_pair, Admit, Call, Output, Service, Transport, Work};
 
 /// Generated service and client stubs (messages live in `bi3d_api::proto`).
 pub mod pb_service {
@@ -49,49 +49,44 @@ impl Depth for DepthService {
         request: Request<pb::EstimateRequest>,
     ) -> Result<Response<pb::EstimateResponse>, Status> {
         let req = request.into_inner();
-        let mut mode = "unknown";
-        let out = async {
-            let _admission = self.service.admit("grpc")?;
-            let p = req
-                .params
-                .as_ref()
-                .ok_or(bi3d_api::RequestError::MissingParameter(
-                    "params",
-                    "set params.mode and its parameters",
-                ))?;
-            let png = convert::png_output(p);
-            let request = convert::params(p)?.validate(&self.service.capabilities)?;
-            mode = request.mode.as_str();
-            let t0 = Instant::now();
-            let max_pixels = self.service.max_pixels;
-            let (left, right) = tokio::task::spawn_blocking(move || {
-                convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels)
-            })
-            .await
-            .map_err(|e| ServiceError::Internal(e.to_string()))??;
-            let answer = self
-                .service
-                .execute("grpc", &request, left, right, t0.elapsed(), png)
-                .await?;
-            let step = match request.plan {
-                bi3d_api::PlanePlan::Range { step_px, .. } => step_px,
-                _ => 0,
-            };
-            Ok::<_, ServiceError>(convert::response(
-                &answer.result,
-                &answer.summary,
-                answer.rendered.map(|r| r.body),
-                step,
+        let service = &self.service;
+        let work = req
+            .params
+            .as_ref()
+            .ok_or(bi3d_api::RequestError::MissingParameter(
+                "params",
+                "set params.mode and its parameters",
             ))
-        }
-        .await;
-        match out {
-            Ok(r) => Ok(Response::new(r)),
-            Err(e) => {
-                self.service.record_failure(mode, "grpc", &e);
-                Err(e.to_status())
-            }
-        }
+            .and_then(convert::params)
+            .map_err(ServiceError::from)
+            .and_then(|p| service.validate(&p))
+            .map(Work::Depth);
+        let output = match &req.params {
+            Some(p) if convert::png_output(p) => Output::Encoded,
+            _ => Output::Arrays,
+        };
+        let call = Call {
+            transport: Transport::Grpc,
+            output,
+            admit: Admit::Refuse,
+        };
+        let max_pixels = service.max_pixels;
+        let input = decode_pair(move || {
+            convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels)
+        });
+        let work_step = work
+            .as_ref()
+            .ok()
+            .and_then(|w| match w {
+                Work::Depth(r) => r.plan.range().map(|r| r.step_px),
+                Work::Adaptive { .. } => None,
+            })
+            .unwrap_or(0);
+        let answer = service
+            .call(call, work, input)
+            .await
+            .map_err(|e| e.to_status())?;
+        Ok(Response::new(convert::response(&answer, work_step)))
     }
 
     type StreamEstimateStream = stream::ResponseStream;
@@ -165,14 +160,12 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let limits = StreamLimits {
-        default_inflight: config
-            .stream_inflight
-            .clamp(1, config.stream_max_inflight.max(1)),
-        max_inflight: config.stream_max_inflight.max(1),
+        default_inflight: config.stream_inflight,
+        max_inflight: config.stream_max_inflight,
     };
     let depth = DepthService {
         service: service.clone(),
-        streams: Arc::new(Semaphore::new(config.max_streams.max(1))),
+        streams: Arc::new(Semaphore::new(config.max_streams)),
         limits,
         stop: stop.clone(),
     };

@@ -15,10 +15,9 @@
 use std::collections::VecDeque;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
 
 use bi3d_api::proto as pb;
-use bi3d_api::{Calibration, DepthRequest, RequestError};
+use bi3d_api::{adaptive, Calibration, DepthRequest};
 use futures::stream::{FuturesOrdered, StreamExt};
 use futures::Stream;
 use tokio::sync::{mpsc, OwnedSemaphorePermit};
@@ -28,20 +27,24 @@ use tonic::{Status, Streaming};
 
 use super::convert;
 use super::StreamLimits;
-use crate::depth::adaptive::{Adaptive, AdaptivePlan, AdaptivePolicy, FenceReport};
+use tracing::Instrument;
+
+use crate::depth::adaptive::{Adaptive, FenceReport};
+use crate::depth::DepthMap;
 use crate::error::ServiceError;
-use crate::service::Service;
+use crate::service::{decode_pair, Admit, Call, Output, Service, Transport, Work};
 
 pub type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::StreamResponse, Status>> + Send>>;
 
-enum Work {
+/// What every frame of a stream runs.
+enum Frames {
     Fixed(Arc<DepthRequest>),
     Adaptive(Box<Adaptive>),
 }
 
 struct Plan {
-    work: Work,
-    png: bool,
+    frames: Frames,
+    output: Output,
     calibration: Option<Calibration>,
     inflight: usize,
     latest: bool,
@@ -51,27 +54,8 @@ fn invalid(e: impl std::fmt::Display) -> Status {
     Status::invalid_argument(format!("invalid stream config: {e}"))
 }
 
-fn metres(
-    c: Option<Calibration>,
-    name: &str,
-    px: Option<f64>,
-    m: Option<f64>,
-) -> Result<Option<f64>, RequestError> {
-    match (px, m) {
-        (Some(_), Some(_)) => Err(RequestError::Planes(format!(
-            "give {name} in px or in metres, not both"
-        ))),
-        (Some(v), None) => Ok(Some(v)),
-        (None, Some(z)) => {
-            let c = c.ok_or_else(|| {
-                RequestError::Calibration(format!("{name}_depth_m needs params.calibration"))
-            })?;
-            Ok(Some(c.disparity_px(z)?))
-        }
-        (None, None) => Ok(None),
-    }
-}
-
+/// The stream's config, checked by the same validation as every request (`bi3d_api`); this only
+/// translates.
 fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Result<Plan, Status> {
     let params = cfg.params.clone().unwrap_or_default();
     let calibration = match &params.calibration {
@@ -93,63 +77,25 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         Ok(_) => false,
         Err(_) => return Err(invalid(format!("unknown overflow policy {}", cfg.overflow))),
     };
-    let work = match &cfg.adaptive {
+    let frames = match &cfg.adaptive {
         Some(a) => {
-            let rules = service
-                .capabilities
-                .continuous
-                .ok_or_else(|| invalid("adaptive depth needs a model with a continuous head"))?;
-            if service.capabilities.binary.is_none() {
-                return Err(invalid(
-                    "adaptive depth needs a model with a binary head for the fence plane",
-                ));
-            }
-            let near_min =
-                metres(calibration, "near_min", a.near_min, a.near_max_depth_m).map_err(invalid)?;
-            let near_max =
-                metres(calibration, "near_max", a.near_max, a.near_min_depth_m).map_err(invalid)?;
-            let fence = metres(calibration, "fence", a.fence, a.fence_depth_m).map_err(invalid)?;
-            let (Some(near_min), Some(near_max), Some(fence)) = (near_min, near_max, fence) else {
-                return Err(invalid("adaptive needs near_min, near_max and fence (px, or the *_depth_m fields with calibration)"));
-            };
-            let (a_min, a_max) = rules.selective_range(near_min, near_max).map_err(invalid)?;
-            let budget = if a.plane_budget > 0 {
-                a.plane_budget
-            } else {
-                (a_max - a_min) / rules.plane_step + 1
-            };
-            let trigger = if a.trigger_fraction > 0.0 {
-                a.trigger_fraction
-            } else {
-                0.01
-            };
-            let policy = AdaptivePolicy {
-                near_min_px: near_min,
-                near_max_px: near_max,
-                fence_px: fence,
-                plane_budget: budget,
-                trigger_fraction: trigger,
-                trigger_area_px: a.trigger_area_px,
-                hold_frames: if a.hold_frames > 0 { a.hold_frames } else { 5 },
-                release_fraction: if a.release_fraction > 0.0 {
-                    a.release_fraction
-                } else {
-                    trigger / 2.0
-                },
-            };
-            Work::Adaptive(Box::new(
-                Adaptive::new(policy, &rules, service.engine.coarser_steps()).map_err(invalid)?,
-            ))
+            let policy = adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
+            Frames::Adaptive(Box::new(service.adaptive(policy).map_err(invalid)?))
         }
-        None => Work::Fixed(Arc::new(
+        None => Frames::Fixed(
             convert::params(&params)
-                .and_then(|p| p.validate(&service.capabilities))
+                .map_err(ServiceError::from)
+                .and_then(|p| service.validate(&p))
                 .map_err(invalid)?,
-        )),
+        ),
     };
     Ok(Plan {
-        work,
-        png: convert::png_output(&params),
+        frames,
+        output: if convert::png_output(&params) {
+            Output::Encoded
+        } else {
+            Output::Arrays
+        },
         calibration,
         inflight,
         latest,
@@ -172,8 +118,8 @@ pub async fn start(
         None => return Err(invalid("the stream ended before its config")),
     };
     let plan = plan(&service, &cfg, limits)?;
-    let (tx, rx) = mpsc::channel(plan.inflight.max(1));
-    tokio::spawn(run(service, inbound, plan, tx, permit, stop));
+    let (tx, rx) = mpsc::channel(plan.inflight);
+    tokio::spawn(run(service, inbound, plan, tx, permit, stop).in_current_span());
     Ok(Box::pin(ReceiverStream::new(rx)))
 }
 
@@ -192,108 +138,91 @@ fn frame_error(e: &ServiceError) -> (String, String) {
 
 fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut Running) {
     let service = service.clone();
-    let png = plan.png;
-    let calibration = plan.calibration;
     let (sequence, timestamp_ns) = (frame.sequence, frame.timestamp_ns);
-    let (work, mode) = match &plan.work {
-        Work::Fixed(r) => (FrameWork::Fixed(r.clone()), r.mode.as_str()),
-        Work::Adaptive(a) => (FrameWork::Adaptive(a.plan(), (**a).clone()), "adaptive"),
+    let (work, controller) = match &plan.frames {
+        Frames::Fixed(r) => (Work::Depth(r.clone()), None),
+        Frames::Adaptive(a) => (
+            Work::Adaptive {
+                plan: a.plan(),
+                calibration: plan.calibration,
+            },
+            Some((**a).clone()),
+        ),
     };
-    running.push_back(Box::pin(async move {
-        let outcome = process(&service, work, frame, png, calibration)
-            .await
-            .map_err(|e| {
-                service.record_failure(mode, "grpc", &e);
-                frame_error(&e)
-            });
-        Done {
-            sequence,
-            timestamp_ns,
-            outcome,
+    let call = Call {
+        transport: Transport::Grpc,
+        output: plan.output,
+        admit: Admit::Wait,
+    };
+    running.push_back(Box::pin(
+        async move {
+            let outcome = process(&service, call, work, controller, frame)
+                .await
+                .map_err(|e| frame_error(&e));
+            Done {
+                sequence,
+                timestamp_ns,
+                outcome,
+            }
         }
-    }));
+        .in_current_span(),
+    ));
 }
 
-enum FrameWork {
-    Fixed(Arc<DepthRequest>),
-    /// The plan this frame runs with and a snapshot of the controller (to compute its fence report).
-    Adaptive(AdaptivePlan, Adaptive),
-}
-
+/// One frame through the service's pipeline; adaptive frames also report what they saw at the fence
+/// (`controller`: a snapshot of the stream's controller when the frame started).
 async fn process(
     service: &Arc<Service>,
-    work: FrameWork,
+    call: Call,
+    work: Work,
+    controller: Option<Adaptive>,
     frame: pb::Frame,
-    png: bool,
-    calibration: Option<Calibration>,
 ) -> Result<(pb::EstimateResponse, Option<FenceReport>), ServiceError> {
-    let _admission = service.admit_wait("grpc").await?;
-    let t0 = Instant::now();
+    let plan = match &work {
+        Work::Adaptive { plan, .. } => Some(*plan),
+        Work::Depth(_) => None,
+    };
+    let step = match &work {
+        Work::Depth(r) => r.plan.range().map_or(0, |r| r.step_px),
+        Work::Adaptive { plan, .. } => plan.step_px,
+    };
     let max_pixels = service.max_pixels;
-    let (left, right) = tokio::task::spawn_blocking(move || {
+    let input = decode_pair(move || {
         convert::pair(frame.left.as_ref(), frame.right.as_ref(), max_pixels)
-    })
-    .await
-    .map_err(|e| ServiceError::Internal(e.to_string()))??;
-    let decode = t0.elapsed();
-    match work {
-        FrameWork::Fixed(request) => {
-            let answer = service
-                .execute("grpc", &request, left, right, decode, png)
-                .await?;
-            let step = match request.plan {
-                bi3d_api::PlanePlan::Range { step_px, .. } => step_px,
-                _ => 0,
-            };
-            Ok((
-                convert::response(
-                    &answer.result,
-                    &answer.summary,
-                    answer.rendered.map(|r| r.body),
-                    step,
-                ),
-                None,
-            ))
+    });
+    let answer = service.call(call, Ok(work), input).await?;
+    let mut r = convert::response(&answer, step);
+    let (Some(p), Some(controller)) = (plan, controller) else {
+        return Ok((r, None));
+    };
+    let (w, h) = (answer.result.width, answer.result.height);
+    let fence = answer.fence.as_deref().unwrap_or_default();
+    let report = match &answer.result.map {
+        DepthMap::Continuous { disparity, labels } => {
+            controller.report(w, h, fence, labels, disparity)
         }
-        FrameWork::Adaptive(p, controller) => {
-            let (w, h) = (left.width as usize, left.height as usize);
-            let (answer, fence) = service
-                .execute_adaptive(&p, left, right, decode, png, calibration)
-                .await?;
-            let report = match &answer.result.map {
-                crate::depth::DepthMap::Continuous { disparity, labels } => {
-                    controller.report(w, h, &fence, labels, disparity)
-                }
-                _ => FenceReport::default(),
-            };
-            let mut r = convert::response(
-                &answer.result,
-                &answer.summary,
-                answer.rendered.map(|r| r.body),
-                p.step_px,
-            );
-            if r.png.is_empty() {
-                r.confidence = Some(pb::Array {
-                    shape: vec![h as u32, w as u32],
-                    dtype: pb::ElementType::Float32 as i32,
-                    data: fence.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                });
-            }
-            r.adaptive = Some(pb::AdaptiveState {
-                range: Some(pb::Range {
-                    min_px: p.d_min_px,
-                    max_px: p.d_max_px,
-                    step_px: p.step_px,
-                }),
-                fence_px: p.fence_px,
-                crossing_fraction: report.crossing_fraction,
-                crossing_area_px: report.crossing_area_px,
-                extended: p.extended,
-                fence_fraction_closer: report.fence_fraction_closer,
-            });
-            Ok((r, Some(report)))
-        }
+        _ => FenceReport::default(),
+    };
+    if r.png.is_empty() {
+        r.confidence = Some(pb::Array {
+            shape: vec![h as u32, w as u32],
+            dtype: pb::ElementType::Float32 as i32,
+            data: fence.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        });
     }
+    r.adaptive = Some(pb::AdaptiveState {
+        range: Some(pb::Range {
+            min_px: p.d_min_px,
+            max_px: p.d_max_px,
+            step_px: p.step_px,
+        }),
+        fence_px: p.fence_px,
+        crossing_fraction: report.crossing_fraction,
+        crossing_area_px: report.crossing_area_px,
+        extended: p.extended,
+        fence_fraction_closer: report.fence_fraction_closer,
+    });
+    Ok((r, Some(report)))
 }
 
 async fn run(
@@ -343,7 +272,7 @@ async fn run(
                 let Some(done) = done else { continue };
                 let result = match done.outcome {
                     Ok((resp, report)) => {
-                        if let (Work::Adaptive(a), Some(r)) = (&mut plan.work, report) {
+                        if let (Frames::Adaptive(a), Some(r)) = (&mut plan.frames, report) {
                             if a.observe(&r) {
                                 service.metrics.adaptive_extended();
                             }

@@ -1,7 +1,7 @@
 //! The HTTP API (axum): `POST /depth`, `GET /healthz`, `/readyz`, `/metrics`, `/v1/model`.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::multipart::MultipartRejection;
@@ -14,15 +14,14 @@ use axum::{Json, Router};
 use bi3d_api::DepthParams;
 use bytes::Bytes;
 
-use crate::codec::decode::{decode_encoded, DecodeError};
+use crate::codec::decode::{decode_encoded, DecodeError, RgbImage};
 use crate::error::ServiceError;
-use crate::service::{Answer, Service};
+use crate::service::{decode_pair, Admit, Answer, Call, Output, Service, Transport, Work};
 
 pub fn router(service: Arc<Service>) -> Router {
     let limit = service.max_body_bytes;
     Router::new()
         .route("/depth", post(depth))
-        .route("/v1/depth", post(depth))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -155,24 +154,54 @@ async fn depth(
     query: Result<Query<Vec<(String, String)>>, QueryRejection>,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Response {
-    let mut mode = "unknown";
+    let work = query
+        .map_err(|e| ServiceError::Upload {
+            code: "bad_query",
+            message: e.body_text(),
+        })
+        .and_then(|Query(pairs)| {
+            let params =
+                DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
+            s.validate(&params).map(Work::Depth)
+        });
     let (mut mp, rejection) = match multipart {
         Ok(m) => (Some(m), None),
         Err(e) => (None, Some(e)),
     };
-    match depth_inner(&s, query, mp.as_mut(), rejection, &mut mode).await {
+    let call = Call {
+        transport: Transport::Http,
+        output: Output::Encoded,
+        admit: Admit::Refuse,
+    };
+    let (limit, max_pixels) = (s.max_body_bytes, s.max_pixels);
+    let input = async {
+        let upload = read_upload(mp.as_mut(), rejection, limit).await?;
+        decode_pair(move || decode_upload(&upload, max_pixels)).await
+    };
+    match s.call(call, work, input).await {
         Ok(answer) => respond(&s, answer),
         Err(e) => {
-            s.record_failure(mode, "http", &e);
-            if matches!(e, ServiceError::Internal(_)) {
-                tracing::error!(error = %e, "depth request failed");
-            }
             if let Some(mp) = mp.as_mut() {
                 drain(mp).await;
             }
             e.into_response()
         }
     }
+}
+
+fn decode_upload(upload: &Upload, max_pixels: u64) -> Result<(RgbImage, RgbImage), ServiceError> {
+    let left = decode_encoded(&upload.left, "left", max_pixels)?;
+    let right = decode_encoded(&upload.right, "right", max_pixels)?;
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(DecodeError::SizeMismatch {
+            lw: left.width,
+            lh: left.height,
+            rw: right.width,
+            rh: right.height,
+        }
+        .into());
+    }
+    Ok((left, right))
 }
 
 /// Reads and discards what is left of a rejected upload (at most the body limit, for at most a few
@@ -188,48 +217,11 @@ async fn drain(mp: &mut Multipart) {
     .await;
 }
 
-async fn depth_inner(
-    s: &Arc<Service>,
-    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
-    multipart: Option<&mut Multipart>,
-    rejection: Option<MultipartRejection>,
-    mode: &mut &'static str,
-) -> Result<Answer, ServiceError> {
-    let _admission = s.admit("http")?;
-    let Query(pairs) = query.map_err(|e| ServiceError::Upload {
-        code: "bad_query",
-        message: e.body_text(),
-    })?;
-    let params = DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
-    let request = params.validate(&s.capabilities)?;
-    *mode = request.mode.as_str();
-    let upload = read_upload(multipart, rejection, s.max_body_bytes).await?;
-    let t0 = Instant::now();
-    let max_pixels = s.max_pixels;
-    let (left, right) = tokio::task::spawn_blocking(move || {
-        let left = decode_encoded(&upload.left, "left", max_pixels)?;
-        let right = decode_encoded(&upload.right, "right", max_pixels)?;
-        if (left.width, left.height) != (right.width, right.height) {
-            return Err(DecodeError::SizeMismatch {
-                lw: left.width,
-                lh: left.height,
-                rw: right.width,
-                rh: right.height,
-            });
-        }
-        Ok((left, right))
-    })
-    .await
-    .map_err(|e| ServiceError::Internal(format!("decoding failed: {e}")))??;
-    s.execute("http", &request, left, right, t0.elapsed(), true)
-        .await
-}
-
 fn respond(s: &Service, answer: Answer) -> Response {
     let Answer {
-        summary, rendered, ..
+        summary, encoded, ..
     } = answer;
-    let Some(rendered) = rendered else {
+    let Some(rendered) = encoded else {
         return ServiceError::Internal("nothing was rendered".into()).into_response();
     };
     let mut headers = HeaderMap::new();
