@@ -239,26 +239,47 @@ async fn unary_estimate_matches_http_for_every_mode() {
             "{service:?}"
         );
     }
-    let mut refl =
-        tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
-    let req = tonic_reflection::pb::v1::ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(
-            tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(
+    // reflection, both versions (grpcurl before 1.9 and grpcio-reflection speak only v1alpha)
+    {
+        use tonic_reflection::pb::v1;
+        let mut refl = v1::server_reflection_client::ServerReflectionClient::new(channel.clone());
+        let req = v1::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(v1::server_reflection_request::MessageRequest::ListServices(
                 String::new(),
+            )),
+        };
+        let mut resp = refl
+            .server_reflection_info(futures::stream::iter([req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let listed = format!("{:?}", resp.message().await.unwrap().unwrap());
+        assert!(
+            listed.contains("bi3d.v1.Depth") && listed.contains("grpc.health.v1.Health"),
+            "v1: {listed}"
+        );
+    }
+    {
+        use tonic_reflection::pb::v1alpha;
+        let mut refl = v1alpha::server_reflection_client::ServerReflectionClient::new(channel);
+        let req = v1alpha::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(
+                v1alpha::server_reflection_request::MessageRequest::ListServices(String::new()),
             ),
-        ),
-    };
-    let mut resp = refl
-        .server_reflection_info(futures::stream::iter([req]))
-        .await
-        .unwrap()
-        .into_inner();
-    let listed = format!("{:?}", resp.message().await.unwrap().unwrap());
-    assert!(
-        listed.contains("bi3d.v1.Depth") && listed.contains("grpc.health.v1.Health"),
-        "{listed}"
-    );
+        };
+        let mut resp = refl
+            .server_reflection_info(futures::stream::iter([req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let listed = format!("{:?}", resp.message().await.unwrap().unwrap());
+        assert!(
+            listed.contains("bi3d.v1.Depth") && listed.contains("grpc.reflection.v1alpha"),
+            "v1alpha: {listed}"
+        );
+    }
     let text = metrics(&server).await;
     assert!(metric(&text, "bi3d_requests_total", &[("transport", "grpc")]) >= 10.0);
 }

@@ -711,3 +711,110 @@ fn sigterm_finishes_in_flight_requests() {
         server.log()
     );
 }
+
+/// Every response carries `x-request-id` (the client's, or a new one), on HTTP and gRPC, and the
+/// request's log lines carry it; an error is logged once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_response_has_a_request_id_and_its_log_lines_carry_it() {
+    let server = Server::start(&[]);
+    let (l, r) = dev_pair("middlebury2001_tsukuba");
+    let client = reqwest::Client::new();
+    let send = |query: &'static str, id: Option<&'static str>| {
+        let mut req = client
+            .post(format!("{}/depth?{query}", server.http))
+            .multipart(form(&l, &r));
+        if let Some(id) = id {
+            req = req.header("x-request-id", id);
+        }
+        req.send()
+    };
+    let id_of = |r: &reqwest::Response| {
+        r.headers()
+            .get("x-request-id")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string()
+    };
+    let ok = send("mode=binary&disparity=30", Some("client-id-42"))
+        .await
+        .unwrap();
+    assert_eq!(ok.status(), 200);
+    assert_eq!(id_of(&ok), "client-id-42");
+    let bad = send("mode=binary&disparity=900", Some("bad-request-7"))
+        .await
+        .unwrap();
+    assert_eq!(bad.status(), 400);
+    assert_eq!(id_of(&bad), "bad-request-7");
+    let fresh = send("mode=binary&disparity=30", None).await.unwrap();
+    let generated = id_of(&fresh);
+    assert_eq!(generated.len(), 36, "a UUID: {generated:?}");
+    let health = client
+        .get(format!("{}/healthz", server.http))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(id_of(&health).len(), 36);
+
+    // gRPC: the id in the response metadata, for an answer and for an error
+    let mut c = bi3d_server::grpc::DepthClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let png = |p: &Path| {
+        Some(bi3d_api::proto::Image {
+            data: Some(bi3d_api::proto::image::Data::Encoded(
+                std::fs::read(p).unwrap(),
+            )),
+        })
+    };
+    let request = |disparity: f64, id: &str| {
+        let mut req = tonic::Request::new(bi3d_api::proto::EstimateRequest {
+            left: png(&l),
+            right: png(&r),
+            params: Some(bi3d_api::proto::DepthParams {
+                mode: bi3d_api::proto::Mode::Binary as i32,
+                disparity: Some(disparity),
+                ..Default::default()
+            }),
+        });
+        req.metadata_mut()
+            .insert("x-request-id", id.parse().unwrap());
+        req
+    };
+    let answer = c.estimate(request(30.0, "grpc-id-9")).await.unwrap();
+    assert_eq!(
+        answer
+            .metadata()
+            .get("x-request-id")
+            .unwrap()
+            .to_str()
+            .unwrap(),
+        "grpc-id-9"
+    );
+    let e = c.estimate(request(900.0, "grpc-bad-3")).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert_eq!(
+        e.metadata().get("x-request-id").unwrap().to_str().unwrap(),
+        "grpc-bad-3"
+    );
+
+    // the log: each request's outcome on a line with its id, an error once
+    let log = server.log();
+    let lines = |id: &str| -> Vec<&str> { log.lines().filter(|l| l.contains(id)).collect() };
+    for (id, what) in [
+        ("client-id-42", "answered"),
+        ("bad-request-7", "request refused"),
+        (generated.as_str(), "answered"),
+        ("grpc-id-9", "answered"),
+        ("grpc-bad-3", "request refused"),
+    ] {
+        let found = lines(id);
+        assert_eq!(
+            found.iter().filter(|l| l.contains(what)).count(),
+            1,
+            "{id}: one {what:?} line expected in\n{log}"
+        );
+    }
+    assert!(lines("bad-request-7")
+        .iter()
+        .any(|l| l.contains("disparity")));
+}

@@ -17,7 +17,8 @@ from pathlib import Path
 
 # Outermost first. A module may use the modules of the layers after its own.
 LAYERS: list[list[str]] = [
-    ["grpc", "http", "telemetry"],  # transports (and logging set-up): translate, never decide
+    ["grpc", "http"],  # transports: translate, never decide
+    ["telemetry"],  # logging set-up and the request span
     ["config"],  # the command line, turned into each part's own options
     ["service"],  # admission, the request pipeline and its metrics lifecycle
     ["render", "error"],  # results -> bytes and summaries; the one error table

@@ -66,9 +66,27 @@ pub fn policy(
         ));
     }
     // near_min (px, the far edge of the near range) is the larger depth: near_max_depth_m
-    let near_min = bound(calibration, "near_min", a.near_min, "near_max_depth_m", a.near_max_depth_m)?;
-    let near_max = bound(calibration, "near_max", a.near_max, "near_min_depth_m", a.near_min_depth_m)?;
-    let fence = bound(calibration, "fence", a.fence, "fence_depth_m", a.fence_depth_m)?;
+    let near_min = bound(
+        calibration,
+        "near_min",
+        a.near_min,
+        "near_max_depth_m",
+        a.near_max_depth_m,
+    )?;
+    let near_max = bound(
+        calibration,
+        "near_max",
+        a.near_max,
+        "near_min_depth_m",
+        a.near_min_depth_m,
+    )?;
+    let fence = bound(
+        calibration,
+        "fence",
+        a.fence,
+        "fence_depth_m",
+        a.fence_depth_m,
+    )?;
     let (Some(near_min), Some(near_max), Some(fence)) = (near_min, near_max, fence) else {
         let missing = [
             ("near_min (or near_max_depth_m)", near_min.is_none()),
@@ -179,7 +197,10 @@ mod tests {
             ..Default::default()
         };
         let p = policy(&a, &CAPS, Some(c)).unwrap();
-        assert_eq!((p.near_min_px, p.near_max_px, p.fence_px), (30.0, 60.0, 12.0));
+        assert_eq!(
+            (p.near_min_px, p.near_max_px, p.fence_px),
+            (30.0, 60.0, 12.0)
+        );
         // without calibration the message names the field that was sent
         let e = policy(
             &pb::AdaptiveConfig {
@@ -206,11 +227,35 @@ mod tests {
 
     #[test]
     fn bad_configs_say_why() {
-        let e = policy(&pb::AdaptiveConfig { fence: Some(40.0), ..cfg() }, &CAPS, None).unwrap_err();
+        let e = policy(
+            &pb::AdaptiveConfig {
+                fence: Some(40.0),
+                ..cfg()
+            },
+            &CAPS,
+            None,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("fence < near_min < near_max"), "{e}");
-        let e = policy(&pb::AdaptiveConfig { trigger_fraction: 2.0, ..cfg() }, &CAPS, None).unwrap_err();
+        let e = policy(
+            &pb::AdaptiveConfig {
+                trigger_fraction: 2.0,
+                ..cfg()
+            },
+            &CAPS,
+            None,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("trigger_fraction"), "{e}");
-        let e = policy(&pb::AdaptiveConfig { fence: None, ..cfg() }, &CAPS, None).unwrap_err();
+        let e = policy(
+            &pb::AdaptiveConfig {
+                fence: None,
+                ..cfg()
+            },
+            &CAPS,
+            None,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("missing fence"), "{e}");
         let binary_only = Capabilities {
             continuous: None,

@@ -1,11 +1,12 @@
 //! Plane planning: which disparity planes a mode tests, snapped to what the network can test.
 //!
-//! The same rules as `model/bi3d_model/planes.py` (the reference pipeline); the unit tests below pin
-//! the same examples as the Python tests, because end-to-end tests compare the two implementations.
+//! The same rules as `model/bi3d_model/planes.py` (the reference pipeline); the unit tests below and
+//! the Python tests read the same vectors (`tests/data/plane-vectors.json`), because end-to-end tests
+//! compare the two implementations.
 //!
 //! - A testable plane is a multiple of the head's plane step (the feature stride, 3 px for Bi3D) in
 //!   `[0, max_disparity]`. A requested disparity snaps to the nearest one (ties round up).
-//! - quantized `levels = N`: N−1 planes at `i·max/N`, i = 1..N−1, snapped (DESIGN.md: "levels=8 means
+//! - quantized `levels = N`: N−1 planes at `i·max/N`, i = 1..N−1, snapped (docs/DESIGN.md: "levels=8 means
 //!   7 planes"); the bins are `[0, d_1] … [d_{N−1}, max]`.
 //! - selective `[A, B]`: `d_min` = A snapped down, `d_max` = B snapped up, then `d_max − d_min` grown
 //!   to the head's range multiple (RegNet3D needs multiples of 48 px), upwards first, then downwards.
@@ -269,85 +270,115 @@ mod tests {
         max_disparity: 192,
         range_multiple: 3,
     };
-    const R3: PlaneRules = PlaneRules {
-        plane_step: 3,
-        max_disparity: 192,
-        range_multiple: 48,
-    };
 
-    #[test]
-    fn snap_nearest_multiple_ties_up() {
-        assert_eq!(R2.snap(0.0).unwrap(), 0);
-        assert_eq!(R2.snap(4.4).unwrap(), 3);
-        assert_eq!(R2.snap(4.5).unwrap(), 6);
-        assert_eq!(R2.snap(191.0).unwrap(), 192);
-        assert!(R2
-            .snap(193.0)
-            .unwrap_err()
-            .to_string()
-            .contains("within [0, 192]"));
-        assert!(R2.snap(f64::NAN).is_err());
-        assert!(R2.snap(-1.0).is_err());
+    /// The vectors the Python tests read too (`model/tests/test_planes.py`).
+    fn vectors() -> serde_json::Value {
+        serde_json::from_str(include_str!("../../tests/data/plane-vectors.json")).unwrap()
+    }
+
+    fn rules(v: &serde_json::Value, case: &serde_json::Value) -> PlaneRules {
+        let r = &v["rules"][case["rules"].as_str().unwrap()];
+        let n = |k: &str| r[k].as_u64().unwrap() as u32;
+        PlaneRules {
+            plane_step: n("plane_step"),
+            max_disparity: n("max_disparity"),
+            range_multiple: n("range_multiple"),
+        }
+    }
+
+    fn f64s(v: &serde_json::Value) -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    }
+
+    fn u32s(v: &serde_json::Value) -> Vec<u32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_u64().unwrap() as u32)
+            .collect()
+    }
+
+    /// Checks one case: `got` against the case's `key`, or its error substring.
+    fn check<T: std::fmt::Debug + PartialEq>(
+        case: &serde_json::Value,
+        got: Result<T, RequestError>,
+        want: impl FnOnce(&serde_json::Value) -> T,
+        key: &str,
+    ) {
+        match case.get("error").and_then(|e| e.as_str()) {
+            Some(e) => {
+                let msg = got.expect_err(&case.to_string()).to_string();
+                assert!(msg.contains(e), "{case}: {msg}");
+            }
+            None => assert_eq!(got.expect(&case.to_string()), want(&case[key]), "{case}"),
+        }
     }
 
     #[test]
-    fn uniform_levels() {
-        assert_eq!(R2.uniform_levels(4).unwrap(), vec![48, 96, 144]);
-        assert_eq!(
-            R2.uniform_levels(8).unwrap(),
-            vec![24, 48, 72, 96, 120, 144, 168]
-        );
-        assert_eq!(R2.uniform_levels(5).unwrap(), vec![39, 78, 114, 153]);
-        assert_eq!(R2.uniform_levels(16).unwrap().len(), 15);
+    fn shared_vectors() {
+        let v = vectors();
+        let cases = |name: &str| v[name].as_array().unwrap().clone();
+        for c in cases("snap") {
+            let r = rules(&v, &c);
+            check(
+                &c,
+                r.snap(c["disparity"].as_f64().unwrap()),
+                |p| p.as_u64().unwrap() as u32,
+                "plane",
+            );
+        }
+        for c in cases("uniform_levels") {
+            let r = rules(&v, &c);
+            check(
+                &c,
+                r.uniform_levels(c["levels"].as_u64().unwrap() as u32),
+                u32s,
+                "planes",
+            );
+        }
+        for c in cases("explicit_planes") {
+            let r = rules(&v, &c);
+            check(
+                &c,
+                r.explicit_planes(&f64s(&c["planes_in"])),
+                u32s,
+                "planes",
+            );
+        }
+        for c in cases("selective_range") {
+            let r = rules(&v, &c);
+            let got = r.selective_range(c["min"].as_f64().unwrap(), c["max"].as_f64().unwrap());
+            check(
+                &c,
+                got,
+                |p| (p[0].as_u64().unwrap() as u32, p[1].as_u64().unwrap() as u32),
+                "range",
+            );
+        }
+        for c in cases("bin_midpoints") {
+            let got = bin_midpoints(
+                &u32s(&c["planes"]),
+                c["max_disparity"].as_u64().unwrap() as u32,
+            );
+            let want: Vec<f32> = f64s(&c["midpoints"]).iter().map(|&x| x as f32).collect();
+            assert_eq!(got, want, "{c}");
+        }
+    }
+
+    #[test]
+    fn what_json_cannot_hold() {
+        assert!(R2.snap(f64::NAN).is_err());
         assert_eq!(R2.max_levels(), 64);
+        assert_eq!(R2.uniform_levels(16).unwrap().len(), 15);
         assert_eq!(
             R2.uniform_levels(64).unwrap(),
             (1..64).map(|i| 3 * i).collect::<Vec<_>>()
         );
-        assert_eq!(
-            R2.uniform_levels(1).unwrap_err().to_string(),
-            "levels must be between 2 and 64, got 1"
-        );
-        assert!(R2.uniform_levels(65).is_err());
-    }
-
-    #[test]
-    fn explicit_planes() {
-        assert_eq!(
-            R2.explicit_planes(&[10.0, 20.0, 40.0]).unwrap(),
-            vec![9, 21, 39]
-        );
-        assert!(R2
-            .explicit_planes(&[20.0, 10.0])
-            .unwrap_err()
-            .to_string()
-            .contains("ascending, got 20 then 10"));
-        assert!(R2
-            .explicit_planes(&[9.0, 10.0])
-            .unwrap_err()
-            .to_string()
-            .contains("both snap to 9"));
-        assert!(R2
-            .explicit_planes(&[10.0, 500.0])
-            .unwrap_err()
-            .to_string()
-            .contains("within"));
         assert!(R2.explicit_planes(&[]).is_err());
-    }
-
-    #[test]
-    fn selective_range() {
-        assert_eq!(R2.selective_range(18.0, 60.0).unwrap(), (18, 60));
-        assert_eq!(R2.selective_range(17.0, 61.0).unwrap(), (15, 63));
-        assert_eq!(R2.selective_range(4.0, 5.0).unwrap(), (3, 6));
-        assert_eq!(R3.selective_range(18.0, 60.0).unwrap(), (18, 66));
-        assert_eq!(R3.selective_range(180.0, 190.0).unwrap(), (144, 192));
-        assert_eq!(R3.selective_range(0.0, 192.0).unwrap(), (0, 192));
-        assert!(R2
-            .selective_range(30.0, 30.0)
-            .unwrap_err()
-            .to_string()
-            .contains("smaller than max"));
     }
 
     #[test]
@@ -363,11 +394,7 @@ mod tests {
     }
 
     #[test]
-    fn midpoints() {
-        assert_eq!(
-            bin_midpoints(&[24, 36, 54, 96, 144], 192),
-            vec![12.0, 30.0, 45.0, 75.0, 120.0, 168.0]
-        );
+    fn range_plans() {
         let plan = PlanePlan::Selective(PlaneRange {
             d_min_px: 15,
             d_max_px: 27,

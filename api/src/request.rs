@@ -90,7 +90,11 @@ pub enum Encoding {
 /// ([`Mode::formats`], [`Mode::encoding`]) and the server's rendering both read it.
 pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Binary, OutputFormat::Png, Encoding::Mask),
-    (Mode::Binary, OutputFormat::Confidence, Encoding::Confidence8),
+    (
+        Mode::Binary,
+        OutputFormat::Confidence,
+        Encoding::Confidence8,
+    ),
     (Mode::Binary, OutputFormat::Color, Encoding::FenceOverlay),
     (Mode::Binary, OutputFormat::Npy, Encoding::Npy),
     (Mode::Binary, OutputFormat::Json, Encoding::Json),
@@ -100,7 +104,11 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Quantized, OutputFormat::Json, Encoding::Json),
     (Mode::Selective, OutputFormat::Png, Encoding::Disparity16),
     (Mode::Selective, OutputFormat::Labels, Encoding::Labels),
-    (Mode::Selective, OutputFormat::Color, Encoding::DisparityColors),
+    (
+        Mode::Selective,
+        OutputFormat::Color,
+        Encoding::DisparityColors,
+    ),
     (Mode::Selective, OutputFormat::Npy, Encoding::Npy),
     (Mode::Selective, OutputFormat::Json, Encoding::Json),
     (Mode::Full, OutputFormat::Png, Encoding::Disparity16),
@@ -820,7 +828,8 @@ mod tests {
             ..CAPS
         };
         let p = |q: &str| {
-            let pairs: Vec<(&str, &str)> = q.split('&').filter_map(|kv| kv.split_once('=')).collect();
+            let pairs: Vec<(&str, &str)> =
+                q.split('&').filter_map(|kv| kv.split_once('=')).collect();
             DepthParams::from_pairs(pairs).unwrap().validate(&caps)
         };
         let e = p("mode=full&cdf=paper").unwrap_err();
@@ -840,6 +849,9 @@ mod tests {
             }
         }
         assert_eq!(Mode::Binary.encoding(OutputFormat::Labels), None);
-        assert_eq!(Mode::Selective.encoding(OutputFormat::Labels), Some(Encoding::Labels));
+        assert_eq!(
+            Mode::Selective.encoding(OutputFormat::Labels),
+            Some(Encoding::Labels)
+        );
     }
 }

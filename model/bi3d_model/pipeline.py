@@ -1,7 +1,7 @@
 """Reference pipeline over a bundle, on ONNX Runtime: the same graphs the server runs, for all four modes.
 
 Used by the tests (the server must match it within 1e-3), by evaluation and by `infer`. Mode definitions
-follow DESIGN.md exactly:
+follow docs/DESIGN.md exactly:
 - binary: C_d = P(disparity > d); mask = C_d >= 0.5.
 - quantized (planes d_1 < ... < d_N): S_i = C_{d_i}, made non-increasing (running minimum from d_1;
   cdf="paper" skips that); prepend ones (d = 0), append zeros (d = max); F = 1 - S; bin probabilities

@@ -3,7 +3,7 @@
 The Rust `bi3d-api` crate implements the same rules (its unit tests pin the same examples); the two must
 agree exactly because end-to-end tests compare the server with this package's reference pipeline.
 
-Rules (DESIGN.md "Modes, exactly"):
+Rules (docs/DESIGN.md "Modes, exactly"):
 - A plane the network can test is a multiple of the head's plane step (the feature stride, 3 px) in
   [0, max_disparity]. A requested disparity snaps to the nearest such plane (ties round up).
 - quantized `levels=N`: N-1 planes at i * max_disparity / N, i = 1..N-1, snapped; the bins are

@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
-pub use crate::engine::runtime::{ExecutionProvider, InferencePrecision};
 use crate::engine::runtime::SessionConfig;
+pub use crate::engine::runtime::{ExecutionProvider, InferencePrecision};
 use crate::engine::BatchConfig;
 
 /// Sizes and counts that must be at least 1: zero is refused on the command line, never clamped.

@@ -70,6 +70,8 @@ pub const MODES: [&str; 6] = [
     "unknown",
 ];
 pub const STAGES: [&str; 3] = ["featnet", "segnet", "regnet"];
+/// The parts of a request's time (`bi3d_request_stage_duration_seconds{stage}`).
+pub const REQUEST_STAGES: [&str; 5] = ["decode", "featnet", "planes", "head", "encode"];
 pub const FAILURE_REASONS: [&str; 7] = [
     "bad_request",
     "too_large",
@@ -307,6 +309,12 @@ impl Metrics {
                 .set(0);
             for mode in MODES {
                 let _ = m.requests.get_or_create(&ModeLabels { mode, transport });
+                let _ = m
+                    .request_duration
+                    .get_or_create(&ModeLabels { mode, transport });
+                let _ = m
+                    .plane_latency
+                    .get_or_create(&ModeLabels { mode, transport });
                 for reason in FAILURE_REASONS {
                     let _ = m.failures.get_or_create(&FailureLabels {
                         mode,
@@ -315,6 +323,9 @@ impl Metrics {
                     });
                 }
             }
+        }
+        for stage in REQUEST_STAGES {
+            let _ = m.request_stage.get_or_create(&StageLabels { stage });
         }
         for stage in STAGES {
             for reason in ["abandoned", "deadline"] {

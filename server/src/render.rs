@@ -103,12 +103,7 @@ pub fn render(
             }
             (encode::png_rgb8(w, h, rgb), PNG)
         }
-        (e, _) => {
-            return Err(format!(
-                "a {} result has no {e:?} encoding",
-                result.mode
-            ))
-        }
+        (e, _) => return Err(format!("a {} result has no {e:?} encoding", result.mode)),
     };
     Ok(Rendered { body, content_type })
 }

@@ -494,7 +494,11 @@ impl Service {
     /// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
     /// middle of serving would show as a step of hundreds of MB). Outside admission and the request
     /// metrics.
-    pub async fn warm_up(&self, sizes: &[(u32, u32)], batching: &BatchConfig) -> anyhow::Result<()> {
+    pub async fn warm_up(
+        &self,
+        sizes: &[(u32, u32)],
+        batching: &BatchConfig,
+    ) -> anyhow::Result<()> {
         for &(h, w) in sizes {
             let img = RgbImage {
                 width: w,

@@ -9,8 +9,8 @@ use std::time::Instant;
 use bi3d_api::{DepthParams, OutputFormat};
 use bi3d_server::codec::decode::decode_encoded;
 use bi3d_server::config::Config;
-use bi3d_server::service::{Admit, Call, Output, Pair, Transport, Work};
 use bi3d_server::metrics::Metrics;
+use bi3d_server::service::{Admit, Call, Output, Pair, Transport, Work};
 use clap::Parser;
 
 #[derive(Parser)]

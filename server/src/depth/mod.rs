@@ -16,8 +16,8 @@ use bi3d_api::{DepthRequest, Mode, PlanePlan, PlaneRange};
 
 use crate::batch::StageError;
 use crate::codec::decode::RgbImage;
-use input::{to_network_input, Crop};
 use crate::engine::{ContinuousOutput, Engine, Head, PairTensor, RangeLogits};
+use input::{to_network_input, Crop};
 
 /// What a request produced, at the input's size.
 #[derive(Debug)]

@@ -19,7 +19,9 @@ pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
 use crate::batch::{JobTiming, Policy, Stage, StageError};
 use crate::metrics::Metrics;
 use bi3d_api::request::Cdf;
-use stages::{FeatJob, FeatRunner, RegJob, RegRunner, SegJob, SegRunner};
+use stages::{
+    FeatInput, FeatJob, FeatRunner, RegInput, RegJob, RegRunner, SegInput, SegJob, SegRunner,
+};
 
 #[derive(Debug, Error)]
 pub enum EngineError {
@@ -47,7 +49,6 @@ pub struct BatchConfig {
     pub sessions_per_stage: usize,
     pub queue_capacity: usize,
 }
-
 
 pub struct Engine {
     pub bundle: Bundle,
@@ -291,8 +292,7 @@ impl Engine {
         let graph = self.featnet_index[&self.trunk(head)?.featnet];
         let (tx, rx) = oneshot::channel();
         self.featnet.submit(FeatJob {
-            graph,
-            pair,
+            input: FeatInput { graph, pair },
             deadline,
             reply: tx,
         })?;
@@ -324,10 +324,12 @@ impl Engine {
         for chunk in shifts.chunks(self.segnet_chunk.max(1)) {
             let (tx, rx) = oneshot::channel();
             self.segnet.submit(SegJob {
-                graph,
-                features: features.clone(),
-                shifts: chunk.to_vec(),
-                refine,
+                input: SegInput {
+                    graph,
+                    features: features.clone(),
+                    shifts: chunk.to_vec(),
+                    refine,
+                },
                 deadline,
                 reply: tx,
             })?;
@@ -381,13 +383,15 @@ impl Engine {
             .ok_or_else(|| StageError::Runtime("the bundle has no continuous head".into()))?;
         let (tx, rx) = oneshot::channel();
         stage.submit(RegJob {
-            logits,
-            paper,
-            planes,
-            d_min,
-            d_step,
-            features: features.clone(),
-            left_image,
+            input: RegInput {
+                logits,
+                paper,
+                planes,
+                d_min,
+                d_step,
+                features: features.clone(),
+                left_image,
+            },
             deadline,
             reply: tx,
         })?;

@@ -57,7 +57,6 @@ impl InferencePrecision {
     }
 }
 
-
 /// Where a provider's library is looked for and how to get it. The server is built for (ort
 /// 2.0.0-rc.15 with api-24) ONNX Runtime 1.31.1, the `onnxruntime` wheel's (CPU, and the GPU build for
 /// CUDA/TensorRT), and 1.24.1, the `onnxruntime-openvino` wheel's, whose library carries the OpenVINO
@@ -246,7 +245,6 @@ pub struct SessionConfig {
     pub trt_cache_dir: PathBuf,
     pub trt_fp16: bool,
 }
-
 
 fn ort_err(what: &str, path: &Path) -> impl FnOnce(String) -> EngineError {
     let context = format!("{what} {}", path.display());

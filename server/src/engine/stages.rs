@@ -120,18 +120,50 @@ fn timing(q: &Instant, started: Instant, cost: usize) -> JobTiming {
     }
 }
 
-/// A stage job: its reply channel and its deadline.
-pub trait Replies {
-    type Out;
-    fn reply(&self) -> &Reply<Self::Out>;
-    fn into_reply(self) -> Reply<Self::Out>;
-    fn deadline_at(&self) -> Option<Instant>;
+/// What a stage job carries besides its reply and deadline: how it batches (key, cost) and what it
+/// gets back.
+pub trait JobInput: Send + 'static {
+    type Output: Send + 'static;
+    type Key: PartialEq + Clone;
+    /// Jobs batch together only when their keys are equal.
+    fn key(&self) -> Self::Key;
+    /// Size in the stage's batch unit.
+    fn cost(&self) -> usize;
+}
+
+/// One job of any stage: its input, its deadline and where its answer goes.
+pub struct StageJob<I: JobInput> {
+    pub input: I,
+    pub deadline: Option<Instant>,
+    pub reply: Reply<I::Output>,
+}
+
+impl<I: JobInput> Job for StageJob<I> {
+    type Key = I::Key;
+    fn key(&self) -> I::Key {
+        self.input.key()
+    }
+    fn cost(&self) -> usize {
+        self.input.cost()
+    }
+    fn abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+    fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+}
+
+impl<I: JobInput> Reject for StageJob<I> {
+    fn reject(self, err: StageError) {
+        answer(self.reply, Err(err), JobTiming::default());
+    }
 }
 
 /// Answers every job of a batch with its share of the batch's outputs, or all with the batch's error.
-fn finish<J: Replies>(
-    batch: Vec<Queued<J>>,
-    outputs: Result<Vec<J::Out>, StageError>,
+fn finish<I: JobInput>(
+    batch: Vec<Queued<StageJob<I>>>,
+    outputs: Result<Vec<I::Output>, StageError>,
     started: Instant,
     cost: usize,
 ) {
@@ -139,75 +171,39 @@ fn finish<J: Replies>(
         Ok(outs) => {
             for (q, o) in batch.into_iter().zip(outs) {
                 let t = timing(&q.enqueued, started, cost);
-                answer(q.job.into_reply(), Ok(o), t);
+                answer(q.job.reply, Ok(o), t);
             }
         }
         Err(e) => {
             for q in batch {
                 let t = timing(&q.enqueued, started, cost);
-                answer(q.job.into_reply(), Err(e.clone()), t);
+                answer(q.job.reply, Err(e.clone()), t);
             }
         }
     }
 }
 
-/// The queue-facing half of every stage job (key, cost, abandoned, deadline, reject).
-macro_rules! stage_job {
-    ($job:ty, $out:ty, $key:ty, |$s:ident| $key_expr:expr, |$c:ident| $cost_expr:expr) => {
-        impl Replies for $job {
-            type Out = $out;
-            fn reply(&self) -> &Reply<$out> {
-                &self.reply
-            }
-            fn into_reply(self) -> Reply<$out> {
-                self.reply
-            }
-            fn deadline_at(&self) -> Option<Instant> {
-                self.deadline
-            }
-        }
-        impl Job for $job {
-            type Key = $key;
-            fn key(&self) -> Self::Key {
-                let $s = self;
-                $key_expr
-            }
-            fn cost(&self) -> usize {
-                let $c = self;
-                $cost_expr
-            }
-            fn abandoned(&self) -> bool {
-                self.reply().is_closed()
-            }
-            fn deadline(&self) -> Option<Instant> {
-                self.deadline_at()
-            }
-        }
-        impl Reject for $job {
-            fn reject(self, err: StageError) {
-                answer(self.into_reply(), Err(err), JobTiming::default());
-            }
-        }
-    };
-}
-
 // ---------------------------------------------------------------------------------------------------
 // FeatNet
 
-pub struct FeatJob {
+/// FeatNet for one pair, on graph `graph` (batches with pairs of the same graph and size).
+pub struct FeatInput {
     pub graph: usize,
     pub pair: PairTensor,
-    pub deadline: Option<Instant>,
-    pub reply: Reply<Arc<Features>>,
 }
 
-stage_job!(
-    FeatJob,
-    Arc<Features>,
-    (usize, usize, usize),
-    |j| (j.graph, j.pair.height, j.pair.width),
-    |_j| 1
-);
+impl JobInput for FeatInput {
+    type Output = Arc<Features>;
+    type Key = (usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (self.graph, self.pair.height, self.pair.width)
+    }
+    fn cost(&self) -> usize {
+        1
+    }
+}
+
+pub type FeatJob = StageJob<FeatInput>;
 
 pub struct FeatRunner {
     pub sessions: Vec<Session>,
@@ -226,14 +222,14 @@ impl FeatRunner {
         graph: usize,
         jobs: &[Queued<FeatJob>],
     ) -> Result<Vec<Features>, StageError> {
-        let (hh, ww) = (jobs[0].job.pair.height, jobs[0].job.pair.width);
+        let (hh, ww) = (jobs[0].job.input.pair.height, jobs[0].job.input.pair.width);
         let r = jobs.len();
         let plane = 3 * hh * ww;
         let mut left = Vec::with_capacity(r * plane);
         let mut right = Vec::with_capacity(r * plane);
         for q in jobs {
-            left.extend_from_slice(&q.job.pair.left);
-            right.extend_from_slice(&q.job.pair.right);
+            left.extend_from_slice(&q.job.input.pair.left);
+            right.extend_from_slice(&q.job.input.pair.right);
         }
         let (h, w) = (hh / self.stride, ww / self.stride);
         let c = self.channels;
@@ -304,7 +300,7 @@ impl FeatRunner {
 impl Runner for FeatRunner {
     type Job = FeatJob;
     fn run(&mut self, batch: Vec<Queued<FeatJob>>, started: Instant) -> usize {
-        let graph = batch[0].job.graph;
+        let graph = batch[0].job.input.graph;
         let cost = batch.len();
         let out = self
             .run_graph(graph, &batch)
@@ -326,22 +322,28 @@ pub enum PlaneOutput {
     Logits(Vec<f32>),
 }
 
-pub struct SegJob {
+/// Planes of one request: SegNet on graph `graph` at these feature shifts, and SegRefine after it
+/// when `refine` (binary confidences) — batches with planes of any request of the same graph and
+/// feature size.
+pub struct SegInput {
     pub graph: usize,
     pub features: Arc<Features>,
     pub shifts: Vec<i64>,
     pub refine: bool,
-    pub deadline: Option<Instant>,
-    pub reply: Reply<PlaneOutput>,
 }
 
-stage_job!(
-    SegJob,
-    PlaneOutput,
-    (usize, usize, usize),
-    |j| (j.graph, j.features.h, j.features.w),
-    |j| j.shifts.len()
-);
+impl JobInput for SegInput {
+    type Output = PlaneOutput;
+    type Key = (usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (self.graph, self.features.h, self.features.w)
+    }
+    fn cost(&self) -> usize {
+        self.shifts.len()
+    }
+}
+
+pub type SegJob = StageJob<SegInput>;
 
 pub struct SegRunner {
     pub segnet: Vec<Session>,
@@ -386,27 +388,77 @@ fn pack_features<'a>(
     (index, uniq)
 }
 
+/// How one SegNet batch is packed (pure index arithmetic, unit-tested below).
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct SegPacking {
+    /// Per plane of the SegNet run: the distinct feature set it reads, and its feature shift.
+    plane_request: Vec<i64>,
+    plane_shift: Vec<i64>,
+    /// Per job: its first plane in the run and its plane count.
+    spans: Vec<(usize, usize)>,
+    /// The SegRefine run over the jobs that want binary confidences: the feature sets it reads
+    /// (indices into the SegNet run's), per plane the index into that list, and per job its first
+    /// plane in the refine run (None: the job wants logits).
+    refine_sets: Vec<usize>,
+    refine_request: Vec<i64>,
+    refine_start: Vec<Option<usize>>,
+}
+
+impl SegPacking {
+    /// `jobs`: per job, the index of its feature set among the batch's distinct ones, its shifts,
+    /// and whether it wants SegRefine.
+    fn new(jobs: &[(usize, &[i64], bool)]) -> SegPacking {
+        let mut p = SegPacking {
+            plane_request: Vec::new(),
+            plane_shift: Vec::new(),
+            spans: Vec::new(),
+            refine_sets: Vec::new(),
+            refine_request: Vec::new(),
+            refine_start: Vec::new(),
+        };
+        for &(set, shifts, refine) in jobs {
+            p.spans.push((p.plane_shift.len(), shifts.len()));
+            p.plane_request
+                .extend(std::iter::repeat_n(set as i64, shifts.len()));
+            p.plane_shift.extend_from_slice(shifts);
+            if refine {
+                let k = match p.refine_sets.iter().position(|&s| s == set) {
+                    Some(k) => k,
+                    None => {
+                        p.refine_sets.push(set);
+                        p.refine_sets.len() - 1
+                    }
+                };
+                p.refine_start.push(Some(p.refine_request.len()));
+                p.refine_request
+                    .extend(std::iter::repeat_n(k as i64, shifts.len()));
+            } else {
+                p.refine_start.push(None);
+            }
+        }
+        p
+    }
+}
+
 impl SegRunner {
     fn run_graph(
         &mut self,
         graph: usize,
         jobs: &[Queued<SegJob>],
     ) -> Result<Vec<PlaneOutput>, StageError> {
-        let f0 = &jobs[0].job.features;
+        let f0 = &jobs[0].job.input.features;
         let (c, h, w, hh, ww) = (f0.channels, f0.h, f0.w, f0.height, f0.width);
-        let (req_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.features));
+        let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
+        let described: Vec<(usize, &[i64], bool)> = jobs
+            .iter()
+            .zip(&set_of_job)
+            .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
+            .collect();
+        let pack = SegPacking::new(&described);
         let r = uniq.len();
         let lf = concat(&uniq, |f| f.left.data());
         let rf = concat(&uniq, |f| f.right.data());
-        let mut plane_request = Vec::new();
-        let mut plane_shift = Vec::new();
-        for (q, &ri) in jobs.iter().zip(&req_of_job) {
-            for &s in &q.job.shifts {
-                plane_request.push(ri as i64);
-                plane_shift.push(s);
-            }
-        }
-        let p = plane_request.len();
+        let p = pack.plane_request.len();
         // The per-pair tensors (matching cost), packed like the features.
         let pair: Vec<(&str, usize, Cow<'_, [f32]>)> = f0
             .pair
@@ -424,8 +476,8 @@ impl SegRunner {
             let mut inputs = ort::inputs![
                 "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
                 "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
-                "plane_request" => TensorRef::from_array_view(([p], &plane_request[..])).map_err(ort_error)?,
-                "plane_shift" => TensorRef::from_array_view(([p], &plane_shift[..])).map_err(ort_error)?,
+                "plane_request" => TensorRef::from_array_view(([p], &pack.plane_request[..])).map_err(ort_error)?,
+                "plane_shift" => TensorRef::from_array_view(([p], &pack.plane_shift[..])).map_err(ort_error)?,
             ];
             for (name, pc, data) in &pair {
                 inputs.push((
@@ -448,21 +500,19 @@ impl SegRunner {
             }
             data.to_vec()
         };
-        // Refinement for the jobs that want binary confidences, packed the same way.
-        let refine_jobs: Vec<usize> = (0..jobs.len()).filter(|&i| jobs[i].job.refine).collect();
-        let mut refined: Vec<Option<Vec<f32>>> = vec![None; jobs.len()];
-        if !refine_jobs.is_empty() {
+        let planes_of = |(start, n): (usize, usize)| &logits[start * h * w..(start + n) * h * w];
+        // SegRefine for the jobs that want binary confidences, packed by `pack`.
+        let mut refined: Option<Vec<f32>> = None;
+        if !pack.refine_sets.is_empty() {
             let Some(session) = self.segrefine[graph].as_mut() else {
                 return Err(StageError::Runtime(
                     "this trunk has no SegRefine graph".into(),
                 ));
             };
-            let (req_of_refine, uniq_r) =
-                pack_features(refine_jobs.iter().map(|&i| &jobs[i].job.features));
             let mut guide = Vec::new();
             let mut g = 0;
-            for f in &uniq_r {
-                let Some((gc, data)) = &f.guide else {
+            for &set in &pack.refine_sets {
+                let Some((gc, data)) = &uniq[set].guide else {
                     return Err(StageError::Runtime(
                         "features of this trunk carry no guide for SegRefine".into(),
                     ));
@@ -470,32 +520,18 @@ impl SegRunner {
                 g = *gc;
                 guide.extend_from_slice(data.data());
             }
-            let mut sel_logits = Vec::new();
-            let mut sel_req = Vec::new();
-            let mut offsets = Vec::new();
-            let mut offset = 0usize;
-            let mut plane_start = 0usize;
-            let starts: Vec<usize> = jobs
-                .iter()
-                .map(|q| {
-                    let s = plane_start;
-                    plane_start += q.job.shifts.len();
-                    s
-                })
-                .collect();
-            for (k, &i) in refine_jobs.iter().enumerate() {
-                let n = jobs[i].job.shifts.len();
-                sel_logits.extend_from_slice(&logits[starts[i] * h * w..(starts[i] + n) * h * w]);
-                sel_req.extend(std::iter::repeat_n(req_of_refine[k] as i64, n));
-                offsets.push(offset);
-                offset += n;
+            let mut sel_logits = Vec::with_capacity(pack.refine_request.len() * h * w);
+            for (span, start) in pack.spans.iter().zip(&pack.refine_start) {
+                if start.is_some() {
+                    sel_logits.extend_from_slice(planes_of(*span));
+                }
             }
-            let pr = sel_req.len();
+            let pr = pack.refine_request.len();
             let outputs = session
                 .run(ort::inputs![
                     "logits" => TensorRef::from_array_view(([pr, 1, h, w], &sel_logits[..])).map_err(ort_error)?,
-                    "left_guide" => TensorRef::from_array_view(([uniq_r.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
-                    "plane_request" => TensorRef::from_array_view(([pr], &sel_req[..])).map_err(ort_error)?,
+                    "left_guide" => TensorRef::from_array_view(([pack.refine_sets.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
+                    "plane_request" => TensorRef::from_array_view(([pr], &pack.refine_request[..])).map_err(ort_error)?,
                 ])
                 .map_err(ort_error)?;
             let (_, conf) = outputs["confidence"]
@@ -506,30 +542,27 @@ impl SegRunner {
                     "segrefine confidence has an unexpected size".into(),
                 ));
             }
-            for (k, &i) in refine_jobs.iter().enumerate() {
-                let n = jobs[i].job.shifts.len();
-                refined[i] = Some(conf[offsets[k] * hh * ww..(offsets[k] + n) * hh * ww].to_vec());
-            }
+            refined = Some(conf.to_vec());
         }
-        let mut out = Vec::with_capacity(jobs.len());
-        let mut start = 0usize;
-        for (q, r) in jobs.iter().zip(refined) {
-            let n = q.job.shifts.len();
-            out.push(match r {
-                Some(conf) => PlaneOutput::Confidence(conf),
-                None => PlaneOutput::Logits(logits[start * h * w..(start + n) * h * w].to_vec()),
-            });
-            start += n;
-        }
-        Ok(out)
+        Ok(pack
+            .spans
+            .iter()
+            .zip(&pack.refine_start)
+            .map(|(&(start, n), refine)| match (refine, &refined) {
+                (Some(r0), Some(conf)) => {
+                    PlaneOutput::Confidence(conf[r0 * hh * ww..(r0 + n) * hh * ww].to_vec())
+                }
+                _ => PlaneOutput::Logits(planes_of((start, n)).to_vec()),
+            })
+            .collect())
     }
 }
 
 impl Runner for SegRunner {
     type Job = SegJob;
     fn run(&mut self, batch: Vec<Queued<SegJob>>, started: Instant) -> usize {
-        let graph = batch[0].job.graph;
-        let cost: usize = batch.iter().map(|q| q.job.shifts.len()).sum();
+        let graph = batch[0].job.input.graph;
+        let cost: usize = batch.iter().map(|q| q.job.input.shifts.len()).sum();
         let out = self.run_graph(graph, &batch);
         finish(batch, out, started, cost);
         cost
@@ -547,7 +580,7 @@ pub struct ContinuousOutput {
     pub confidence_max: Vec<f32>,
 }
 
-pub struct RegJob {
+pub struct RegInput {
     /// `[N, h, w]` logits of the uniform planes d_min, d_min + step, ...
     pub logits: Vec<f32>,
     /// Run the head's paper graph (raw curve + DispRefine) instead of the monotone AUC.
@@ -558,18 +591,26 @@ pub struct RegJob {
     pub d_step: f32,
     pub features: Arc<Features>,
     pub left_image: Arc<[f32]>,
-    pub deadline: Option<Instant>,
-    pub reply: Reply<ContinuousOutput>,
 }
 
-// d_min and d_step are per-request graph inputs, so they need not match within a batch.
-stage_job!(
-    RegJob,
-    ContinuousOutput,
-    (bool, usize, usize, usize),
-    |j| (j.paper, j.planes, j.features.height, j.features.width),
-    |_j| 1
-);
+impl JobInput for RegInput {
+    type Output = ContinuousOutput;
+    // d_min and d_step are per-request graph inputs, so they need not match within a batch.
+    type Key = (bool, usize, usize, usize);
+    fn key(&self) -> Self::Key {
+        (
+            self.paper,
+            self.planes,
+            self.features.height,
+            self.features.width,
+        )
+    }
+    fn cost(&self) -> usize {
+        1
+    }
+}
+
+pub type RegJob = StageJob<RegInput>;
 
 pub struct RegRunner {
     pub session: Session,
@@ -583,7 +624,7 @@ pub struct RegRunner {
 
 impl RegRunner {
     fn run_batch(&mut self, jobs: &[Queued<RegJob>]) -> Result<Vec<ContinuousOutput>, StageError> {
-        let j0 = &jobs[0].job;
+        let j0 = &jobs[0].job.input;
         let f0 = &j0.features;
         let (n, c, h, w, hh, ww) = (j0.planes, f0.channels, f0.h, f0.w, f0.height, f0.width);
         let r = jobs.len();
@@ -593,12 +634,12 @@ impl RegRunner {
         let mut d_step = Vec::with_capacity(r);
         let mut feats = Vec::new();
         for q in jobs {
-            logits.extend_from_slice(&q.job.logits);
-            image.extend_from_slice(&q.job.left_image);
-            d_min.push(q.job.d_min);
-            d_step.push(q.job.d_step);
+            logits.extend_from_slice(&q.job.input.logits);
+            image.extend_from_slice(&q.job.input.left_image);
+            d_min.push(q.job.input.d_min);
+            d_step.push(q.job.input.d_step);
             if self.wants_features {
-                feats.extend_from_slice(q.job.features.left.data());
+                feats.extend_from_slice(q.job.input.features.left.data());
             }
         }
         let mut inputs = ort::inputs![
@@ -669,5 +710,58 @@ impl Runner for RegRunner {
         let out = self.run_batch(&batch);
         finish(batch, out, started, cost);
         0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_request_packs_its_planes_in_order() {
+        let p = SegPacking::new(&[(0, &[4, 8, 12], true)]);
+        assert_eq!(p.plane_request, vec![0, 0, 0]);
+        assert_eq!(p.plane_shift, vec![4, 8, 12]);
+        assert_eq!(p.spans, vec![(0, 3)]);
+        assert_eq!(p.refine_sets, vec![0]);
+        assert_eq!(p.refine_request, vec![0, 0, 0]);
+        assert_eq!(p.refine_start, vec![Some(0)]);
+    }
+
+    #[test]
+    fn planes_of_several_requests_in_one_run() {
+        // three requests (feature sets 0, 1, 2), the second sending two chunks that share its set
+        let p = SegPacking::new(&[
+            (0, &[10, 20], true),
+            (1, &[5], true),
+            (1, &[6, 7], true),
+            (2, &[1, 2, 3], true),
+        ]);
+        assert_eq!(p.plane_request, vec![0, 0, 1, 1, 1, 2, 2, 2]);
+        assert_eq!(p.plane_shift, vec![10, 20, 5, 6, 7, 1, 2, 3]);
+        assert_eq!(p.spans, vec![(0, 2), (2, 1), (3, 2), (5, 3)]);
+        assert_eq!(p.refine_sets, vec![0, 1, 2]);
+        assert_eq!(p.refine_request, p.plane_request);
+        assert_eq!(p.refine_start, vec![Some(0), Some(2), Some(3), Some(5)]);
+    }
+
+    #[test]
+    fn mixed_heads_refine_only_the_binary_jobs() {
+        // a shared trunk: a continuous range (logits) of set 0, then binary planes of sets 1 and 0
+        let p = SegPacking::new(&[(0, &[0, 1, 2, 3], false), (1, &[9], true), (0, &[4], true)]);
+        assert_eq!(p.plane_request, vec![0, 0, 0, 0, 1, 0]);
+        assert_eq!(p.spans, vec![(0, 4), (4, 1), (5, 1)]);
+        // the refine run reads sets 1 and 0, in that order, and only the binary jobs' planes
+        assert_eq!(p.refine_sets, vec![1, 0]);
+        assert_eq!(p.refine_request, vec![0, 1]);
+        assert_eq!(p.refine_start, vec![None, Some(0), Some(1)]);
+    }
+
+    #[test]
+    fn logits_only_batches_run_no_refine() {
+        let p = SegPacking::new(&[(0, &[1], false), (1, &[2, 3], false)]);
+        assert!(p.refine_sets.is_empty() && p.refine_request.is_empty());
+        assert_eq!(p.refine_start, vec![None, None]);
+        assert_eq!(p.spans, vec![(0, 1), (1, 2)]);
     }
 }

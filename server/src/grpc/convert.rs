@@ -6,8 +6,8 @@ use bi3d_api::{DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage};
 use crate::depth::DepthMap;
-use crate::service::Answer;
 use crate::error::ServiceError;
+use crate::service::Answer;
 
 pub fn mode_name(m: i32) -> Result<&'static str, RequestError> {
     match pb::Mode::try_from(m) {

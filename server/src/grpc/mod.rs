@@ -12,6 +12,8 @@ use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
 
 use crate::config::Config;
 use crate::error::ServiceError;
@@ -71,9 +73,8 @@ impl Depth for DepthService {
             admit: Admit::Refuse,
         };
         let max_pixels = service.max_pixels;
-        let input = decode_pair(move || {
-            convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels)
-        });
+        let input =
+            decode_pair(move || convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels));
         let work_step = work
             .as_ref()
             .ok()
@@ -155,10 +156,14 @@ pub async fn serve(
     reporter
         .set_not_serving::<DepthServer<DepthService>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // both reflection versions: grpcurl before 1.9 and Python's grpcio-reflection speak v1alpha only
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
     let limits = StreamLimits {
         default_inflight: config.stream_inflight,
         max_inflight: config.stream_max_inflight,
@@ -213,11 +218,22 @@ pub async fn serve(
         (config.grpc_keepalive_s > 0).then(|| Duration::from_secs(config.grpc_keepalive_s));
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let r = tonic::transport::Server::builder()
+        // every call has an id (the client's x-request-id, or a new UUID) in its span and in the
+        // response metadata
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .layer(
+            TraceLayer::new_for_grpc()
+                .make_span_with(crate::telemetry::request_span)
+                .on_request(())
+                .on_failure(()),
+        )
+        .layer(PropagateRequestIdLayer::x_request_id())
         .http2_keepalive_interval(keepalive)
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .http2_adaptive_window(Some(true))
         .add_service(health)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(depth)
         .serve_with_incoming_shutdown(incoming, async move { stop.cancelled().await })
         .await;

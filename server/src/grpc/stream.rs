@@ -79,7 +79,8 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
     };
     let frames = match &cfg.adaptive {
         Some(a) => {
-            let policy = adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
+            let policy =
+                adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
             Frames::Adaptive(Box::new(service.adaptive(policy).map_err(invalid)?))
         }
         None => Frames::Fixed(
@@ -187,9 +188,8 @@ async fn process(
         Work::Adaptive { plan, .. } => plan.step_px,
     };
     let max_pixels = service.max_pixels;
-    let input = decode_pair(move || {
-        convert::pair(frame.left.as_ref(), frame.right.as_ref(), max_pixels)
-    });
+    let input =
+        decode_pair(move || convert::pair(frame.left.as_ref(), frame.right.as_ref(), max_pixels));
     let answer = service.call(call, Ok(work), input).await?;
     let mut r = convert::response(&answer, step);
     let (Some(p), Some(controller)) = (plan, controller) else {

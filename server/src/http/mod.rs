@@ -13,6 +13,8 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use bi3d_api::DepthParams;
 use bytes::Bytes;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
 
 use crate::codec::decode::{decode_encoded, DecodeError, RgbImage};
 use crate::error::ServiceError;
@@ -33,6 +35,16 @@ pub fn router(service: Arc<Service>) -> Router {
             ServiceError::Internal("the handler panicked; the request was not completed".into())
                 .into_response()
         }))
+        // outermost last: the id is set (or the client's kept), then the span opened with it, and
+        // the id copied onto the response
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(crate::telemetry::request_span)
+                .on_request(())
+                .on_failure(()),
+        )
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         .with_state(service)
 }
 
