@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -32,6 +32,7 @@ run: $(RUN_LIB)
 
 ## Every test: Rust unit + end-to-end, the model package (pytest), deployment checks.
 test: $(ORT_LIB) $(ORT_OV_LIB) model-env
+	$(MAKE) lint
 	$(MAKE) rust-test
 	$(MAKE) model-test
 	$(MAKE) deploy-check
@@ -173,6 +174,12 @@ fmt:
 
 clippy:
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+## Module layering (every server module uses only the ones below it), formatting, clippy.
+lint:
+	$(PYTHON) tools/layers.py
+	$(CARGO) fmt --all --check
+	$(MAKE) clippy
 
 clean:
 	$(CARGO) clean

@@ -790,10 +790,8 @@ async fn adaptive_depth_extends_its_range_when_an_object_crosses_the_fence_and_s
             1 + (range.max_px - range.min_px) / range.step_px + 1,
             "fence + range planes"
         );
-        assert!(
-            (range.max_px - range.min_px) / range.step_px + 1 <= 9,
-            "plane budget kept"
-        );
+        let range_planes = (range.max_px - range.min_px) / range.step_px + 1;
+        assert!(range_planes <= 9, "plane budget kept: {range_planes}");
         states.push((a.extended, a.crossing_fraction, range.min_px, range.step_px));
     }
     assert_eq!(states.len(), path.len());

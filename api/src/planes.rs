@@ -11,6 +11,8 @@
 //! - selective `[A, B]`: `d_min` = A snapped down, `d_max` = B snapped up, then `d_max − d_min` grown
 //!   to the head's range multiple (RegNet3D needs multiples of 48 px), upwards first, then downwards.
 
+use std::cmp::Ordering;
+
 use crate::{Mode, RequestError};
 
 /// The plane rules of one head of a bundle, read from its manifest.
@@ -133,7 +135,7 @@ impl PlaneRules {
             )));
         }
         for w in planes_px.windows(2) {
-            if !(w[1] > w[0]) {
+            if w[1].partial_cmp(&w[0]) != Some(Ordering::Greater) {
                 return Err(planes_err(format!(
                     "planes must be strictly ascending, got {} then {}",
                     fmt_num(w[0]),
@@ -169,7 +171,7 @@ impl PlaneRules {
                 )));
             }
         }
-        if !(lo < hi) {
+        if lo.partial_cmp(&hi) != Some(Ordering::Less) {
             return Err(planes_err(format!(
                 "min must be smaller than max, got min={} max={}",
                 fmt_num(lo),
@@ -218,7 +220,7 @@ impl PlaneRules {
         let mut step = self.plane_step;
         loop {
             let intervals = span.div_ceil(step);
-            if intervals + 1 <= budget {
+            if intervals < budget {
                 let covered = intervals * step;
                 let (lo, hi) = if covered <= d_max {
                     (d_max - covered, d_max)
@@ -311,10 +313,16 @@ mod tests {
     ) {
         match case.get("error").and_then(|e| e.as_str()) {
             Some(e) => {
-                let msg = got.expect_err(&case.to_string()).to_string();
+                let msg = match got {
+                    Ok(v) => panic!("{case}: expected an error, got {v:?}"),
+                    Err(e) => e.to_string(),
+                };
                 assert!(msg.contains(e), "{case}: {msg}");
             }
-            None => assert_eq!(got.expect(&case.to_string()), want(&case[key]), "{case}"),
+            None => {
+                let got = got.unwrap_or_else(|e| panic!("{case}: {e}"));
+                assert_eq!(got, want(&case[key]), "{case}")
+            }
         }
     }
 

@@ -560,7 +560,7 @@ impl DepthParams {
                         "max_depth_m",
                         "selective in metres needs min_depth_m and max_depth_m",
                     ))?;
-                    if !(near < far) {
+                    if near.partial_cmp(&far) != Some(std::cmp::Ordering::Less) {
                         return Err(RequestError::Planes(format!(
                             "min_depth_m must be smaller than max_depth_m, got {} and {}",
                             fmt_num(near),

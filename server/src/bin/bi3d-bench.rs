@@ -234,7 +234,7 @@ fn main() -> anyhow::Result<()> {
         macs["segnet_per_canvas_pixel"].as_f64(),
         macs["segrefine_per_pixel"].as_f64(),
     ) {
-        let (hp, wp) = service.bundle().padded_size(h as u32, w as u32);
+        let (hp, wp) = service.bundle().padded_size(h, w);
         let stride = manifest["feature_stride"].as_f64().unwrap_or(1.0);
         let shift = manifest["max_shift"].as_f64().unwrap_or(0.0);
         let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);

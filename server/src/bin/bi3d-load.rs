@@ -85,9 +85,12 @@ async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> 
     }
 }
 
+/// One stage's batch-size histogram: stage, sum, count, (upper bound, cumulative count) buckets.
+type BatchStats = (String, f64, f64, Vec<(f64, f64)>);
+
 /// Histogram sums and counts of `bi3d_batch_size{stage}` from /metrics text.
-fn batch_stats(text: &str) -> Vec<(String, f64, f64, Vec<(f64, f64)>)> {
-    let mut out: Vec<(String, f64, f64, Vec<(f64, f64)>)> = Vec::new();
+fn batch_stats(text: &str) -> Vec<BatchStats> {
+    let mut out: Vec<BatchStats> = Vec::new();
     for line in text.lines().filter(|l| l.starts_with("bi3d_batch_size")) {
         let stage = line
             .split("stage=\"")

@@ -193,7 +193,7 @@ impl Bundle {
         }
         if m.input.pad.multiple == 0
             || m.feature_stride == 0
-            || m.input.pad.multiple % m.feature_stride != 0
+            || !m.input.pad.multiple.is_multiple_of(m.feature_stride)
         {
             return Err(bad(
                 d,
@@ -257,7 +257,7 @@ impl Bundle {
                     format!("trunk {tname}: pair_graph and pair_inputs need format_version 2"),
                 ));
             }
-            if t.pair_graph.is_some() != !t.pair_inputs.is_empty() {
+            if t.pair_graph.is_some() == t.pair_inputs.is_empty() {
                 return Err(bad(
                     d,
                     format!("trunk {tname}: pair_graph and pair_inputs come together"),
