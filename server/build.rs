@@ -13,6 +13,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_client(true)
         .build_server(true)
         .extern_path(".bi3d.v1", "::bi3d_api::proto")
+        // prost's codec, with malformed messages answered INVALID_ARGUMENT (src/grpc/codec.rs)
+        .codec_path("crate::grpc::codec::Codec")
         .file_descriptor_set_path(out.join("bi3d_descriptor.bin"))
         .compile_protos(&[file], &[proto_dir])?;
     Ok(())

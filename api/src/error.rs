@@ -6,11 +6,11 @@ use thiserror::Error;
 /// message that says what to change; transports map all of them to HTTP 400 / gRPC INVALID_ARGUMENT.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RequestError {
-    #[error("unknown mode {0:?}; use binary, quantized, selective or full")]
+    #[error("unknown mode {}; use binary, quantized, selective or full", clip(.0))]
     UnknownMode(String),
     #[error("mode {0} is not offered by this model (it offers: {1})")]
     ModeNotSupported(String, String),
-    #[error("unknown format {0:?}; use {1}")]
+    #[error("unknown format {}; use {}", clip(.0), .1)]
     UnknownFormat(String, String),
     #[error("format {format} is not available for mode {mode}; use {allowed}")]
     FormatNotForMode {
@@ -20,14 +20,15 @@ pub enum RequestError {
     },
     #[error("missing parameter {0}: {1}")]
     MissingParameter(&'static str, &'static str),
-    #[error("parameter {name} must be {expected}, got {value:?}")]
+    #[error("parameter {} must be {expected}, got {}", clip(.name), clip(.value))]
     BadParameter {
         name: String,
         expected: &'static str,
         value: String,
     },
     #[error(
-        "unknown parameter {0:?}; see GET /v1/model and the README for the parameters of each mode"
+        "unknown parameter {}; see GET /v1/model and the README for the parameters of each mode",
+        clip(.0)
     )]
     UnknownParameter(String),
     #[error("parameters {0} and {1} cannot be combined")]
@@ -36,6 +37,16 @@ pub enum RequestError {
     Planes(String),
     #[error("{0}")]
     Calibration(String),
+}
+
+/// A client's value as an error message quotes it: at most 64 characters (then how long it was), so
+/// an error never echoes a huge parameter back.
+pub fn clip(value: &str) -> String {
+    const MAX: usize = 64;
+    match value.char_indices().nth(MAX) {
+        None => format!("{value:?}"),
+        Some((end, _)) => format!("{:?}… ({} bytes)", &value[..end], value.len()),
+    }
 }
 
 impl RequestError {
@@ -53,5 +64,19 @@ impl RequestError {
             RequestError::Planes(_) => "bad_planes",
             RequestError::Calibration(_) => "bad_calibration",
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_values_are_clipped_in_messages() {
+        let e = RequestError::UnknownParameter("x".repeat(60_000));
+        let m = e.to_string();
+        assert!(m.len() < 200, "{m}");
+        assert!(m.contains("(60000 bytes)"), "{m}");
+        assert_eq!(clip("levels"), "\"levels\"");
     }
 }

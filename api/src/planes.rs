@@ -240,9 +240,13 @@ impl PlaneRules {
 }
 
 /// `12`, `12.5`: numbers as a person wrote them, for error messages.
+/// A number as a message shows it: integers plainly, very large or very small ones in scientific
+/// notation (1e308 is "1e308", not 309 digits).
 pub(crate) fn fmt_num(v: f64) -> String {
     if v.fract() == 0.0 && v.abs() < 1e15 {
         format!("{}", v as i64)
+    } else if v != 0.0 && (v.abs() >= 1e15 || v.abs() < 1e-4) {
+        format!("{v:e}")
     } else {
         format!("{v}")
     }
@@ -399,6 +403,15 @@ mod tests {
         assert_eq!(R2.budgeted_range(9.0, 48.0, 9).unwrap(), (6, 48, 6));
         assert_eq!(R2.budgeted_range(1.0, 10.0, 2).unwrap(), (0, 12, 12));
         assert!(R2.budgeted_range(6.0, 60.0, 1).is_err());
+    }
+
+    #[test]
+    fn numbers_in_messages_stay_short() {
+        assert_eq!(fmt_num(1e308), "1e308");
+        assert_eq!(fmt_num(12.0), "12");
+        assert_eq!(fmt_num(4.5), "4.5");
+        let e = R2.snap(1e308).unwrap_err().to_string();
+        assert!(e.len() < 100, "{e}");
     }
 
     #[test]

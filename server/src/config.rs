@@ -103,6 +103,20 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_PIXELS", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 4096 * 2160)]
     pub max_pixels: u64,
 
+    /// Open HTTP connections at most; the listener stops accepting while this many are open.
+    #[arg(long, env = "BI3D_MAX_CONNECTIONS", value_parser = positive(), default_value_t = 512)]
+    pub max_connections: usize,
+
+    /// Seconds a client has to send a request's headers before its connection is closed.
+    #[arg(long, env = "BI3D_HEADER_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 10)]
+    pub header_timeout_s: u64,
+
+    /// Seconds a client has to send a request's body (both images): 408 after that. Bodies are read
+    /// before a compute slot is taken, so a slow upload holds a connection, not a slot. The default
+    /// carries two 6 MB PNGs over a 2 Mbit/s link.
+    #[arg(long, env = "BI3D_BODY_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 60)]
+    pub body_timeout_s: u64,
+
     /// Largest request body (both images and the form), bytes. axum's 2 MB default is too small.
     #[arg(long, env = "BI3D_MAX_BODY_BYTES", value_parser = positive(), default_value_t = 64 << 20)]
     pub max_body_bytes: usize,
@@ -162,6 +176,15 @@ pub struct Config {
     /// gRPC: most frames in flight a stream may ask for.
     #[arg(long, env = "BI3D_STREAM_MAX_INFLIGHT", value_parser = positive(), default_value_t = 32)]
     pub stream_max_inflight: usize,
+
+    /// gRPC: frames in flight over all streams together. Stream frames wait for these slots, never
+    /// for the ones HTTP requests and unary calls take (`--max-inflight`).
+    #[arg(long, env = "BI3D_STREAM_FRAME_SLOTS", value_parser = positive(), default_value_t = 64)]
+    pub stream_frame_slots: usize,
+
+    /// gRPC: seconds a new stream has to send its StreamConfig; it ends with DEADLINE_EXCEEDED after.
+    #[arg(long, env = "BI3D_STREAM_CONFIG_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 10)]
+    pub stream_config_timeout_s: u64,
 
     /// gRPC: open streams at once; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "BI3D_MAX_STREAMS", value_parser = positive(), default_value_t = 64)]
@@ -223,6 +246,27 @@ impl Config {
                 (n, _) => n,
             },
             queue_capacity: c.queue_capacity,
+        }
+    }
+
+    /// Checks what clap cannot check flag by flag.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.stream_inflight > self.stream_max_inflight {
+            anyhow::bail!(
+                "--stream-inflight {} is over --stream-max-inflight {}",
+                self.stream_inflight,
+                self.stream_max_inflight
+            );
+        }
+        Ok(())
+    }
+
+    /// The HTTP listener's options.
+    pub fn http_options(&self) -> crate::http::HttpOptions {
+        crate::http::HttpOptions {
+            max_connections: self.max_connections,
+            header_timeout: Duration::from_secs(self.header_timeout_s),
+            body_timeout: Duration::from_secs(self.body_timeout_s),
         }
     }
 

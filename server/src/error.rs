@@ -20,6 +20,10 @@ pub enum ServiceError {
     Upload { code: &'static str, message: String },
     #[error("the request body is larger than the limit of {limit} bytes; raise --max-body-bytes or send smaller images")]
     BodyTooLarge { limit: usize },
+    #[error("the query string is {len} bytes, over the limit of {limit}")]
+    QueryTooLong { len: usize, limit: usize },
+    #[error("the request body did not arrive within {0:?} (--body-timeout-s)")]
+    BodyTimeout(Duration),
     #[error("the server is at capacity ({0}); retry after a moment")]
     Overloaded(String),
     #[error("the request did not finish within its deadline of {0:?}")]
@@ -52,6 +56,8 @@ impl ServiceError {
             ServiceError::Decode(e) => e.code(),
             ServiceError::Upload { code, .. } => code,
             ServiceError::BodyTooLarge { .. } => "body_too_large",
+            ServiceError::BodyTimeout(_) => "body_timeout",
+            ServiceError::QueryTooLong { .. } => "query_too_long",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "deadline_exceeded",
             ServiceError::Cancelled => "cancelled",
@@ -68,6 +74,7 @@ impl ServiceError {
                 "bad_request"
             }
             ServiceError::BodyTooLarge { .. } => "too_large",
+            ServiceError::BodyTimeout(_) | ServiceError::QueryTooLong { .. } => "bad_request",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "timeout",
             ServiceError::Cancelled => "cancelled",
@@ -83,6 +90,8 @@ impl ServiceError {
             ServiceError::Decode(DecodeError::TooLarge { .. }) => S::PAYLOAD_TOO_LARGE,
             ServiceError::Decode(_) => S::BAD_REQUEST,
             ServiceError::BodyTooLarge { .. } => S::PAYLOAD_TOO_LARGE,
+            ServiceError::BodyTimeout(_) => S::REQUEST_TIMEOUT,
+            ServiceError::QueryTooLong { .. } => S::URI_TOO_LONG,
             ServiceError::Overloaded(_) => S::TOO_MANY_REQUESTS,
             ServiceError::Timeout(_) => S::GATEWAY_TIMEOUT,
             // 499 is nginx's "client closed request"; nobody reads it, but logs and metrics do.
@@ -99,6 +108,8 @@ impl ServiceError {
                 C::InvalidArgument
             }
             ServiceError::BodyTooLarge { .. } => C::ResourceExhausted,
+            ServiceError::BodyTimeout(_) => C::DeadlineExceeded,
+            ServiceError::QueryTooLong { .. } => C::InvalidArgument,
             ServiceError::Overloaded(_) => C::ResourceExhausted,
             ServiceError::Timeout(_) => C::DeadlineExceeded,
             ServiceError::Cancelled => C::Cancelled,

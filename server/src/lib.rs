@@ -38,6 +38,15 @@ use crate::service::{Service, ServiceLimits};
 /// The bundle served when `--model` is not given (shipped in `models/`).
 pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
 
+/// Turns ONNX Runtime's telemetry off for this process: on Linux `DisableTelemetryEvents` (which the
+/// engine also calls) does not stop it writing a device id and an event database under
+/// `~/.cache/Microsoft` and resolving its collector's host at start-up; its environment switch
+/// `ORT_DISABLE_TELEMETRY` does. Call it first in `main`, before any thread starts (changing the
+/// environment while another thread reads it is not safe).
+pub fn disable_ort_telemetry() {
+    std::env::set_var("ORT_DISABLE_TELEMETRY", "1");
+}
+
 /// Loads the bundle and ONNX Runtime and starts the batched stages (blocking; seconds).
 pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<Arc<Service>> {
     let dir = config.model_dir()?;
@@ -86,6 +95,8 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         metrics,
         ServiceLimits {
             max_inflight: config.max_inflight,
+            stream_frame_slots: config.stream_frame_slots,
+            max_streams: config.max_streams,
             max_pixels: config.max_pixels,
             max_body_bytes: config.max_body_bytes,
             default_timeout_ms: config.default_timeout_ms,
@@ -118,6 +129,7 @@ pub async fn shutdown_signal() {
 /// The whole server: HTTP and gRPC listeners, warm-up, readiness, graceful shutdown on
 /// SIGTERM/Ctrl-C (readiness turns false, in-flight requests and streams finish within the grace).
 pub async fn run(config: Config) -> anyhow::Result<()> {
+    config.check()?;
     let metrics = Arc::new(Metrics::new());
     let http_listener = TcpListener::bind(config.http_addr)
         .await
@@ -145,13 +157,9 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
 
     let stop = CancellationToken::new();
     let http = {
-        let router = http::router(service.clone());
-        let stop = stop.clone();
-        tokio::spawn(async move {
-            axum::serve(http_listener, router.into_make_service())
-                .with_graceful_shutdown(async move { stop.cancelled().await })
-                .await
-        })
+        let options = config.http_options();
+        let router = http::router(service.clone(), options);
+        tokio::spawn(http::serve(http_listener, router, options, stop.clone()))
     };
     let grpc = grpc_listener.map(|l| {
         tokio::spawn(grpc::serve(

@@ -17,7 +17,7 @@ use bi3d_api::{
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-use crate::codec::decode::RgbImage;
+use crate::codec::decode::{RgbImage, SizeLimit};
 use crate::depth::adaptive::{Adaptive, AdaptivePlan, AdaptivePolicy};
 use crate::depth::{self, DepthResult};
 use crate::engine::{BatchConfig, Engine};
@@ -72,13 +72,14 @@ pub enum Output {
     Arrays,
 }
 
-/// What happens when every slot is taken.
+/// Which slots a request takes, and what happens when every one is taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Admit {
-    /// Refuse at once (429 / RESOURCE_EXHAUSTED): unary calls.
+    /// One of `--max-inflight`, or refused at once (429 / RESOURCE_EXHAUSTED): HTTP and unary calls.
     Refuse,
-    /// Wait for a slot: stream frames apply backpressure instead of failing.
-    Wait,
+    /// One of the stream-wide `--stream-frame-slots`, waiting for it: stream frames apply
+    /// backpressure instead of failing, and never take the slots HTTP and unary calls need.
+    StreamFrame,
 }
 
 /// How a transport hands a request to the service.
@@ -97,7 +98,7 @@ pub struct Pair {
 }
 
 /// Decodes a pair on the blocking pool (image decoding is CPU work) and times it.
-pub async fn decode_pair<F>(decode: F) -> Result<Pair, ServiceError>
+async fn decode_pair<F>(decode: F) -> Result<Pair, ServiceError>
 where
     F: FnOnce() -> Result<(RgbImage, RgbImage), ServiceError> + Send + 'static,
 {
@@ -132,7 +133,10 @@ pub struct Service {
     ready: AtomicBool,
     admission: Arc<Semaphore>,
     max_inflight: usize,
-    pub max_pixels: u64,
+    stream_frames: Arc<Semaphore>,
+    streams: Arc<Semaphore>,
+    /// The pixel limit on the padded network input (`--max-pixels`, the bundle's padding).
+    pub size_limit: SizeLimit,
     pub max_body_bytes: usize,
     default_timeout: Option<Duration>,
     pub summary: ModelSummary,
@@ -143,6 +147,10 @@ pub struct Service {
 #[derive(Debug, Clone, Copy)]
 pub struct ServiceLimits {
     pub max_inflight: usize,
+    /// Stream frames in flight over all streams.
+    pub stream_frame_slots: usize,
+    /// Open streams.
+    pub max_streams: usize,
     pub max_pixels: u64,
     pub max_body_bytes: usize,
     /// 0: no default deadline.
@@ -158,6 +166,40 @@ struct Slot {
 impl Drop for Slot {
     fn drop(&mut self) {
         self.gauge.dec();
+    }
+}
+
+/// An open stream's place (see [`Service::open_stream`]); its events go to the stream metrics.
+pub struct StreamSlot {
+    _permit: OwnedSemaphorePermit,
+    metrics: Arc<Metrics>,
+    answered: u64,
+}
+
+impl StreamSlot {
+    /// A frame's answer was sent.
+    pub fn answered(&mut self) {
+        self.answered += 1;
+    }
+
+    /// The latest-frame policy dropped a waiting frame.
+    pub fn dropped(&self) {
+        self.metrics.stream_dropped(1);
+    }
+
+    /// An adaptive stream extended its range.
+    pub fn extended(&self) {
+        self.metrics.adaptive_extended();
+    }
+
+    pub fn answered_frames(&self) -> u64 {
+        self.answered
+    }
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.metrics.stream_closed(self.answered);
     }
 }
 
@@ -257,6 +299,12 @@ impl Service {
                 }
             })
         };
+        let size_limit = SizeLimit {
+            max_pixels: limits.max_pixels,
+            multiple: m.input.pad.multiple,
+            min_height: m.input.pad.min_height,
+            min_width: m.input.pad.min_width,
+        };
         let summary = ModelSummary {
             name: m.name.clone(),
             description: m.description.clone(),
@@ -284,7 +332,9 @@ impl Service {
             ready: AtomicBool::new(false),
             admission: Arc::new(Semaphore::new(limits.max_inflight)),
             max_inflight: limits.max_inflight,
-            max_pixels: limits.max_pixels,
+            stream_frames: Arc::new(Semaphore::new(limits.stream_frame_slots)),
+            streams: Arc::new(Semaphore::new(limits.max_streams)),
+            size_limit,
             max_body_bytes: limits.max_body_bytes,
             default_timeout: (limits.default_timeout_ms > 0)
                 .then(|| Duration::from_millis(limits.default_timeout_ms)),
@@ -326,17 +376,22 @@ impl Service {
         )?)
     }
 
-    /// The request pipeline. `work` is what the transport parsed (or why it could not), `input` reads
-    /// and decodes the pair once the request is admitted. Every outcome, including a refusal before
-    /// admission and a client that goes away, is recorded once by the request's guard.
-    pub async fn call<F>(
+    /// The request pipeline. `work` is what the transport parsed (or why it could not); `read`
+    /// receives the request's images (an upload's body: before admission, so a slow or stalled
+    /// upload holds a connection, not a compute slot) and `decode` turns them into a pair, once
+    /// admitted, on the blocking pool. Every outcome, including a refusal before admission and a
+    /// client that goes away, is recorded once by the request's guard.
+    pub async fn call<R, U, D>(
         &self,
         call: Call,
         work: Result<Work, ServiceError>,
-        input: F,
+        read: R,
+        decode: D,
     ) -> Result<Answer, ServiceError>
     where
-        F: Future<Output = Result<Pair, ServiceError>>,
+        R: Future<Output = Result<U, ServiceError>>,
+        U: Send + 'static,
+        D: FnOnce(U) -> Result<(RgbImage, RgbImage), ServiceError> + Send + 'static,
     {
         let mode = work.as_ref().map_or("unknown", Work::mode_label);
         let mut guard = RequestGuard::new(&self.metrics, call.transport, mode);
@@ -344,11 +399,15 @@ impl Service {
             Ok(w) => w,
             Err(e) => return Err(guard.failed(e)),
         };
+        let input = match read.await {
+            Ok(u) => u,
+            Err(e) => return Err(guard.failed(e)),
+        };
         match self.admit(call.transport, call.admit).await {
             Ok(slot) => guard.slot = Some(slot),
             Err(e) => return Err(guard.failed(e)),
         }
-        let pair = match input.await {
+        let pair = match decode_pair(move || decode(input)).await {
             Ok(p) => p,
             Err(e) => return Err(guard.failed(e)),
         };
@@ -375,8 +434,8 @@ impl Service {
                     self.max_inflight
                 ))
             })?,
-            Admit::Wait => self
-                .admission
+            Admit::StreamFrame => self
+                .stream_frames
                 .clone()
                 .acquire_owned()
                 .await
@@ -387,6 +446,27 @@ impl Service {
         Ok(Slot {
             _permit: permit,
             gauge,
+        })
+    }
+
+    /// A place for one stream among `--max-streams`, from the moment the call arrives (before its
+    /// config) to its end, counted in the open-streams gauge.
+    pub fn open_stream(&self) -> Result<StreamSlot, ServiceError> {
+        if !self.is_ready() {
+            return Err(ServiceError::Unavailable(
+                "the model is warming up or the server is shutting down".into(),
+            ));
+        }
+        let permit = self.streams.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::Overloaded(
+                "the server's limit of open streams (--max-streams) is reached".into(),
+            )
+        })?;
+        self.metrics.stream_opened();
+        Ok(StreamSlot {
+            _permit: permit,
+            metrics: self.metrics.clone(),
+            answered: 0,
         })
     }
 

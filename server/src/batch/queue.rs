@@ -106,10 +106,12 @@ impl<J: Job> BatchQueue<J> {
     pub fn sweep(&mut self, now: Instant, mut on_drop: impl FnMut(Queued<J>, Dropped)) {
         let mut kept = VecDeque::with_capacity(self.items.len());
         while let Some(q) = self.items.pop_front() {
-            let why = if q.job.abandoned() {
-                Some(Dropped::Abandoned)
-            } else if q.job.deadline().is_some_and(|d| d <= now) {
+            // a request whose deadline passed is dropped by its own timeout too (so it also looks
+            // abandoned); the deadline is the reason
+            let why = if q.job.deadline().is_some_and(|d| d <= now) {
                 Some(Dropped::DeadlineExceeded)
+            } else if q.job.abandoned() {
+                Some(Dropped::Abandoned)
             } else {
                 None
             };

@@ -10,7 +10,7 @@ use bi3d_api::{DepthParams, OutputFormat};
 use bi3d_server::codec::decode::decode_encoded;
 use bi3d_server::config::Config;
 use bi3d_server::metrics::Metrics;
-use bi3d_server::service::{Admit, Call, Output, Pair, Transport, Work};
+use bi3d_server::service::{Admit, Call, Output, Transport, Work};
 use clap::Parser;
 
 #[derive(Parser)]
@@ -62,6 +62,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    bi3d_server::disable_ort_telemetry();
     let a = Args::parse();
     let mut argv = vec![
         "bi3d-server".to_string(),
@@ -95,10 +96,8 @@ fn main() -> anyhow::Result<()> {
     service.set_ready(true);
     let left_bytes = std::fs::read(a.pair.join("left.png"))?;
     let right_bytes = std::fs::read(a.pair.join("right.png"))?;
-    let t = Instant::now();
-    let left = decode_encoded(&left_bytes, "left", u64::MAX)?;
-    let right = decode_encoded(&right_bytes, "right", u64::MAX)?;
-    let decode_once = t.elapsed();
+    let limit = service.size_limit;
+    let left = decode_encoded(&left_bytes, "left", limit)?;
     let (w, h) = (left.width, left.height);
     let mut modes: Vec<(String, DepthParams)> = vec![(
         "binary".into(),
@@ -150,20 +149,25 @@ fn main() -> anyhow::Result<()> {
         let planes = request.plan.planes().len();
         let mut samples = Vec::new();
         for i in 0..=a.repeat {
-            let (l, r) = (left.clone(), right.clone());
+            let bytes = (left_bytes.clone(), right_bytes.clone());
             let t = Instant::now();
-            let pair = Pair {
-                left: l,
-                right: r,
-                decode: decode_once,
-            };
             let call = Call {
                 transport: Transport::Http,
                 output: Output::Encoded,
                 admit: Admit::Refuse,
             };
             let ans = rt
-                .block_on(service.call(call, Ok(Work::Depth(request.clone())), async { Ok(pair) }))
+                .block_on(service.call(
+                    call,
+                    Ok(Work::Depth(request.clone())),
+                    std::future::ready(Ok(bytes)),
+                    move |(l, r): (Vec<u8>, Vec<u8>)| {
+                        Ok((
+                            decode_encoded(&l, "left", limit)?,
+                            decode_encoded(&r, "right", limit)?,
+                        ))
+                    },
+                ))
                 .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
             let wall = t.elapsed();
             let tm = &ans.summary.timings;
@@ -174,7 +178,7 @@ fn main() -> anyhow::Result<()> {
                     planes: tm.planes_ms,
                     head: tm.head_ms,
                     encode: tm.encode_ms,
-                    total: (wall + decode_once).as_secs_f64() * 1e3,
+                    total: wall.as_secs_f64() * 1e3,
                 });
             }
         }

@@ -15,11 +15,20 @@ pub enum DecodeError {
     NotAnImage { field: &'static str, detail: String },
     #[error("{field}: the image is truncated or corrupt ({detail})")]
     Corrupt { field: &'static str, detail: String },
-    #[error("{field}: {width}x{height} is {pixels} pixels, over the limit of {limit}; downscale it (and its disparities) first")]
+    #[error("{field}: {width}x{height} {}, over the limit of {limit} (--max-pixels); downscale it (and its disparities) first",
+        if (*padded_width, *padded_height) == (*width as u64, *height as u64) {
+            format!("is {pixels} pixels")
+        } else {
+            format!("becomes a {padded_width}x{padded_height} network input ({pixels} pixels, padded to multiples of {multiple})")
+        })]
     TooLarge {
         field: &'static str,
         width: u32,
         height: u32,
+        padded_width: u64,
+        padded_height: u64,
+        multiple: u32,
+        /// Pixels of the padded network input.
         pixels: u64,
         limit: u64,
     },
@@ -62,6 +71,59 @@ impl RgbImage {
     }
 }
 
+/// How large an image a request may send, checked on its header before a pixel is decoded. The limit
+/// is on the network input the image becomes (padded up to a multiple, at least a minimum size),
+/// since that is what every stage allocates for: a 1x300000 image is 0.3 M pixels, but 28.8 M once
+/// padded to 96 rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SizeLimit {
+    /// Most pixels of the padded input.
+    pub max_pixels: u64,
+    pub multiple: u32,
+    pub min_height: u32,
+    pub min_width: u32,
+}
+
+impl SizeLimit {
+    /// A limit on the image itself (no padding).
+    pub fn unpadded(max_pixels: u64) -> SizeLimit {
+        SizeLimit {
+            max_pixels,
+            multiple: 1,
+            min_height: 0,
+            min_width: 0,
+        }
+    }
+
+    /// `(width, height)` of the padded input.
+    pub fn padded(&self, width: u32, height: u32) -> (u64, u64) {
+        let m = self.multiple.max(1) as u64;
+        let up = |v: u32, min: u32| ((v as u64).div_ceil(m) * m).max(min as u64);
+        (up(width, self.min_width), up(height, self.min_height))
+    }
+
+    fn check(&self, field: &'static str, width: u32, height: u32) -> Result<(), DecodeError> {
+        if width == 0 || height == 0 {
+            return Err(DecodeError::Empty { field });
+        }
+        let (pw, ph) = self.padded(width, height);
+        let pixels = pw.saturating_mul(ph);
+        if pixels > self.max_pixels {
+            return Err(DecodeError::TooLarge {
+                field,
+                width,
+                height,
+                padded_width: pw,
+                padded_height: ph,
+                multiple: self.multiple,
+                pixels,
+                limit: self.max_pixels,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// Raw pixel layouts a gRPC client may send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RawFormat {
@@ -73,7 +135,7 @@ pub enum RawFormat {
 pub fn decode_encoded(
     bytes: &[u8],
     field: &'static str,
-    max_pixels: u64,
+    limit: SizeLimit,
 ) -> Result<RgbImage, DecodeError> {
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
@@ -96,18 +158,20 @@ pub fn decode_encoded(
             });
         }
     }
-    let (width, height) = ImageReader::new(Cursor::new(bytes))
+    // the header alone, without the decoder's allocation limits (a huge claimed size is ours to
+    // refuse, as too large, not the decoder's, as corrupt)
+    let mut header = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DecodeError::NotAnImage {
             field,
             detail: e.to_string(),
-        })?
-        .into_dimensions()
-        .map_err(|e| DecodeError::Corrupt {
-            field,
-            detail: e.to_string(),
         })?;
-    check_size(field, width, height, max_pixels)?;
+    header.no_limits();
+    let (width, height) = header.into_dimensions().map_err(|e| DecodeError::Corrupt {
+        field,
+        detail: e.to_string(),
+    })?;
+    limit.check(field, width, height)?;
     let mut reader = reader;
     let mut limits = Limits::default();
     limits.max_image_width = Some(width);
@@ -129,9 +193,9 @@ pub fn decode_raw(
     height: u32,
     format: RawFormat,
     row_stride: usize,
-    max_pixels: u64,
+    limit: SizeLimit,
 ) -> Result<RgbImage, DecodeError> {
-    check_size(field, width, height, max_pixels)?;
+    limit.check(field, width, height)?;
     let ch = match format {
         RawFormat::Gray8 => 1,
         RawFormat::Rgb8 | RawFormat::Bgr8 => 3,
@@ -181,28 +245,6 @@ pub fn decode_raw(
         height,
         pixels,
     })
-}
-
-fn check_size(
-    field: &'static str,
-    width: u32,
-    height: u32,
-    max_pixels: u64,
-) -> Result<(), DecodeError> {
-    if width == 0 || height == 0 {
-        return Err(DecodeError::Empty { field });
-    }
-    let pixels = width as u64 * height as u64;
-    if pixels > max_pixels {
-        return Err(DecodeError::TooLarge {
-            field,
-            width,
-            height,
-            pixels,
-            limit: max_pixels,
-        });
-    }
-    Ok(())
 }
 
 fn to_rgb(img: DynamicImage, field: &'static str) -> Result<RgbImage, DecodeError> {
@@ -273,43 +315,91 @@ mod tests {
     #[test]
     fn gray16_and_rgba_become_rgb() {
         let g = ImageBuffer::<Luma<u16>, _>::from_fn(4, 2, |x, _| Luma([(x * 20000) as u16]));
-        let img = decode_encoded(&png(g), "left", 100).unwrap();
+        let img = decode_encoded(&png(g), "left", SizeLimit::unpadded(100)).unwrap();
         assert_eq!((img.width, img.height), (4, 2));
         assert_eq!(&img.pixels[3..6], &[20000.0 / 65535.0; 3]);
         let rgba = ImageBuffer::<Rgba<u8>, _>::from_fn(2, 2, |_, _| Rgba([255, 0, 51, 7]));
-        let img = decode_encoded(&png(rgba), "right", 100).unwrap();
+        let img = decode_encoded(&png(rgba), "right", SizeLimit::unpadded(100)).unwrap();
         assert_eq!(&img.pixels[..3], &[1.0, 0.0, 0.2]);
     }
 
     #[test]
     fn refuses_bad_uploads_with_reasons() {
         assert_eq!(
-            decode_encoded(b"hello", "left", 100).unwrap_err().code(),
+            decode_encoded(b"hello", "left", SizeLimit::unpadded(100))
+                .unwrap_err()
+                .code(),
             "not_an_image"
         );
         let g = ImageBuffer::<Luma<u8>, _>::from_fn(64, 64, |x, y| Luma([(x ^ y) as u8]));
         let bytes = png(g);
         assert_eq!(
-            decode_encoded(&bytes[..bytes.len() / 2], "left", 1 << 20)
-                .unwrap_err()
-                .code(),
+            decode_encoded(
+                &bytes[..bytes.len() / 2],
+                "left",
+                SizeLimit::unpadded(1 << 20)
+            )
+            .unwrap_err()
+            .code(),
             "corrupt_image"
         );
-        let e = decode_encoded(&bytes, "left", 100).unwrap_err();
+        let e = decode_encoded(&bytes, "left", SizeLimit::unpadded(100)).unwrap_err();
         assert_eq!(e.code(), "image_too_large");
         assert!(e.to_string().contains("64x64 is 4096 pixels"), "{e}");
+    }
+
+    #[test]
+    fn the_limit_is_on_the_padded_input_and_the_header_is_enough() {
+        let padded = SizeLimit {
+            max_pixels: 96 * 4096,
+            multiple: 96,
+            min_height: 96,
+            min_width: 96,
+        };
+        // a thin strip is small as an image but pads to 96 rows
+        let g = ImageBuffer::<Luma<u8>, _>::from_fn(8192, 1, |x, _| Luma([x as u8]));
+        let e = decode_encoded(&png(g), "left", padded).unwrap_err();
+        assert_eq!(e.code(), "image_too_large");
+        assert!(
+            e.to_string().contains("becomes a 8256x96 network input"),
+            "{e}"
+        );
+        let g = ImageBuffer::<Luma<u8>, _>::from_fn(4000, 1, |x, _| Luma([x as u8]));
+        assert!(decode_encoded(&png(g), "left", padded).is_ok());
+        // a header claiming 2147483647x1 is refused as too large from the header alone
+        let mut huge = png(ImageBuffer::<Luma<u8>, _>::from_fn(1, 1, |_, _| Luma([0])));
+        huge[16..20].copy_from_slice(&2147483647u32.to_be_bytes());
+        let e = decode_encoded(&huge, "left", padded).unwrap_err();
+        assert_eq!(e.code(), "image_too_large", "{e}");
     }
 
     #[test]
     fn raw_strided_bgr() {
         // 2x2 BGR with 2 padding bytes per row
         let bytes = [1u8, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12, 0, 0];
-        let img = decode_raw(&bytes, "left", 2, 2, RawFormat::Bgr8, 8, 100).unwrap();
+        let img = decode_raw(
+            &bytes,
+            "left",
+            2,
+            2,
+            RawFormat::Bgr8,
+            8,
+            SizeLimit::unpadded(100),
+        )
+        .unwrap();
         assert_eq!(img.to_rgb8(), vec![3, 2, 1, 6, 5, 4, 9, 8, 7, 12, 11, 10]);
         assert_eq!(
-            decode_raw(&bytes[..10], "left", 2, 2, RawFormat::Bgr8, 8, 100)
-                .unwrap_err()
-                .code(),
+            decode_raw(
+                &bytes[..10],
+                "left",
+                2,
+                2,
+                RawFormat::Bgr8,
+                8,
+                SizeLimit::unpadded(100)
+            )
+            .unwrap_err()
+            .code(),
             "corrupt_image"
         );
     }

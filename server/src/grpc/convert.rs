@@ -4,7 +4,9 @@ use bi3d_api::proto as pb;
 use bi3d_api::response::StageTimings;
 use bi3d_api::{DepthParams, Mode, RequestError};
 
-use crate::codec::decode::{decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage};
+use crate::codec::decode::{
+    decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage, SizeLimit,
+};
 use crate::depth::DepthMap;
 use crate::error::ServiceError;
 use crate::service::Answer;
@@ -78,7 +80,7 @@ fn check_output(p: &pb::DepthParams) -> Result<(), RequestError> {
 pub fn image(
     img: Option<&pb::Image>,
     field: &'static str,
-    max_pixels: u64,
+    limit: SizeLimit,
 ) -> Result<RgbImage, ServiceError> {
     let missing = || ServiceError::Upload {
         code: "missing_part",
@@ -86,7 +88,7 @@ pub fn image(
     };
     let img = img.ok_or_else(missing)?;
     match &img.data {
-        Some(pb::image::Data::Encoded(bytes)) => Ok(decode_encoded(bytes, field, max_pixels)?),
+        Some(pb::image::Data::Encoded(bytes)) => Ok(decode_encoded(bytes, field, limit)?),
         Some(pb::image::Data::Raw(raw)) => {
             let format = match pb::PixelFormat::try_from(raw.format) {
                 Ok(pb::PixelFormat::Gray8) => RawFormat::Gray8,
@@ -107,7 +109,7 @@ pub fn image(
                 raw.height,
                 format,
                 raw.row_stride as usize,
-                max_pixels,
+                limit,
             )?)
         }
         None => Err(missing()),
@@ -117,10 +119,10 @@ pub fn image(
 pub fn pair(
     left: Option<&pb::Image>,
     right: Option<&pb::Image>,
-    max_pixels: u64,
+    limit: SizeLimit,
 ) -> Result<(RgbImage, RgbImage), ServiceError> {
-    let l = image(left, "left", max_pixels)?;
-    let r = image(right, "right", max_pixels)?;
+    let l = image(left, "left", limit)?;
+    let r = image(right, "right", limit)?;
     if (l.width, l.height) != (r.width, r.height) {
         return Err(DecodeError::SizeMismatch {
             lw: l.width,

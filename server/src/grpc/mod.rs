@@ -1,6 +1,7 @@
 //! The gRPC API (tonic): `bi3d.v1.Depth` (Estimate, StreamEstimate, GetModel), `grpc.health.v1`
 //! tied to readiness, and server reflection so `grpcurl` works without the .proto file.
 
+pub mod codec;
 pub mod convert;
 mod stream;
 
@@ -9,7 +10,6 @@ use std::time::Duration;
 
 use bi3d_api::proto as pb;
 use tokio::net::TcpListener;
-use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
@@ -17,7 +17,7 @@ use tower_http::trace::TraceLayer;
 
 use crate::config::Config;
 use crate::error::ServiceError;
-use crate::service::{decode_pair, Admit, Call, Output, Service, Transport, Work};
+use crate::service::{Admit, Call, Output, Service, Transport, Work};
 
 /// Generated service and client stubs (messages live in `bi3d_api::proto`).
 pub mod pb_service {
@@ -35,11 +35,12 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("bi3d
 pub struct StreamLimits {
     pub default_inflight: usize,
     pub max_inflight: usize,
+    /// How long a new stream may take to send its config.
+    pub config_timeout: Duration,
 }
 
 pub struct DepthService {
     service: Arc<Service>,
-    streams: Arc<Semaphore>,
     limits: StreamLimits,
     stop: CancellationToken,
 }
@@ -72,9 +73,8 @@ impl Depth for DepthService {
             output,
             admit: Admit::Refuse,
         };
-        let max_pixels = service.max_pixels;
-        let input =
-            decode_pair(move || convert::pair(req.left.as_ref(), req.right.as_ref(), max_pixels));
+        let limit = service.size_limit;
+        let images = (req.left, req.right);
         let work_step = work
             .as_ref()
             .ok()
@@ -83,8 +83,11 @@ impl Depth for DepthService {
                 Work::Adaptive { .. } => None,
             })
             .unwrap_or(0);
+        let decode = move |(l, r): (Option<pb::Image>, Option<pb::Image>)| {
+            convert::pair(l.as_ref(), r.as_ref(), limit)
+        };
         let answer = service
-            .call(call, work, input)
+            .call(call, work, std::future::ready(Ok(images)), decode)
             .await
             .map_err(|e| e.to_status())?;
         Ok(Response::new(convert::response(&answer, work_step)))
@@ -96,23 +99,12 @@ impl Depth for DepthService {
         &self,
         request: Request<tonic::Streaming<pb::StreamRequest>>,
     ) -> Result<Response<Self::StreamEstimateStream>, Status> {
-        if !self.service.is_ready() {
-            return Err(ServiceError::Unavailable(
-                "the model is warming up or the server is shutting down".into(),
-            )
-            .to_status());
-        }
-        let permit = self.streams.clone().try_acquire_owned().map_err(|_| {
-            ServiceError::Overloaded(
-                "the server's limit of open streams (--max-streams) is reached".into(),
-            )
-            .to_status()
-        })?;
+        let slot = self.service.open_stream().map_err(|e| e.to_status())?;
         let out = stream::start(
             self.service.clone(),
             request.into_inner(),
             self.limits,
-            permit,
+            slot,
             self.stop.clone(),
         )
         .await?;
@@ -167,10 +159,10 @@ pub async fn serve(
     let limits = StreamLimits {
         default_inflight: config.stream_inflight,
         max_inflight: config.stream_max_inflight,
+        config_timeout: Duration::from_secs(config.stream_config_timeout_s),
     };
     let depth = DepthService {
         service: service.clone(),
-        streams: Arc::new(Semaphore::new(config.max_streams)),
         limits,
         stop: stop.clone(),
     };

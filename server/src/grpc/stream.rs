@@ -1,14 +1,24 @@
 //! `StreamEstimate`: a configured stream of frames, answered in order.
 //!
-//! - At most `max_inflight` frames of a stream run at once. With the default BLOCK policy the server
-//!   stops reading frames while that many run, so HTTP/2 flow control holds the client back (lossless,
-//!   memory stays flat). With LATEST the server keeps reading; a frame that cannot start waits as the
-//!   one pending frame, and a newer arrival drops it: the dropped frame gets its own response (error
-//!   code `dropped`, in order, its sequence number also in `dropped`).
+//! - The first message is the config; a stream that does not send it within
+//!   `--stream-config-timeout-s` ends with DEADLINE_EXCEEDED (and frees its `--max-streams` place).
+//! - At most `max_inflight` frames of a stream run at once, each in its own task, on the stream-wide
+//!   frame slots (never the ones HTTP and unary calls take). With the default BLOCK policy the server
+//!   reads ahead a bounded number of frames (so thousands of small frames do not pile up in the
+//!   HTTP/2 layer), then stops reading, so flow control holds the client back (lossless, memory
+//!   bounded). With LATEST the server keeps reading; a frame that cannot start waits as the one
+//!   pending frame, and a newer arrival drops it: the dropped frame gets its own response (error code
+//!   `dropped`, in order, its sequence number also in `dropped`).
 //! - A bad frame gets an error response for its sequence number and the stream goes on; a bad config
-//!   ends the stream with INVALID_ARGUMENT.
+//!   ends the stream with INVALID_ARGUMENT. A message that cannot be read (over the message limit,
+//!   not protobuf) ends the stream, after the frames before it are answered, with that status and the
+//!   last answered sequence in its message: a stream never ends OK with frames missing.
 //! - When the client cancels, the frames still running are dropped, and their queued work with them.
-//! - On server shutdown the stream stops reading, finishes its running frames and ends cleanly.
+//! - On server shutdown the stream stops reading and answers every frame it has received; if the
+//!   client had not finished sending, it then ends with UNAVAILABLE naming the last answered
+//!   sequence, so the client knows where to resume.
+//! - A client that stops reading answers holds its own frames' results, never a slot: frames finish
+//!   in their tasks whether or not their answers can be sent.
 //! - Adaptive streams update their range from each answered frame, in order; frames already running
 //!   keep the plan they started with.
 
@@ -20,9 +30,11 @@ use bi3d_api::proto as pb;
 use bi3d_api::{adaptive, Calibration, DepthRequest};
 use futures::stream::{FuturesOrdered, StreamExt};
 use futures::Stream;
-use tokio::sync::{mpsc, OwnedSemaphorePermit};
+use prost::Message;
+use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
+use tokio_util::task::AbortOnDropHandle;
 use tonic::{Status, Streaming};
 
 use super::convert;
@@ -32,7 +44,7 @@ use tracing::Instrument;
 use crate::depth::adaptive::{Adaptive, FenceReport};
 use crate::depth::DepthMap;
 use crate::error::ServiceError;
-use crate::service::{decode_pair, Admit, Call, Output, Service, Transport, Work};
+use crate::service::{Admit, Call, Output, Service, StreamSlot, Transport, Work};
 
 pub type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::StreamResponse, Status>> + Send>>;
 
@@ -107,10 +119,19 @@ pub async fn start(
     service: Arc<Service>,
     mut inbound: Streaming<pb::StreamRequest>,
     limits: StreamLimits,
-    permit: OwnedSemaphorePermit,
+    slot: StreamSlot,
     stop: CancellationToken,
 ) -> Result<ResponseStream, Status> {
-    let first = inbound.message().await?;
+    let first = tokio::select! {
+        m = inbound.message() => m?,
+        _ = tokio::time::sleep(limits.config_timeout) => {
+            return Err(Status::deadline_exceeded(format!(
+                "no StreamConfig within {:?} (--stream-config-timeout-s); send it as the first message",
+                limits.config_timeout
+            )))
+        }
+        _ = stop.cancelled() => return Err(Status::unavailable("the server is shutting down")),
+    };
     let cfg = match first.and_then(|m| m.message) {
         Some(pb::stream_request::Message::Config(c)) => c,
         Some(pb::stream_request::Message::Frame(_)) => {
@@ -120,7 +141,7 @@ pub async fn start(
     };
     let plan = plan(&service, &cfg, limits)?;
     let (tx, rx) = mpsc::channel(plan.inflight);
-    tokio::spawn(run(service, inbound, plan, tx, permit, stop).in_current_span());
+    tokio::spawn(run(service, inbound, plan, tx, slot, stop).in_current_span());
     Ok(Box::pin(ReceiverStream::new(rx)))
 }
 
@@ -153,21 +174,27 @@ fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut R
     let call = Call {
         transport: Transport::Grpc,
         output: plan.output,
-        admit: Admit::Wait,
+        admit: Admit::StreamFrame,
     };
-    running.push_back(Box::pin(
+    // its own task: the frame finishes (and frees its slot) even while the stream waits to send
+    let task = AbortOnDropHandle::new(tokio::spawn(
         async move {
-            let outcome = process(&service, call, work, controller, frame)
+            process(&service, call, work, controller, frame)
                 .await
-                .map_err(|e| frame_error(&e));
-            Done {
-                sequence,
-                timestamp_ns,
-                outcome,
-            }
+                .map_err(|e| frame_error(&e))
         }
         .in_current_span(),
     ));
+    running.push_back(Box::pin(async move {
+        let outcome = task
+            .await
+            .unwrap_or_else(|e| Err(("internal".into(), format!("the frame's task failed: {e}"))));
+        Done {
+            sequence,
+            timestamp_ns,
+            outcome,
+        }
+    }));
 }
 
 /// One frame through the service's pipeline; adaptive frames also report what they saw at the fence
@@ -187,10 +214,11 @@ async fn process(
         Work::Depth(r) => r.plan.range().map_or(0, |r| r.step_px),
         Work::Adaptive { plan, .. } => plan.step_px,
     };
-    let max_pixels = service.max_pixels;
-    let input =
-        decode_pair(move || convert::pair(frame.left.as_ref(), frame.right.as_ref(), max_pixels));
-    let answer = service.call(call, Ok(work), input).await?;
+    let limit = service.size_limit;
+    let decode = move |f: pb::Frame| convert::pair(f.left.as_ref(), f.right.as_ref(), limit);
+    let answer = service
+        .call(call, Ok(work), std::future::ready(Ok(frame)), decode)
+        .await?;
     let mut r = convert::response(&answer, step);
     let (Some(p), Some(controller)) = (plan, controller) else {
         return Ok((r, None));
@@ -225,47 +253,71 @@ async fn process(
     Ok((r, Some(report)))
 }
 
+/// Frames a BLOCK stream reads ahead of the ones running, at most (by count and by bytes): enough
+/// that small frames never pile up in the HTTP/2 layer (which closes a connection holding too many
+/// unread small DATA frames), bounded so a stream's memory is.
+const READ_AHEAD_FRAMES: usize = 1024;
+const READ_AHEAD_BYTES: usize = 32 << 20;
+
+/// The status a stream ends with when a message could not be read.
+fn read_error(e: &Status, last_answered: Option<u64>) -> Status {
+    let code = match e.code() {
+        // tonic's "decoded message length too large"
+        tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => tonic::Code::ResourceExhausted,
+        tonic::Code::Internal | tonic::Code::InvalidArgument => tonic::Code::InvalidArgument,
+        other => other,
+    };
+    Status::new(
+        code,
+        format!(
+            "a stream message could not be read ({}); {}",
+            e.message(),
+            answered_so_far(last_answered)
+        ),
+    )
+}
+
+fn answered_so_far(last: Option<u64>) -> String {
+    match last {
+        Some(s) => format!("frames were answered up to sequence {s}; resend the ones after it"),
+        None => "no frame was answered; resend from the first".into(),
+    }
+}
+
 async fn run(
     service: Arc<Service>,
     mut inbound: Streaming<pb::StreamRequest>,
     mut plan: Plan,
     tx: mpsc::Sender<Result<pb::StreamResponse, Status>>,
-    _permit: OwnedSemaphorePermit,
+    mut slot: StreamSlot,
     stop: CancellationToken,
 ) {
-    service.metrics.stream_opened();
     let mut running: Running = FuturesOrdered::new();
     let mut pending: VecDeque<pb::Frame> = VecDeque::new();
+    let mut pending_bytes = 0usize;
     let mut input_open = true;
-    let mut answered = 0u64;
+    let mut shutting_down = false;
+    // the status the stream ends with after its last answer (None: OK)
+    let mut end: Option<Status> = None;
+    let mut last_answered: Option<u64> = None;
+    let mut client_gone = false;
     loop {
         while running.len() < plan.inflight {
             match pending.pop_front() {
-                Some(f) => launch(&service, &plan, f, &mut running),
+                Some(f) => {
+                    pending_bytes -= f.encoded_len();
+                    launch(&service, &plan, f, &mut running)
+                }
                 None => break,
             }
         }
-        let can_read =
-            input_open && !stop.is_cancelled() && (plan.latest || running.len() < plan.inflight);
-        if !input_open && running.is_empty() && pending.is_empty() {
+        let reading = input_open && !shutting_down;
+        if !reading && running.is_empty() && pending.is_empty() {
             break;
         }
-        if stop.is_cancelled() && running.is_empty() {
-            // shutting down: frames that never started are answered, not silently lost
-            for f in pending.drain(..) {
-                let r = pb::StreamResponse {
-                    sequence: f.sequence,
-                    timestamp_ns: f.timestamp_ns,
-                    result: Some(pb::stream_response::Result::Error(pb::FrameError {
-                        code: "unavailable".into(),
-                        message: "the server is shutting down; this frame was not run".into(),
-                    })),
-                    dropped: vec![],
-                };
-                let _ = tx.send(Ok(r)).await;
-            }
-            break;
-        }
+        let can_read = reading
+            && (plan.latest
+                || (pending.len() < READ_AHEAD_FRAMES && pending_bytes < READ_AHEAD_BYTES));
         tokio::select! {
             biased;
             done = running.next(), if !running.is_empty() => {
@@ -274,7 +326,7 @@ async fn run(
                     Ok((resp, report)) => {
                         if let (Frames::Adaptive(a), Some(r)) = (&mut plan.frames, report) {
                             if a.observe(&r) {
-                                service.metrics.adaptive_extended();
+                                slot.extended();
                             }
                         }
                         pb::stream_response::Result::Depth(resp)
@@ -287,62 +339,89 @@ async fn run(
                     vec![]
                 };
                 let r = pb::StreamResponse { sequence: done.sequence, timestamp_ns: done.timestamp_ns, result: Some(result), dropped };
-                answered += 1;
                 if tx.send(Ok(r)).await.is_err() {
-                    break; // the client went away: dropping `running` cancels its frames
+                    client_gone = true;
+                    break; // the client went away: dropping `running` aborts its frames
                 }
+                slot.answered();
+                last_answered = Some(done.sequence);
             }
             msg = inbound.message(), if can_read => {
                 match msg {
                     Ok(Some(pb::StreamRequest { message: Some(pb::stream_request::Message::Frame(f)) })) => {
-                        if running.len() < plan.inflight {
-                            launch(&service, &plan, f, &mut running);
-                        } else if plan.latest {
-                            if let Some(old) = pending.pop_front() {
-                                service.metrics.stream_dropped(1);
-                                let (sequence, timestamp_ns) = (old.sequence, old.timestamp_ns);
-                                running.push_back(Box::pin(async move {
-                                    Done {
-                                        sequence,
-                                        timestamp_ns,
-                                        outcome: Err(("dropped".into(), "dropped by the latest-frame policy: a newer frame arrived while it waited".into())),
-                                    }
-                                }));
+                        if plan.latest {
+                            if running.len() < plan.inflight {
+                                launch(&service, &plan, f, &mut running);
+                            } else {
+                                if let Some(old) = pending.pop_front() {
+                                    pending_bytes -= old.encoded_len();
+                                    slot.dropped();
+                                    let (sequence, timestamp_ns) = (old.sequence, old.timestamp_ns);
+                                    running.push_back(Box::pin(async move {
+                                        Done {
+                                            sequence,
+                                            timestamp_ns,
+                                            outcome: Err(("dropped".into(), "dropped by the latest-frame policy: a newer frame arrived while it waited".into())),
+                                        }
+                                    }));
+                                }
+                                pending_bytes += f.encoded_len();
+                                pending.push_back(f);
                             }
-                            pending.push_back(f);
                         } else {
+                            pending_bytes += f.encoded_len();
                             pending.push_back(f);
                         }
                     }
                     Ok(Some(pb::StreamRequest { message: Some(pb::stream_request::Message::Config(_)) })) => {
-                        let _ = tx.send(Err(invalid("a stream takes one config, as its first message"))).await;
-                        break;
+                        input_open = false;
+                        end = Some(invalid(format!("a stream takes one config, as its first message; {}", answered_so_far(last_answered))));
                     }
                     Ok(Some(pb::StreamRequest { message: None })) => {
-                        let _ = tx.send(Err(invalid("empty stream message"))).await;
-                        break;
+                        input_open = false;
+                        end = Some(invalid(format!("empty stream message; {}", answered_so_far(last_answered))));
                     }
                     Ok(None) => {
                         tracing::debug!("stream input ended");
-                        input_open = false
+                        input_open = false;
                     }
                     Err(e) => {
-                        tracing::debug!(error = %e, "stream input failed");
-                        break; // client cancelled or the connection broke
+                        input_open = false;
+                        if e.code() == tonic::Code::Cancelled {
+                            tracing::debug!(error = %e, "the client cancelled the stream");
+                        } else {
+                            tracing::info!(error = %e, "a stream message could not be read");
+                            end = Some(read_error(&e, last_answered));
+                        }
                     }
                 }
             }
-            _ = stop.cancelled(), if input_open => {
-                input_open = false;
+            _ = stop.cancelled(), if !shutting_down => {
+                shutting_down = true;
             }
             // the client cancelled (tonic dropped the response stream): stop at once, even while every
             // slot is busy and no frame is being read
             _ = tx.closed() => {
                 tracing::debug!("stream output closed by the client");
+                client_gone = true;
                 break;
             }
         }
     }
-    service.metrics.stream_closed(answered);
-    tracing::info!(answered, still_running = running.len(), "stream ended");
+    if shutting_down && input_open && end.is_none() {
+        // the client may have sent frames the server never read
+        end = Some(Status::unavailable(format!(
+            "the server is shutting down; {}",
+            answered_so_far(last_answered)
+        )));
+    }
+    if let (Some(status), false) = (end, client_gone) {
+        tracing::info!(code = ?status.code(), "stream ends: {}", status.message());
+        let _ = tx.send(Err(status)).await;
+    }
+    tracing::info!(
+        answered = slot.answered_frames(),
+        still_running = running.len(),
+        "stream ended"
+    );
 }

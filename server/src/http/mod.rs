@@ -16,11 +16,88 @@ use bytes::Bytes;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
-use crate::codec::decode::{decode_encoded, DecodeError, RgbImage};
+use crate::codec::decode::{decode_encoded, DecodeError, RgbImage, SizeLimit};
 use crate::error::ServiceError;
-use crate::service::{decode_pair, Admit, Answer, Call, Output, Service, Transport, Work};
+use crate::service::{Admit, Answer, Call, Output, Service, Transport, Work};
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use hyper_util::server::conn::auto;
+use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::service::TowerToHyperService;
+use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
 
-pub fn router(service: Arc<Service>) -> Router {
+/// The HTTP listener's options (`--max-connections`, `--header-timeout-s`, `--body-timeout-s`).
+#[derive(Debug, Clone, Copy)]
+pub struct HttpOptions {
+    pub max_connections: usize,
+    pub header_timeout: Duration,
+    pub body_timeout: Duration,
+}
+
+/// Request heads (request line and headers) larger than this get hyper's 431/414; a query up to it
+/// reaches the handler, which answers a too-long one with JSON.
+const MAX_HEAD_BYTES: usize = 256 << 10;
+/// The longest query string the API reads.
+const MAX_QUERY_BYTES: usize = 16 << 10;
+
+/// Serves `router` on `listener` until `stop` fires, then lets open connections finish what they
+/// are doing (the caller bounds that by the shutdown grace). At most `max_connections` are open at
+/// once (the listener waits for one to close before accepting more), request heads must arrive
+/// within `header_timeout`, and bodies within the body timeout (checked by the handler).
+pub async fn serve(
+    listener: TcpListener,
+    router: Router,
+    options: HttpOptions,
+    stop: CancellationToken,
+) -> anyhow::Result<()> {
+    let graceful = GracefulShutdown::new();
+    let slots = Arc::new(Semaphore::new(options.max_connections));
+    let mut builder = auto::Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(options.header_timeout)
+        .max_buf_size(MAX_HEAD_BYTES);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(Duration::from_secs(30))
+        .keep_alive_timeout(Duration::from_secs(20));
+    loop {
+        let slot = tokio::select! {
+            s = slots.clone().acquire_owned() => s?,
+            _ = stop.cancelled() => break,
+        };
+        let stream = tokio::select! {
+            r = listener.accept() => match r {
+                Ok((stream, _)) => stream,
+                Err(e) => {
+                    // out of file descriptors and the like: back off instead of spinning
+                    tracing::warn!(error = %e, "accepting an HTTP connection failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = stop.cancelled() => break,
+        };
+        let _ = stream.set_nodelay(true);
+        let service = TowerToHyperService::new(router.clone());
+        let conn = builder
+            .serve_connection_with_upgrades(TokioIo::new(stream), service)
+            .into_owned();
+        let conn = graceful.watch(conn);
+        tokio::spawn(async move {
+            let _ = conn.await;
+            drop(slot);
+        });
+    }
+    drop(listener);
+    graceful.shutdown().await;
+    Ok(())
+}
+
+pub fn router(service: Arc<Service>, options: HttpOptions) -> Router {
     let limit = service.max_body_bytes;
     Router::new()
         .route("/depth", post(depth))
@@ -45,6 +122,7 @@ pub fn router(service: Arc<Service>) -> Router {
                 .on_failure(()),
         )
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .layer(axum::Extension(options))
         .with_state(service)
 }
 
@@ -163,19 +241,27 @@ fn multipart_error(e: axum::extract::multipart::MultipartError, limit: usize) ->
 
 async fn depth(
     State(s): State<Arc<Service>>,
+    axum::Extension(options): axum::Extension<HttpOptions>,
+    uri: axum::http::Uri,
     query: Result<Query<Vec<(String, String)>>, QueryRejection>,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Response {
-    let work = query
-        .map_err(|e| ServiceError::Upload {
+    let query_len = uri.query().map_or(0, str::len);
+    let query = if query_len > MAX_QUERY_BYTES {
+        Err(ServiceError::QueryTooLong {
+            len: query_len,
+            limit: MAX_QUERY_BYTES,
+        })
+    } else {
+        query.map_err(|e| ServiceError::Upload {
             code: "bad_query",
             message: e.body_text(),
         })
-        .and_then(|Query(pairs)| {
-            let params =
-                DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
-            s.validate(&params).map(Work::Depth)
-        });
+    };
+    let work = query.and_then(|Query(pairs)| {
+        let params = DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
+        s.validate(&params).map(Work::Depth)
+    });
     let (mut mp, rejection) = match multipart {
         Ok(m) => (Some(m), None),
         Err(e) => (None, Some(e)),
@@ -185,12 +271,16 @@ async fn depth(
         output: Output::Encoded,
         admit: Admit::Refuse,
     };
-    let (limit, max_pixels) = (s.max_body_bytes, s.max_pixels);
-    let input = async {
-        let upload = read_upload(mp.as_mut(), rejection, limit).await?;
-        decode_pair(move || decode_upload(&upload, max_pixels)).await
+    let (limit, size, timeout) = (s.max_body_bytes, s.size_limit, options.body_timeout);
+    let read = async {
+        tokio::time::timeout(timeout, read_upload(mp.as_mut(), rejection, limit))
+            .await
+            .map_err(|_| ServiceError::BodyTimeout(timeout))?
     };
-    match s.call(call, work, input).await {
+    match s
+        .call(call, work, read, move |u: Upload| decode_upload(&u, size))
+        .await
+    {
         Ok(answer) => respond(&s, answer),
         Err(e) => {
             if let Some(mp) = mp.as_mut() {
@@ -201,9 +291,9 @@ async fn depth(
     }
 }
 
-fn decode_upload(upload: &Upload, max_pixels: u64) -> Result<(RgbImage, RgbImage), ServiceError> {
-    let left = decode_encoded(&upload.left, "left", max_pixels)?;
-    let right = decode_encoded(&upload.right, "right", max_pixels)?;
+fn decode_upload(upload: &Upload, size: SizeLimit) -> Result<(RgbImage, RgbImage), ServiceError> {
+    let left = decode_encoded(&upload.left, "left", size)?;
+    let right = decode_encoded(&upload.right, "right", size)?;
     if (left.width, left.height) != (right.width, right.height) {
         return Err(DecodeError::SizeMismatch {
             lw: left.width,
