@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -154,6 +154,15 @@ STAGE2 = --steps 4200 --stop-at 3200 $(DATA2)
 STAGE3 = --init-from runs/small-synth/best.pt --steps 1200 --stop-at 800 $(DATA3)
 STAGE3B = --resume --steps 1600 --stop-at 900 $(DATA3)
 STAGE4 = --resume --steps 1900 --low-contrast 0.3 $(DATA3)
+# Stage 5 (a longer, lower-rate run from the shipped weights with the stage-4 data), resumable across
+# sessions: model/checkpoints/bi3d-small-synth.pt holds its training state (weights, optimizer, step,
+# history), which this copies into runs/ the first time; stop it any time, it resumes from there.
+STAGE5 = $(DATA3) --steps 1600 --lr 2.5e-4 --warmup-steps 50 --low-contrast 0.3 --validate-every 150 --checkpoint-every 25
+train-stage5: model-env
+	mkdir -p runs/small-stage5
+	test -f runs/small-stage5/last.pt || cp model/checkpoints/bi3d-small-synth.pt runs/small-stage5/last.pt
+	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(ARGS)
+
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume $(STAGE2)
@@ -174,6 +183,12 @@ fmt:
 
 clippy:
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+## The fuzz targets (image decoding, query parsing, protobuf conversion, multipart uploads against the
+## binary) for FUZZ_SECS seconds each (default 150: 10 minutes in all); `make test` runs them 4 s each.
+FUZZ_SECS ?= 150
+fuzz: $(ORT_LIB)
+	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_FUZZ_SECS=$(FUZZ_SECS) $(CARGO) test --release -p bi3d-server --test fuzz -- --nocapture --test-threads 4
 
 ## Module layering (every server module uses only the ones below it), formatting, clippy.
 lint:

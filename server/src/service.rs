@@ -422,7 +422,8 @@ impl Service {
 
     /// A slot for one request: at once or refused (`Admit::Refuse`), or when one frees (`Admit::Wait`).
     async fn admit(&self, transport: Transport, admit: Admit) -> Result<Slot, ServiceError> {
-        if !self.is_ready() {
+        // a stream was admitted when it opened: its frames still run while the server drains
+        if admit == Admit::Refuse && !self.is_ready() {
             return Err(ServiceError::Unavailable(
                 "the model is warming up or the server is shutting down".into(),
             ));

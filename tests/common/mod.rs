@@ -55,6 +55,11 @@ pub struct Server {
 
 impl Server {
     pub fn start(extra: &[&str]) -> Server {
+        Server::start_env(extra, &[])
+    }
+
+    /// Like `start`, with extra environment variables for the server process.
+    pub fn start_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
         let log = std::env::temp_dir().join(format!(
             "bi3d-test-{}-{}.log",
             std::process::id(),
@@ -80,6 +85,7 @@ impl Server {
             "BI3D_LOG",
             std::env::var("BI3D_TEST_LOG").unwrap_or_else(|_| "info,ort=warn".into()),
         )
+        .envs(env.iter().copied())
         .stdout(Stdio::piped())
         .stderr(err);
         let mut child = cmd.spawn().expect("starting bi3d-server");
@@ -139,6 +145,15 @@ impl Server {
         let s = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap_or_default();
         s.lines()
             .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap_or(0)
+    }
+
+    /// The server's peak resident memory so far (VmHWM), kB.
+    pub fn peak_rss_kb(&self) -> u64 {
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap_or_default();
+        s.lines()
+            .find_map(|l| l.strip_prefix("VmHWM:"))
             .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
             .unwrap_or(0)
     }

@@ -367,10 +367,30 @@ mod tests {
         let g = ImageBuffer::<Luma<u8>, _>::from_fn(4000, 1, |x, _| Luma([x as u8]));
         assert!(decode_encoded(&png(g), "left", padded).is_ok());
         // a header claiming 2147483647x1 is refused as too large from the header alone
-        let mut huge = png(ImageBuffer::<Luma<u8>, _>::from_fn(1, 1, |_, _| Luma([0])));
-        huge[16..20].copy_from_slice(&2147483647u32.to_be_bytes());
+        let one = png(ImageBuffer::<Luma<u8>, _>::from_fn(1, 1, |_, _| Luma([0])));
+        let huge = png_claiming(2147483647, 1, one);
         let e = decode_encoded(&huge, "left", padded).unwrap_err();
         assert_eq!(e.code(), "image_too_large", "{e}");
+    }
+
+    /// A 1x1 PNG whose header claims `width` x `height` (IHDR patched, its CRC recomputed).
+    fn png_claiming(width: u32, height: u32, one_pixel: Vec<u8>) -> Vec<u8> {
+        let mut v = one_pixel;
+        v[16..20].copy_from_slice(&width.to_be_bytes());
+        v[20..24].copy_from_slice(&height.to_be_bytes());
+        let mut c: u32 = 0xffff_ffff;
+        for &b in &v[12..29] {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    (c >> 1) ^ 0xedb8_8320
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        v[29..33].copy_from_slice(&(!c).to_be_bytes());
+        v
     }
 
     #[test]

@@ -259,21 +259,17 @@ async fn process(
 const READ_AHEAD_FRAMES: usize = 1024;
 const READ_AHEAD_BYTES: usize = 32 << 20;
 
-/// The status a stream ends with when a message could not be read.
-fn read_error(e: &Status, last_answered: Option<u64>) -> Status {
+/// The code and reason a stream ends with when a message could not be read.
+fn read_error(e: &Status) -> (tonic::Code, String) {
     let code = match e.code() {
         // tonic's "decoded message length too large"
         tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => tonic::Code::ResourceExhausted,
         tonic::Code::Internal | tonic::Code::InvalidArgument => tonic::Code::InvalidArgument,
         other => other,
     };
-    Status::new(
+    (
         code,
-        format!(
-            "a stream message could not be read ({}); {}",
-            e.message(),
-            answered_so_far(last_answered)
-        ),
+        format!("a stream message could not be read ({})", e.message()),
     )
 }
 
@@ -297,8 +293,9 @@ async fn run(
     let mut pending_bytes = 0usize;
     let mut input_open = true;
     let mut shutting_down = false;
-    // the status the stream ends with after its last answer (None: OK)
-    let mut end: Option<Status> = None;
+    // the code and reason the stream ends with after its last answer (None: OK); the message adds
+    // the last answered sequence when the stream ends
+    let mut end: Option<(tonic::Code, String)> = None;
     let mut last_answered: Option<u64> = None;
     let mut client_gone = false;
     loop {
@@ -375,11 +372,11 @@ async fn run(
                     }
                     Ok(Some(pb::StreamRequest { message: Some(pb::stream_request::Message::Config(_)) })) => {
                         input_open = false;
-                        end = Some(invalid(format!("a stream takes one config, as its first message; {}", answered_so_far(last_answered))));
+                        end = Some((tonic::Code::InvalidArgument, "invalid stream config: a stream takes one config, as its first message".into()));
                     }
                     Ok(Some(pb::StreamRequest { message: None })) => {
                         input_open = false;
-                        end = Some(invalid(format!("empty stream message; {}", answered_so_far(last_answered))));
+                        end = Some((tonic::Code::InvalidArgument, "empty stream message".into()));
                     }
                     Ok(None) => {
                         tracing::debug!("stream input ended");
@@ -391,7 +388,7 @@ async fn run(
                             tracing::debug!(error = %e, "the client cancelled the stream");
                         } else {
                             tracing::info!(error = %e, "a stream message could not be read");
-                            end = Some(read_error(&e, last_answered));
+                            end = Some(read_error(&e));
                         }
                     }
                 }
@@ -410,12 +407,16 @@ async fn run(
     }
     if shutting_down && input_open && end.is_none() {
         // the client may have sent frames the server never read
-        end = Some(Status::unavailable(format!(
-            "the server is shutting down; {}",
-            answered_so_far(last_answered)
-        )));
+        end = Some((
+            tonic::Code::Unavailable,
+            "the server is shutting down".into(),
+        ));
     }
-    if let (Some(status), false) = (end, client_gone) {
+    if let (Some((code, reason)), false) = (end, client_gone) {
+        let status = Status::new(
+            code,
+            format!("{reason}; {}", answered_so_far(last_answered)),
+        );
         tracing::info!(code = ?status.code(), "stream ends: {}", status.message());
         let _ = tx.send(Err(status)).await;
     }

@@ -283,7 +283,8 @@ async fn depth(
     {
         Ok(answer) => respond(&s, answer),
         Err(e) => {
-            if let Some(mp) = mp.as_mut() {
+            // a body that timed out is not waited for again
+            if let (Some(mp), false) = (mp.as_mut(), matches!(e, ServiceError::BodyTimeout(_))) {
                 drain(mp).await;
             }
             e.into_response()

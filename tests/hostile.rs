@@ -1,0 +1,694 @@
+//! Hostile clients, on loopback against the real binary: thin and huge images, stalled uploads,
+//! streams that never send their config or stop reading, unreadable frames, SIGTERM mid-stream,
+//! thousands of small frames, telemetry, and the smaller abuses. Each is bounded in time.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use bi3d_api::proto as pb;
+use bi3d_server::grpc::DepthClient;
+use common::*;
+use futures::StreamExt;
+use reqwest::multipart::{Form, Part};
+use tokio_stream::wrappers::ReceiverStream;
+
+fn png_gray(w: u32, h: u32) -> Vec<u8> {
+    let img = image::GrayImage::from_fn(w, h, |x, y| image::Luma([((x * 7 + y * 13) % 251) as u8]));
+    let mut v = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Png)
+        .unwrap();
+    v
+}
+
+/// A 1x1 PNG whose header claims `width` x `height` (IHDR patched, its CRC recomputed).
+fn png_claiming(width: u32, height: u32, one_pixel: Vec<u8>) -> Vec<u8> {
+    let mut v = one_pixel;
+    v[16..20].copy_from_slice(&width.to_be_bytes());
+    v[20..24].copy_from_slice(&height.to_be_bytes());
+    let mut c: u32 = 0xffff_ffff;
+    for &b in &v[12..29] {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xedb8_8320
+            } else {
+                c >> 1
+            };
+        }
+    }
+    v[29..33].copy_from_slice(&(!c).to_be_bytes());
+    v
+}
+
+fn form(l: Vec<u8>, r: Vec<u8>) -> Form {
+    Form::new()
+        .part("left", Part::bytes(l).file_name("l.png"))
+        .part("right", Part::bytes(r).file_name("r.png"))
+}
+
+async fn post(server: &Server, query: &str, form: Form) -> (u16, serde_json::Value, Duration) {
+    let t = Instant::now();
+    let r = reqwest::Client::new()
+        .post(format!("{}/depth?{query}", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    let body = r.bytes().await.unwrap();
+    let json = serde_json::from_slice(&body).unwrap_or(serde_json::Value::Null);
+    (status, json, t.elapsed())
+}
+
+fn code(v: &serde_json::Value) -> &str {
+    v["error"]["code"].as_str().unwrap_or("")
+}
+
+fn image(bytes: Vec<u8>) -> Option<pb::Image> {
+    Some(pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes)),
+    })
+}
+
+fn frame(seq: u64, l: &[u8], r: &[u8]) -> pb::StreamRequest {
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Frame(pb::Frame {
+            sequence: seq,
+            timestamp_ns: seq as i64,
+            left: image(l.to_vec()),
+            right: image(r.to_vec()),
+        })),
+    }
+}
+
+fn config(inflight: u32) -> pb::StreamRequest {
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Binary as i32,
+                disparity: Some(9.0),
+                ..Default::default()
+            }),
+            max_inflight: inflight,
+            overflow: pb::OverflowPolicy::Block as i32,
+            adaptive: None,
+        })),
+    }
+}
+
+async fn client(server: &Server) -> DepthClient<tonic::transport::Channel> {
+    DepthClient::connect(server.grpc.clone())
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20)
+}
+
+fn host(server: &Server) -> String {
+    server.http.trim_start_matches("http://").to_string()
+}
+
+/// A unary binary estimate on a small pair; returns the gRPC code.
+async fn unary(server: &Server) -> tonic::Code {
+    let (l, r) = (png_gray(64, 48), png_gray(64, 48));
+    let mut c = client(server).await;
+    match c
+        .estimate(pb::EstimateRequest {
+            left: image(l),
+            right: image(r),
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Binary as i32,
+                disparity: Some(9.0),
+                ..Default::default()
+            }),
+        })
+        .await
+    {
+        Ok(_) => tonic::Code::Ok,
+        Err(s) => s.code(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn thin_and_huge_images_are_refused_before_any_allocation() {
+    let server = Server::start(&[]);
+    // settle after warm-up
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let idle = server.rss_kb();
+    let thin = png_gray(300_000, 1);
+    let (status, body, took) =
+        post(&server, "mode=binary&disparity=9", form(thin.clone(), thin)).await;
+    assert_eq!(status, 413, "{body}");
+    assert_eq!(code(&body), "image_too_large");
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("network input"), "{msg}");
+    println!("1x300000 PNG: 413 in {took:?}");
+    assert!(took < Duration::from_millis(500), "{took:?}");
+    // a header claiming 2147483647 x 1
+    let huge = png_claiming(2147483647, 1, png_gray(1, 1));
+    let (status, body, _) =
+        post(&server, "mode=binary&disparity=9", form(huge.clone(), huge)).await;
+    assert_eq!((status, code(&body)), (413, "image_too_large"), "{body}");
+    let after = server.rss_kb();
+    println!("RSS idle {idle} kB, after the thin and huge images {after} kB");
+    assert!(
+        (after as f64) < idle as f64 * 1.10,
+        "RSS grew from {idle} to {after} kB"
+    );
+    // raw gRPC arrays are held to the same limit
+    let mut c = client(&server).await;
+    let raw = Some(pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: 300_000,
+            height: 1,
+            format: pb::PixelFormat::Gray8 as i32,
+            row_stride: 0,
+            data: vec![0; 300_000],
+        })),
+    });
+    let e = c
+        .estimate(pb::EstimateRequest {
+            left: raw.clone(),
+            right: raw,
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Binary as i32,
+                disparity: Some(9.0),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert!(e.message().contains("image_too_large"), "{e:?}");
+    println!("peak RSS: {} kB", server.peak_rss_kb());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn stalled_uploads_and_non_reading_streams_lock_nobody_out() {
+    let server = Server::start(&[
+        "--max-inflight",
+        "4",
+        "--header-timeout-s",
+        "2",
+        "--body-timeout-s",
+        "3",
+    ]);
+    let addr = host(&server);
+    // 64 uploads that send their headers and part of the body, then stall
+    let mut stalled = Vec::new();
+    for _ in 0..64 {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        write!(
+            s,
+            "POST /depth?mode=binary&disparity=9 HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: 1000000\r\n\r\n--b\r\nContent-Disposition: form-data; name=\"left\"\r\n\r\nPNG-start"
+        )
+        .unwrap();
+        stalled.push(s);
+    }
+    // 3 streams that send frames and never read an answer
+    let (l, r) = (png_gray(64, 48), png_gray(64, 48));
+    let mut quiet = Vec::new();
+    for _ in 0..3 {
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        tx.send(config(32)).await.unwrap();
+        let (l, r) = (l.clone(), r.clone());
+        tokio::spawn(async move {
+            for i in 0..200 {
+                if tx.send(frame(i, &l, &r)).await.is_err() {
+                    break;
+                }
+            }
+            // keep the request side open
+            tokio::time::sleep(Duration::from_secs(30)).await;
+        });
+        let mut c = client(&server).await;
+        let resp = c.stream_estimate(ReceiverStream::new(rx)).await.unwrap();
+        quiet.push(resp); // never polled
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // a valid HTTP request and a unary call still get through
+    let t = Instant::now();
+    let (status, body, _) = post(
+        &server,
+        "mode=binary&disparity=9&format=json",
+        form(l.clone(), r.clone()),
+    )
+    .await;
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(unary(&server).await, tonic::Code::Ok);
+    println!(
+        "with 64 stalled uploads and 3 non-reading streams: HTTP 200 and gRPC OK in {:?}",
+        t.elapsed()
+    );
+    // the stalled bodies time out with a 408 and a JSON reason, and their connections close
+    let mut first = stalled.remove(0);
+    first
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let mut answer = String::new();
+    let _ = first.read_to_string(&mut answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer:?}");
+    assert!(answer.contains("body_timeout"), "{answer:?}");
+    // a connection that never finishes its headers is closed after the header timeout
+    let mut partial = TcpStream::connect(&addr).unwrap();
+    write!(partial, "POST /depth HTTP/1.1\r\nHost: x\r\n").unwrap();
+    partial
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let t = Instant::now();
+    let mut buf = Vec::new();
+    let _ = partial.read_to_end(&mut buf);
+    assert!(t.elapsed() < Duration::from_secs(6), "{:?}", t.elapsed());
+    let text = metrics(&server).await;
+    assert!(metric(&text, "bi3d_grpc_open_streams", &[]) >= 3.0);
+    println!("peak RSS: {} kB", server.peak_rss_kb());
+    drop(quiet);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stream_that_never_configures_times_out_and_is_counted() {
+    let server = Server::start(&["--stream-config-timeout-s", "1"]);
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::StreamRequest>(1);
+    let mut c = client(&server).await;
+    let t = Instant::now();
+    let call = tokio::spawn(async move { c.stream_estimate(ReceiverStream::new(rx)).await });
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    let text = metrics(&server).await;
+    assert_eq!(
+        metric(&text, "bi3d_grpc_open_streams", &[]),
+        1.0,
+        "counted before its config"
+    );
+    let e = call.await.unwrap().unwrap_err();
+    assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e:?}");
+    assert!(t.elapsed() < Duration::from_secs(4));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let text = metrics(&server).await;
+    assert_eq!(metric(&text, "bi3d_grpc_open_streams", &[]), 0.0);
+    drop(tx);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_unreadable_frame_ends_the_stream_with_its_status_not_ok() {
+    let server = Server::start(&["--grpc-max-message-bytes", "1000000"]);
+    let (l, r) = (png_gray(64, 48), png_gray(64, 48));
+    let big = vec![0u8; 1_200_000];
+    let msgs = vec![
+        config(1),
+        frame(0, &l, &r),
+        frame(1, &l, &r),
+        frame(2, &big, &r),
+        frame(3, &l, &r),
+    ];
+    let mut c = client(&server).await;
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs).chain(futures::stream::pending()))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut answered = Vec::new();
+    let end = loop {
+        match tokio::time::timeout(Duration::from_secs(30), out.next())
+            .await
+            .unwrap()
+        {
+            Some(Ok(a)) => answered.push(a.sequence),
+            Some(Err(s)) => break Some(s),
+            None => break None,
+        }
+    };
+    let end = end.expect("the stream must not end OK with frames 2 and 3 unanswered");
+    assert_eq!(answered, vec![0, 1]);
+    println!("peak RSS: {} kB", server.peak_rss_kb());
+    assert_eq!(end.code(), tonic::Code::ResourceExhausted, "{end:?}");
+    assert!(end.message().contains("up to sequence 1"), "{end:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sigterm_mid_stream_loses_no_frame_silently() {
+    let mut server = Server::start(&["--shutdown-grace-s", "20"]);
+    let (l, r) = (png_gray(320, 240), png_gray(320, 240));
+    let mut msgs = vec![config(2)];
+    msgs.extend((0..30).map(|i| frame(i, &l, &r)));
+    let mut c = client(&server).await;
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs).chain(futures::stream::pending()))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut answered = Vec::new();
+    let mut end = None;
+    loop {
+        match tokio::time::timeout(Duration::from_secs(60), out.next())
+            .await
+            .unwrap()
+        {
+            Some(Ok(a)) => {
+                assert!(
+                    matches!(a.result, Some(pb::stream_response::Result::Depth(_))),
+                    "frame {} was not answered with depth: {:?}",
+                    a.sequence,
+                    a.result
+                );
+                answered.push(a.sequence);
+                if answered.len() == 3 {
+                    server.terminate();
+                }
+            }
+            Some(Err(s)) => {
+                end = Some(s);
+                break;
+            }
+            None => break,
+        }
+    }
+    let n = answered.len() as u64;
+    assert_eq!(
+        answered,
+        (0..n).collect::<Vec<_>>(),
+        "in order, none skipped"
+    );
+    match end {
+        None => assert_eq!(n, 30, "ended OK, so every frame must be answered"),
+        Some(s) => {
+            assert_eq!(s.code(), tonic::Code::Unavailable, "{s:?}");
+            assert!(
+                s.message().contains(&format!("up to sequence {}", n - 1)),
+                "{s:?}"
+            );
+        }
+    }
+    println!("SIGTERM after 3 answers: {n} of 30 answered, then the stream said where to resume");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn thousands_of_small_frames_keep_the_connection() {
+    let server = Server::start(&[]);
+    let (l, r) = (png_gray(8, 8), png_gray(8, 8));
+    const N: u64 = 2000;
+    let mut msgs = vec![config(4)];
+    msgs.extend((0..N).map(|i| frame(i, &l, &r)));
+    let mut c = client(&server).await;
+    let t = Instant::now();
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut next = 0;
+    while let Some(a) = tokio::time::timeout(Duration::from_secs(120), out.next())
+        .await
+        .unwrap()
+    {
+        let a = a.unwrap_or_else(|s| panic!("stream failed after {next} answers: {s:?}"));
+        assert_eq!(a.sequence, next);
+        next += 1;
+    }
+    assert_eq!(next, N);
+    println!("peak RSS: {} kB", server.peak_rss_kb());
+    println!(
+        "{N} small frames sent at once: all answered in order in {:?}",
+        t.elapsed()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_telemetry_no_files_outside_no_lookups() {
+    let home = std::env::temp_dir().join(format!("bi3d-home-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&home);
+    std::fs::create_dir_all(&home).unwrap();
+    {
+        let server = Server::start_env(&[], &[("HOME", home.to_str().unwrap())]);
+        let (status, _, _) = post(
+            &server,
+            "mode=binary&disparity=9",
+            form(png_gray(64, 48), png_gray(64, 48)),
+        )
+        .await;
+        assert_eq!(status, 200);
+    }
+    let written: Vec<_> = walk(&home);
+    assert!(
+        written.is_empty(),
+        "the server wrote under HOME: {written:?}"
+    );
+    let _ = std::fs::remove_dir_all(&home);
+    // no DNS lookups at start-up (strace, where the machine has it)
+    if std::process::Command::new("strace")
+        .arg("-V")
+        .output()
+        .is_ok()
+    {
+        use std::io::BufRead;
+        let trace = std::env::temp_dir().join(format!("bi3d-strace-{}.txt", std::process::id()));
+        let mut child = std::process::Command::new("strace")
+            .args(["-f", "-e", "trace=connect", "-o"])
+            .arg(&trace)
+            .arg(env!("CARGO_BIN_EXE_bi3d-server"))
+            .args([
+                "--http-addr",
+                "127.0.0.1:0",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--warmup",
+                "288x384",
+                "--model",
+            ])
+            .arg(model_dir())
+            .env("ORT_DYLIB_PATH", ort_lib())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let mut http = String::new();
+        for line in std::io::BufReader::new(stdout).lines() {
+            let line = line.unwrap();
+            if let Some(rest) = line.strip_prefix("bi3d-server listening http=") {
+                http = format!("http://{}", rest.split_whitespace().next().unwrap());
+                break;
+            }
+        }
+        assert!(!http.is_empty(), "the traced server did not start");
+        let t = Instant::now();
+        while http_status(&format!("{http}/readyz")).ok() != Some(200) {
+            assert!(
+                t.elapsed() < Duration::from_secs(120),
+                "the traced server never got ready"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        // stop the traced server (strace's child), and strace ends with it
+        let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", child.id()))
+            .unwrap_or_default();
+        for pid in children.split_whitespace() {
+            let _ = std::process::Command::new("kill")
+                .args(["-TERM", pid])
+                .status();
+        }
+        let t0 = Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if t0.elapsed() > Duration::from_secs(40) {
+                for pid in children.split_whitespace() {
+                    let _ = std::process::Command::new("kill")
+                        .args(["-KILL", pid])
+                        .status();
+                }
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("the traced server did not stop");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let t = std::fs::read_to_string(&trace).unwrap_or_default();
+        let lookups: Vec<&str> = t
+            .lines()
+            .filter(|l| l.contains("htons(53)") || l.contains("nscd"))
+            .collect();
+        assert!(lookups.is_empty(), "lookups at start-up: {lookups:?}");
+        assert!(t.contains("exited with"), "strace recorded nothing:\n{t}");
+        let _ = std::fs::remove_file(&trace);
+    } else {
+        println!("strace is not installed: the lookup check did not run");
+    }
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            out.push(e.path());
+            out.extend(walk(&e.path()));
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_smaller_abuses() {
+    let server = Server::start(&["--max-inflight", "1"]);
+    let (l, r) = (png_gray(64, 48), png_gray(64, 48));
+    // a 40 KB query: a JSON 414 (past 64 KB, the URI limit of the http crate, hyper answers 414 itself)
+    let long = format!("mode=binary&disparity=9&x={}", "a".repeat(40_000));
+    let (status, body, _) = post(&server, &long, form(l.clone(), r.clone())).await;
+    assert_eq!((status, code(&body)), (414, "query_too_long"), "{body}");
+    // a 60 KB parameter value and 1e308: short messages
+    let (status, body, _) = post(
+        &server,
+        &format!("mode=binary&disparity=9&{}=1", "k".repeat(10_000)),
+        form(l.clone(), r.clone()),
+    )
+    .await;
+    assert_eq!(status, 400);
+    assert!(
+        body["error"]["message"].as_str().unwrap().len() < 300,
+        "{body}"
+    );
+    let (status, body, _) = post(
+        &server,
+        "mode=binary&disparity=1e308",
+        form(l.clone(), r.clone()),
+    )
+    .await;
+    assert_eq!(status, 400);
+    let m = body["error"]["message"].as_str().unwrap();
+    assert!(m.len() < 200 && m.contains("1e308"), "{m}");
+    // an undocumented alias is gone
+    let resp = reqwest::Client::new()
+        .post(format!("{}/v1/depth?mode=binary&disparity=9", server.http))
+        .multipart(form(l.clone(), r.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 404);
+    // gRPC: a body that is not protobuf, and an unknown output enum, are the client's errors
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut raw = tonic::client::Grpc::new(channel);
+    raw.ready().await.unwrap();
+    let e = raw
+        .unary(
+            tonic::Request::new(vec![0xffu8, 0xff, 0xff, 0xff, 0x0f]),
+            "/bi3d.v1.Depth/Estimate".parse().unwrap(),
+            RawCodec,
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    let mut c = client(&server).await;
+    let e = c
+        .estimate(pb::EstimateRequest {
+            left: image(l.clone()),
+            right: image(r.clone()),
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Binary as i32,
+                disparity: Some(9.0),
+                output: 77,
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("output"), "{e:?}");
+    // with one slot: a refused request counts under its mode; a client that leaves counts as cancelled
+    let big = png_gray(960, 540);
+    let slow = {
+        let s = server.http.clone();
+        let (bl, br) = (big.clone(), big.clone());
+        tokio::spawn(async move {
+            reqwest::Client::new()
+                .post(format!("{s}/depth?mode=full"))
+                .multipart(form(bl, br))
+                .timeout(Duration::from_millis(1500))
+                .send()
+                .await
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let (status, _, _) = post(
+        &server,
+        "mode=quantized&levels=4",
+        form(l.clone(), r.clone()),
+    )
+    .await;
+    assert_eq!(status, 429);
+    let _ = slow.await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let text = metrics(&server).await;
+    assert_eq!(
+        metric(
+            &text,
+            "bi3d_request_failures_total",
+            &[("mode", "quantized"), ("reason", "overloaded")]
+        ),
+        1.0
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "bi3d_request_failures_total",
+            &[("mode", "full"), ("reason", "cancelled")]
+        ),
+        1.0,
+        "the client that timed out is a failure"
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "bi3d_request_failures_total",
+            &[("mode", "unknown"), ("reason", "overloaded")]
+        ),
+        0.0
+    );
+}
+
+/// Sends and receives raw bytes as a gRPC message.
+#[derive(Clone, Copy)]
+struct RawCodec;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawCodec;
+    type Decoder = RawCodec;
+    fn encoder(&mut self) -> Self::Encoder {
+        RawCodec
+    }
+    fn decoder(&mut self) -> Self::Decoder {
+        RawCodec
+    }
+}
+
+impl tonic::codec::Encoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        use bytes::BufMut;
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(
+        &mut self,
+        src: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<Vec<u8>>, tonic::Status> {
+        use bytes::Buf;
+        let mut v = vec![0; src.remaining()];
+        src.copy_to_slice(&mut v);
+        Ok(Some(v))
+    }
+}
