@@ -12,6 +12,14 @@ use crate::engine::runtime::SessionConfig;
 pub use crate::engine::runtime::{ExecutionProvider, InferencePrecision};
 use crate::engine::BatchConfig;
 
+/// The HTTP listener's options (`--max-connections`, `--header-timeout-s`, `--body-timeout-s`).
+#[derive(Debug, Clone, Copy)]
+pub struct HttpOptions {
+    pub max_connections: usize,
+    pub header_timeout: Duration,
+    pub body_timeout: Duration,
+}
+
 /// Sizes and counts that must be at least 1: zero is refused on the command line, never clamped.
 fn positive() -> clap::builder::RangedU64ValueParser<usize> {
     clap::builder::RangedU64ValueParser::new().range(1..)
@@ -262,8 +270,8 @@ impl Config {
     }
 
     /// The HTTP listener's options.
-    pub fn http_options(&self) -> crate::http::HttpOptions {
-        crate::http::HttpOptions {
+    pub fn http_options(&self) -> HttpOptions {
+        HttpOptions {
             max_connections: self.max_connections,
             header_timeout: Duration::from_secs(self.header_timeout_s),
             body_timeout: Duration::from_secs(self.body_timeout_s),

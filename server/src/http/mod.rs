@@ -17,6 +17,7 @@ use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetReques
 use tower_http::trace::TraceLayer;
 
 use crate::codec::decode::{decode_encoded, DecodeError, RgbImage, SizeLimit};
+use crate::config::HttpOptions;
 use crate::error::ServiceError;
 use crate::service::{Admit, Answer, Call, Output, Service, Transport, Work};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
@@ -26,14 +27,6 @@ use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
-
-/// The HTTP listener's options (`--max-connections`, `--header-timeout-s`, `--body-timeout-s`).
-#[derive(Debug, Clone, Copy)]
-pub struct HttpOptions {
-    pub max_connections: usize,
-    pub header_timeout: Duration,
-    pub body_timeout: Duration,
-}
 
 /// Request heads (request line and headers) larger than this get hyper's 431/414; a query up to it
 /// reaches the handler, which answers a too-long one with JSON.
