@@ -819,7 +819,7 @@ async fn adaptive_depth_extends_its_range_when_an_object_crosses_the_fence_and_s
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn shutdown_finishes_running_frames_and_ends_streams_cleanly() {
+async fn shutdown_answers_the_received_frames_then_says_where_to_resume() {
     let mut server = Server::start(&["--shutdown-grace-s", "20"]);
     let mut c = client(&server).await;
     let (l, r) = png(TSUKUBA);
@@ -848,29 +848,29 @@ async fn shutdown_finishes_running_frames_and_ends_streams_cleanly() {
         Some(pb::stream_response::Result::Depth(_))
     ));
     server.terminate();
-    // the frames already running are answered, then the stream ends with OK, not an error
+    // every frame the server received is answered with depth; the client had not finished sending,
+    // so the stream then ends UNAVAILABLE with the last answered sequence, never OK
     let mut seqs = vec![first.sequence];
-    loop {
+    let end = loop {
         match out.message().await {
             Ok(Some(m)) => {
-                match m.result {
-                    Some(pb::stream_response::Result::Depth(_)) => {}
-                    Some(pb::stream_response::Result::Error(e)) => {
-                        assert_eq!(e.code, "unavailable", "{}", e.message)
-                    }
-                    None => panic!("empty answer"),
-                }
+                assert!(
+                    matches!(m.result, Some(pb::stream_response::Result::Depth(_))),
+                    "frame {} not answered with depth: {:?}",
+                    m.sequence,
+                    m.result
+                );
                 seqs.push(m.sequence);
             }
-            Ok(None) => break,
-            Err(s) => panic!("the stream ended with an error on shutdown: {s:?}"),
+            Ok(None) => {
+                panic!("the stream ended OK on shutdown while the client was still sending")
+            }
+            Err(s) => break s,
         }
-    }
-    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "{seqs:?}");
-    assert!(
-        seqs.len() >= 2,
-        "the frame running at SIGTERM was not answered: {seqs:?}"
-    );
+    };
+    assert_eq!(seqs, vec![0, 1, 2]);
+    assert_eq!(end.code(), tonic::Code::Unavailable, "{end:?}");
+    assert!(end.message().contains("up to sequence 2"), "{end:?}");
     drop(tx);
     let exit = server.child.wait().unwrap();
     assert!(exit.success(), "{exit:?}");

@@ -692,3 +692,45 @@ impl tonic::codec::Decoder for RawCodec {
         Ok(Some(v))
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn each_listener_holds_at_most_max_connections() {
+    let server = Server::start(&["--max-connections", "2", "--header-timeout-s", "30"]);
+    for (name, url) in [("http", server.http.clone()), ("grpc", server.grpc.clone())] {
+        let addr = url.trim_start_matches("http://").to_string();
+        let held: Vec<TcpStream> = (0..2).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let probe = || async {
+            if name == "http" {
+                reqwest::Client::new()
+                    .get(format!("{url}/healthz"))
+                    .timeout(Duration::from_millis(1500))
+                    .send()
+                    .await
+                    .is_ok()
+            } else {
+                let endpoint = tonic::transport::Endpoint::from_shared(url.clone())
+                    .unwrap()
+                    .connect_timeout(Duration::from_millis(1500))
+                    .timeout(Duration::from_millis(1500));
+                match endpoint.connect().await {
+                    Ok(ch) => tonic_health::pb::health_client::HealthClient::new(ch)
+                        .check(tonic_health::pb::HealthCheckRequest::default())
+                        .await
+                        .is_ok(),
+                    Err(_) => false,
+                }
+            }
+        };
+        assert!(
+            !probe().await,
+            "{name}: a third connection was served while two were held"
+        );
+        drop(held);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            probe().await,
+            "{name}: not served after the held connections closed"
+        );
+    }
+}

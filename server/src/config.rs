@@ -111,7 +111,8 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_PIXELS", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 4096 * 2160)]
     pub max_pixels: u64,
 
-    /// Open HTTP connections at most; the listener stops accepting while this many are open.
+    /// Open connections at most, per listener (HTTP and gRPC); a listener stops accepting while this
+    /// many are open.
     #[arg(long, env = "BI3D_MAX_CONNECTIONS", value_parser = positive(), default_value_t = 512)]
     pub max_connections: usize,
 

@@ -257,7 +257,7 @@ async fn process(
 /// that small frames never pile up in the HTTP/2 layer (which closes a connection holding too many
 /// unread small DATA frames), bounded so a stream's memory is.
 const READ_AHEAD_FRAMES: usize = 1024;
-const READ_AHEAD_BYTES: usize = 32 << 20;
+const READ_AHEAD_BYTES: usize = 4 << 20;
 
 /// The code and reason a stream ends with when a message could not be read.
 fn read_error(e: &Status) -> (tonic::Code, String) {
