@@ -124,6 +124,19 @@ impl SizeLimit {
     }
 }
 
+/// The two views of a rectified pair, which must have the same size.
+pub fn same_size(left: RgbImage, right: RgbImage) -> Result<(RgbImage, RgbImage), DecodeError> {
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(DecodeError::SizeMismatch {
+            lw: left.width,
+            lh: left.height,
+            rw: right.width,
+            rh: right.height,
+        });
+    }
+    Ok((left, right))
+}
+
 /// Raw pixel layouts a gRPC client may send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RawFormat {

@@ -5,7 +5,7 @@ use bi3d_api::response::StageTimings;
 use bi3d_api::{DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{
-    decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage, SizeLimit,
+    decode_encoded, decode_raw, same_size, DecodeError, RawFormat, RgbImage, SizeLimit,
 };
 use crate::depth::DepthMap;
 use crate::error::ServiceError;
@@ -123,16 +123,7 @@ pub fn pair(
 ) -> Result<(RgbImage, RgbImage), ServiceError> {
     let l = image(left, "left", limit)?;
     let r = image(right, "right", limit)?;
-    if (l.width, l.height) != (r.width, r.height) {
-        return Err(DecodeError::SizeMismatch {
-            lw: l.width,
-            lh: l.height,
-            rw: r.width,
-            rh: r.height,
-        }
-        .into());
-    }
-    Ok((l, r))
+    Ok(same_size(l, r)?)
 }
 
 fn f32_array(h: usize, w: usize, v: &[f32]) -> pb::Array {

@@ -16,7 +16,7 @@ use bytes::Bytes;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
-use crate::codec::decode::{decode_encoded, DecodeError, RgbImage, SizeLimit};
+use crate::codec::decode::{decode_encoded, same_size, RgbImage, SizeLimit};
 use crate::config::HttpOptions;
 use crate::error::ServiceError;
 use crate::service::{Admit, Answer, Call, Output, Service, Transport, Work};
@@ -288,16 +288,7 @@ async fn depth(
 fn decode_upload(upload: &Upload, size: SizeLimit) -> Result<(RgbImage, RgbImage), ServiceError> {
     let left = decode_encoded(&upload.left, "left", size)?;
     let right = decode_encoded(&upload.right, "right", size)?;
-    if (left.width, left.height) != (right.width, right.height) {
-        return Err(DecodeError::SizeMismatch {
-            lw: left.width,
-            lh: left.height,
-            rw: right.width,
-            rh: right.height,
-        }
-        .into());
-    }
-    Ok((left, right))
+    Ok(same_size(left, right)?)
 }
 
 /// Reads and discards what is left of a rejected upload (at most the body limit, for at most a few
