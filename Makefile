@@ -169,8 +169,9 @@ train-default: model-env
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3)
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3B)
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE4)
-	$(PY) -m bi3d_model export --weights runs/small-wide/best.pt --out $(MODEL) --name bi3d-small-synth \
-	  --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default, 4 stages, ~4.5 CPU hours); binary head is the product, see the README model card for metrics and limits"
+	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 500
+	$(PY) -m bi3d_model export --weights runs/small-stage5/best.pt --out $(MODEL) --name bi3d-small-synth \
+	  --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~5.8 CPU hours); binary head is the product, see the README model card for metrics and limits"
 	$(MAKE) eval-default
 
 eval-default: model-env

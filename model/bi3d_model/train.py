@@ -460,7 +460,7 @@ def load_joint(path: str | os.PathLike) -> tuple[Bi3DJoint, dict[str, Any]]:
 def checkpoint_from_bundle(bundle_dir: str | os.PathLike, path: str | os.PathLike) -> dict[str, Any]:
     """A training checkpoint holding a bundle's weights exactly (`export.joint_from_bundle`), with no
     optimizer state: what `train --init-from` starts a new stage from when the run that made the bundle
-    is not at hand (model/checkpoints/ keeps the shipped model's)."""
+    is not at hand (model/checkpoints/ keeps the latest stage's training state)."""
     from .export import joint_from_bundle
     from .manifest import read_manifest
 
