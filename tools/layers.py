@@ -25,7 +25,7 @@ LAYERS: list[list[str]] = [
     ["depth"],  # mode pipelines: input preparation, plane plans, heads
     ["engine"],  # bundle, ONNX Runtime sessions, the batched stages
     ["batch"],  # dynamic batching policy and stage workers
-    ["codec"],  # bytes <-> pixels (image decoding, PNG / npy encoding)
+    ["codec", "net"],  # bytes <-> pixels; accepting connections under a limit
     ["metrics"],  # Prometheus registry: a leaf
 ]
 

@@ -18,6 +18,7 @@ pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
+pub mod net;
 pub mod render;
 pub mod service;
 pub mod telemetry;

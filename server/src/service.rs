@@ -61,6 +61,14 @@ impl Work {
             Work::Adaptive { .. } => "adaptive",
         }
     }
+
+    /// The plane spacing of a continuous range, px (0 for binary and quantized).
+    pub fn step_px(&self) -> u32 {
+        match self {
+            Work::Depth(r) => r.plan.range().map_or(0, |r| r.step_px),
+            Work::Adaptive { plan, .. } => plan.step_px,
+        }
+    }
 }
 
 /// How the answer leaves the service.
@@ -91,10 +99,10 @@ pub struct Call {
 }
 
 /// A decoded pair and what decoding it cost.
-pub struct Pair {
-    pub left: RgbImage,
-    pub right: RgbImage,
-    pub decode: Duration,
+struct Pair {
+    left: RgbImage,
+    right: RgbImage,
+    decode: Duration,
 }
 
 /// Decodes a pair on the blocking pool (image decoding is CPU work) and times it.

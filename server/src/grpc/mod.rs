@@ -75,14 +75,7 @@ impl Depth for DepthService {
         };
         let limit = service.size_limit;
         let images = (req.left, req.right);
-        let work_step = work
-            .as_ref()
-            .ok()
-            .and_then(|w| match w {
-                Work::Depth(r) => r.plan.range().map(|r| r.step_px),
-                Work::Adaptive { .. } => None,
-            })
-            .unwrap_or(0);
+        let work_step = work.as_ref().map_or(0, Work::step_px);
         let decode = move |(l, r): (Option<pb::Image>, Option<pb::Image>)| {
             convert::pair(l.as_ref(), r.as_ref(), limit)
         };
@@ -241,24 +234,12 @@ fn limited_incoming(
 ) -> impl futures::Stream<Item = std::io::Result<LimitedConn>> {
     let slots = Arc::new(tokio::sync::Semaphore::new(max));
     futures::stream::unfold((listener, slots), |(listener, slots)| async move {
-        let permit = slots.clone().acquire_owned().await.ok()?;
-        loop {
-            match listener.accept().await {
-                Ok((stream, _)) => {
-                    let _ = stream.set_nodelay(true);
-                    let conn = LimitedConn {
-                        stream,
-                        _permit: permit,
-                    };
-                    return Some((Ok(conn), (listener, slots)));
-                }
-                Err(e) => {
-                    // out of file descriptors and the like: back off instead of spinning
-                    tracing::warn!(error = %e, "accepting a gRPC connection failed");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                }
-            }
-        }
+        let (stream, permit) = crate::net::accept(&listener, &slots, "gRPC").await?;
+        let conn = LimitedConn {
+            stream,
+            _permit: permit,
+        };
+        Some((Ok(conn), (listener, slots)))
     })
 }
 

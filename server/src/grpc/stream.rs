@@ -210,10 +210,7 @@ async fn process(
         Work::Adaptive { plan, .. } => Some(*plan),
         Work::Depth(_) => None,
     };
-    let step = match &work {
-        Work::Depth(r) => r.plan.range().map_or(0, |r| r.step_px),
-        Work::Adaptive { plan, .. } => plan.step_px,
-    };
+    let step = work.step_px();
     let limit = service.size_limit;
     let decode = move |f: pb::Frame| convert::pair(f.left.as_ref(), f.right.as_ref(), limit);
     let answer = service

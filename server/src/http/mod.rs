@@ -58,23 +58,13 @@ pub async fn serve(
         .keep_alive_interval(Duration::from_secs(30))
         .keep_alive_timeout(Duration::from_secs(20));
     loop {
-        let slot = tokio::select! {
-            s = slots.clone().acquire_owned() => s?,
-            _ = stop.cancelled() => break,
-        };
-        let stream = tokio::select! {
-            r = listener.accept() => match r {
-                Ok((stream, _)) => stream,
-                Err(e) => {
-                    // out of file descriptors and the like: back off instead of spinning
-                    tracing::warn!(error = %e, "accepting an HTTP connection failed");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                    continue;
-                }
+        let (stream, slot) = tokio::select! {
+            c = crate::net::accept(&listener, &slots, "HTTP") => match c {
+                Some(c) => c,
+                None => break,
             },
             _ = stop.cancelled() => break,
         };
-        let _ = stream.set_nodelay(true);
         let service = TowerToHyperService::new(router.clone());
         let conn = builder
             .serve_connection_with_upgrades(TokioIo::new(stream), service)
