@@ -73,6 +73,7 @@ fn config(p: pb::DepthParams, inflight: u32, overflow: pb::OverflowPolicy) -> pb
             max_inflight: inflight,
             overflow: overflow as i32,
             adaptive: None,
+            ..Default::default()
         })),
     }
 }
@@ -754,6 +755,7 @@ async fn adaptive_depth_extends_its_range_when_an_object_crosses_the_fence_and_s
             max_inflight: 1,
             overflow: pb::OverflowPolicy::Block as i32,
             adaptive: Some(adaptive),
+            ..Default::default()
         })),
     }];
     for (i, obj) in path.iter().enumerate() {

@@ -95,6 +95,7 @@ fn config(inflight: u32) -> pb::StreamRequest {
             max_inflight: inflight,
             overflow: pb::OverflowPolicy::Block as i32,
             adaptive: None,
+            ..Default::default()
         })),
     }
 }

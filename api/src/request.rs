@@ -243,6 +243,9 @@ pub struct DepthRequest {
     pub encoding: Encoding,
     pub calibration: Option<Calibration>,
     pub timeout_ms: Option<u64>,
+    /// The latency budget: the plane plan is a ceiling, and the server answers with the finest of
+    /// its coarser plans ([`PlanePlan::ladder`]) predicted to finish in time.
+    pub budget_ms: Option<f64>,
 }
 
 impl DepthRequest {
@@ -314,6 +317,8 @@ pub struct DepthParams {
     pub timeout_ms: Option<u64>,
     /// quantized, selective, full: `monotone` (default) or `paper`
     pub cdf: Option<String>,
+    /// Latency budget in milliseconds, from the moment the images have arrived to the answer.
+    pub budget_ms: Option<f64>,
 }
 
 /// Every query parameter [`DepthParams::from_pairs`] accepts.
@@ -333,6 +338,7 @@ pub const PARAMETERS: &[&str] = &[
     "baseline_m",
     "timeout_ms",
     "cdf",
+    "budget_ms",
 ];
 
 fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
@@ -409,6 +415,14 @@ impl DepthParams {
                 "max_depth_m" => p.max_depth_m = Some(parse_f64(name, v)?),
                 "focal_px" => p.focal_px = Some(parse_f64(name, v)?),
                 "cdf" => p.cdf = Some(v.to_string()),
+                "budget_ms" => {
+                    p.budget_ms =
+                        Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
+                            name: name.into(),
+                            expected: "a number of milliseconds",
+                            value: v.to_string(),
+                        })?)
+                }
                 "baseline_m" => p.baseline_m = Some(parse_f64(name, v)?),
                 "timeout_ms" => {
                     p.timeout_ms =
@@ -602,6 +616,10 @@ impl DepthParams {
                 value: "0".into(),
             });
         }
+        let budget_ms = self
+            .budget_ms
+            .map(|b| crate::budget::check_budget("budget_ms", b))
+            .transpose()?;
         let cdf = match &self.cdf {
             None => Cdf::default(),
             Some(c) => Cdf::parse(c)?,
@@ -620,6 +638,7 @@ impl DepthParams {
             encoding,
             calibration: cal,
             timeout_ms: self.timeout_ms,
+            budget_ms,
         })
     }
 }
@@ -707,6 +726,9 @@ mod tests {
             })
         );
         assert_eq!(r.timeout_ms, Some(500));
+        assert_eq!(r.budget_ms, None);
+        let r = parse("mode=quantized&levels=8&budget_ms=99.5").unwrap();
+        assert_eq!(r.budget_ms, Some(99.5));
     }
 
     #[test]
@@ -794,6 +816,12 @@ mod tests {
             ("mode=selective&min=40", "missing_parameter"),
             ("mode=full&min=3", "bad_parameter"),
             ("mode=full&timeout_ms=0", "bad_parameter"),
+            ("mode=full&budget_ms=0", "bad_parameter"),
+            ("mode=full&budget_ms=-20", "bad_parameter"),
+            ("mode=full&budget_ms=NaN", "bad_parameter"),
+            ("mode=full&budget_ms=inf", "bad_parameter"),
+            ("mode=full&budget_ms=1e9", "bad_parameter"),
+            ("mode=full&budget_ms=soon", "bad_parameter"),
         ];
         for (q, code) in cases {
             let e = parse(q).expect_err(q);

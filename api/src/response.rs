@@ -61,7 +61,44 @@ pub struct DepthSummary {
     /// quantized, selective, full: how the plane confidences were read, "monotone" or "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cdf: Option<String>,
+    /// Requests with `budget_ms`: what the budget granted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub budget: Option<BudgetReport>,
     pub timings: StageTimings,
+}
+
+/// What a latency budget did to a request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BudgetReport {
+    pub budget_ms: f64,
+    /// The predicted completion of the plan chosen, from the images' arrival.
+    pub predicted_ms: f64,
+    /// Of the prediction: the work of other requests predicted to run before this one.
+    pub queued_ms: f64,
+    /// The completion measured, from the images' arrival to the encoded answer.
+    pub actual_ms: f64,
+    /// Planes the request asked for, and the planes run.
+    pub planes_asked: u32,
+    pub planes_used: u32,
+    /// selective / full: the plane spacing used, px.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub step_px: Option<u32>,
+}
+
+/// The cost model of one padded input size and head, as the server has learned it: the predicted
+/// work of `n` planes is `fixed_ms + n * per_plane_ms` (a least-squares line through the plane counts
+/// seen), excluding waits for other requests.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CostEntry {
+    /// The padded network input, `[height, width]`.
+    pub padded: [u32; 2],
+    /// "binary" (binary, quantized) or "continuous" (selective, full, adaptive).
+    pub head: String,
+    pub fixed_ms: f64,
+    pub per_plane_ms: f64,
+    /// The plane counts measured at this size, with the smoothed time of each, ms.
+    pub measured: Vec<[f64; 2]>,
+    pub samples: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -105,6 +142,12 @@ pub struct ModelSummary {
     pub provenance: serde_json::Value,
     pub metrics: serde_json::Value,
     pub limits: Limits,
+    /// The latency budget's cost model, per padded size and head (learned while serving).
+    #[serde(default)]
+    pub cost_model: Vec<CostEntry>,
+    /// How much longer than its own work a request waits per ms of work queued ahead of it.
+    #[serde(default)]
+    pub queue_factor: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

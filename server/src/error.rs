@@ -28,6 +28,12 @@ pub enum ServiceError {
     Overloaded(String),
     #[error("the request did not finish within its deadline of {0:?}")]
     Timeout(Duration),
+    /// Not even the cheapest plan of a budgeted request is predicted to finish in time.
+    #[error("{message}")]
+    BudgetTooSmall {
+        message: String,
+        predicted_min_ms: f64,
+    },
     #[error("the request was cancelled")]
     Cancelled,
     #[error("the server is not ready: {0}")]
@@ -60,6 +66,7 @@ impl ServiceError {
             ServiceError::QueryTooLong { .. } => "query_too_long",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "deadline_exceeded",
+            ServiceError::BudgetTooSmall { .. } => "budget_too_small",
             ServiceError::Cancelled => "cancelled",
             ServiceError::Unavailable(_) => "unavailable",
             ServiceError::Internal(_) => "internal",
@@ -77,6 +84,7 @@ impl ServiceError {
             ServiceError::BodyTimeout(_) | ServiceError::QueryTooLong { .. } => "bad_request",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "timeout",
+            ServiceError::BudgetTooSmall { .. } => "budget_too_small",
             ServiceError::Cancelled => "cancelled",
             ServiceError::Unavailable(_) => "unavailable",
             ServiceError::Internal(_) => "internal",
@@ -94,6 +102,7 @@ impl ServiceError {
             ServiceError::QueryTooLong { .. } => S::URI_TOO_LONG,
             ServiceError::Overloaded(_) => S::TOO_MANY_REQUESTS,
             ServiceError::Timeout(_) => S::GATEWAY_TIMEOUT,
+            ServiceError::BudgetTooSmall { .. } => S::UNPROCESSABLE_ENTITY,
             // 499 is nginx's "client closed request"; nobody reads it, but logs and metrics do.
             ServiceError::Cancelled => S::from_u16(499).unwrap_or(S::BAD_REQUEST),
             ServiceError::Unavailable(_) => S::SERVICE_UNAVAILABLE,
@@ -112,6 +121,7 @@ impl ServiceError {
             ServiceError::QueryTooLong { .. } => C::InvalidArgument,
             ServiceError::Overloaded(_) => C::ResourceExhausted,
             ServiceError::Timeout(_) => C::DeadlineExceeded,
+            ServiceError::BudgetTooSmall { .. } => C::FailedPrecondition,
             ServiceError::Cancelled => C::Cancelled,
             ServiceError::Unavailable(_) => C::Unavailable,
             ServiceError::Internal(_) => C::Internal,
@@ -140,8 +150,14 @@ impl ServiceError {
 
 impl axum::response::IntoResponse for ServiceError {
     fn into_response(self) -> axum::response::Response {
-        let body =
+        let mut body =
             serde_json::json!({ "error": { "code": self.code(), "message": self.to_string() } });
+        if let ServiceError::BudgetTooSmall {
+            predicted_min_ms, ..
+        } = &self
+        {
+            body["error"]["predicted_min_ms"] = serde_json::json!(predicted_min_ms);
+        }
         let mut resp = (self.http_status(), axum::Json(body)).into_response();
         if let Some(secs) = self.retry_after() {
             resp.headers_mut().insert(

@@ -10,6 +10,7 @@
 //! -> `codec` (bytes <-> pixels) -> `metrics` (a leaf). This file wires them together.
 
 pub mod batch;
+pub mod budget;
 pub mod codec;
 pub mod config;
 pub mod depth;

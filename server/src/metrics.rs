@@ -33,6 +33,12 @@ pub mod names {
     pub const STREAM_FRAMES: &str = "bi3d_grpc_stream_frames";
     pub const STREAM_DROPPED_FRAMES: &str = "bi3d_grpc_stream_dropped_frames";
     pub const ADAPTIVE_EXTENSIONS: &str = "bi3d_adaptive_range_extensions";
+    pub const BUDGET_ERROR: &str = "bi3d_budget_error";
+    pub const BUDGET_REQUESTS: &str = "bi3d_budget_requests";
+    pub const BUDGET_PLANES_ASKED: &str = "bi3d_budget_planes_asked";
+    pub const BUDGET_PLANES_GRANTED: &str = "bi3d_budget_planes_granted";
+    pub const BUDGET_REJECTIONS: &str = "bi3d_budget_rejections";
+    pub const BUDGET_OVERRUNS: &str = "bi3d_budget_overruns";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
     pub const EXPORTED: &[&str] = &[
@@ -56,6 +62,12 @@ pub mod names {
         "bi3d_grpc_stream_frames",
         "bi3d_grpc_stream_dropped_frames_total",
         "bi3d_adaptive_range_extensions_total",
+        "bi3d_budget_error_seconds",
+        "bi3d_budget_requests_total",
+        "bi3d_budget_planes_asked_total",
+        "bi3d_budget_planes_granted_total",
+        "bi3d_budget_rejections_total",
+        "bi3d_budget_overruns_total",
     ];
 }
 
@@ -72,8 +84,9 @@ pub const MODES: [&str; 6] = [
 pub const STAGES: [&str; 3] = ["featnet", "segnet", "regnet"];
 /// The parts of a request's time (`bi3d_request_stage_duration_seconds{stage}`).
 pub const REQUEST_STAGES: [&str; 5] = ["decode", "featnet", "planes", "head", "encode"];
-pub const FAILURE_REASONS: [&str; 7] = [
+pub const FAILURE_REASONS: [&str; 8] = [
     "bad_request",
+    "budget_too_small",
     "too_large",
     "overloaded",
     "timeout",
@@ -125,6 +138,20 @@ fn latency_buckets() -> Histogram {
     Histogram::new(exponential_buckets(0.00005, 2.0, 22))
 }
 
+/// Actual minus predicted completion, seconds: negative when the answer came early.
+fn error_buckets() -> Histogram {
+    let pos = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0];
+    let mut b: Vec<f64> = pos.iter().rev().map(|v| -v).collect();
+    b.push(0.0);
+    b.extend(pos);
+    Histogram::new(b)
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct BudgetLabels {
+    pub mode: &'static str,
+}
+
 fn batch_buckets() -> Histogram {
     Histogram::new([
         1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0,
@@ -159,6 +186,12 @@ pub struct Metrics {
     stream_frames: Histogram,
     stream_dropped: Counter,
     adaptive_extensions: Counter,
+    budget_error: HistFamily<BudgetLabels>,
+    budget_requests: Family<BudgetLabels, Counter>,
+    budget_asked: Family<BudgetLabels, Counter>,
+    budget_granted: Family<BudgetLabels, Counter>,
+    budget_rejections: Family<BudgetLabels, Counter>,
+    budget_overruns: Family<BudgetLabels, Counter>,
 }
 
 impl Default for Metrics {
@@ -192,6 +225,12 @@ impl Metrics {
             stream_frames: frame_buckets(),
             stream_dropped: Counter::default(),
             adaptive_extensions: Counter::default(),
+            budget_error: Family::new_with_constructor(error_buckets),
+            budget_requests: Family::default(),
+            budget_asked: Family::default(),
+            budget_granted: Family::default(),
+            budget_rejections: Family::default(),
+            budget_overruns: Family::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -300,6 +339,37 @@ impl Metrics {
             "Adaptive streams that extended their range because something crossed the fence",
             m.adaptive_extensions.clone(),
         );
+        r.register_with_unit(
+            BUDGET_ERROR,
+            "Requests with a latency budget: actual minus predicted completion (negative: early)",
+            Unit::Seconds,
+            m.budget_error.clone(),
+        );
+        r.register(
+            BUDGET_REQUESTS,
+            "Requests with a latency budget that were answered",
+            m.budget_requests.clone(),
+        );
+        r.register(
+            BUDGET_PLANES_ASKED,
+            "Planes that answered requests with a budget asked for",
+            m.budget_asked.clone(),
+        );
+        r.register(
+            BUDGET_PLANES_GRANTED,
+            "Planes that answered requests with a budget ran",
+            m.budget_granted.clone(),
+        );
+        r.register(
+            BUDGET_REJECTIONS,
+            "Requests refused because not even their cheapest plan was predicted to fit the budget",
+            m.budget_rejections.clone(),
+        );
+        r.register(
+            BUDGET_OVERRUNS,
+            "Requests with a budget answered later than the budget",
+            m.budget_overruns.clone(),
+        );
         let m = Metrics { registry: r, ..m };
         // Series that alerts, dashboards and the autoscaler read exist from the start at 0, so rate()
         // and ratios work before the first event and an idle pod reports 0 in flight, not nothing.
@@ -326,6 +396,15 @@ impl Metrics {
         }
         for stage in REQUEST_STAGES {
             let _ = m.request_stage.get_or_create(&StageLabels { stage });
+        }
+        for mode in &MODES[..5] {
+            let l = BudgetLabels { mode };
+            let _ = m.budget_error.get_or_create(&l);
+            let _ = m.budget_requests.get_or_create(&l);
+            let _ = m.budget_asked.get_or_create(&l);
+            let _ = m.budget_granted.get_or_create(&l);
+            let _ = m.budget_rejections.get_or_create(&l);
+            let _ = m.budget_overruns.get_or_create(&l);
         }
         for stage in STAGES {
             for reason in ["abandoned", "deadline"] {
@@ -462,6 +541,34 @@ impl Metrics {
     pub fn adaptive_extended(&self) {
         self.adaptive_extensions.inc();
     }
+
+    /// A request with a budget was answered: its prediction against the time it took, in seconds.
+    pub fn budget_answered(
+        &self,
+        mode: &'static str,
+        asked: usize,
+        granted: usize,
+        predicted: f64,
+        actual: f64,
+        budget: f64,
+    ) {
+        let l = BudgetLabels { mode };
+        self.budget_requests.get_or_create(&l).inc();
+        self.budget_asked.get_or_create(&l).inc_by(asked as u64);
+        self.budget_granted.get_or_create(&l).inc_by(granted as u64);
+        self.budget_error
+            .get_or_create(&l)
+            .observe(actual - predicted);
+        if actual > budget {
+            self.budget_overruns.get_or_create(&l).inc();
+        }
+    }
+
+    pub fn budget_rejected(&self, mode: &'static str) {
+        self.budget_rejections
+            .get_or_create(&BudgetLabels { mode })
+            .inc();
+    }
 }
 
 #[cfg(test)]
@@ -485,6 +592,8 @@ mod tests {
         m.stream_closed(3);
         m.stream_dropped(1);
         m.adaptive_extended();
+        m.budget_answered("quantized", 7, 3, 0.2, 0.25, 0.3);
+        m.budget_rejected("binary");
         let text = m.encode();
         for name in names::EXPORTED {
             assert!(

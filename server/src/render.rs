@@ -215,6 +215,7 @@ pub fn summarize(
         label_fractions,
         disparity,
         cdf: None,
+        budget: None,
         timings,
     }
 }

@@ -10,17 +10,18 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bi3d_api::request::Capabilities;
-use bi3d_api::response::{HeadSummary, Limits, StageTimings};
+use bi3d_api::response::{BudgetReport, HeadSummary, Limits, StageTimings};
 use bi3d_api::{
     Calibration, DepthParams, DepthRequest, DepthSummary, Encoding, Mode, ModelSummary,
 };
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use crate::budget::{CostModel, Reservation};
 use crate::codec::decode::{RgbImage, SizeLimit};
 use crate::depth::adaptive::{Adaptive, AdaptivePlan, AdaptivePolicy};
 use crate::depth::{self, DepthResult};
-use crate::engine::{BatchConfig, Engine};
+use crate::engine::{BatchConfig, Engine, Head};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::render::{self, Rendered};
@@ -50,6 +51,8 @@ pub enum Work {
     Adaptive {
         plan: AdaptivePlan,
         calibration: Option<Calibration>,
+        /// The stream's frame budget, ms: the range keeps its span and coarsens its step to fit.
+        budget_ms: Option<f64>,
     },
 }
 
@@ -69,6 +72,90 @@ impl Work {
             Work::Adaptive { plan, .. } => plan.step_px,
         }
     }
+
+    /// The head whose trunk runs the planes (the cost model's head).
+    fn head(&self) -> Head {
+        match self {
+            Work::Depth(r) if !r.mode().uses_continuous_head() => Head::Binary,
+            _ => Head::Continuous,
+        }
+    }
+
+    fn budget_ms(&self) -> Option<f64> {
+        match self {
+            Work::Depth(r) => r.budget_ms,
+            Work::Adaptive { budget_ms, .. } => *budget_ms,
+        }
+    }
+
+    /// Planes SegNet runs (adaptive frames: the range and the fence).
+    fn plane_count(&self) -> usize {
+        match self {
+            Work::Depth(r) => r.plan.planes().len(),
+            Work::Adaptive { plan, .. } => range_of(plan).planes().len() + 1,
+        }
+    }
+
+    /// What a budget may answer this work with, finest first (the work itself first).
+    fn ladder(&self, caps: &Capabilities) -> Vec<Work> {
+        match self {
+            Work::Depth(r) => {
+                let Some(rules) = caps.rules(r.mode()) else {
+                    return vec![self.clone()];
+                };
+                r.plan
+                    .ladder(rules, caps.coarser_steps)
+                    .into_iter()
+                    .map(|plan| {
+                        Work::Depth(Arc::new(DepthRequest {
+                            plan,
+                            ..(**r).clone()
+                        }))
+                    })
+                    .collect()
+            }
+            Work::Adaptive {
+                plan,
+                calibration,
+                budget_ms,
+            } => {
+                let ranges = match (&caps.continuous, caps.coarser_steps) {
+                    (Some(rules), true) => rules.step_ladder(range_of(plan)),
+                    _ => vec![range_of(plan)],
+                };
+                ranges
+                    .into_iter()
+                    .map(|r| Work::Adaptive {
+                        plan: AdaptivePlan {
+                            d_min_px: r.d_min_px,
+                            d_max_px: r.d_max_px,
+                            step_px: r.step_px,
+                            ..*plan
+                        },
+                        calibration: *calibration,
+                        budget_ms: *budget_ms,
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
+fn range_of(plan: &AdaptivePlan) -> bi3d_api::PlaneRange {
+    bi3d_api::PlaneRange {
+        d_min_px: plan.d_min_px,
+        d_max_px: plan.d_max_px,
+        step_px: plan.step_px,
+    }
+}
+
+/// What a budget granted a request, before it ran.
+#[derive(Debug, Clone, Copy)]
+struct Grant {
+    budget_ms: f64,
+    predicted_ms: f64,
+    queued_ms: f64,
+    planes_asked: usize,
 }
 
 /// How the answer leaves the service.
@@ -129,6 +216,8 @@ pub struct Answer {
     pub encoded: Option<Rendered>,
     /// Adaptive frames: confidence of "closer than the fence", `[H·W]`.
     pub fence: Option<Vec<f32>>,
+    /// The work that ran: the request's own, or what its latency budget chose.
+    pub ran: Work,
     decode: Duration,
     encode: Duration,
     /// decode + run + encode
@@ -149,6 +238,8 @@ pub struct Service {
     default_timeout: Option<Duration>,
     pub summary: ModelSummary,
     pub capabilities: Capabilities,
+    /// The latency budget's cost model (learned from every answered request).
+    pub cost: Arc<CostModel>,
 }
 
 /// Admission limits of the service.
@@ -333,6 +424,8 @@ impl Service {
                 max_pixels: limits.max_pixels,
                 max_body_bytes: limits.max_body_bytes as u64,
             },
+            cost_model: Vec::new(),
+            queue_factor: 1.0,
         };
         Service {
             engine,
@@ -348,6 +441,16 @@ impl Service {
                 .then(|| Duration::from_millis(limits.default_timeout_ms)),
             summary,
             capabilities,
+            cost: Arc::new(CostModel::default()),
+        }
+    }
+
+    /// The model summary of `/v1/model` and `GetModel`, with the cost model as learned so far.
+    pub fn model_summary(&self) -> ModelSummary {
+        ModelSummary {
+            cost_model: self.cost.snapshot(),
+            queue_factor: (self.cost.queue_factor() * 1e3).round() / 1e3,
+            ..self.summary.clone()
         }
     }
 
@@ -411,6 +514,8 @@ impl Service {
             Ok(u) => u,
             Err(e) => return Err(guard.failed(e)),
         };
+        // a budget counts from here: the images have arrived
+        let arrived = Instant::now();
         match self.admit(call.transport, call.admit).await {
             Ok(slot) => guard.slot = Some(slot),
             Err(e) => return Err(guard.failed(e)),
@@ -419,13 +524,85 @@ impl Service {
             Ok(p) => p,
             Err(e) => return Err(guard.failed(e)),
         };
-        match self.execute(&work, pair, call.output).await {
+        match self.execute(&work, pair, call.output, arrived).await {
             Ok(answer) => {
                 guard.succeeded(&answer);
                 Ok(answer)
             }
-            Err(e) => Err(guard.failed(e)),
+            Err(e) => {
+                if let ServiceError::BudgetTooSmall { .. } = e {
+                    self.metrics.budget_rejected(mode);
+                }
+                Err(guard.failed(e))
+            }
         }
+    }
+
+    /// Chooses the plan a request runs and puts its predicted work in the queue. Without a budget
+    /// the work as asked; with one, the finest rung of its ladder predicted to finish within the
+    /// budget (from `arrived`), or `BudgetTooSmall` with the cheapest rung's prediction.
+    fn plan(
+        &self,
+        work: &Work,
+        padded: (u32, u32),
+        arrived: Instant,
+    ) -> Result<(Work, Option<Grant>, Reservation), ServiceError> {
+        let head = work.head();
+        let Some(budget_ms) = work.budget_ms() else {
+            let n = work.plane_count();
+            let ((), r) = self.cost.reserve::<_, ServiceError>(padded, head, |p| {
+                Ok(((), p.work_ms(n).unwrap_or(0.0)))
+            })?;
+            return Ok((work.clone(), None, r));
+        };
+        let ladder = work.ladder(&self.capabilities);
+        let planes_asked = work.plane_count();
+        let spent_ms = arrived.elapsed().as_secs_f64() * 1e3;
+        let ((chosen, grant), r) = self.cost.reserve(padded, head, |p| {
+            let queued_ms = p.queued_ms;
+            let mut cheapest = None;
+            for rung in &ladder {
+                let Some(work_ms) = p.work_ms(rung.plane_count()) else {
+                    break;
+                };
+                let predicted_ms = spent_ms + queued_ms + work_ms;
+                let grant = Grant {
+                    budget_ms,
+                    predicted_ms,
+                    queued_ms,
+                    planes_asked,
+                };
+                if predicted_ms <= budget_ms {
+                    return Ok(((rung.clone(), grant), work_ms));
+                }
+                cheapest = Some((rung, predicted_ms, work_ms));
+            }
+            match cheapest {
+                Some((rung, predicted_ms, work_ms)) => Err(ServiceError::BudgetTooSmall {
+                    message: bi3d_api::budget::too_small_message(
+                        budget_ms,
+                        predicted_ms,
+                        &describe(rung, padded),
+                        work_ms,
+                        queued_ms,
+                        spent_ms,
+                    ),
+                    predicted_min_ms: (predicted_ms * 10.0).round() / 10.0,
+                }),
+                // nothing measured for this head yet (no warm-up): the cheapest plan, unpredicted
+                None => {
+                    let rung = ladder.last().cloned().unwrap_or_else(|| work.clone());
+                    let grant = Grant {
+                        budget_ms,
+                        predicted_ms: spent_ms + queued_ms,
+                        queued_ms,
+                        planes_asked,
+                    };
+                    Ok(((rung, grant), 0.0))
+                }
+            }
+        })?;
+        Ok((chosen, Some(grant), r))
     }
 
     /// A slot for one request: at once or refused (`Admit::Refuse`), or when one frees (`Admit::Wait`).
@@ -494,7 +671,14 @@ impl Service {
         work: &Work,
         pair: Pair,
         output: Output,
+        arrived: Instant,
     ) -> Result<Answer, ServiceError> {
+        let padded = self
+            .engine
+            .bundle
+            .padded_size(pair.left.height, pair.left.width);
+        let (planned, grant, reservation) = self.plan(work, padded, arrived)?;
+        let work = &planned;
         let started = Instant::now();
         let timeout = self.deadline(work);
         let deadline = timeout.map(|t| started + t);
@@ -557,9 +741,42 @@ impl Service {
         .map_err(|e| ServiceError::Internal(format!("encoding failed: {e}")))?;
         let mut encoded = encoded.transpose().map_err(ServiceError::Internal)?;
         let encode = t_enc.elapsed();
-        let total = decode + started.elapsed();
+        let run = started.elapsed();
+        let total = decode + run;
         summary.timings.encode_ms = ms(encode);
         summary.timings.total_ms = ms(total);
+        // the cost model learns this request's own work: everything from the plan on but its waits
+        let waited = result.timings.waited;
+        self.cost.observe(
+            padded,
+            work.head(),
+            work.plane_count(),
+            run.saturating_sub(waited),
+            waited,
+            reservation.ahead_ms,
+        );
+        drop(reservation);
+        if let Some(g) = grant {
+            let actual_ms = arrived.elapsed().as_secs_f64() * 1e3;
+            let planes_used = work.plane_count();
+            self.metrics.budget_answered(
+                work.mode_label(),
+                g.planes_asked,
+                planes_used,
+                g.predicted_ms / 1e3,
+                actual_ms / 1e3,
+                g.budget_ms / 1e3,
+            );
+            summary.budget = Some(BudgetReport {
+                budget_ms: g.budget_ms,
+                predicted_ms: round1(g.predicted_ms),
+                queued_ms: round1(g.queued_ms),
+                actual_ms: round1(actual_ms),
+                planes_asked: g.planes_asked as u32,
+                planes_used: planes_used as u32,
+                step_px: (work.step_px() > 0).then(|| work.step_px()),
+            });
+        }
         if encoding == Some(Encoding::Json) {
             encoded = Some(Rendered {
                 body: serde_json::to_vec_pretty(&summary).expect("summary serialises"),
@@ -567,6 +784,7 @@ impl Service {
             });
         }
         Ok(Answer {
+            ran: planned.clone(),
             result,
             summary,
             encoded,
@@ -624,7 +842,7 @@ impl Service {
                         right: img,
                         decode: Duration::ZERO,
                     };
-                    self.execute(&work, pair, Output::Arrays)
+                    self.execute(&work, pair, Output::Arrays, Instant::now())
                         .await
                         .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
                     anyhow::Ok(())
@@ -636,6 +854,56 @@ impl Service {
                 r?;
             }
             tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
+        }
+        self.calibrate(sizes).await
+    }
+
+    /// Seeds the latency budget's cost model: after the warm-up's one-off costs are forgotten, each
+    /// head runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run costs).
+    async fn calibrate(&self, sizes: &[(u32, u32)]) -> anyhow::Result<()> {
+        self.cost.forget();
+        let mut queries = Vec::new();
+        if let Some(rules) = self.capabilities.binary {
+            queries.push(DepthParams {
+                mode: Some("binary".into()),
+                disparity: Some(rules.max_disparity as f64 / 2.0),
+                ..Default::default()
+            });
+            queries.push(DepthParams {
+                mode: Some("quantized".into()),
+                levels: Some(5.min(rules.max_levels())),
+                ..Default::default()
+            });
+        }
+        if let Some(rules) = self.capabilities.continuous {
+            for span in [rules.range_multiple, 8 * rules.plane_step] {
+                queries.push(DepthParams {
+                    mode: Some("selective".into()),
+                    min: Some(0.0),
+                    max: Some(span.min(rules.max_disparity) as f64),
+                    ..Default::default()
+                });
+            }
+        }
+        for &(h, w) in sizes {
+            let t = Instant::now();
+            let img = RgbImage {
+                width: w,
+                height: h,
+                pixels: vec![0.5; (w * h * 3) as usize],
+            };
+            for q in &queries {
+                let work = Work::Depth(self.validate(q)?);
+                let pair = Pair {
+                    left: img.clone(),
+                    right: img.clone(),
+                    decode: Duration::ZERO,
+                };
+                self.execute(&work, pair, Output::Arrays, Instant::now())
+                    .await
+                    .map_err(|e| anyhow::anyhow!("calibrating {h}x{w} {q:?}: {e}"))?;
+            }
+            tracing::info!(size = %format!("{h}x{w}"), ms = t.elapsed().as_millis() as u64, "measured the cost model's first points");
         }
         Ok(())
     }
@@ -657,6 +925,30 @@ fn stage_timings(decode: Duration, result: &DepthResult) -> StageTimings {
         queue_ms: ms(result.timings.queue),
         total_ms: 0.0,
     }
+}
+
+fn round1(v: f64) -> f64 {
+    (v * 10.0).round() / 10.0
+}
+
+/// "quantized depth with 3 planes at 384x1248 (padded)", for budget messages.
+fn describe(work: &Work, padded: (u32, u32)) -> String {
+    let n = work.plane_count();
+    let planes = if n == 1 {
+        "1 plane".to_string()
+    } else {
+        format!("{n} planes")
+    };
+    let step = match work.step_px() {
+        0 => String::new(),
+        s => format!(" {s} px apart"),
+    };
+    format!(
+        "{} depth with {planes}{step} at {}x{} (padded)",
+        work.mode_label(),
+        padded.0,
+        padded.1
+    )
 }
 
 pub fn ms(d: Duration) -> f64 {

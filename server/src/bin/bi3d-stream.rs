@@ -136,6 +136,7 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
             pb::OutputEncoding::Raw
         } as i32,
         timeout_ms: p.timeout_ms.unwrap_or(0),
+        budget_ms: p.budget_ms,
     })
 }
 
@@ -196,6 +197,7 @@ async fn main() -> anyhow::Result<()> {
                 pb::OverflowPolicy::Block
             } as i32,
             adaptive: None,
+            frame_budget_ms: None,
         })),
     };
     let total = pairs.len() * a.repeat;

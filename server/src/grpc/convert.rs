@@ -59,6 +59,7 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         baseline_m,
         timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
         cdf: p.cdf.clone(),
+        budget_ms: p.budget_ms,
     })
 }
 
@@ -159,8 +160,9 @@ pub fn timings(t: &StageTimings) -> pb::Timings {
 }
 
 /// The response of one estimate: arrays, or the PNG the HTTP API would send.
-pub fn response(answer: &Answer, step_px: u32) -> pb::EstimateResponse {
+pub fn response(answer: &Answer) -> pb::EstimateResponse {
     let (result, summary) = (&answer.result, &answer.summary);
+    let step_px = answer.ran.step_px();
     let png = answer.encoded.as_ref().map(|e| e.body.clone());
     let (h, w) = (result.height, result.width);
     let mut r = pb::EstimateResponse {
@@ -184,6 +186,15 @@ pub fn response(answer: &Answer, step_px: u32) -> pb::EstimateResponse {
             })
             .collect(),
         model: summary.model.clone(),
+        budget: summary.budget.as_ref().map(|b| pb::Budget {
+            budget_ms: b.budget_ms,
+            predicted_ms: b.predicted_ms,
+            queued_ms: b.queued_ms,
+            actual_ms: b.actual_ms,
+            planes_asked: b.planes_asked,
+            planes_used: b.planes_used,
+            step_px: b.step_px.unwrap_or(0),
+        }),
         ..Default::default()
     };
     if let Some(png) = png {

@@ -75,7 +75,6 @@ impl Depth for DepthService {
         };
         let limit = service.size_limit;
         let images = (req.left, req.right);
-        let work_step = work.as_ref().map_or(0, Work::step_px);
         let decode = move |(l, r): (Option<pb::Image>, Option<pb::Image>)| {
             convert::pair(l.as_ref(), r.as_ref(), limit)
         };
@@ -83,7 +82,7 @@ impl Depth for DepthService {
             .call(call, work, std::future::ready(Ok(images)), decode)
             .await
             .map_err(|e| e.to_status())?;
-        Ok(Response::new(convert::response(&answer, work_step)))
+        Ok(Response::new(convert::response(&answer)))
     }
 
     type StreamEstimateStream = stream::ResponseStream;
@@ -108,7 +107,8 @@ impl Depth for DepthService {
         &self,
         _: Request<pb::GetModelRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        let s = &self.service.summary;
+        let summary = self.service.model_summary();
+        let s = &summary;
         let head = s.binary.as_ref().or(s.continuous.as_ref());
         Ok(Response::new(pb::ModelInfo {
             name: s.name.clone(),
@@ -123,6 +123,18 @@ impl Depth for DepthService {
             execution_provider: s.execution_provider.clone(),
             inference_precision: s.inference_precision.clone(),
             summary_json: serde_json::to_string(s).unwrap_or_default(),
+            cost_model: s
+                .cost_model
+                .iter()
+                .map(|c| pb::CostEntry {
+                    padded_height: c.padded[0],
+                    padded_width: c.padded[1],
+                    head: c.head.clone(),
+                    fixed_ms: c.fixed_ms,
+                    per_plane_ms: c.per_plane_ms,
+                    samples: c.samples,
+                })
+                .collect(),
         }))
     }
 }

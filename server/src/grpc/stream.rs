@@ -27,7 +27,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use bi3d_api::proto as pb;
-use bi3d_api::{adaptive, Calibration, DepthRequest};
+use bi3d_api::{adaptive, Calibration, DepthParams, DepthRequest};
 use futures::stream::{FuturesOrdered, StreamExt};
 use futures::Stream;
 use prost::Message;
@@ -60,6 +60,8 @@ struct Plan {
     calibration: Option<Calibration>,
     inflight: usize,
     latest: bool,
+    /// Adaptive streams: every frame's budget, ms.
+    frame_budget_ms: Option<f64>,
 }
 
 fn invalid(e: impl std::fmt::Display) -> Status {
@@ -89,6 +91,16 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         Ok(_) => false,
         Err(_) => return Err(invalid(format!("unknown overflow policy {}", cfg.overflow))),
     };
+    if params.budget_ms.is_some() && cfg.frame_budget_ms.is_some() {
+        return Err(invalid(
+            "give the budget once: frame_budget_ms or params.budget_ms, not both",
+        ));
+    }
+    let frame_budget_ms = cfg
+        .frame_budget_ms
+        .map(|b| bi3d_api::budget::check_budget("frame_budget_ms", b))
+        .transpose()
+        .map_err(invalid)?;
     let frames = match &cfg.adaptive {
         Some(a) => {
             let policy =
@@ -97,6 +109,10 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         }
         None => Frames::Fixed(
             convert::params(&params)
+                .map(|p| DepthParams {
+                    budget_ms: p.budget_ms.or(frame_budget_ms),
+                    ..p
+                })
                 .map_err(ServiceError::from)
                 .and_then(|p| service.validate(&p))
                 .map_err(invalid)?,
@@ -112,6 +128,7 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         calibration,
         inflight,
         latest,
+        frame_budget_ms,
     })
 }
 
@@ -167,6 +184,7 @@ fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut R
             Work::Adaptive {
                 plan: a.plan(),
                 calibration: plan.calibration,
+                budget_ms: plan.frame_budget_ms,
             },
             Some((**a).clone()),
         ),
@@ -206,17 +224,17 @@ async fn process(
     controller: Option<Adaptive>,
     frame: pb::Frame,
 ) -> Result<(pb::EstimateResponse, Option<FenceReport>), ServiceError> {
-    let plan = match &work {
-        Work::Adaptive { plan, .. } => Some(*plan),
-        Work::Depth(_) => None,
-    };
-    let step = work.step_px();
     let limit = service.size_limit;
     let decode = move |f: pb::Frame| convert::pair(f.left.as_ref(), f.right.as_ref(), limit);
     let answer = service
         .call(call, Ok(work), std::future::ready(Ok(frame)), decode)
         .await?;
-    let mut r = convert::response(&answer, step);
+    let mut r = convert::response(&answer);
+    // the plan that ran (a frame budget may have coarsened its step)
+    let plan = match &answer.ran {
+        Work::Adaptive { plan, .. } => Some(*plan),
+        Work::Depth(_) => None,
+    };
     let (Some(p), Some(controller)) = (plan, controller) else {
         return Ok((r, None));
     };

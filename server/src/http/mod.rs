@@ -137,7 +137,7 @@ async fn metrics(State(s): State<Arc<Service>>) -> Response {
 }
 
 async fn model(State(s): State<Arc<Service>>) -> Response {
-    Json(s.summary.clone()).into_response()
+    Json(s.model_summary()).into_response()
 }
 
 async fn not_found() -> Response {
@@ -294,6 +294,15 @@ async fn drain(mp: &mut Multipart) {
     .await;
 }
 
+/// A budget as the client wrote it: `250`, `99.5`.
+fn fmt_ms(v: f64) -> String {
+    if v.fract() == 0.0 {
+        format!("{}", v as u64)
+    } else {
+        format!("{v}")
+    }
+}
+
 fn respond(s: &Service, answer: Answer) -> Response {
     let Answer {
         summary, encoded, ..
@@ -340,5 +349,16 @@ fn respond(s: &Service, answer: Answer) -> Response {
     put("x-bi3d-encode-ms", format!("{:.3}", t.encode_ms));
     put("x-bi3d-queue-ms", format!("{:.3}", t.queue_ms));
     put("x-bi3d-total-ms", format!("{:.3}", t.total_ms));
+    if let Some(b) = &summary.budget {
+        put("x-bi3d-budget-ms", fmt_ms(b.budget_ms));
+        put("x-bi3d-predicted-ms", format!("{:.1}", b.predicted_ms));
+        put("x-bi3d-queued-ms", format!("{:.1}", b.queued_ms));
+        put("x-bi3d-actual-ms", format!("{:.1}", b.actual_ms));
+        put("x-bi3d-planes-asked", b.planes_asked.to_string());
+        put("x-bi3d-planes-used", b.planes_used.to_string());
+        if let Some(step) = b.step_px {
+            put("x-bi3d-step-px", step.to_string());
+        }
+    }
     (StatusCode::OK, headers, Body::from(rendered.body)).into_response()
 }

@@ -1,0 +1,389 @@
+//! The latency budget's cost model: how long a request's own work takes at a padded input size, per
+//! head and plane count, learned online from the stage timings every request already measures
+//! (seeded by the warm-up), and how much work of other requests is queued ahead of a new one.
+//!
+//! - **Own work** of a request is its time from the plan to the encoded answer minus the time its jobs
+//!   spent waiting in stage queues or computing other requests' parts of a shared batch (each job's
+//!   share of a batch is the batch's compute time times the job's part of the batch's cost). It does
+//!   not depend on load, so one model serves an idle and a busy server.
+//! - Per (padded size, head) the model keeps an exponentially weighted mean of the own work at each
+//!   plane count seen, and predicts `n` planes with the least-squares line through those means
+//!   (`fixed + n · per_plane`). A size measured at one plane count borrows the slope of the nearest
+//!   measured size, scaled by the pixel count; an unmeasured size scales the nearest size's line.
+//! - **Work ahead** is a fluid queue: every admitted request adds its predicted own work, the server
+//!   drains it at one ms per ms, and it empties when nothing is in flight. How long a request really
+//!   waits per ms of work ahead (`queue_factor`: below 1 where stages overlap on the cores, above 1
+//!   where they contend) is learned from the requests that had work ahead.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use bi3d_api::response::CostEntry;
+
+use crate::engine::Head;
+
+/// Weight of a new measurement in a plane count's smoothed time.
+const ALPHA: f64 = 0.25;
+/// Weight of a new measurement in the queue factor.
+const QUEUE_ALPHA: f64 = 0.1;
+/// Work ahead below this (ms) teaches nothing about queueing.
+const MIN_AHEAD_MS: f64 = 5.0;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+struct Key {
+    height: u32,
+    width: u32,
+    continuous: bool,
+}
+
+impl Key {
+    fn new(padded: (u32, u32), head: Head) -> Key {
+        Key {
+            height: padded.0,
+            width: padded.1,
+            continuous: head == Head::Continuous,
+        }
+    }
+
+    fn pixels(&self) -> f64 {
+        self.height as f64 * self.width as f64
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Smoothed {
+    ms: f64,
+    count: u64,
+}
+
+#[derive(Debug, Default)]
+struct Entry {
+    /// plane count -> smoothed own work, ms
+    by_planes: BTreeMap<u32, Smoothed>,
+    samples: u64,
+}
+
+impl Entry {
+    /// `(fixed, per_plane)`: the weighted least-squares line through the plane counts seen (at
+    /// least two), both clamped at 0.
+    fn line(&self) -> Option<(f64, f64)> {
+        if self.by_planes.len() < 2 {
+            return None;
+        }
+        let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for (&n, s) in &self.by_planes {
+            let w = s.count.min(8) as f64;
+            let x = n as f64;
+            sw += w;
+            sx += w * x;
+            sy += w * s.ms;
+            sxx += w * x * x;
+            sxy += w * x * s.ms;
+        }
+        let det = sw * sxx - sx * sx;
+        if det <= f64::EPSILON {
+            return None;
+        }
+        let slope = ((sw * sxy - sx * sy) / det).max(0.0);
+        let fixed = ((sy - slope * sx) / sw).max(0.0);
+        Some((fixed, slope))
+    }
+}
+
+#[derive(Debug)]
+struct Queue {
+    work_ms: f64,
+    at: Instant,
+    inflight: usize,
+}
+
+impl Queue {
+    fn drain(&mut self, now: Instant) {
+        let gone = now.saturating_duration_since(self.at).as_secs_f64() * 1e3;
+        self.work_ms = (self.work_ms - gone).max(0.0);
+        self.at = now;
+    }
+}
+
+#[derive(Debug)]
+struct Inner {
+    entries: BTreeMap<Key, Entry>,
+    queue: Queue,
+    queue_factor: f64,
+}
+
+impl Inner {
+    /// The line of `key`, or one borrowed from the nearest measured size (scaled by pixel count).
+    fn line(&self, key: Key) -> Option<(f64, f64)> {
+        let own = self.entries.get(&key);
+        if let Some(l) = own.and_then(Entry::line) {
+            return Some(l);
+        }
+        // the nearest other size of the same head with a line of its own
+        let nearest = self
+            .entries
+            .iter()
+            .filter(|(k, _)| k.continuous == key.continuous && **k != key)
+            .filter_map(|(k, e)| e.line().map(|l| (k, l)))
+            .min_by(|a, b| {
+                let d = |k: &Key| (k.pixels() / key.pixels()).ln().abs();
+                d(a.0).total_cmp(&d(b.0))
+            });
+        let one_point = own.and_then(|e| e.by_planes.iter().next().map(|(&n, s)| (n, s.ms)));
+        match (one_point, nearest) {
+            (Some((n, ms)), Some((k, (_, slope)))) => {
+                let slope = slope * key.pixels() / k.pixels();
+                Some(((ms - slope * n as f64).max(0.0), slope))
+            }
+            // one plane count and nothing to borrow: assume the fixed part costs one plane
+            (Some((n, ms)), None) => {
+                let slope = ms / (n as f64 + 1.0);
+                Some((slope, slope))
+            }
+            (None, Some((k, (fixed, slope)))) => {
+                let r = key.pixels() / k.pixels();
+                Some((fixed * r, slope * r))
+            }
+            (None, None) => None,
+        }
+    }
+
+    fn work_ms(&self, key: Key, planes: usize) -> Option<f64> {
+        self.line(key)
+            .map(|(fixed, slope)| fixed + slope * planes as f64)
+    }
+}
+
+/// What a request's plan is chosen with: the model's predictions and the work queued ahead of it.
+pub struct Predictor<'a> {
+    inner: &'a Inner,
+    padded: (u32, u32),
+    head: Head,
+    /// Predicted wait for the work ahead, ms.
+    pub queued_ms: f64,
+}
+
+impl Predictor<'_> {
+    /// Predicted own work of `planes` planes, ms (None: nothing measured for this head yet).
+    pub fn work_ms(&self, planes: usize) -> Option<f64> {
+        self.inner.work_ms(Key::new(self.padded, self.head), planes)
+    }
+}
+
+/// A request's place in the work queue: its predicted work counts as ahead of later requests until
+/// it is drained or the server has nothing in flight.
+pub struct Reservation {
+    model: Arc<CostModel>,
+    /// The raw work ahead when the plan was made, ms.
+    pub ahead_ms: f64,
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        let mut g = self.model.lock();
+        g.queue.inflight = g.queue.inflight.saturating_sub(1);
+        if g.queue.inflight == 0 {
+            g.queue.work_ms = 0.0;
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct CostModel {
+    inner: Mutex<Inner>,
+}
+
+impl Default for CostModel {
+    fn default() -> Self {
+        CostModel {
+            inner: Mutex::new(Inner {
+                entries: BTreeMap::new(),
+                queue: Queue {
+                    work_ms: 0.0,
+                    at: Instant::now(),
+                    inflight: 0,
+                },
+                queue_factor: 1.0,
+            }),
+        }
+    }
+}
+
+impl CostModel {
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Chooses a plan and joins the work queue in one step (so two requests planning at once each see
+    /// the other): `choose` gets the predictions and the wait for the work ahead and returns its
+    /// choice with the predicted own work to queue (ms), or why nothing fits.
+    pub fn reserve<T, E>(
+        self: &Arc<Self>,
+        padded: (u32, u32),
+        head: Head,
+        choose: impl FnOnce(&Predictor<'_>) -> Result<(T, f64), E>,
+    ) -> Result<(T, Reservation), E> {
+        let mut g = self.lock();
+        g.queue.drain(Instant::now());
+        let ahead = g.queue.work_ms;
+        let p = Predictor {
+            inner: &g,
+            padded,
+            head,
+            queued_ms: ahead * g.queue_factor,
+        };
+        let (choice, work) = choose(&p)?;
+        g.queue.work_ms += work.max(0.0);
+        g.queue.inflight += 1;
+        Ok((
+            choice,
+            Reservation {
+                model: self.clone(),
+                ahead_ms: ahead,
+            },
+        ))
+    }
+
+    /// A finished request: its own work at `planes` planes, and how long it waited for others after
+    /// its plan was made (teaches the queue factor when it had work ahead).
+    pub fn observe(
+        &self,
+        padded: (u32, u32),
+        head: Head,
+        planes: usize,
+        own: Duration,
+        waited: Duration,
+        ahead_ms: f64,
+    ) {
+        let mut g = self.lock();
+        let ms = own.as_secs_f64() * 1e3;
+        let e = g.entries.entry(Key::new(padded, head)).or_default();
+        e.samples += 1;
+        e.by_planes
+            .entry(planes as u32)
+            .and_modify(|s| {
+                s.ms += ALPHA * (ms - s.ms);
+                s.count += 1;
+            })
+            .or_insert(Smoothed { ms, count: 1 });
+        if ahead_ms >= MIN_AHEAD_MS {
+            let ratio = (waited.as_secs_f64() * 1e3 / ahead_ms).clamp(0.2, 3.0);
+            g.queue_factor += QUEUE_ALPHA * (ratio - g.queue_factor);
+        }
+    }
+
+    /// Forgets every measurement (the warm-up's first runs pay one-off costs that no request will).
+    pub fn forget(&self) {
+        let mut g = self.lock();
+        g.entries.clear();
+        g.queue_factor = 1.0;
+    }
+
+    /// Predicted own work, ms, outside any plan (what an unbudgeted request queues).
+    pub fn work_ms(&self, padded: (u32, u32), head: Head, planes: usize) -> Option<f64> {
+        self.lock().work_ms(Key::new(padded, head), planes)
+    }
+
+    pub fn queue_factor(&self) -> f64 {
+        self.lock().queue_factor
+    }
+
+    /// The model as `/v1/model` reports it.
+    pub fn snapshot(&self) -> Vec<CostEntry> {
+        let g = self.lock();
+        g.entries
+            .iter()
+            .map(|(k, e)| {
+                let (fixed, slope) = g.line(*k).unwrap_or((0.0, 0.0));
+                CostEntry {
+                    padded: [k.height, k.width],
+                    head: if k.continuous { "continuous" } else { "binary" }.into(),
+                    fixed_ms: round3(fixed),
+                    per_plane_ms: round3(slope),
+                    measured: e
+                        .by_planes
+                        .iter()
+                        .map(|(&n, s)| [n as f64, round3(s.ms)])
+                        .collect(),
+                    samples: e.samples,
+                }
+            })
+            .collect()
+    }
+}
+
+fn round3(v: f64) -> f64 {
+    (v * 1e3).round() / 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(v: f64) -> Duration {
+        Duration::from_secs_f64(v / 1e3)
+    }
+
+    #[test]
+    fn learns_a_line_per_size_and_borrows_for_new_sizes() {
+        let m = Arc::new(CostModel::default());
+        let kitti = (384, 1248);
+        assert_eq!(m.work_ms(kitti, Head::Binary, 1), None);
+        // 20 ms fixed + 30 ms a plane
+        for _ in 0..3 {
+            m.observe(kitti, Head::Binary, 1, ms(50.0), ms(0.0), 0.0);
+            m.observe(kitti, Head::Binary, 4, ms(140.0), ms(0.0), 0.0);
+        }
+        let w = m.work_ms(kitti, Head::Binary, 7).unwrap();
+        assert!((w - 230.0).abs() < 1e-6, "{w}");
+        // the continuous head has its own model
+        assert_eq!(m.work_ms(kitti, Head::Continuous, 7), None);
+        // a size with a quarter of the pixels, never seen: the line scaled
+        let w = m.work_ms((192, 624), Head::Binary, 7).unwrap();
+        assert!((w - 57.5).abs() < 1e-6, "{w}");
+        // the same size seen once at 2 planes (30 ms): the slope borrowed (7.5 ms), the rest fixed
+        m.observe((192, 624), Head::Binary, 2, ms(30.0), ms(0.0), 0.0);
+        let w = m.work_ms((192, 624), Head::Binary, 6).unwrap();
+        assert!((w - 60.0).abs() < 1e-6, "{w}");
+        // new measurements move the smoothed times
+        for _ in 0..40 {
+            m.observe(kitti, Head::Binary, 4, ms(200.0), ms(0.0), 0.0);
+        }
+        assert!(m.work_ms(kitti, Head::Binary, 4).unwrap() > 190.0);
+        let s = m.snapshot();
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[1].padded, [384, 1248]);
+        assert_eq!(s[1].samples, 46);
+    }
+
+    #[test]
+    fn work_ahead_drains_and_empties() {
+        let m = Arc::new(CostModel::default());
+        let first: Result<_, ()> = m.reserve((96, 96), Head::Binary, |p| {
+            assert_eq!(p.queued_ms, 0.0);
+            Ok(((), 500.0))
+        });
+        let (_, r1) = first.unwrap();
+        let (ahead, r2) = m
+            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, 100.0)))
+            .unwrap();
+        assert!(ahead > 490.0 && ahead <= 500.0, "{ahead}");
+        assert_eq!(r2.ahead_ms, ahead);
+        drop(r1);
+        drop(r2);
+        // nothing in flight: nothing ahead
+        let (ahead, _r) = m
+            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, 1.0)))
+            .unwrap();
+        assert_eq!(ahead, 0.0);
+        // a refusal queues nothing
+        let e = m.reserve::<(), _>((96, 96), Head::Binary, |_| Err("too small"));
+        assert!(e.is_err());
+        // the queue factor learns from requests that waited
+        for _ in 0..50 {
+            m.observe((96, 96), Head::Binary, 1, ms(10.0), ms(50.0), 100.0);
+        }
+        assert!((m.queue_factor() - 0.5).abs() < 0.01);
+    }
+}

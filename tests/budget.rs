@@ -1,0 +1,500 @@
+//! End-to-end: latency budgets (`budget_ms`) on the real server over HTTP and gRPC, with the shipped
+//! bundle and a dev pair. Budgets are chosen from the cost model the server itself reports on
+//! /v1/model (learned at warm-up), so the tests hold on a slow and a fast machine alike.
+
+mod common;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use bi3d_api::proto as pb;
+use bi3d_server::grpc::DepthClient;
+use common::*;
+use futures::StreamExt;
+use reqwest::multipart::{Form, Part};
+
+const TSUKUBA: &str = "middlebury2001_tsukuba";
+
+struct Reply {
+    status: u16,
+    headers: reqwest::header::HeaderMap,
+    body: Vec<u8>,
+}
+
+impl Reply {
+    fn header(&self, name: &str) -> &str {
+        self.headers
+            .get(name)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|_| panic!("not JSON: {:?}", String::from_utf8_lossy(&self.body)))
+    }
+
+    fn planes(&self) -> Vec<u32> {
+        let h = self.header("x-bi3d-planes");
+        h.split(',').map(|p| p.parse().unwrap()).collect()
+    }
+}
+
+async fn post(client: &reqwest::Client, server: &Server, query: &str) -> Reply {
+    let (l, r) = dev_pair(TSUKUBA);
+    let form = Form::new()
+        .part(
+            "left",
+            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+        )
+        .part(
+            "right",
+            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+        );
+    let r = client
+        .post(format!("{}/depth?{query}", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    let headers = r.headers().clone();
+    Reply {
+        status,
+        headers,
+        body: r.bytes().await.unwrap().to_vec(),
+    }
+}
+
+/// The server's cost model line for the dev pair's padded size (288x384) and `head`: (fixed, per plane) ms.
+async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
+    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let e = m["cost_model"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["head"] == head && e["padded"] == serde_json::json!([288, 384]))
+        .unwrap_or_else(|| panic!("no {head} cost model at 288x384: {m}"));
+    let (f, s) = (
+        e["fixed_ms"].as_f64().unwrap(),
+        e["per_plane_ms"].as_f64().unwrap(),
+    );
+    assert!(f >= 0.0 && s > 0.0, "{e}");
+    (f, s)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn budgets_over_http() {
+    let server = Server::start(&[]);
+    let c = reqwest::Client::new();
+    let (fixed, per_plane) = cost_line(&server, "binary").await;
+    let work = |n: f64| fixed + per_plane * n;
+
+    // a generous budget answers exactly what no budget answers
+    for q in [
+        "mode=quantized&levels=8&format=npy",
+        "mode=selective&min=3&max=21&format=npy",
+        "mode=binary&disparity=9&format=npy",
+    ] {
+        let plain = post(&c, &server, q).await;
+        let budgeted = post(&c, &server, &format!("{q}&budget_ms=600000")).await;
+        assert_eq!((plain.status, budgeted.status), (200, 200), "{q}");
+        assert_eq!(plain.planes(), budgeted.planes(), "{q}");
+        assert_eq!(plain.body, budgeted.body, "{q}: the answers differ");
+        assert_eq!(budgeted.header("x-bi3d-budget-ms"), "600000");
+        assert_eq!(
+            budgeted.header("x-bi3d-planes-used"),
+            budgeted.header("x-bi3d-planes-asked")
+        );
+        let predicted: f64 = budgeted.header("x-bi3d-predicted-ms").parse().unwrap();
+        assert!(predicted > 0.0 && predicted < 600000.0, "{predicted}");
+        assert!(plain.header("x-bi3d-budget-ms").is_empty());
+    }
+
+    // a tight budget: fewer of the 15 planes, evenly spread around the middle one, and the answer is
+    // the one those planes give without a budget
+    let asked = post(&c, &server, "mode=quantized&levels=16&format=json").await;
+    let all = asked.planes();
+    assert_eq!(all.len(), 15);
+    let budget = ((work(1.0) + work(15.0)) / 2.0).round();
+    let tight = post(
+        &c,
+        &server,
+        &format!("mode=quantized&levels=16&format=json&budget_ms={budget}"),
+    )
+    .await;
+    assert_eq!(
+        tight.status,
+        200,
+        "{}",
+        String::from_utf8_lossy(&tight.body)
+    );
+    let got = tight.planes();
+    assert!(
+        !got.is_empty() && got.len() < all.len(),
+        "budget {budget} ms granted {got:?} (fixed {fixed}, per plane {per_plane})"
+    );
+    assert!(got.contains(&96), "the middle plane is kept: {got:?}");
+    assert!(got.iter().all(|p| all.contains(p)), "{got:?} ⊄ {all:?}");
+    let gaps: Vec<u32> = got.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        gaps.windows(2).all(|g| g[0] == g[1]),
+        "evenly spread: {got:?}"
+    );
+    let s = tight.json();
+    let b = &s["budget"];
+    assert_eq!(b["planes_asked"], 15);
+    assert_eq!(b["planes_used"], got.len());
+    assert_eq!(b["budget_ms"].as_f64(), Some(budget));
+    assert!(b["predicted_ms"].as_f64().unwrap() <= budget, "{b}");
+    assert!(b["actual_ms"].as_f64().unwrap() > 0.0);
+    assert_eq!(
+        s["level_fractions"].as_array().unwrap().len(),
+        got.len() + 1,
+        "one level per granted bin"
+    );
+    let planes_q = got
+        .iter()
+        .map(|p| p.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    let explicit = post(
+        &c,
+        &server,
+        &format!("mode=quantized&planes={planes_q}&format=png"),
+    )
+    .await;
+    let budgeted = post(
+        &c,
+        &server,
+        &format!("mode=quantized&levels=16&format=png&budget_ms={budget}"),
+    )
+    .await;
+    if budgeted.planes() == got {
+        let a = image::load_from_memory(&explicit.body).unwrap().to_luma8();
+        let b = image::load_from_memory(&budgeted.body).unwrap().to_luma8();
+        let same = a.pixels().zip(b.pixels()).filter(|(x, y)| x == y).count();
+        assert!(
+            same as f64 >= 0.999 * a.len() as f64,
+            "levels of the granted planes differ from the explicit request's: {same} of {}",
+            a.len()
+        );
+    }
+
+    // full depth under a tight budget: a coarser step over the same range
+    let (cfixed, cper) = cost_line(&server, "continuous").await;
+    let budget = (cfixed + cper * 20.0).round();
+    let full = post(
+        &c,
+        &server,
+        &format!("mode=full&format=npy&budget_ms={budget}"),
+    )
+    .await;
+    assert_eq!(full.status, 200, "{}", String::from_utf8_lossy(&full.body));
+    let step: u32 = full.header("x-bi3d-step-px").parse().unwrap();
+    assert!(step > 3 && step.is_multiple_of(3), "step {step}");
+    assert_eq!(full.header("x-bi3d-range"), "0,192");
+    let planes = full.planes();
+    assert!(planes.len() < 65 && planes.len() >= 2, "{planes:?}");
+    assert!(planes.windows(2).all(|w| w[1] - w[0] == step));
+    let (disp, h, w) = read_npy(&full.body);
+    assert_eq!((h, w), (288, 384));
+    assert!(disp
+        .iter()
+        .all(|d| d.is_finite() && (-1.0..=193.0).contains(d)));
+
+    // below the cheapest plan: budget_too_small with the predicted minimum
+    let r = post(&c, &server, "mode=quantized&levels=16&budget_ms=1").await;
+    assert_eq!(r.status, 422);
+    let e = r.json();
+    assert_eq!(e["error"]["code"], "budget_too_small");
+    let min = e["error"]["predicted_min_ms"].as_f64().unwrap();
+    assert!(min > 1.0 && min < work(3.0) * 3.0, "{e}");
+    let msg = e["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("predicted minimum") && msg.contains("1 plane"),
+        "{msg}"
+    );
+
+    // bad values
+    for bad in ["0", "-5", "NaN", "inf", "1e12", "soon", ""] {
+        let r = post(
+            &c,
+            &server,
+            &format!("mode=binary&disparity=9&budget_ms={bad}"),
+        )
+        .await;
+        assert_eq!(r.status, 400, "budget_ms={bad}");
+        assert_eq!(
+            r.json()["error"]["code"],
+            "bad_parameter",
+            "budget_ms={bad}"
+        );
+    }
+
+    // metrics: answered, granted vs asked, rejections, prediction error
+    let m = metrics(&server).await;
+    let q = [("mode", "quantized")];
+    assert!(metric(&m, "bi3d_budget_requests_total", &q) >= 3.0, "{m}");
+    assert!(
+        metric(&m, "bi3d_budget_planes_granted_total", &q)
+            < metric(&m, "bi3d_budget_planes_asked_total", &q)
+    );
+    assert_eq!(metric(&m, "bi3d_budget_rejections_total", &q), 1.0);
+    assert_eq!(
+        metric(
+            &m,
+            "bi3d_request_failures_total",
+            &[("reason", "budget_too_small")]
+        ),
+        1.0
+    );
+    assert!(metric(&m, "bi3d_budget_error_seconds_count", &q) >= 3.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_busy_server_grants_fewer_planes() {
+    let server = Arc::new(Server::start(&[]));
+    let c = reqwest::Client::new();
+    let (fixed, per_plane) = cost_line(&server, "binary").await;
+    // idle: every plane of levels=16 fits with a third to spare
+    let budget = ((fixed + per_plane * 15.0) * 1.35).round();
+    let q = format!("mode=quantized&levels=16&format=json&budget_ms={budget}");
+    let idle = post(&c, &server, &q).await;
+    assert_eq!(idle.status, 200);
+    assert_eq!(idle.planes().len(), 15, "idle, budget {budget} ms");
+    assert_eq!(idle.json()["budget"]["queued_ms"], 0.0);
+
+    // three clients keep the server busy with the same work, unbudgeted
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut bg = Vec::new();
+    for _ in 0..3 {
+        let (server, stop) = (server.clone(), stop.clone());
+        bg.push(tokio::spawn(async move {
+            let c = reqwest::Client::new();
+            while !stop.load(Ordering::Relaxed) {
+                let r = post(&c, &server, "mode=quantized&levels=16&format=json").await;
+                assert_eq!(r.status, 200);
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let mut outcomes = Vec::new();
+    for _ in 0..3 {
+        let busy = post(&c, &server, &q).await;
+        match busy.status {
+            200 => {
+                let b = busy.json()["budget"].clone();
+                assert!(b["queued_ms"].as_f64().unwrap() > 0.0, "{b}");
+                outcomes.push(busy.planes().len());
+            }
+            422 => {
+                let e = busy.json();
+                assert_eq!(e["error"]["code"], "budget_too_small");
+                assert!(e["error"]["message"]
+                    .as_str()
+                    .unwrap()
+                    .contains("queued ahead"));
+                outcomes.push(0);
+            }
+            s => panic!("HTTP {s}: {}", String::from_utf8_lossy(&busy.body)),
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    for t in bg {
+        t.await.unwrap();
+    }
+    assert!(
+        outcomes.iter().all(|&n| n < 15),
+        "under load the same budget still granted {outcomes:?} of 15 planes"
+    );
+}
+
+fn image(bytes: Vec<u8>) -> Option<pb::Image> {
+    Some(pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes)),
+    })
+}
+
+fn pair() -> (Vec<u8>, Vec<u8>) {
+    let (l, r) = dev_pair(TSUKUBA);
+    (std::fs::read(l).unwrap(), std::fs::read(r).unwrap())
+}
+
+fn stream_config(cfg: pb::StreamConfig) -> pb::StreamRequest {
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(cfg)),
+    }
+}
+
+fn frame(seq: u64) -> pb::StreamRequest {
+    let (l, r) = pair();
+    pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Frame(pb::Frame {
+            sequence: seq,
+            timestamp_ns: 0,
+            left: image(l),
+            right: image(r),
+        })),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn budgets_over_grpc() {
+    let server = Server::start(&[]);
+    let mut c = DepthClient::connect(server.grpc.clone())
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20);
+    let model = c
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let line = |head: &str| {
+        let e = model
+            .cost_model
+            .iter()
+            .find(|e| e.head == head && (e.padded_height, e.padded_width) == (288, 384))
+            .unwrap_or_else(|| panic!("GetModel has no {head} cost model: {model:?}"));
+        assert!(e.samples >= 2 && e.per_plane_ms > 0.0);
+        (e.fixed_ms, e.per_plane_ms)
+    };
+    let (cfixed, cper) = line("continuous");
+    let (l, r) = pair();
+    let req = |p: pb::DepthParams| pb::EstimateRequest {
+        left: image(l.clone()),
+        right: image(r.clone()),
+        params: Some(p),
+    };
+    let quantized = |budget: Option<f64>| pb::DepthParams {
+        mode: pb::Mode::Quantized as i32,
+        levels: Some(8),
+        budget_ms: budget,
+        ..Default::default()
+    };
+    // generous: all planes, the budget reported
+    let a = c
+        .estimate(req(quantized(Some(600000.0))))
+        .await
+        .unwrap()
+        .into_inner();
+    let b = a.budget.expect("a budget report");
+    assert_eq!((b.planes_asked, b.planes_used), (7, 7));
+    assert_eq!(a.planes_px.len(), 7);
+    assert!(b.predicted_ms > 0.0 && b.actual_ms > 0.0);
+    let plain = c.estimate(req(quantized(None))).await.unwrap().into_inner();
+    assert!(plain.budget.is_none());
+    assert_eq!(plain.disparity, a.disparity);
+    // too small
+    let e = c.estimate(req(quantized(Some(1.0)))).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert!(
+        e.message().starts_with("budget_too_small"),
+        "{}",
+        e.message()
+    );
+    assert!(e.message().contains("predicted minimum"));
+    // bad values
+    for bad in [0.0, -1.0, f64::NAN, 1e12] {
+        let e = c.estimate(req(quantized(Some(bad)))).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad}");
+        assert!(e.message().contains("budget_ms"), "{}", e.message());
+    }
+
+    // a fixed stream with a per-frame budget: every frame full depth at a coarser step
+    let budget = (cfixed + cper * 20.0).round();
+    let full = pb::DepthParams {
+        mode: pb::Mode::Full as i32,
+        ..Default::default()
+    };
+    let mut msgs = vec![stream_config(pb::StreamConfig {
+        params: Some(full.clone()),
+        max_inflight: 1,
+        frame_budget_ms: Some(budget),
+        ..Default::default()
+    })];
+    msgs.extend((0..3).map(frame));
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0;
+    while let Some(m) = out.next().await {
+        let m = m.unwrap();
+        let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+            panic!("frame {} failed: {:?}", m.sequence, m.result);
+        };
+        let b = d.budget.expect("a budget report per frame");
+        assert_eq!(b.budget_ms, budget);
+        assert!(b.planes_used < 65 && b.step_px > 3, "{b:?}");
+        assert_eq!(d.range.unwrap().step_px, b.step_px);
+        n += 1;
+    }
+    assert_eq!(n, 3);
+
+    // an adaptive stream: the range keeps its span, its step grows to fit the frame budget
+    let adaptive = pb::AdaptiveConfig {
+        near_min: Some(24.0),
+        near_max: Some(96.0),
+        fence: Some(12.0),
+        ..Default::default()
+    };
+    let run_adaptive = |budget: Option<f64>| {
+        let mut c = c.clone();
+        async move {
+            let mut msgs = vec![stream_config(pb::StreamConfig {
+                params: Some(pb::DepthParams::default()),
+                max_inflight: 1,
+                adaptive: Some(adaptive),
+                frame_budget_ms: budget,
+                ..Default::default()
+            })];
+            msgs.push(frame(0));
+            let mut out = c
+                .stream_estimate(futures::stream::iter(msgs))
+                .await
+                .unwrap()
+                .into_inner();
+            let m = out.next().await.unwrap().unwrap();
+            let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+                panic!("adaptive frame failed: {:?}", m.result);
+            };
+            d
+        }
+    };
+    let plain = run_adaptive(None).await;
+    let wide = plain.adaptive.unwrap().range.unwrap();
+    assert_eq!(wide.step_px, 3);
+    let budgeted = run_adaptive(Some((cfixed + cper * 8.0).round())).await;
+    let r = budgeted.adaptive.unwrap().range.unwrap();
+    assert!(r.step_px > 3, "{r:?}");
+    assert!(
+        r.min_px <= wide.min_px && r.max_px == wide.max_px,
+        "{r:?} vs {wide:?}"
+    );
+    assert!(budgeted.budget.unwrap().planes_used < plain.planes_px.len() as u32);
+
+    // a budget given twice is a bad config
+    let msgs = vec![stream_config(pb::StreamConfig {
+        params: Some(pb::DepthParams {
+            budget_ms: Some(100.0),
+            ..full
+        }),
+        frame_budget_ms: Some(100.0),
+        ..Default::default()
+    })];
+    let e = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("frame_budget_ms"), "{}", e.message());
+}
