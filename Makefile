@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: budget-bench train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -122,6 +122,19 @@ load-bench: $(ORT_LIB)
 	  for c in 1 8; do ./target/release/bi3d-load --url http://127.0.0.1:18080 --clients $$c --label "$$label" $(LOAD_ARGS); done; \
 	  kill $$pid; wait $$pid || true; \
 	done
+
+## Latency budgets: planes granted and p50/p95 latency for budgets on the KITTI-size frame, idle and with
+## 4 busy clients (quantized 4 levels, unbudgeted), on the provider `make run` serves (EP=...).
+BUDGET_ARGS ?= --budgets 100,250,500,1000,2000,4000 --busy 0,4 --requests 12
+budget-bench: $(RUN_LIB) model-env
+	$(CARGO) build --release -p bi3d-server
+	test -f $(BENCH_KITTI)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 375 --width 1242 --out runs/bench/kitti
+	ORT_DYLIB_PATH=$(CURDIR)/$(RUN_LIB) ./target/release/bi3d-server --model $(MODEL) --execution-provider $(EP) \
+	  --http-addr 127.0.0.1:18082 --grpc-addr off --log warn --warmup 375x1242 & pid=$$!; \
+	until curl -sf 127.0.0.1:18082/readyz >/dev/null; do sleep 0.5; done; \
+	./target/release/bi3d-budget --url http://127.0.0.1:18082 --pair $(BENCH_KITTI) $(BUDGET_ARGS); \
+	curl -s 127.0.0.1:18082/v1/model | $(PY) -c 'import json,sys; m=json.load(sys.stdin); print(json.dumps({"cost_model": m["cost_model"], "queue_factor": m["queue_factor"]}))'; \
+	kill $$pid; wait $$pid || true
 
 ## Thread and batch layout by measurement: both providers x sessions per stage x SegNet batch, 1 and 8
 ## clients (closed loop, binary + quantized 4 on the KITTI-size frame), one server start per layout.

@@ -93,8 +93,6 @@ async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
 async fn budgets_over_http() {
     let server = Server::start(&[]);
     let c = reqwest::Client::new();
-    let (fixed, per_plane) = cost_line(&server, "binary").await;
-    let work = |n: f64| fixed + per_plane * n;
 
     // a generous budget answers exactly what no budget answers
     for q in [
@@ -122,6 +120,9 @@ async fn budgets_over_http() {
     let asked = post(&c, &server, "mode=quantized&levels=16&format=json").await;
     let all = asked.planes();
     assert_eq!(all.len(), 15);
+    // the cost model as it stands now (every answer so far taught it)
+    let (fixed, per_plane) = cost_line(&server, "binary").await;
+    let work = |n: f64| fixed + per_plane * n;
     let budget = ((work(1.0) + work(15.0)) / 2.0).round();
     let tight = post(
         &c,
@@ -262,6 +263,9 @@ async fn budgets_over_http() {
 async fn a_busy_server_grants_fewer_planes() {
     let server = Arc::new(Server::start(&[]));
     let c = reqwest::Client::new();
+    // one unbudgeted run of the same planes, so the model knows them
+    let first = post(&c, &server, "mode=quantized&levels=16&format=json").await;
+    assert_eq!(first.status, 200);
     let (fixed, per_plane) = cost_line(&server, "binary").await;
     // idle: every plane of levels=16 fits with a third to spare
     let budget = ((fixed + per_plane * 15.0) * 1.35).round();

@@ -306,6 +306,7 @@ fn fuzz_protobuf_decoding_and_conversion() {
             calibration: Some(pb::Calibration {
                 focal_px: 720.0,
                 baseline_m: 0.5,
+                ..Default::default()
             }),
             ..Default::default()
         }),

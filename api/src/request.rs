@@ -84,6 +84,22 @@ pub enum Encoding {
     Npy,
     /// The JSON summary alone.
     Json,
+    /// float32 H×W `.npy` depth in metres, Z = f·B / (d + doffs): NaN unknown; selective +Inf farther
+    /// than the range, −Inf closer (REP 117).
+    DepthNpy,
+    /// 16-bit PNG depth in millimetres, 0 = invalid (REP 118 16UC1).
+    Depth16,
+    /// Disparity as a Middlebury PFM (little-endian float32, rows bottom to top).
+    Pfm,
+    /// Binary little-endian PLY point cloud (x y z metres in the left camera's frame, r g b).
+    Ply,
+}
+
+impl Encoding {
+    /// Whether the encoding needs the rig's calibration (metres and geometry).
+    pub fn metric(&self) -> bool {
+        matches!(self, Encoding::DepthNpy | Encoding::Depth16 | Encoding::Ply)
+    }
 }
 
 /// The one table of answers: which formats each mode takes and what each holds. Validation
@@ -98,10 +114,15 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Binary, OutputFormat::Color, Encoding::FenceOverlay),
     (Mode::Binary, OutputFormat::Npy, Encoding::Npy),
     (Mode::Binary, OutputFormat::Json, Encoding::Json),
+    (Mode::Binary, OutputFormat::Ply, Encoding::Ply),
     (Mode::Quantized, OutputFormat::Png, Encoding::Levels),
     (Mode::Quantized, OutputFormat::Color, Encoding::LevelColors),
     (Mode::Quantized, OutputFormat::Npy, Encoding::Npy),
     (Mode::Quantized, OutputFormat::Json, Encoding::Json),
+    (Mode::Quantized, OutputFormat::Depth, Encoding::DepthNpy),
+    (Mode::Quantized, OutputFormat::Depth16, Encoding::Depth16),
+    (Mode::Quantized, OutputFormat::Pfm, Encoding::Pfm),
+    (Mode::Quantized, OutputFormat::Ply, Encoding::Ply),
     (Mode::Selective, OutputFormat::Png, Encoding::Disparity16),
     (Mode::Selective, OutputFormat::Labels, Encoding::Labels),
     (
@@ -111,10 +132,18 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     ),
     (Mode::Selective, OutputFormat::Npy, Encoding::Npy),
     (Mode::Selective, OutputFormat::Json, Encoding::Json),
+    (Mode::Selective, OutputFormat::Depth, Encoding::DepthNpy),
+    (Mode::Selective, OutputFormat::Depth16, Encoding::Depth16),
+    (Mode::Selective, OutputFormat::Pfm, Encoding::Pfm),
+    (Mode::Selective, OutputFormat::Ply, Encoding::Ply),
     (Mode::Full, OutputFormat::Png, Encoding::Disparity16),
     (Mode::Full, OutputFormat::Color, Encoding::DisparityColors),
     (Mode::Full, OutputFormat::Npy, Encoding::Npy),
     (Mode::Full, OutputFormat::Json, Encoding::Json),
+    (Mode::Full, OutputFormat::Depth, Encoding::DepthNpy),
+    (Mode::Full, OutputFormat::Depth16, Encoding::Depth16),
+    (Mode::Full, OutputFormat::Pfm, Encoding::Pfm),
+    (Mode::Full, OutputFormat::Ply, Encoding::Ply),
 ];
 
 impl fmt::Display for Mode {
@@ -140,16 +169,28 @@ pub enum OutputFormat {
     Json,
     /// selective: 8-bit labels, 0 = farther than the range, 1 = inside, 2 = closer.
     Labels,
+    /// float32 `.npy` depth in metres (needs calibration).
+    Depth,
+    /// 16-bit PNG depth in millimetres, 0 = invalid (needs calibration).
+    Depth16,
+    /// Disparity as Middlebury PFM.
+    Pfm,
+    /// Binary PLY point cloud in metres with colours (needs calibration).
+    Ply,
 }
 
 impl OutputFormat {
-    pub const ALL: [OutputFormat; 6] = [
+    pub const ALL: [OutputFormat; 10] = [
         OutputFormat::Png,
         OutputFormat::Confidence,
         OutputFormat::Color,
         OutputFormat::Npy,
         OutputFormat::Json,
         OutputFormat::Labels,
+        OutputFormat::Depth,
+        OutputFormat::Depth16,
+        OutputFormat::Pfm,
+        OutputFormat::Ply,
     ];
 
     pub fn as_str(&self) -> &'static str {
@@ -160,6 +201,10 @@ impl OutputFormat {
             OutputFormat::Npy => "npy",
             OutputFormat::Json => "json",
             OutputFormat::Labels => "labels",
+            OutputFormat::Depth => "depth",
+            OutputFormat::Depth16 => "depth16",
+            OutputFormat::Pfm => "pfm",
+            OutputFormat::Ply => "ply",
         }
     }
 
@@ -180,9 +225,12 @@ impl OutputFormat {
             OutputFormat::Png
             | OutputFormat::Confidence
             | OutputFormat::Color
-            | OutputFormat::Labels => "image/png",
-            OutputFormat::Npy => "application/x-npy",
+            | OutputFormat::Labels
+            | OutputFormat::Depth16 => "image/png",
+            OutputFormat::Npy | OutputFormat::Depth => "application/x-npy",
             OutputFormat::Json => "application/json",
+            OutputFormat::Pfm => "image/x-portable-floatmap",
+            OutputFormat::Ply => "application/x-ply",
         }
     }
 }
@@ -246,6 +294,10 @@ pub struct DepthRequest {
     /// The latency budget: the plane plan is a ceiling, and the server answers with the finest of
     /// its coarser plans ([`PlanePlan::ladder`]) predicted to finish in time.
     pub budget_ms: Option<f64>,
+    /// `format=ply` in binary, quantized and full mode: points farther than this are left out.
+    pub cloud_max_depth_m: Option<f64>,
+    /// gRPC raw answers: include the point cloud (needs calibration).
+    pub point_cloud: bool,
 }
 
 impl DepthRequest {
@@ -314,11 +366,20 @@ pub struct DepthParams {
     pub max_depth_m: Option<f64>,
     pub focal_px: Option<f64>,
     pub baseline_m: Option<f64>,
+    /// Principal point (default: the image centre) and disparity offset (default 0), px.
+    pub cx: Option<f64>,
+    pub cy: Option<f64>,
+    pub doffs: Option<f64>,
+    /// A calibration read from a standard file (the HTTP `calib` part, gRPC `calibration.file`):
+    /// instead of focal_px, baseline_m, cx, cy and doffs.
+    pub calibration_file: Option<Calibration>,
     pub timeout_ms: Option<u64>,
     /// quantized, selective, full: `monotone` (default) or `paper`
     pub cdf: Option<String>,
     /// Latency budget in milliseconds, from the moment the images have arrived to the answer.
     pub budget_ms: Option<f64>,
+    /// gRPC: raw answers carry the point cloud too.
+    pub point_cloud: bool,
 }
 
 /// Every query parameter [`DepthParams::from_pairs`] accepts.
@@ -336,6 +397,9 @@ pub const PARAMETERS: &[&str] = &[
     "max_depth_m",
     "focal_px",
     "baseline_m",
+    "cx",
+    "cy",
+    "doffs",
     "timeout_ms",
     "cdf",
     "budget_ms",
@@ -424,6 +488,9 @@ impl DepthParams {
                         })?)
                 }
                 "baseline_m" => p.baseline_m = Some(parse_f64(name, v)?),
+                "cx" => p.cx = Some(parse_f64(name, v)?),
+                "cy" => p.cy = Some(parse_f64(name, v)?),
+                "doffs" => p.doffs = Some(parse_f64(name, v)?),
                 "timeout_ms" => {
                     p.timeout_ms =
                         Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
@@ -439,9 +506,34 @@ impl DepthParams {
     }
 
     fn calibration(&self) -> Result<Option<Calibration>, RequestError> {
+        let given = [
+            ("focal_px", self.focal_px.is_some()),
+            ("baseline_m", self.baseline_m.is_some()),
+            ("cx", self.cx.is_some()),
+            ("cy", self.cy.is_some()),
+            ("doffs", self.doffs.is_some()),
+        ];
+        if let Some(file) = self.calibration_file {
+            if let Some((name, _)) = given.iter().find(|(_, g)| *g) {
+                return Err(RequestError::Conflict("calib", name));
+            }
+            return Ok(Some(file));
+        }
         match (self.focal_px, self.baseline_m) {
-            (Some(f), Some(b)) => Calibration::new(f, b).map(Some),
-            (None, None) => Ok(None),
+            (Some(f), Some(b)) => {
+                Calibration::full(f, b, self.cx, self.cy, self.doffs.unwrap_or(0.0), None).map(Some)
+            }
+            (None, None) => match given.iter().find(|(_, g)| *g) {
+                Some((name, _)) => Err(RequestError::MissingParameter(
+                    "focal_px",
+                    match *name {
+                        "cx" => "cx needs focal_px and baseline_m",
+                        "cy" => "cy needs focal_px and baseline_m",
+                        _ => "doffs needs focal_px and baseline_m",
+                    },
+                )),
+                None => Ok(None),
+            },
             (Some(_), None) => Err(RequestError::MissingParameter(
                 "baseline_m",
                 "focal_px needs baseline_m (metres)",
@@ -456,7 +548,7 @@ impl DepthParams {
     fn need_calibration(cal: Option<Calibration>, what: &str) -> Result<Calibration, RequestError> {
         cal.ok_or_else(|| {
             RequestError::Calibration(format!(
-                "{what} is in metres and needs the calibration: add focal_px and baseline_m"
+                "{what} is in metres and needs the calibration: add focal_px and baseline_m (or a calib file)"
             ))
         })
     }
@@ -485,6 +577,16 @@ impl DepthParams {
             });
         };
         let cal = self.calibration()?;
+        if self.point_cloud && cal.is_none() {
+            return Err(RequestError::Calibration(
+                "point_cloud is in metres and needs the calibration (focal_px and baseline_m, or a file)".into(),
+            ));
+        }
+        if encoding.metric() && cal.is_none() {
+            return Err(RequestError::Calibration(format!(
+                "format={format} is in metres and needs the calibration: add focal_px and baseline_m (and cx, cy, doffs if not the defaults), or send a calib file"
+            )));
+        }
         // each mode takes only its own plane parameters
         let present = [
             ("disparity", self.disparity.is_some()),
@@ -498,11 +600,16 @@ impl DepthParams {
             ("max_depth_m", self.max_depth_m.is_some()),
             ("cdf", self.cdf.is_some()),
         ];
-        let allowed: &[&str] = match mode {
-            Mode::Binary => &["disparity", "depth_m"],
-            Mode::Quantized => &["levels", "planes", "depths_m", "cdf"],
-            Mode::Selective => &["min", "max", "min_depth_m", "max_depth_m", "cdf"],
-            Mode::Full => &["cdf"],
+        // a point cloud may be cut at a depth (selective: its range does that)
+        let cloud = format == OutputFormat::Ply && mode != Mode::Selective;
+        let allowed: &[&str] = match (mode, cloud) {
+            (Mode::Binary, false) => &["disparity", "depth_m"],
+            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m"],
+            (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf"],
+            (Mode::Quantized, true) => &["levels", "planes", "depths_m", "cdf", "max_depth_m"],
+            (Mode::Selective, _) => &["min", "max", "min_depth_m", "max_depth_m", "cdf"],
+            (Mode::Full, false) => &["cdf"],
+            (Mode::Full, true) => &["cdf", "max_depth_m"],
         };
         if let Some((name, _)) = present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
             return Err(RequestError::BadParameter {
@@ -616,6 +723,17 @@ impl DepthParams {
                 value: "0".into(),
             });
         }
+        let cloud_max_depth_m = match (cloud, self.max_depth_m) {
+            (true, Some(z)) if z.is_finite() && z > 0.0 => Some(z),
+            (true, Some(z)) => {
+                return Err(RequestError::BadParameter {
+                    name: "max_depth_m".into(),
+                    expected: "a positive number of metres",
+                    value: fmt_num(z),
+                })
+            }
+            _ => None,
+        };
         let budget_ms = self
             .budget_ms
             .map(|b| crate::budget::check_budget("budget_ms", b))
@@ -639,6 +757,8 @@ impl DepthParams {
             calibration: cal,
             timeout_ms: self.timeout_ms,
             budget_ms,
+            cloud_max_depth_m,
+            point_cloud: self.point_cloud,
         })
     }
 }

@@ -61,10 +61,34 @@ pub struct DepthSummary {
     /// quantized, selective, full: how the plane confidences were read, "monotone" or "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cdf: Option<String>,
+    /// With a calibration: depth statistics in metres over the pixels with a depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<DepthStats>,
+    /// The calibration used, as the server read it (from the query or a file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationSummary>,
     /// Requests with `budget_ms`: what the budget granted.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget: Option<BudgetReport>,
     pub timings: StageTimings,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthStats {
+    pub min_m: f64,
+    pub median_m: f64,
+    pub max_m: f64,
+    /// Pixels with a finite depth.
+    pub valid_fraction: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationSummary {
+    pub focal_px: f64,
+    pub baseline_m: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub doffs: f64,
 }
 
 /// What a latency budget did to a request.

@@ -1,5 +1,8 @@
-//! Metric units. For a rectified pair with focal length f (px) and baseline B (m), a point at depth
-//! Z (m) has disparity d = f·B / Z (px), and Z = f·B / d.
+//! Metric units. For a rectified pair with focal length f (px), baseline B (m) and disparity offset
+//! doffs (px: the principal points' x difference, Middlebury's `doffs`, 0 for most rigs), a point at
+//! depth Z (m) has disparity d = f·B / Z − doffs (px), and Z = f·B / (d + doffs). A pixel (u, v) at
+//! depth Z is the point ((u − cx)·Z/f, (v − cy)·Z/f, Z) in the left camera's frame (x right, y down,
+//! z forward; pixel centres at integer coordinates).
 
 use crate::RequestError;
 
@@ -7,7 +10,17 @@ use crate::RequestError;
 pub struct Calibration {
     pub focal_px: f64,
     pub baseline_m: f64,
+    /// Principal point, px; None: the image centre ((W − 1)/2, (H − 1)/2).
+    pub cx: Option<f64>,
+    pub cy: Option<f64>,
+    /// Disparity offset, px (Middlebury's `doffs`).
+    pub doffs: f64,
+    /// The image size (width, height) the calibration was made for, when its file says.
+    pub image_size: Option<(u32, u32)>,
 }
+
+/// Baselines above this are not a stereo rig's (a calibration in millimetres read as metres).
+pub const MAX_BASELINE_M: f64 = 10.0;
 
 impl Calibration {
     pub fn new(focal_px: f64, baseline_m: f64) -> Result<Self, RequestError> {
@@ -21,10 +34,79 @@ impl Calibration {
                 "baseline_m must be a positive number of metres, got {baseline_m}"
             )));
         }
+        if baseline_m > MAX_BASELINE_M {
+            return Err(RequestError::Calibration(format!(
+                "a baseline of {baseline_m} m is implausible for a stereo rig (over {MAX_BASELINE_M} m): was it given in millimetres?"
+            )));
+        }
         Ok(Calibration {
             focal_px,
             baseline_m,
+            cx: None,
+            cy: None,
+            doffs: 0.0,
+            image_size: None,
         })
+    }
+
+    /// Every field, each checked.
+    pub fn full(
+        focal_px: f64,
+        baseline_m: f64,
+        cx: Option<f64>,
+        cy: Option<f64>,
+        doffs: f64,
+        image_size: Option<(u32, u32)>,
+    ) -> Result<Self, RequestError> {
+        let c = Calibration::new(focal_px, baseline_m)?;
+        for (name, v) in [("cx", cx), ("cy", cy)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(RequestError::Calibration(format!(
+                        "{name} must be a pixel position (0 or more), got {v}"
+                    )));
+                }
+            }
+        }
+        if !doffs.is_finite() || doffs.abs() > 1e5 {
+            return Err(RequestError::Calibration(format!(
+                "doffs must be a number of pixels, got {doffs}"
+            )));
+        }
+        if let Some((w, h)) = image_size {
+            if w == 0 || h == 0 {
+                return Err(RequestError::Calibration(format!(
+                    "the image size {w}x{h} is empty"
+                )));
+            }
+        }
+        Ok(Calibration {
+            cx,
+            cy,
+            doffs,
+            image_size,
+            ..c
+        })
+    }
+
+    /// Checks the calibration against the image it is used with: the size its file named, and the
+    /// principal point inside the image. Returns the principal point to use.
+    pub fn for_image(&self, width: u32, height: u32) -> Result<(f64, f64), RequestError> {
+        if let Some((w, h)) = self.image_size {
+            if (w, h) != (width, height) {
+                return Err(RequestError::Calibration(format!(
+                    "the calibration is for {w}x{h} images, the pair is {width}x{height}; it must describe the images as sent (scale or crop it with them)"
+                )));
+            }
+        }
+        let cx = self.cx.unwrap_or((width as f64 - 1.0) / 2.0);
+        let cy = self.cy.unwrap_or((height as f64 - 1.0) / 2.0);
+        if cx >= width as f64 || cy >= height as f64 {
+            return Err(RequestError::Calibration(format!(
+                "the principal point ({cx}, {cy}) lies outside the {width}x{height} image"
+            )));
+        }
+        Ok((cx, cy))
     }
 
     /// f·B in px·m.
@@ -38,12 +120,13 @@ impl Calibration {
                 "a depth must be a positive number of metres, got {depth_m}"
             )));
         }
-        Ok(self.fb() / depth_m)
+        Ok(self.fb() / depth_m - self.doffs)
     }
 
-    /// Depth of a disparity; `None` for d <= 0 (at infinity).
+    /// Depth of a disparity; `None` for d + doffs <= 0 (at or beyond infinity).
     pub fn depth_m(&self, disparity_px: f64) -> Option<f64> {
-        (disparity_px > 0.0).then(|| self.fb() / disparity_px)
+        let d = disparity_px + self.doffs;
+        (d > 0.0).then(|| self.fb() / d)
     }
 }
 

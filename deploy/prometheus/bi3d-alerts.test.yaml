@@ -32,7 +32,7 @@ tests:
               summary: "bi3d-serve bi3d/bi3d-serve: 6.25% of requests fail"
               description: >-
                 More than 5% of requests failed for reasons other than bad input (bad_request,
-                too_large) for 10 minutes. Break it down by reason:
+                too_large) or a latency budget too small to fit (see Bi3dBudgetsDoNotFit) for 10 minutes. Break it down by reason:
                 sum by (reason) (rate(bi3d_request_failures_total[5m])). overloaded means the pods shed
                 load (see Bi3dLoadShedding); unavailable or internal point at the model or the GPU.
       - eval_time: 20m
@@ -56,7 +56,7 @@ tests:
               summary: "bi3d-serve bi3d/bi3d-serve: 100% of requests fail"
               description: >-
                 More than 5% of requests failed for reasons other than bad input (bad_request,
-                too_large) for 10 minutes. Break it down by reason:
+                too_large) or a latency budget too small to fit (see Bi3dBudgetsDoNotFit) for 10 minutes. Break it down by reason:
                 sum by (reason) (rate(bi3d_request_failures_total[5m])). overloaded means the pods shed
                 load (see Bi3dLoadShedding); unavailable or internal point at the model or the GPU.
 
@@ -176,3 +176,38 @@ tests:
                 A pod's segnet queue has held more than 256 items for 10 minutes: the pods
                 cannot keep up. Check whether the HPA is at maxReplicas and whether batches are full
                 (bi3d_batch_size).
+
+  # A quarter of budgeted requests refused as budget_too_small: a budget warning, no error-rate alert.
+  - interval: 1m
+    input_series:
+      - series: 'bi3d_requests_total{namespace="bi3d",job="bi3d-serve",pod="p1",mode="quantized",transport="http"}'
+        values: '0+30x30'
+      - series: 'bi3d_budget_requests_total{namespace="bi3d",job="bi3d-serve",pod="p1",mode="quantized"}'
+        values: '0+30x30'
+      - series: 'bi3d_budget_rejections_total{namespace="bi3d",job="bi3d-serve",pod="p1",mode="quantized"}'
+        values: '0+10x30'
+      - series: 'bi3d_request_failures_total{namespace="bi3d",job="bi3d-serve",pod="p1",mode="quantized",transport="http",reason="budget_too_small"}'
+        values: '0+10x30'
+      - series: 'bi3d_budget_overruns_total{namespace="bi3d",job="bi3d-serve",pod="p1",mode="quantized"}'
+        values: '0+0x30'
+    alert_rule_test:
+      - eval_time: 25m
+        alertname: Bi3dHighErrorRate
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: Bi3dBudgetOverruns
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: Bi3dBudgetsDoNotFit
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              namespace: bi3d
+              job: bi3d-serve
+            exp_annotations:
+              summary: "bi3d-serve bi3d/bi3d-serve: 25% of budgeted requests refused as budget_too_small"
+              description: >-
+                More than 10% of requests with budget_ms have been refused for 15 minutes: the work
+                queued ahead or the hardware leaves too little for their budgets. Compare
+                bi3d_inflight_requests with the HPA's target (more replicas shorten the queue) and the
+                cost model on /v1/model with the clients' budgets.

@@ -27,7 +27,7 @@ groups:
       - alert: Bi3dHighErrorRate
         expr: |
           (
-              sum by (namespace, job) (rate(bi3d_request_failures_total{reason!~"bad_request|too_large"}[5m]))
+              sum by (namespace, job) (rate(bi3d_request_failures_total{reason!~"bad_request|too_large|budget_too_small"}[5m]))
             /
               (
                   (sum by (namespace, job) (rate(bi3d_request_failures_total[5m])) or sum by (namespace, job) (rate(bi3d_requests_total[5m])) * 0)
@@ -48,7 +48,7 @@ groups:
           summary: "bi3d-serve {{ $labels.namespace }}/{{ $labels.job }}: {{ $value | humanizePercentage }} of requests fail"
           description: >-
             More than 5% of requests failed for reasons other than bad input (bad_request,
-            too_large) for 10 minutes. Break it down by reason:
+            too_large) or a latency budget too small to fit (see Bi3dBudgetsDoNotFit) for 10 minutes. Break it down by reason:
             sum by (reason) (rate(bi3d_request_failures_total[5m])). overloaded means the pods shed
             load (see Bi3dLoadShedding); unavailable or internal point at the model or the GPU.
 
@@ -137,6 +137,45 @@ groups:
             More than 1% of requests have been rejected by admission control for 10 minutes. If
             the HPA is at maxReplicas, raise it (or the node pool); otherwise check that
             prometheus-adapter serves bi3d_inflight_requests.
+
+      # Latency budgets: requests refused because not even their cheapest plan fits (budget_too_small).
+      - alert: Bi3dBudgetsDoNotFit
+        expr: |
+          sum by (namespace, job) (rate(bi3d_budget_rejections_total[5m]))
+            /
+          (
+              sum by (namespace, job) (rate(bi3d_budget_rejections_total[5m]))
+            +
+              sum by (namespace, job) (rate(bi3d_budget_requests_total[5m]))
+          )
+          > 0.1
+        for: 15m
+        labels:
+          severity: warning
+        annotations:
+          summary: "bi3d-serve {{ $labels.namespace }}/{{ $labels.job }}: {{ $value | humanizePercentage }} of budgeted requests refused as budget_too_small"
+          description: >-
+            More than 10% of requests with budget_ms have been refused for 15 minutes: the work
+            queued ahead or the hardware leaves too little for their budgets. Compare
+            bi3d_inflight_requests with the HPA's target (more replicas shorten the queue) and the
+            cost model on /v1/model with the clients' budgets.
+
+      # Latency budgets overrun: the cost model predicts too little.
+      - alert: Bi3dBudgetOverruns
+        expr: |
+          sum by (namespace, job) (rate(bi3d_budget_overruns_total[5m]))
+            /
+          sum by (namespace, job) (rate(bi3d_budget_requests_total[5m]))
+          > 0.05
+        for: 15m
+        labels:
+          severity: warning
+        annotations:
+          summary: "bi3d-serve {{ $labels.namespace }}/{{ $labels.job }}: {{ $value | humanizePercentage }} of budgeted answers came later than their budget"
+          description: >-
+            More than 5% of answers to requests with budget_ms arrived after their budget for 15
+            minutes: the cost model is optimistic (see bi3d_budget_error_seconds), for example
+            because the node's CPU or GPU is shared with another workload.
 
       # Jobs dropped inside the batching pipeline (deadline passed while queued, client gone).
       - alert: Bi3dDroppedJobs

@@ -1,19 +1,21 @@
 //! The latency budget's cost model: how long a request's own work takes at a padded input size, per
 //! head and plane count, learned online from the stage timings every request already measures
-//! (seeded by the warm-up), and how much work of other requests is queued ahead of a new one.
+//! (seeded by the warm-up), and how long the work of other requests queued ahead of a new one delays it.
 //!
-//! - **Own work** of a request is its time from the plan to the encoded answer minus the time its jobs
-//!   spent waiting in stage queues or computing other requests' parts of a shared batch (each job's
-//!   share of a batch is the batch's compute time times the job's part of the batch's cost). It does
-//!   not depend on load, so one model serves an idle and a busy server.
+//! - **Own work** is learned from requests that had the server to themselves (nothing in flight when
+//!   they were planned, nothing admitted while they ran): their time from the plan to the encoded
+//!   answer. A request that shares the machine runs slower in every stage (on two CPU cores the stages
+//!   of different requests contend for them; batching interleaves their planes), so its time says more
+//!   about the load than about its work: it teaches the queue factor instead.
 //! - Per (padded size, head) the model keeps an exponentially weighted mean of the own work at each
 //!   plane count seen, and predicts `n` planes with the least-squares line through those means
 //!   (`fixed + n · per_plane`). A size measured at one plane count borrows the slope of the nearest
 //!   measured size, scaled by the pixel count; an unmeasured size scales the nearest size's line.
-//! - **Work ahead** is a fluid queue: every admitted request adds its predicted own work, the server
-//!   drains it at one ms per ms, and it empties when nothing is in flight. How long a request really
-//!   waits per ms of work ahead (`queue_factor`: below 1 where stages overlap on the cores, above 1
-//!   where they contend) is learned from the requests that had work ahead.
+//! - **Work ahead** is a fluid queue in the same unit: every admitted request adds its predicted own
+//!   work, the server drains it at one ms per ms, and it empties when nothing is in flight. The queue
+//!   factor — how many ms a request is delayed per ms of work ahead (below 1 where stages overlap on the
+//!   cores, above 1 where they contend) — is learned from requests that had work ahead: (time from
+//!   plan to answer − predicted own work) / work ahead.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -26,7 +28,7 @@ use crate::engine::Head;
 /// Weight of a new measurement in a plane count's smoothed time.
 const ALPHA: f64 = 0.25;
 /// Weight of a new measurement in the queue factor.
-const QUEUE_ALPHA: f64 = 0.1;
+const QUEUE_ALPHA: f64 = 0.2;
 /// Work ahead below this (ms) teaches nothing about queueing.
 const MIN_AHEAD_MS: f64 = 5.0;
 
@@ -96,6 +98,8 @@ struct Queue {
     work_ms: f64,
     at: Instant,
     inflight: usize,
+    /// Reservations made so far (a request ran alone when none was made while it ran).
+    epoch: u64,
 }
 
 impl Queue {
@@ -177,6 +181,11 @@ pub struct Reservation {
     model: Arc<CostModel>,
     /// The raw work ahead when the plan was made, ms.
     pub ahead_ms: f64,
+    /// The predicted own work of the plan chosen, ms (None: nothing measured yet).
+    work_ms: Option<f64>,
+    /// Nothing else was in flight when the plan was made.
+    first: bool,
+    epoch: u64,
 }
 
 impl Drop for Reservation {
@@ -203,6 +212,7 @@ impl Default for CostModel {
                     work_ms: 0.0,
                     at: Instant::now(),
                     inflight: 0,
+                    epoch: 0,
                 },
                 queue_factor: 1.0,
             }),
@@ -217,12 +227,12 @@ impl CostModel {
 
     /// Chooses a plan and joins the work queue in one step (so two requests planning at once each see
     /// the other): `choose` gets the predictions and the wait for the work ahead and returns its
-    /// choice with the predicted own work to queue (ms), or why nothing fits.
+    /// choice with its predicted own work (ms; None when nothing is measured), or why nothing fits.
     pub fn reserve<T, E>(
         self: &Arc<Self>,
         padded: (u32, u32),
         head: Head,
-        choose: impl FnOnce(&Predictor<'_>) -> Result<(T, f64), E>,
+        choose: impl FnOnce(&Predictor<'_>) -> Result<(T, Option<f64>), E>,
     ) -> Result<(T, Reservation), E> {
         let mut g = self.lock();
         g.queue.drain(Instant::now());
@@ -234,42 +244,53 @@ impl CostModel {
             queued_ms: ahead * g.queue_factor,
         };
         let (choice, work) = choose(&p)?;
-        g.queue.work_ms += work.max(0.0);
+        g.queue.work_ms += work.unwrap_or(0.0).max(0.0);
+        let first = g.queue.inflight == 0;
         g.queue.inflight += 1;
+        g.queue.epoch += 1;
         Ok((
             choice,
             Reservation {
                 model: self.clone(),
                 ahead_ms: ahead,
+                work_ms: work,
+                first,
+                epoch: g.queue.epoch,
             },
         ))
     }
 
-    /// A finished request: its own work at `planes` planes, and how long it waited for others after
-    /// its plan was made (teaches the queue factor when it had work ahead).
+    /// A finished request: `planes` planes ran in `run` (plan to encoded answer). Alone on the
+    /// server, it teaches its own work; with work ahead, the queue factor.
     pub fn observe(
         &self,
+        r: &Reservation,
         padded: (u32, u32),
         head: Head,
         planes: usize,
-        own: Duration,
-        waited: Duration,
-        ahead_ms: f64,
+        run: Duration,
     ) {
         let mut g = self.lock();
-        let ms = own.as_secs_f64() * 1e3;
-        let e = g.entries.entry(Key::new(padded, head)).or_default();
-        e.samples += 1;
-        e.by_planes
-            .entry(planes as u32)
-            .and_modify(|s| {
-                s.ms += ALPHA * (ms - s.ms);
-                s.count += 1;
-            })
-            .or_insert(Smoothed { ms, count: 1 });
-        if ahead_ms >= MIN_AHEAD_MS {
-            let ratio = (waited.as_secs_f64() * 1e3 / ahead_ms).clamp(0.2, 3.0);
-            g.queue_factor += QUEUE_ALPHA * (ratio - g.queue_factor);
+        let alone = r.first && g.queue.epoch == r.epoch;
+        if alone {
+            let ms = run.as_secs_f64() * 1e3;
+            let e = g.entries.entry(Key::new(padded, head)).or_default();
+            e.samples += 1;
+            e.by_planes
+                .entry(planes as u32)
+                .and_modify(|s| {
+                    s.ms += ALPHA * (ms - s.ms);
+                    s.count += 1;
+                })
+                .or_insert(Smoothed { ms, count: 1 });
+        } else if let (Some(work), true) = (r.work_ms, r.ahead_ms >= MIN_AHEAD_MS) {
+            // a request that beat its own predicted work says the work model is high (the machine
+            // was slower when it was measured), not that queueing is free: no lesson for the factor
+            let delay = run.as_secs_f64() * 1e3 - work;
+            if delay > 0.0 {
+                let ratio = (delay / r.ahead_ms).clamp(0.25, 4.0);
+                g.queue_factor += QUEUE_ALPHA * (ratio - g.queue_factor);
+            }
         }
     }
 
@@ -325,6 +346,14 @@ mod tests {
         Duration::from_secs_f64(v / 1e3)
     }
 
+    /// One request alone on the server: planned, then finished in `run` ms.
+    fn alone(m: &Arc<CostModel>, padded: (u32, u32), planes: usize, run: f64) {
+        let ((), r) = m
+            .reserve::<_, ()>(padded, Head::Binary, |p| Ok(((), p.work_ms(planes))))
+            .unwrap();
+        m.observe(&r, padded, Head::Binary, planes, ms(run));
+    }
+
     #[test]
     fn learns_a_line_per_size_and_borrows_for_new_sizes() {
         let m = Arc::new(CostModel::default());
@@ -332,8 +361,8 @@ mod tests {
         assert_eq!(m.work_ms(kitti, Head::Binary, 1), None);
         // 20 ms fixed + 30 ms a plane
         for _ in 0..3 {
-            m.observe(kitti, Head::Binary, 1, ms(50.0), ms(0.0), 0.0);
-            m.observe(kitti, Head::Binary, 4, ms(140.0), ms(0.0), 0.0);
+            alone(&m, kitti, 1, 50.0);
+            alone(&m, kitti, 4, 140.0);
         }
         let w = m.work_ms(kitti, Head::Binary, 7).unwrap();
         assert!((w - 230.0).abs() < 1e-6, "{w}");
@@ -343,12 +372,12 @@ mod tests {
         let w = m.work_ms((192, 624), Head::Binary, 7).unwrap();
         assert!((w - 57.5).abs() < 1e-6, "{w}");
         // the same size seen once at 2 planes (30 ms): the slope borrowed (7.5 ms), the rest fixed
-        m.observe((192, 624), Head::Binary, 2, ms(30.0), ms(0.0), 0.0);
+        alone(&m, (192, 624), 2, 30.0);
         let w = m.work_ms((192, 624), Head::Binary, 6).unwrap();
         assert!((w - 60.0).abs() < 1e-6, "{w}");
         // new measurements move the smoothed times
         for _ in 0..40 {
-            m.observe(kitti, Head::Binary, 4, ms(200.0), ms(0.0), 0.0);
+            alone(&m, kitti, 4, 200.0);
         }
         assert!(m.work_ms(kitti, Head::Binary, 4).unwrap() > 190.0);
         let s = m.snapshot();
@@ -358,32 +387,38 @@ mod tests {
     }
 
     #[test]
-    fn work_ahead_drains_and_empties() {
+    fn work_ahead_drains_empties_and_teaches_the_queue_factor() {
         let m = Arc::new(CostModel::default());
-        let first: Result<_, ()> = m.reserve((96, 96), Head::Binary, |p| {
-            assert_eq!(p.queued_ms, 0.0);
-            Ok(((), 500.0))
-        });
-        let (_, r1) = first.unwrap();
+        for _ in 0..3 {
+            alone(&m, (96, 96), 1, 10.0);
+            alone(&m, (96, 96), 3, 30.0);
+        }
+        let (_, r1) = m
+            .reserve::<_, ()>((96, 96), Head::Binary, |p| {
+                assert_eq!(p.queued_ms, 0.0);
+                Ok(((), Some(500.0)))
+            })
+            .unwrap();
         let (ahead, r2) = m
-            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, 100.0)))
+            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(100.0))))
             .unwrap();
         assert!(ahead > 490.0 && ahead <= 500.0, "{ahead}");
         assert_eq!(r2.ahead_ms, ahead);
+        // neither ran alone: the line stays as it was; r2 waited 250 ms for 500 ms ahead
+        m.observe(&r1, (96, 96), Head::Binary, 1, ms(900.0));
+        m.observe(&r2, (96, 96), Head::Binary, 3, ms(350.0));
+        assert!((m.work_ms((96, 96), Head::Binary, 1).unwrap() - 10.0).abs() < 1e-9);
+        let f = m.queue_factor();
+        assert!((f - 0.9).abs() < 1e-3, "{f}");
         drop(r1);
         drop(r2);
         // nothing in flight: nothing ahead
         let (ahead, _r) = m
-            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, 1.0)))
+            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(1.0))))
             .unwrap();
         assert_eq!(ahead, 0.0);
         // a refusal queues nothing
         let e = m.reserve::<(), _>((96, 96), Head::Binary, |_| Err("too small"));
         assert!(e.is_err());
-        // the queue factor learns from requests that waited
-        for _ in 0..50 {
-            m.observe((96, 96), Head::Binary, 1, ms(10.0), ms(50.0), 100.0);
-        }
-        assert!((m.queue_factor() - 0.5).abs() < 0.01);
     }
 }

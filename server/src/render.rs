@@ -1,7 +1,9 @@
 //! From a depth result to what the client asked for: the bytes of its format and the JSON summary.
 //! The one place results are rendered, above `depth`; the bytes themselves come from `codec::encode`.
 
-use bi3d_api::response::{DisparityStats, LabelFractions, PlaneStat, StageTimings};
+use bi3d_api::response::{
+    CalibrationSummary, DepthStats, DisparityStats, LabelFractions, PlaneStat, StageTimings,
+};
 use bi3d_api::{Calibration, DepthSummary, Encoding, Mode};
 
 use crate::codec::encode;
@@ -14,17 +16,160 @@ pub struct Rendered {
     pub content_type: &'static str,
 }
 
+/// A calibration resolved for one image: its principal point known and checked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rig {
+    pub cal: Calibration,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Rig {
+    pub fn summary(&self) -> CalibrationSummary {
+        CalibrationSummary {
+            focal_px: self.cal.focal_px,
+            baseline_m: self.cal.baseline_m,
+            cx: self.cx,
+            cy: self.cy,
+            doffs: self.cal.doffs,
+        }
+    }
+
+    fn depth(&self, d: f32) -> f32 {
+        if !d.is_finite() {
+            return f32::NAN;
+        }
+        self.cal
+            .depth_m(d as f64)
+            .map_or(f32::INFINITY, |z| z as f32)
+    }
+}
+
+/// Depth in metres per pixel (REP 117): Z = f·B / (d + doffs); NaN where unknown, +Inf beyond
+/// infinity (d + doffs ≤ 0) or farther than a selective range, −Inf closer than it. Quantized pixels
+/// get their bin midpoint's depth; binary pixels closer than the fence the fence's depth (the bound
+/// the answer proves), farther +Inf.
+pub fn depth_map(result: &DepthResult, rig: &Rig) -> Vec<f32> {
+    match &result.map {
+        DepthMap::Binary { confidence } => {
+            let fence = rig.depth(result.planes.first().copied().unwrap_or(0) as f32);
+            confidence
+                .iter()
+                .map(|&c| if c >= 0.5 { fence } else { f32::INFINITY })
+                .collect()
+        }
+        DepthMap::Quantized { disparity, .. } => disparity.iter().map(|&d| rig.depth(d)).collect(),
+        DepthMap::Continuous { disparity, labels } => disparity
+            .iter()
+            .zip(labels)
+            .map(|(&d, &l)| match l {
+                LABEL_FARTHER => f32::INFINITY,
+                LABEL_CLOSER => f32::NEG_INFINITY,
+                _ => rig.depth(d),
+            })
+            .collect(),
+    }
+}
+
+/// Points (metres, left camera frame) and their colours.
+pub type Cloud = (Vec<[f32; 3]>, Vec<[u8; 3]>);
+
+/// The point cloud of a result: every pixel with a finite depth (at most `max_depth_m`) as
+/// ((u − cx)·Z/f, (v − cy)·Z/f, Z) in the left camera's frame, coloured from the left view.
+pub fn point_cloud(
+    result: &DepthResult,
+    rig: &Rig,
+    left_rgb8: &[u8],
+    max_depth_m: Option<f64>,
+) -> Cloud {
+    let depth = depth_map(result, rig);
+    let w = result.width;
+    let max = max_depth_m.map_or(f32::INFINITY, |m| m as f32);
+    let f = rig.cal.focal_px;
+    let (mut points, mut colors) = (Vec::new(), Vec::new());
+    for (i, &z) in depth.iter().enumerate() {
+        if !(z.is_finite() && z > 0.0 && z <= max) {
+            continue;
+        }
+        let (u, v) = ((i % w) as f64, (i / w) as f64);
+        let zf = z as f64;
+        points.push([
+            ((u - rig.cx) * zf / f) as f32,
+            ((v - rig.cy) * zf / f) as f32,
+            z,
+        ]);
+        let c = left_rgb8.get(i * 3..i * 3 + 3).unwrap_or(&[0, 0, 0]);
+        colors.push([c[0], c[1], c[2]]);
+    }
+    (points, colors)
+}
+
+/// What a metric encoding needs besides the result.
+#[derive(Debug, Clone, Copy)]
+pub struct Metric {
+    pub rig: Rig,
+    /// `format=ply`: points farther than this are left out.
+    pub cloud_max_depth_m: Option<f64>,
+}
+
 /// Encodes `result` as `encoding` says (the table `bi3d_api::request::ENCODINGS`, which validation
-/// also read). `left_rgb8` is the left view, for the binary overlay picture. An encoding that does not
-/// fit the result's map is an error, never a panic (validation makes it unreachable; a unit test walks
-/// the whole table).
+/// also read). `left_rgb8` is the left view, for the binary overlay picture and the point cloud's
+/// colours; `metric` the calibration of the metric encodings. An encoding that does not fit the
+/// result's map, or a metric one without a calibration, is an error, never a panic (validation makes
+/// it unreachable; a unit test walks the whole table).
 pub fn render(
     result: &DepthResult,
     encoding: Encoding,
     left_rgb8: &[u8],
     max_disparity: u32,
     summary: &DepthSummary,
+    metric: Option<&Metric>,
 ) -> Result<Rendered, String> {
+    let (w, h) = (result.width, result.height);
+    if encoding.metric() && metric.is_none() {
+        return Err(format!("{encoding:?} needs a calibration"));
+    }
+    let disparity = match &result.map {
+        DepthMap::Quantized { disparity, .. } | DepthMap::Continuous { disparity, .. } => {
+            Some(disparity)
+        }
+        DepthMap::Binary { .. } => None,
+    };
+    let (body, content_type) = match (encoding, &result.map, metric) {
+        (Encoding::DepthNpy, DepthMap::Quantized { .. } | DepthMap::Continuous { .. }, Some(m)) => {
+            (
+                encode::npy_f32(&[h, w], &depth_map(result, &m.rig)),
+                "application/x-npy",
+            )
+        }
+        (Encoding::Depth16, DepthMap::Quantized { .. } | DepthMap::Continuous { .. }, Some(m)) => (
+            encode::png_gray16(w, h, encode::depth_mm(&depth_map(result, &m.rig))),
+            PNG,
+        ),
+        (Encoding::Pfm, _, _) if disparity.is_some() => (
+            encode::pfm(w, h, disparity.expect("checked")),
+            "image/x-portable-floatmap",
+        ),
+        (Encoding::Ply, _, Some(m)) => {
+            let (points, colors) = point_cloud(result, &m.rig, left_rgb8, m.cloud_max_depth_m);
+            let comment = format!(
+                "bi3d-serve {} depth, metres, left camera frame (x right, y down, z forward), f={} cx={} cy={}",
+                result.mode, m.rig.cal.focal_px, m.rig.cx, m.rig.cy
+            );
+            (encode::ply(&points, &colors, &comment), "application/x-ply")
+        }
+        _ => render_image(result, encoding, left_rgb8, max_disparity, summary)?,
+    };
+    Ok(Rendered { body, content_type })
+}
+
+fn render_image(
+    result: &DepthResult,
+    encoding: Encoding,
+    left_rgb8: &[u8],
+    max_disparity: u32,
+    summary: &DepthSummary,
+) -> Result<(Vec<u8>, &'static str), String> {
     let (w, h) = (result.width, result.height);
     let (body, content_type) = match (encoding, &result.map) {
         (Encoding::Json, _) => (
@@ -105,7 +250,7 @@ pub fn render(
         }
         (e, _) => return Err(format!("a {} result has no {e:?} encoding", result.mode)),
     };
-    Ok(Rendered { body, content_type })
+    Ok((body, content_type))
 }
 
 const PNG: &str = "image/png";
@@ -134,6 +279,7 @@ pub fn summarize(
     result: &DepthResult,
     model: &str,
     calibration: Option<Calibration>,
+    rig: Option<&Rig>,
     timings: StageTimings,
 ) -> DepthSummary {
     let total = result.width * result.height;
@@ -215,9 +361,27 @@ pub fn summarize(
         label_fractions,
         disparity,
         cdf: None,
+        depth: rig
+            .filter(|_| result.mode != Mode::Binary)
+            .and_then(|rig| depth_stats(&depth_map(result, rig), total)),
+        calibration: rig.map(Rig::summary),
         budget: None,
         timings,
     }
+}
+
+fn depth_stats(depth: &[f32], total: usize) -> Option<DepthStats> {
+    let mut v: Vec<f32> = depth.iter().copied().filter(|z| z.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    Some(DepthStats {
+        min_m: v[0] as f64,
+        median_m: v[v.len() / 2] as f64,
+        max_m: v[v.len() - 1] as f64,
+        valid_fraction: fraction(v.len(), total),
+    })
 }
 
 #[cfg(test)]
@@ -256,9 +420,18 @@ mod tests {
     fn every_row_of_the_table_renders_and_says_its_content_type() {
         for &(mode, format, encoding) in ENCODINGS {
             let r = result(mode);
-            let summary = summarize(&r, "m", None, StageTimings::default());
+            let rig = Rig {
+                cal: Calibration::new(500.0, 0.1).unwrap(),
+                cx: 1.5,
+                cy: 0.5,
+            };
+            let metric = Metric {
+                rig,
+                cloud_max_depth_m: None,
+            };
+            let summary = summarize(&r, "m", Some(rig.cal), Some(&rig), StageTimings::default());
             let rgb = vec![128u8; r.width * r.height * 3];
-            let out = render(&r, encoding, &rgb, 192, &summary)
+            let out = render(&r, encoding, &rgb, 192, &summary, Some(&metric))
                 .unwrap_or_else(|e| panic!("{mode} {format}: {e}"));
             assert_eq!(out.content_type, format.content_type(), "{mode} {format}");
             assert!(!out.body.is_empty());
@@ -272,8 +445,10 @@ mod tests {
     #[test]
     fn an_encoding_of_another_mode_is_an_error_not_a_panic() {
         let r = result(Mode::Binary);
-        let summary = summarize(&r, "m", None, StageTimings::default());
-        let e = render(&r, Encoding::Labels, &[], 192, &summary).unwrap_err();
+        let summary = summarize(&r, "m", None, None, StageTimings::default());
+        let e = render(&r, Encoding::Labels, &[], 192, &summary, None).unwrap_err();
         assert!(e.contains("binary"), "{e}");
+        let e = render(&r, Encoding::Ply, &[], 192, &summary, None).unwrap_err();
+        assert!(e.contains("calibration"), "{e}");
     }
 }

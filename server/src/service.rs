@@ -24,7 +24,7 @@ use crate::depth::{self, DepthResult};
 use crate::engine::{BatchConfig, Engine, Head};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
-use crate::render::{self, Rendered};
+use crate::render::{self, Metric, Rendered, Rig};
 
 /// The transport a request came by (the `transport` label of the request metrics).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,6 +78,13 @@ impl Work {
         match self {
             Work::Depth(r) if !r.mode().uses_continuous_head() => Head::Binary,
             _ => Head::Continuous,
+        }
+    }
+
+    fn calibration(&self) -> Option<Calibration> {
+        match self {
+            Work::Depth(r) => r.calibration,
+            Work::Adaptive { calibration, .. } => *calibration,
         }
     }
 
@@ -218,6 +225,10 @@ pub struct Answer {
     pub fence: Option<Vec<f32>>,
     /// The work that ran: the request's own, or what its latency budget chose.
     pub ran: Work,
+    /// The calibration as resolved for the image (metric outputs), when the request had one.
+    pub rig: Option<Rig>,
+    /// gRPC `point_cloud`: points (metres, left camera frame) and their colours.
+    pub cloud: Option<render::Cloud>,
     decode: Duration,
     encode: Duration,
     /// decode + run + encode
@@ -487,24 +498,26 @@ impl Service {
         )?)
     }
 
-    /// The request pipeline. `work` is what the transport parsed (or why it could not); `read`
-    /// receives the request's images (an upload's body: before admission, so a slow or stalled
-    /// upload holds a connection, not a compute slot) and `decode` turns them into a pair, once
-    /// admitted, on the blocking pool. Every outcome, including a refusal before admission and a
-    /// client that goes away, is recorded once by the request's guard.
-    pub async fn call<R, U, D>(
+    /// The request pipeline. `work` is what the transport parsed (or why it could not), finished once
+    /// the request's body is there (an HTTP upload may carry its calibration file); `mode` labels the
+    /// request's metrics. `read` receives the request's images (an upload's body: before admission,
+    /// so a slow or stalled upload holds a connection, not a compute slot) and `decode` turns them
+    /// into a pair, once admitted, on the blocking pool. Every outcome, including a refusal before
+    /// admission and a client that goes away, is recorded once by the request's guard.
+    pub async fn call<R, U, W, D>(
         &self,
         call: Call,
-        work: Result<Work, ServiceError>,
+        mode: &'static str,
+        work: Result<W, ServiceError>,
         read: R,
         decode: D,
     ) -> Result<Answer, ServiceError>
     where
         R: Future<Output = Result<U, ServiceError>>,
         U: Send + 'static,
+        W: FnOnce(&U) -> Result<Work, ServiceError>,
         D: FnOnce(U) -> Result<(RgbImage, RgbImage), ServiceError> + Send + 'static,
     {
-        let mode = work.as_ref().map_or("unknown", Work::mode_label);
         let mut guard = RequestGuard::new(&self.metrics, call.transport, mode);
         let work = match work {
             Ok(w) => w,
@@ -516,6 +529,10 @@ impl Service {
         };
         // a budget counts from here: the images have arrived
         let arrived = Instant::now();
+        let work = match work(&input) {
+            Ok(w) => w,
+            Err(e) => return Err(guard.failed(e)),
+        };
         match self.admit(call.transport, call.admit).await {
             Ok(slot) => guard.slot = Some(slot),
             Err(e) => return Err(guard.failed(e)),
@@ -550,9 +567,9 @@ impl Service {
         let head = work.head();
         let Some(budget_ms) = work.budget_ms() else {
             let n = work.plane_count();
-            let ((), r) = self.cost.reserve::<_, ServiceError>(padded, head, |p| {
-                Ok(((), p.work_ms(n).unwrap_or(0.0)))
-            })?;
+            let ((), r) = self
+                .cost
+                .reserve::<_, ServiceError>(padded, head, |p| Ok(((), p.work_ms(n))))?;
             return Ok((work.clone(), None, r));
         };
         let ladder = work.ladder(&self.capabilities);
@@ -573,7 +590,7 @@ impl Service {
                     planes_asked,
                 };
                 if predicted_ms <= budget_ms {
-                    return Ok(((rung.clone(), grant), work_ms));
+                    return Ok(((rung.clone(), grant), Some(work_ms)));
                 }
                 cheapest = Some((rung, predicted_ms, work_ms));
             }
@@ -598,7 +615,7 @@ impl Service {
                         queued_ms,
                         planes_asked,
                     };
-                    Ok(((rung, grant), 0.0))
+                    Ok(((rung, grant), None))
                 }
             }
         })?;
@@ -677,6 +694,16 @@ impl Service {
             .engine
             .bundle
             .padded_size(pair.left.height, pair.left.width);
+        // the calibration must describe the image as sent: checked before any planes run
+        let rig = match work.calibration() {
+            Some(cal) => {
+                let (cx, cy) = cal
+                    .for_image(pair.left.width, pair.left.height)
+                    .map_err(ServiceError::from)?;
+                Some(Rig { cal, cx, cy })
+            }
+            None => None,
+        };
         let (planned, grant, reservation) = self.plan(work, padded, arrived)?;
         let work = &planned;
         let started = Instant::now();
@@ -718,24 +745,37 @@ impl Service {
             ),
             Work::Adaptive { calibration, .. } => (Encoding::Disparity16, None, *calibration),
         };
+        let (cloud_max_depth_m, want_cloud) = match work {
+            Work::Depth(r) => (
+                r.cloud_max_depth_m,
+                r.point_cloud && output == Output::Arrays,
+            ),
+            Work::Adaptive { .. } => (None, false),
+        };
+        let metric = rig.map(|rig| Metric {
+            rig,
+            cloud_max_depth_m,
+        });
         let encoding = (output == Output::Encoded).then_some(encoding);
         let t_enc = Instant::now();
         let model = self.summary.name.clone();
         let max_disp = self.summary.max_disparity_px;
         let timings = stage_timings(decode, &result);
-        let (result, mut summary, encoded) = tokio::task::spawn_blocking(move || {
-            let mut summary = render::summarize(&result, &model, calibration, timings);
+        let (result, mut summary, encoded, cloud) = tokio::task::spawn_blocking(move || {
+            let mut summary =
+                render::summarize(&result, &model, calibration, rig.as_ref(), timings);
             summary.cdf = cdf;
+            let colours =
+                matches!(encoding, Some(Encoding::FenceOverlay | Encoding::Ply)) || want_cloud;
+            let rgb8 = if colours { left.to_rgb8() } else { Vec::new() };
             // JSON is serialised below, once the timings are final
-            let encoded = encoding.filter(|e| *e != Encoding::Json).map(|e| {
-                let rgb8 = if e == Encoding::FenceOverlay {
-                    left.to_rgb8()
-                } else {
-                    Vec::new()
-                };
-                render::render(&result, e, &rgb8, max_disp, &summary)
-            });
-            (result, summary, encoded)
+            let encoded = encoding
+                .filter(|e| *e != Encoding::Json)
+                .map(|e| render::render(&result, e, &rgb8, max_disp, &summary, metric.as_ref()));
+            let cloud = metric
+                .filter(|_| want_cloud)
+                .map(|m| render::point_cloud(&result, &m.rig, &rgb8, None));
+            (result, summary, encoded, cloud)
         })
         .await
         .map_err(|e| ServiceError::Internal(format!("encoding failed: {e}")))?;
@@ -745,16 +785,9 @@ impl Service {
         let total = decode + run;
         summary.timings.encode_ms = ms(encode);
         summary.timings.total_ms = ms(total);
-        // the cost model learns this request's own work: everything from the plan on but its waits
-        let waited = result.timings.waited;
-        self.cost.observe(
-            padded,
-            work.head(),
-            work.plane_count(),
-            run.saturating_sub(waited),
-            waited,
-            reservation.ahead_ms,
-        );
+        // the cost model learns from every answer (own work when it ran alone, else the queue factor)
+        self.cost
+            .observe(&reservation, padded, work.head(), work.plane_count(), run);
         drop(reservation);
         if let Some(g) = grant {
             let actual_ms = arrived.elapsed().as_secs_f64() * 1e3;
@@ -785,6 +818,8 @@ impl Service {
         }
         Ok(Answer {
             ran: planned.clone(),
+            rig,
+            cloud,
             result,
             summary,
             encoded,

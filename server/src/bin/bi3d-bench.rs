@@ -159,7 +159,8 @@ fn main() -> anyhow::Result<()> {
             let ans = rt
                 .block_on(service.call(
                     call,
-                    Ok(Work::Depth(request.clone())),
+                    request.mode().as_str(),
+                    Ok(|_: &(Vec<u8>, Vec<u8>)| Ok(Work::Depth(request.clone()))),
                     std::future::ready(Ok(bytes)),
                     move |(l, r): (Vec<u8>, Vec<u8>)| {
                         Ok((

@@ -127,6 +127,10 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
             (Some(f), Some(b)) => Some(pb::Calibration {
                 focal_px: f,
                 baseline_m: b,
+                cx: p.cx,
+                cy: p.cy,
+                doffs: p.doffs,
+                file: Vec::new(),
             }),
             _ => None,
         },
@@ -137,6 +141,7 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
         } as i32,
         timeout_ms: p.timeout_ms.unwrap_or(0),
         budget_ms: p.budget_ms,
+        point_cloud: false,
     })
 }
 

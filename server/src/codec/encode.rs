@@ -47,6 +47,52 @@ pub fn kitti_disparity(disparity: &[f32]) -> Vec<u16> {
         .collect()
 }
 
+/// REP 118 16UC1 depth: millimetres, 0 = no depth (unknown, out of range, or beyond 65.535 m).
+pub fn depth_mm(depth_m: &[f32]) -> Vec<u16> {
+    depth_m
+        .iter()
+        .map(|&z| {
+            let mm = (z as f64 * 1000.0).round();
+            if z.is_finite() && (1.0..=65535.0).contains(&mm) {
+                mm as u16
+            } else {
+                0
+            }
+        })
+        .collect()
+}
+
+/// Portable float map (Middlebury's disparity format): `Pf`, width height, scale −1 (little-endian),
+/// then float32 rows from the bottom row to the top.
+pub fn pfm(width: usize, height: usize, data: &[f32]) -> Vec<u8> {
+    let header = format!("Pf\n{width} {height}\n-1.0\n");
+    let mut out = Vec::with_capacity(header.len() + data.len() * 4);
+    out.extend_from_slice(header.as_bytes());
+    for row in data.chunks_exact(width.max(1)).rev() {
+        for v in row {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Binary little-endian PLY of coloured points: x y z float32, red green blue uint8.
+pub fn ply(points: &[[f32; 3]], colors: &[[u8; 3]], comment: &str) -> Vec<u8> {
+    let header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment {comment}\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
+        points.len()
+    );
+    let mut out = Vec::with_capacity(header.len() + points.len() * 15);
+    out.extend_from_slice(header.as_bytes());
+    for (p, c) in points.iter().zip(colors) {
+        for v in p {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(c);
+    }
+    out
+}
+
 /// NumPy `.npy` (format 1.0) of a little-endian float32 array.
 pub fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     let dims = match shape.len() {

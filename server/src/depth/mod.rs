@@ -42,9 +42,6 @@ pub struct Timings {
     pub planes: Duration,
     pub head: Duration,
     pub queue: Duration,
-    /// Time not spent on this request's own work: stage queue waits and other requests' parts of
-    /// shared batches (the rest is its own work, which the latency budget's cost model learns).
-    pub waited: Duration,
 }
 
 #[derive(Debug)]
@@ -132,7 +129,6 @@ pub async fn estimate(
         planes: t_planes.wall,
         head: Duration::ZERO,
         queue: t_feat.queue + t_planes.queue,
-        waited: t_feat.waited() + t_planes.waited(),
     };
     let n = planes.len();
     let hw = crop.padded_height * crop.padded_width;
@@ -166,7 +162,6 @@ pub async fn estimate(
                 .await?;
             timings.head = t_head.wall;
             timings.queue += t_head.queue;
-            timings.waited += t_head.waited();
             let full = matches!(request.plan, PlanePlan::Full(_));
             let (disparity, labels) = continuous_map(&crop, out, full);
             (
@@ -208,11 +203,10 @@ pub async fn estimate_adaptive(
     let (features_c, t_feat) = engine
         .features(Head::Continuous, pair.clone(), deadline)
         .await?;
-    let (features_b, waited_b) = if shared {
-        (features_c.clone(), Duration::ZERO)
+    let features_b = if shared {
+        features_c.clone()
     } else {
-        let (f, t) = engine.features(Head::Binary, pair, deadline).await?;
-        (f, t.waited())
+        engine.features(Head::Binary, pair, deadline).await?.0
     };
     let range = PlaneRange {
         d_min_px: plan.d_min_px,
@@ -228,12 +222,7 @@ pub async fn estimate_adaptive(
         engine.planes(Head::Binary, &features_b, &fence_shift, deadline)
     );
     let (logits, t_planes) = range_out?;
-    let (fence, t_fence) = fence_out?;
-    // the two ran side by side: their wall is the longer one, their own work both shares
-    let waited_planes = t_planes
-        .wall
-        .max(t_fence.wall)
-        .saturating_sub(t_planes.share + t_fence.share);
+    let (fence, _) = fence_out?;
     let range = RangeLogits {
         logits,
         planes: planes.len(),
@@ -260,7 +249,6 @@ pub async fn estimate_adaptive(
                 planes: t_planes.wall,
                 head: t_head.wall,
                 queue: t_feat.queue + t_planes.queue + t_head.queue,
-                waited: t_feat.waited() + waited_b + waited_planes + t_head.waited(),
             },
         },
         fence_confidence: crop.apply(&fence),

@@ -80,25 +80,6 @@ pub struct RangeLogits {
 pub struct PartTiming {
     pub wall: Duration,
     pub queue: Duration,
-    /// This request's share of the batches it ran in: each batch's compute time times the request's
-    /// part of the batch's cost (the latency budget's cost model learns from it).
-    pub share: Duration,
-}
-
-impl PartTiming {
-    /// Time of the part not spent on this request's own work: queue waits and other requests' parts
-    /// of shared batches.
-    pub fn waited(&self) -> Duration {
-        self.wall.saturating_sub(self.share)
-    }
-}
-
-/// A job's share of its batch.
-fn share(t: &JobTiming, cost: usize) -> Duration {
-    if t.batch_cost == 0 {
-        return t.compute;
-    }
-    t.compute.mul_f64(cost as f64 / t.batch_cost as f64)
 }
 
 impl Engine {
@@ -323,7 +304,6 @@ impl Engine {
             PartTiming {
                 wall: t0.elapsed(),
                 queue: t.queue_wait,
-                share: share(&t, 1),
             },
         ))
     }
@@ -341,9 +321,7 @@ impl Engine {
         let graph = self.segnet_index[&self.trunk(head)?.segnet];
         let refine = head == Head::Binary;
         let mut waits = Vec::new();
-        let mut lens = Vec::new();
         for chunk in shifts.chunks(self.segnet_chunk.max(1)) {
-            lens.push(chunk.len());
             let (tx, rx) = oneshot::channel();
             self.segnet.submit(SegJob {
                 input: SegInput {
@@ -359,13 +337,11 @@ impl Engine {
         }
         let mut out = Vec::new();
         let mut queue = Duration::ZERO;
-        let mut own = Duration::ZERO;
-        for (rx, len) in waits.into_iter().zip(lens) {
+        for rx in waits {
             let (o, t): (PlaneOutput, JobTiming) = rx
                 .await
                 .map_err(|_| StageError::Runtime("the segnet worker failed".into()))??;
             queue += t.queue_wait;
-            own += share(&t, len);
             match o {
                 PlaneOutput::Confidence(v) | PlaneOutput::Logits(v) => out.extend_from_slice(&v),
             }
@@ -375,7 +351,6 @@ impl Engine {
             PartTiming {
                 wall: t0.elapsed(),
                 queue,
-                share: own,
             },
         ))
     }
@@ -428,7 +403,6 @@ impl Engine {
             PartTiming {
                 wall: t0.elapsed(),
                 queue: t.queue_wait,
-                share: share(&t, 1),
             },
         ))
     }

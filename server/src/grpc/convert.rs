@@ -2,7 +2,7 @@
 
 use bi3d_api::proto as pb;
 use bi3d_api::response::StageTimings;
-use bi3d_api::{DepthParams, Mode, RequestError};
+use bi3d_api::{Calibration, DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{
     decode_encoded, decode_raw, same_size, DecodeError, RawFormat, RgbImage, SizeLimit,
@@ -34,18 +34,14 @@ pub fn mode_enum(m: Mode) -> pb::Mode {
     }
 }
 
-/// `params` -> the same typed parameters an HTTP query gives. `output = PNG` maps to `format=png`,
-/// raw arrays to `format=npy` (the same float32 content).
+/// `params` -> the same typed parameters an HTTP query gives. `output` maps to the HTTP `format`
+/// of the same content (raw arrays to `format=npy`, the same float32 values).
 pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
     check_output(p)?;
     let list = |v: &Vec<f64>| (!v.is_empty()).then(|| v.clone());
-    let (focal_px, baseline_m) = match &p.calibration {
-        Some(c) => (Some(c.focal_px), Some(c.baseline_m)),
-        None => (None, None),
-    };
-    Ok(DepthParams {
+    let mut d = DepthParams {
         mode: Some(mode_name(p.mode)?.to_string()),
-        format: Some(if png_output(p) { "png" } else { "npy" }.to_string()),
+        format: Some(output_format(p).to_string()),
         disparity: p.disparity,
         depth_m: p.depth_m,
         levels: p.levels,
@@ -55,16 +51,70 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         max: p.max,
         min_depth_m: p.min_depth_m,
         max_depth_m: p.max_depth_m,
-        focal_px,
-        baseline_m,
         timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
         cdf: p.cdf.clone(),
         budget_ms: p.budget_ms,
-    })
+        point_cloud: p.point_cloud,
+        ..Default::default()
+    };
+    if let Some(c) = &p.calibration {
+        if c.file.is_empty() {
+            d.focal_px = Some(c.focal_px);
+            d.baseline_m = Some(c.baseline_m);
+            d.cx = c.cx;
+            d.cy = c.cy;
+            d.doffs = c.doffs;
+        } else {
+            d.calibration_file = Some(calibration(c)?);
+        }
+    }
+    Ok(d)
 }
 
-pub fn png_output(p: &pb::DepthParams) -> bool {
-    p.output == pb::OutputEncoding::Png as i32
+/// A `Calibration` message: its fields, or the standard file it carries (not both).
+pub fn calibration(c: &pb::Calibration) -> Result<Calibration, RequestError> {
+    if c.file.is_empty() {
+        return Calibration::full(
+            c.focal_px,
+            c.baseline_m,
+            c.cx,
+            c.cy,
+            c.doffs.unwrap_or(0.0),
+            None,
+        );
+    }
+    if c.focal_px != 0.0
+        || c.baseline_m != 0.0
+        || c.cx.is_some()
+        || c.cy.is_some()
+        || c.doffs.is_some()
+    {
+        return Err(RequestError::Conflict(
+            "calibration.file",
+            "calibration.focal_px/baseline_m/cx/cy/doffs",
+        ));
+    }
+    bi3d_api::calib::parse(&c.file)
+}
+
+/// The HTTP `format` of an `output` encoding.
+fn output_format(p: &pb::DepthParams) -> &'static str {
+    match pb::OutputEncoding::try_from(p.output) {
+        Ok(pb::OutputEncoding::Png) => "png",
+        Ok(pb::OutputEncoding::Depth) => "depth",
+        Ok(pb::OutputEncoding::Depth16) => "depth16",
+        Ok(pb::OutputEncoding::Pfm) => "pfm",
+        Ok(pb::OutputEncoding::Ply) => "ply",
+        _ => "npy",
+    }
+}
+
+/// Whether the answer is encoded bytes (PNG, depth, depth16, PFM, PLY) rather than raw arrays.
+pub fn encoded_output(p: &pb::DepthParams) -> bool {
+    !matches!(
+        pb::OutputEncoding::try_from(p.output),
+        Ok(pb::OutputEncoding::Unspecified | pb::OutputEncoding::Raw) | Err(_)
+    )
 }
 
 /// `params.output` must be a value the proto defines.
@@ -73,7 +123,7 @@ fn check_output(p: &pb::DepthParams) -> Result<(), RequestError> {
         .map(|_| ())
         .map_err(|_| RequestError::BadParameter {
             name: "params.output".into(),
-            expected: "OUTPUT_ENCODING_UNSPECIFIED, OUTPUT_ENCODING_RAW or OUTPUT_ENCODING_PNG",
+            expected: "OUTPUT_ENCODING_UNSPECIFIED, _RAW, _PNG, _DEPTH, _DEPTH16, _PFM or _PLY",
             value: p.output.to_string(),
         })
 }
@@ -197,9 +247,39 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
         }),
         ..Default::default()
     };
-    if let Some(png) = png {
-        r.png = png;
+    if let Some(bytes) = png {
+        let is_png = match &answer.ran {
+            crate::service::Work::Depth(req) => req.format == bi3d_api::OutputFormat::Png,
+            crate::service::Work::Adaptive { .. } => true,
+        };
+        if is_png {
+            r.png = bytes;
+        } else {
+            r.encoded = bytes;
+            r.content_type = answer
+                .encoded
+                .as_ref()
+                .map_or("", |e| e.content_type)
+                .to_string();
+        }
         return r;
+    }
+    if let Some(rig) = &answer.rig {
+        if result.mode != Mode::Binary {
+            r.depth_m = Some(f32_array(h, w, &crate::render::depth_map(result, rig)));
+        }
+    }
+    if let Some((points, colors)) = &answer.cloud {
+        let flat: Vec<f32> = points.iter().flatten().copied().collect();
+        r.points = Some(pb::Array {
+            shape: vec![points.len() as u32, 3],
+            ..f32_array(1, flat.len(), &flat)
+        });
+        r.colors = Some(pb::Array {
+            shape: vec![colors.len() as u32, 3],
+            dtype: pb::ElementType::Uint8 as i32,
+            data: colors.iter().flatten().copied().collect(),
+        });
     }
     match &result.map {
         DepthMap::Binary { confidence } => {

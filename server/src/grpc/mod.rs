@@ -65,7 +65,7 @@ impl Depth for DepthService {
             .and_then(|p| service.validate(&p))
             .map(Work::Depth);
         let output = match &req.params {
-            Some(p) if convert::png_output(p) => Output::Encoded,
+            Some(p) if convert::encoded_output(p) => Output::Encoded,
             _ => Output::Arrays,
         };
         let call = Call {
@@ -78,8 +78,15 @@ impl Depth for DepthService {
         let decode = move |(l, r): (Option<pb::Image>, Option<pb::Image>)| {
             convert::pair(l.as_ref(), r.as_ref(), limit)
         };
+        let mode = work.as_ref().map_or("unknown", Work::mode_label);
         let answer = service
-            .call(call, work, std::future::ready(Ok(images)), decode)
+            .call(
+                call,
+                mode,
+                work.map(|w| move |_: &_| Ok(w)),
+                std::future::ready(Ok(images)),
+                decode,
+            )
             .await
             .map_err(|e| e.to_status())?;
         Ok(Response::new(convert::response(&answer)))

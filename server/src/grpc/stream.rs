@@ -73,7 +73,7 @@ fn invalid(e: impl std::fmt::Display) -> Status {
 fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Result<Plan, Status> {
     let params = cfg.params.clone().unwrap_or_default();
     let calibration = match &params.calibration {
-        Some(c) => Some(Calibration::new(c.focal_px, c.baseline_m).map_err(invalid)?),
+        Some(c) => Some(convert::calibration(c).map_err(invalid)?),
         None => None,
     };
     let inflight = match cfg.max_inflight {
@@ -120,7 +120,7 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
     };
     Ok(Plan {
         frames,
-        output: if convert::png_output(&params) {
+        output: if convert::encoded_output(&params) {
             Output::Encoded
         } else {
             Output::Arrays
@@ -227,7 +227,13 @@ async fn process(
     let limit = service.size_limit;
     let decode = move |f: pb::Frame| convert::pair(f.left.as_ref(), f.right.as_ref(), limit);
     let answer = service
-        .call(call, Ok(work), std::future::ready(Ok(frame)), decode)
+        .call(
+            call,
+            work.mode_label(),
+            Ok(move |_: &pb::Frame| Ok(work)),
+            std::future::ready(Ok(frame)),
+            decode,
+        )
         .await?;
     let mut r = convert::response(&answer);
     // the plan that ran (a frame budget may have coarsened its step)

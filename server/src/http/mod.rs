@@ -11,7 +11,7 @@ use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use bi3d_api::DepthParams;
+use bi3d_api::{DepthParams, Mode};
 use bytes::Bytes;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
@@ -150,11 +150,15 @@ async fn method_not_allowed() -> Response {
     (StatusCode::METHOD_NOT_ALLOWED, Json(body)).into_response()
 }
 
-/// Both views, as uploaded.
+/// Both views, as uploaded, and the rig's calibration file when one was sent.
 struct Upload {
     left: Bytes,
     right: Bytes,
+    calib: Option<Bytes>,
 }
+
+/// The largest calibration file read (the standard ones are a few KB).
+const MAX_CALIB_BYTES: usize = 64 << 10;
 
 async fn read_upload(
     multipart: Option<&mut Multipart>,
@@ -170,7 +174,7 @@ async fn read_upload(
             ),
         });
     };
-    let (mut left, mut right) = (None, None);
+    let (mut left, mut right, mut calib) = (None, None, None);
     loop {
         let field = match mp.next_field().await {
             Ok(Some(f)) => f,
@@ -181,11 +185,12 @@ async fn read_upload(
         let slot = match name.as_str() {
             "left" => &mut left,
             "right" => &mut right,
+            "calib" => &mut calib,
             other => {
                 return Err(ServiceError::Upload {
                     code: "unexpected_part",
                     message: format!(
-                        "unexpected form part {other:?}; send exactly two parts, left and right"
+                        "unexpected form part {other:?}; send the parts left and right (and optionally calib, a calibration file)"
                     ),
                 })
             }
@@ -197,10 +202,18 @@ async fn read_upload(
             });
         }
         let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
+        if name == "calib" && bytes.len() > MAX_CALIB_BYTES {
+            return Err(ServiceError::Request(bi3d_api::RequestError::Calibration(
+                format!(
+                    "the calib part is {} bytes; a calibration file is at most {MAX_CALIB_BYTES}",
+                    bytes.len()
+                ),
+            )));
+        }
         *slot = Some(bytes);
     }
     match (left, right) {
-        (Some(left), Some(right)) => Ok(Upload { left, right }),
+        (Some(left), Some(right)) => Ok(Upload { left, right, calib }),
         (l, _) => Err(ServiceError::Upload {
             code: "missing_part",
             message: format!(
@@ -241,9 +254,27 @@ async fn depth(
             message: e.body_text(),
         })
     };
-    let work = query.and_then(|Query(pairs)| {
-        let params = DepthParams::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
-        s.validate(&params).map(Work::Depth)
+    let params = query.and_then(|Query(pairs)| {
+        Ok(DepthParams::from_pairs(
+            pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())),
+        )?)
+    });
+    let mode = params
+        .as_ref()
+        .ok()
+        .and_then(|p| p.mode.as_deref())
+        .and_then(|m| Mode::parse(m).ok())
+        .map_or("unknown", |m| m.as_str());
+    // validated once the body is read: a calib part is part of the parameters
+    let service = s.clone();
+    let work = params.map(|params| {
+        move |u: &Upload| {
+            let mut params = params;
+            if let Some(file) = &u.calib {
+                params.calibration_file = Some(bi3d_api::calib::parse(file)?);
+            }
+            service.validate(&params).map(Work::Depth)
+        }
     });
     let (mut mp, rejection) = match multipart {
         Ok(m) => (Some(m), None),
@@ -261,7 +292,9 @@ async fn depth(
             .map_err(|_| ServiceError::BodyTimeout(timeout))?
     };
     match s
-        .call(call, work, read, move |u: Upload| decode_upload(&u, size))
+        .call(call, mode, work, read, move |u: Upload| {
+            decode_upload(&u, size)
+        })
         .await
     {
         Ok(answer) => respond(&s, answer),
