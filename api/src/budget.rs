@@ -151,7 +151,7 @@ pub fn too_small_message(
     spent_ms: f64,
 ) -> String {
     format!(
-        "the budget of {} ms is below the predicted minimum of {:.1} ms for {what} ({:.1} ms of work, {:.1} ms of work queued ahead, {:.1} ms already spent receiving and decoding); raise budget_ms or send a smaller image",
+        "the budget of {} ms is below the predicted minimum of {:.1} ms for {what} ({:.1} ms of work, {:.1} ms of work queued ahead, {:.1} ms already spent decoding, with the margin for the 90th percentile); raise budget_ms or send a smaller image",
         fmt_num(budget_ms),
         predicted_min_ms,
         work_ms,

@@ -172,6 +172,10 @@ pub struct ModelSummary {
     /// How much longer than its own work a request waits per ms of work queued ahead of it.
     #[serde(default)]
     pub queue_factor: f64,
+    /// A budgeted plan fits when (work ahead × queue factor + its own work) × this margin fits: the
+    /// 90th percentile of (time taken / time predicted) so far.
+    #[serde(default)]
+    pub budget_margin: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -16,6 +16,10 @@
 //!   factor — how many ms a request is delayed per ms of work ahead (below 1 where stages overlap on the
 //!   cores, above 1 where they contend) — is learned from requests that had work ahead: (time from
 //!   plan to answer − predicted own work) / work ahead.
+//! - A prediction is a mean; a plan fits when its prediction times the **margin** does: the margin
+//!   tracks the 90th percentile of (time taken / time predicted) over the answered requests (a
+//!   stochastic quantile estimate), so about nine in ten answers come within their budget whatever
+//!   the machine's noise.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -31,6 +35,9 @@ const ALPHA: f64 = 0.25;
 const QUEUE_ALPHA: f64 = 0.2;
 /// Work ahead below this (ms) teaches nothing about queueing.
 const MIN_AHEAD_MS: f64 = 5.0;
+/// The quantile of (taken / predicted) the margin tracks, and its step per answer.
+const MARGIN_QUANTILE: f64 = 0.9;
+const MARGIN_STEP: f64 = 0.02;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 struct Key {
@@ -115,6 +122,8 @@ struct Inner {
     entries: BTreeMap<Key, Entry>,
     queue: Queue,
     queue_factor: f64,
+    /// Predictions are multiplied by this before they are compared with a budget.
+    margin: f64,
 }
 
 impl Inner {
@@ -166,6 +175,8 @@ pub struct Predictor<'a> {
     head: Head,
     /// Predicted wait for the work ahead, ms.
     pub queued_ms: f64,
+    /// What a prediction is multiplied by to be met nine times in ten.
+    pub margin: f64,
 }
 
 impl Predictor<'_> {
@@ -183,6 +194,8 @@ pub struct Reservation {
     pub ahead_ms: f64,
     /// The predicted own work of the plan chosen, ms (None: nothing measured yet).
     work_ms: Option<f64>,
+    /// The predicted wait for the work ahead, ms.
+    queued_ms: f64,
     /// Nothing else was in flight when the plan was made.
     first: bool,
     epoch: u64,
@@ -215,6 +228,7 @@ impl Default for CostModel {
                     epoch: 0,
                 },
                 queue_factor: 1.0,
+                margin: 1.1,
             }),
         }
     }
@@ -237,11 +251,13 @@ impl CostModel {
         let mut g = self.lock();
         g.queue.drain(Instant::now());
         let ahead = g.queue.work_ms;
+        let queued_ms = ahead * g.queue_factor;
         let p = Predictor {
             inner: &g,
             padded,
             head,
-            queued_ms: ahead * g.queue_factor,
+            queued_ms,
+            margin: g.margin,
         };
         let (choice, work) = choose(&p)?;
         g.queue.work_ms += work.unwrap_or(0.0).max(0.0);
@@ -254,6 +270,7 @@ impl CostModel {
                 model: self.clone(),
                 ahead_ms: ahead,
                 work_ms: work,
+                queued_ms,
                 first,
                 epoch: g.queue.epoch,
             },
@@ -271,6 +288,15 @@ impl CostModel {
         run: Duration,
     ) {
         let mut g = self.lock();
+        if let Some(work) = r.work_ms.filter(|w| *w > 0.0) {
+            let taken = run.as_secs_f64() * 1e3 / (work + r.queued_ms);
+            let step = if taken > g.margin {
+                MARGIN_STEP * MARGIN_QUANTILE
+            } else {
+                -MARGIN_STEP * (1.0 - MARGIN_QUANTILE)
+            };
+            g.margin = (g.margin + step).clamp(1.0, 3.0);
+        }
         let alone = r.first && g.queue.epoch == r.epoch;
         if alone {
             let ms = run.as_secs_f64() * 1e3;
@@ -299,6 +325,7 @@ impl CostModel {
         let mut g = self.lock();
         g.entries.clear();
         g.queue_factor = 1.0;
+        g.margin = 1.1;
     }
 
     /// Predicted own work, ms, outside any plan (what an unbudgeted request queues).
@@ -308,6 +335,10 @@ impl CostModel {
 
     pub fn queue_factor(&self) -> f64 {
         self.lock().queue_factor
+    }
+
+    pub fn margin(&self) -> f64 {
+        self.lock().margin
     }
 
     /// The model as `/v1/model` reports it.
@@ -420,5 +451,27 @@ mod tests {
         // a refusal queues nothing
         let e = m.reserve::<(), _>((96, 96), Head::Binary, |_| Err("too small"));
         assert!(e.is_err());
+    }
+
+    #[test]
+    fn the_margin_tracks_the_ninetieth_percentile_of_overruns() {
+        let m = Arc::new(CostModel::default());
+        // answers take 0.8x to 1.7x their 100 ms prediction, evenly: the 90th percentile is 1.61x
+        for i in 0..4000 {
+            let r = Reservation {
+                model: m.clone(),
+                ahead_ms: 0.0,
+                work_ms: Some(100.0),
+                queued_ms: 0.0,
+                first: false,
+                epoch: 0,
+            };
+            let taken = 0.8 + 0.9 * ((i * 37) % 100) as f64 / 99.0;
+            m.observe(&r, (96, 96), Head::Binary, 1, ms(100.0 * taken));
+        }
+        let margin = m.margin();
+        assert!((margin - 1.61).abs() < 0.05, "{margin}");
+        // it teaches nothing else: the request was not alone
+        assert_eq!(m.work_ms((96, 96), Head::Binary, 1), None);
     }
 }

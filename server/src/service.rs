@@ -437,6 +437,7 @@ impl Service {
             },
             cost_model: Vec::new(),
             queue_factor: 1.0,
+            budget_margin: 1.1,
         };
         Service {
             engine,
@@ -461,6 +462,7 @@ impl Service {
         ModelSummary {
             cost_model: self.cost.snapshot(),
             queue_factor: (self.cost.queue_factor() * 1e3).round() / 1e3,
+            budget_margin: (self.cost.margin() * 1e3).round() / 1e3,
             ..self.summary.clone()
         }
     }
@@ -582,17 +584,18 @@ impl Service {
                 let Some(work_ms) = p.work_ms(rung.plane_count()) else {
                     break;
                 };
-                let predicted_ms = spent_ms + queued_ms + work_ms;
+                // fits when it would nine times in ten (the margin), not on average
+                let needed_ms = spent_ms + (queued_ms + work_ms) * p.margin;
                 let grant = Grant {
                     budget_ms,
-                    predicted_ms,
+                    predicted_ms: spent_ms + queued_ms + work_ms,
                     queued_ms,
                     planes_asked,
                 };
-                if predicted_ms <= budget_ms {
+                if needed_ms <= budget_ms {
                     return Ok(((rung.clone(), grant), Some(work_ms)));
                 }
-                cheapest = Some((rung, predicted_ms, work_ms));
+                cheapest = Some((rung, needed_ms, work_ms));
             }
             match cheapest {
                 Some((rung, predicted_ms, work_ms)) => Err(ServiceError::BudgetTooSmall {
@@ -774,7 +777,7 @@ impl Service {
                 .map(|e| render::render(&result, e, &rgb8, max_disp, &summary, metric.as_ref()));
             let cloud = metric
                 .filter(|_| want_cloud)
-                .map(|m| render::point_cloud(&result, &m.rig, &rgb8, None));
+                .map(|m| render::point_cloud(&result, &m.rig, &rgb8, m.cloud_max_depth_m));
             (result, summary, encoded, cloud)
         })
         .await

@@ -166,14 +166,25 @@ async fn main() -> anyhow::Result<()> {
                 } else {
                     predicted.iter().sum::<f64>() / predicted.len() as f64
                 };
+                let num = |v: f64, digits: usize| {
+                    if v.is_finite() {
+                        format!("{v:.digits$}")
+                    } else {
+                        "–".to_string()
+                    }
+                };
                 println!(
-                    "| `{q}` | {busy} | {b} | {} | {rejected}{} | {granted} | {:.0} | {:.0} | {:.2} | {:.0} |",
+                    "| `{q}` | {busy} | {b} | {} | {rejected}{} | {granted} | {} | {} | {} | {} |",
                     lat.len(),
-                    if other > 0 { format!(" (+{other} other failures)") } else { String::new() },
-                    pct(&lat, 0.5),
-                    pct(&lat, 0.95),
-                    pct(&lat, 0.95) / b,
-                    mean_pred
+                    if other > 0 {
+                        format!(" (+{other} other failures)")
+                    } else {
+                        String::new()
+                    },
+                    num(pct(&lat, 0.5), 0),
+                    num(pct(&lat, 0.95), 0),
+                    num(pct(&lat, 0.95) / b, 2),
+                    num(mean_pred, 0)
                 );
             }
             stop.store(true, Ordering::Relaxed);
