@@ -13,7 +13,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+mod common;
+
 use clap::Parser;
+use common::pct;
 use reqwest::multipart::{Form, Part};
 
 #[derive(Parser)]
@@ -89,13 +92,6 @@ async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> 
         asked,
         predicted,
     }
-}
-
-fn pct(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 #[tokio::main]

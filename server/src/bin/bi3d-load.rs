@@ -9,7 +9,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+mod common;
+
 use clap::Parser;
+use common::pct;
 use reqwest::multipart::{Form, Part};
 
 #[derive(Parser, Clone)]
@@ -129,13 +132,6 @@ fn batch_stats(text: &str) -> Vec<BatchStats> {
         }
     }
     out
-}
-
-fn pct(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 #[tokio::main]
