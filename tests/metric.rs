@@ -641,4 +641,69 @@ async fn calibration_files_describe_the_same_rig() {
     c.estimate(req(fields, pb::OutputEncoding::Depth16, false))
         .await
         .unwrap();
+
+    // a stream takes the calibration once, here as a file, and answers every frame in metres
+    let config = pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Full as i32,
+                calibration: Some(file(&kitti(W, H))),
+                output: pb::OutputEncoding::Depth as i32,
+                ..Default::default()
+            }),
+            max_inflight: 1,
+            ..Default::default()
+        })),
+    };
+    let frames = (0..2).map(|seq| pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Frame(pb::Frame {
+            sequence: seq,
+            timestamp_ns: 0,
+            left: Some(pb::Image {
+                data: Some(pb::image::Data::Encoded(l.clone())),
+            }),
+            right: Some(pb::Image {
+                data: Some(pb::image::Data::Encoded(r.clone())),
+            }),
+        })),
+    });
+    let msgs: Vec<_> = std::iter::once(config).chain(frames).collect();
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0;
+    while let Some(m) = futures::StreamExt::next(&mut out).await {
+        let Some(pb::stream_response::Result::Depth(d)) = m.unwrap().result else {
+            panic!("a frame failed");
+        };
+        assert_eq!(d.content_type, "application/x-npy");
+        let worst = read_npy(&d.encoded)
+            .0
+            .iter()
+            .zip(&depth)
+            .map(|(x, y)| ((x - y) / y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "frame {n}: {worst}");
+        n += 1;
+    }
+    assert_eq!(n, 2);
+    // a stream whose calibration file is bad does not start
+    let bad = pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Full as i32,
+                calibration: Some(file("no calibration here")),
+                ..Default::default()
+            }),
+            ..Default::default()
+        })),
+    };
+    let e = c
+        .stream_estimate(futures::stream::iter(vec![bad]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("none of"), "{}", e.message());
 }
