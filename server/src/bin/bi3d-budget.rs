@@ -97,8 +97,7 @@ async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    let left = Arc::new(std::fs::read(a.pair.join("left.png"))?);
-    let right = Arc::new(std::fs::read(a.pair.join("right.png"))?);
+    let (left, right) = common::read_pair(&a.pair)?;
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(32)
         .timeout(Duration::from_secs(120))

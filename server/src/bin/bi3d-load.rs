@@ -137,8 +137,7 @@ fn batch_stats(text: &str) -> Vec<BatchStats> {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    let left = Arc::new(std::fs::read(a.pair.join("left.png"))?);
-    let right = Arc::new(std::fs::read(a.pair.join("right.png"))?);
+    let (left, right) = common::read_pair(&a.pair)?;
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(a.clients.max(16))
         .build()?;
