@@ -8,11 +8,12 @@ pub fn pct(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-/// The PNG files of a pair folder (`left.png`, `right.png`), shared by the tool's client tasks.
-pub fn read_pair(
-    dir: &std::path::Path,
-) -> anyhow::Result<(std::sync::Arc<Vec<u8>>, std::sync::Arc<Vec<u8>>)> {
-    let read = |name: &str| -> anyhow::Result<std::sync::Arc<Vec<u8>>> {
+/// A file's bytes, shared by a tool's client tasks.
+pub type Shared = std::sync::Arc<Vec<u8>>;
+
+/// The PNG files of a pair folder (`left.png`, `right.png`).
+pub fn read_pair(dir: &std::path::Path) -> anyhow::Result<(Shared, Shared)> {
+    let read = |name: &str| -> anyhow::Result<Shared> {
         let p = dir.join(name);
         Ok(std::sync::Arc::new(
             std::fs::read(&p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
