@@ -42,6 +42,10 @@ struct Args {
     /// Drop the oldest pending frames instead of waiting (live use).
     #[arg(long)]
     latest: bool,
+    /// Every frame's latency budget, ms (StreamConfig.frame_budget_ms): the server runs the finest
+    /// planes that fit it.
+    #[arg(long)]
+    frame_budget_ms: Option<f64>,
 }
 
 fn list(root: &Path) -> anyhow::Result<Vec<(String, PathBuf, PathBuf)>> {
@@ -202,7 +206,7 @@ async fn main() -> anyhow::Result<()> {
                 pb::OverflowPolicy::Block
             } as i32,
             adaptive: None,
-            frame_budget_ms: None,
+            frame_budget_ms: a.frame_budget_ms,
         })),
     };
     let total = pairs.len() * a.repeat;
@@ -214,6 +218,7 @@ async fn main() -> anyhow::Result<()> {
     let started = Instant::now();
     let mut responses = client.stream_estimate(frames).await?.into_inner();
     let (mut ok, mut failed, mut dropped) = (0usize, 0usize, 0usize);
+    let mut budgeted: Vec<(u32, f64, f64)> = Vec::new();
     let mut last_seq: Option<u64> = None;
     while let Some(r) = responses.message().await? {
         if let Some(prev) = last_seq {
@@ -228,6 +233,9 @@ async fn main() -> anyhow::Result<()> {
         match r.result {
             Some(pb::stream_response::Result::Depth(d)) => {
                 ok += 1;
+                if let Some(b) = &d.budget {
+                    budgeted.push((b.planes_used, b.actual_ms, b.budget_ms));
+                }
                 if let Some(o) = &a.out {
                     if !d.png.is_empty() {
                         std::fs::write(o.join(format!("{:06}_{name}.png", r.sequence)), &d.png)?;
@@ -249,6 +257,24 @@ async fn main() -> anyhow::Result<()> {
     }
     let s = started.elapsed().as_secs_f64();
     println!("{total} frames in {s:.2} s = {:.2} frames/s: {ok} answered, {failed} failed, {dropped} dropped", total as f64 / s);
+    if !budgeted.is_empty() {
+        let mut planes: Vec<u32> = budgeted.iter().map(|b| b.0).collect();
+        planes.sort();
+        let mut actual: Vec<f64> = budgeted.iter().map(|b| b.1).collect();
+        actual.sort_by(|x, y| x.total_cmp(y));
+        let at = |q: f64| actual[((actual.len() - 1) as f64 * q).round() as usize];
+        let over = budgeted.iter().filter(|b| b.1 > b.2).count();
+        println!(
+            "frame budget {} ms: planes used {}..{} (median {}), server time p50 {:.0} ms, p95 {:.0} ms, {over} of {} over budget",
+            budgeted[0].2,
+            planes[0],
+            planes[planes.len() - 1],
+            planes[planes.len() / 2],
+            at(0.5),
+            at(0.95),
+            budgeted.len()
+        );
+    }
     Ok(())
 }
 
