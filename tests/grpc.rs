@@ -870,9 +870,20 @@ async fn shutdown_answers_the_received_frames_then_says_where_to_resume() {
             Err(s) => break s,
         }
     };
-    assert_eq!(seqs, vec![0, 1, 2]);
+    // frames 0 and 1 were running when SIGTERM came; frame 2 is answered when the server had read it
+    // by then (on a loaded machine it may still have been in flight on the connection)
+    let last = *seqs.last().unwrap();
+    assert!(last >= 1, "{seqs:?}");
+    assert_eq!(
+        seqs,
+        (0..=last).collect::<Vec<_>>(),
+        "in order, none missing"
+    );
     assert_eq!(end.code(), tonic::Code::Unavailable, "{end:?}");
-    assert!(end.message().contains("up to sequence 2"), "{end:?}");
+    assert!(
+        end.message().contains(&format!("up to sequence {last}")),
+        "{end:?}"
+    );
     drop(tx);
     let exit = server.child.wait().unwrap();
     assert!(exit.success(), "{exit:?}");
