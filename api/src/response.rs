@@ -162,6 +162,10 @@ pub struct ModelSummary {
     pub execution_provider: String,
     /// Arithmetic precision in effect: "f32" or "bf16".
     pub inference_precision: String,
+    /// Where stage tensors live between stages: "device" (kept where the provider computed them;
+    /// only what the answer needs is copied back) or "host".
+    #[serde(default)]
+    pub stage_io: String,
     /// The ONNX Runtime library's version.
     pub onnxruntime: String,
     pub provenance: serde_json::Value,

@@ -9,6 +9,7 @@ use std::time::Duration;
 use clap::{Parser, ValueEnum};
 
 use crate::engine::profiles::ShapeLimits;
+use crate::engine::resident::StageIo;
 use crate::engine::runtime::SessionConfig;
 pub use crate::engine::runtime::{CudnnConvSearch, ExecutionProvider, InferencePrecision};
 use crate::engine::BatchConfig;
@@ -132,6 +133,13 @@ pub struct Config {
     /// CUDA/TensorRT: the memory ONNX Runtime's CUDA arena may take per session, MiB (0: no limit).
     #[arg(long, env = "BI3D_GPU_MEM_LIMIT_MB", default_value_t = 0)]
     pub gpu_mem_limit_mb: usize,
+
+    /// Where stage tensors live between stages: `device` keeps features, matching cost, guide and
+    /// logits where the provider computed them (IoBinding; uploads from page-locked memory on CUDA)
+    /// and copies back only what the answer needs; `host` copies every output back; `auto`: device
+    /// on CUDA and TensorRT.
+    #[arg(long, env = "BI3D_STAGE_IO", value_enum, default_value = "auto")]
+    pub stage_io: StageIo,
 
     /// Threads of ONNX Runtime's intra-op pool, shared by all sessions (0: one per core).
     #[arg(long, env = "BI3D_INTRA_THREADS", default_value_t = 0)]
@@ -328,6 +336,7 @@ impl Config {
             },
             cudnn_conv_search: c.cudnn_conv_search,
             gpu_mem_limit: c.gpu_mem_limit_mb << 20,
+            device_resident: c.stage_io.resolve(c.execution_provider),
         })
     }
 

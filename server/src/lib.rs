@@ -88,12 +88,15 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         }
         _ => "",
     };
+    let stage_io = engine::resident::StageIo::as_str(sessions.device_resident);
     tracing::info!(
         provider = provider.as_str(),
         precision = precision.as_str(),
-        "the graphs run on the {} provider in {}{exceptions}",
+        stage_io,
+        "the graphs run on the {} provider in {}{exceptions}; stage tensors stay in {} memory",
         provider.as_str(),
-        precision.as_str()
+        precision.as_str(),
+        stage_io
     );
     tracing::info!(model = %name, dir = %dir.display(), "model bundle loaded");
     Ok(Arc::new(Service::new(

@@ -431,6 +431,7 @@ impl Service {
             continuous: head(&m.heads.continuous, false),
             execution_provider: engine.provider.as_str().to_string(),
             inference_precision: engine.precision.as_str().to_string(),
+            stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),
             onnxruntime: crate::engine::runtime::library_version(),
             provenance: m.provenance.clone(),
             metrics: m.metrics.clone(),

@@ -135,14 +135,15 @@ pub async fn estimate(
     let (map, range) = match &request.plan {
         PlanePlan::Binary { .. } => {
             let t = Instant::now();
-            let confidence = crop.apply(&plane_out[..hw]);
+            let confidence = crop.apply(&plane_out.host()?[..hw]);
             timings.head = t.elapsed();
             (DepthMap::Binary { confidence }, None)
         }
         PlanePlan::Quantized { planes_px } => {
             let t = Instant::now();
+            let conf = plane_out.host()?;
             let cropped: Vec<f32> = (0..n)
-                .flat_map(|i| crop.apply(&plane_out[i * hw..(i + 1) * hw]))
+                .flat_map(|i| crop.apply(&conf[i * hw..(i + 1) * hw]))
                 .collect();
             let mids = bin_midpoints(planes_px, rules.max_disparity);
             let (levels, disparity) = heads::quantize(&cropped, n, &mids, request.cdf);
@@ -251,7 +252,7 @@ pub async fn estimate_adaptive(
                 queue: t_feat.queue + t_planes.queue + t_head.queue,
             },
         },
-        fence_confidence: crop.apply(&fence),
+        fence_confidence: crop.apply(fence.host()?),
     })
 }
 

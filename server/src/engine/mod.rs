@@ -3,6 +3,7 @@
 
 pub mod bundle;
 pub mod profiles;
+pub mod resident;
 pub mod runtime;
 pub mod stages;
 
@@ -15,7 +16,7 @@ use tokio::sync::oneshot;
 
 pub use bundle::Bundle;
 pub use runtime::{ExecutionProvider, InferencePrecision};
-pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput};
+pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput, Planes};
 
 use crate::batch::{JobTiming, Policy, Stage, StageError};
 use crate::metrics::Metrics;
@@ -55,6 +56,8 @@ pub struct Engine {
     pub bundle: Bundle,
     pub provider: ExecutionProvider,
     pub precision: InferencePrecision,
+    /// Stages hand tensors on where the provider computed them (`--stage-io device`).
+    pub device_resident: bool,
     featnet: Stage<FeatJob>,
     segnet: Stage<SegJob>,
     regnet: Option<Stage<RegJob>>,
@@ -67,8 +70,8 @@ pub struct Engine {
 /// The SegNet logits of a range's uniform planes, for the continuous head.
 #[derive(Debug)]
 pub struct RangeLogits {
-    /// `[N, h, w]`, planes d_min, d_min + d_step, ...
-    pub logits: Vec<f32>,
+    /// `[N, h, w]`, planes d_min, d_min + d_step, ... (on the device with `--stage-io device`)
+    pub logits: Planes,
     pub planes: usize,
     pub d_min: f32,
     pub d_step: f32,
@@ -177,6 +180,16 @@ impl Engine {
                     .transpose()
             };
         let n = batching.sessions_per_stage;
+        // one device-resident I/O per runner (each owns its allocators and assembling graphs)
+        let io = || -> Result<Option<resident::DeviceIo>, EngineError> {
+            if sessions.device_resident {
+                resident::DeviceIo::new(env, sessions)
+                    .map(Some)
+                    .map_err(|e| EngineError::Runtime(format!("device-resident stage I/O: {e}")))
+            } else {
+                Ok(None)
+            }
+        };
         let mut feat_runners = Vec::new();
         let mut seg_runners = Vec::new();
         let mut reg_runners = Vec::new();
@@ -195,6 +208,7 @@ impl Engine {
                 ps.push(optional_session(t.and_then(|t| t.pair_graph.as_deref()))?);
             }
             feat_runners.push(FeatRunner {
+                io: io()?,
                 pair_sessions: ps,
                 sessions: fs,
                 stride,
@@ -223,6 +237,7 @@ impl Engine {
                 rs.push(refine);
             }
             seg_runners.push(SegRunner {
+                io: io()?,
                 segnet: ss,
                 segrefine: rs,
             });
@@ -230,6 +245,7 @@ impl Engine {
                 let g = &m.graphs[&h.graph];
                 let paper = optional_session(h.paper_graph.as_deref())?;
                 reg_runners.push(RegRunner {
+                    io: io()?,
                     session: runtime::build_session(
                         env,
                         &bundle.graph_path(&h.graph),
@@ -285,6 +301,7 @@ impl Engine {
             bundle,
             provider: sessions.provider,
             precision: sessions.precision,
+            device_resident: sessions.device_resident,
             featnet,
             segnet,
             regnet,
@@ -337,7 +354,7 @@ impl Engine {
         features: &Arc<Features>,
         shifts: &[i64],
         deadline: Option<Instant>,
-    ) -> Result<(Vec<f32>, PartTiming), StageError> {
+    ) -> Result<(Planes, PartTiming), StageError> {
         let t0 = Instant::now();
         let graph = self.segnet_index[&self.trunk(head)?.segnet];
         let refine = head == Head::Binary;
@@ -356,7 +373,7 @@ impl Engine {
             })?;
             waits.push(rx);
         }
-        let mut out = Vec::new();
+        let mut out = Planes::default();
         let (mut longest_wait, mut compute) = (Duration::ZERO, Duration::ZERO);
         for rx in waits {
             let (o, t): (PlaneOutput, JobTiming) = rx
@@ -365,7 +382,8 @@ impl Engine {
             longest_wait = longest_wait.max(t.queue_wait);
             compute += t.compute;
             match o {
-                PlaneOutput::Confidence(v) | PlaneOutput::Logits(v) => out.extend_from_slice(&v),
+                PlaneOutput::Confidence(v) => out.host.extend_from_slice(&v),
+                PlaneOutput::Logits(p) => out.extend(p),
             }
         }
         let wall = t0.elapsed();

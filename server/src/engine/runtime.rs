@@ -250,6 +250,8 @@ pub struct SessionConfig {
     pub cudnn_conv_search: CudnnConvSearch,
     /// CUDA: the arena's limit in bytes (0: none).
     pub gpu_mem_limit: usize,
+    /// Stages hand tensors on where the provider computed them (`--stage-io`, resolved).
+    pub device_resident: bool,
 }
 
 /// How cuDNN picks convolution algorithms (`--cudnn-conv-search`).
@@ -302,8 +304,25 @@ pub fn build_session(
     spec: &super::bundle::GraphSpec,
     cfg: &SessionConfig,
 ) -> Result<Session, EngineError> {
+    session_builder(env, cfg, Some((path, spec)))?
+        .commit_from_file(path)
+        .map_err(|x| x.to_string())
+        .map_err(ort_err("cannot load graph", path))
+}
+
+/// A session builder with the configured provider; `graph` (its file and manifest entry) gives
+/// TensorRT its optimisation profile and the errors their context. Without it (a graph built in
+/// memory) TensorRT gets no profile.
+pub fn session_builder(
+    env: &Environment,
+    cfg: &SessionConfig,
+    graph: Option<(&Path, &super::bundle::GraphSpec)>,
+) -> Result<ort::session::builder::SessionBuilder, EngineError> {
     use ort::ep;
     let e = |x: ort::Error<_>| x.to_string();
+    let path = graph
+        .map(|(p, _)| p)
+        .unwrap_or_else(|| Path::new("(graph built in memory)"));
     let mut b = Session::builder(env)
         .map_err(|x| x.to_string())
         .map_err(ort_err("session builder for", path))?
@@ -336,7 +355,7 @@ pub fn build_session(
                 .with_engine_cache_path(&cache)
                 .with_timing_cache(true)
                 .with_timing_cache_path(&cache);
-            if let Some(limits) = &cfg.trt_shapes {
+            if let (Some(limits), Some((_, spec))) = (&cfg.trt_shapes, graph) {
                 let p = super::profiles::profile(spec, limits).map_err(|e| {
                     EngineError::Runtime(format!("TensorRT profile of {}: {e}", path.display()))
                 })?;
@@ -394,9 +413,7 @@ pub fn build_session(
             .map_err(e)
             .map_err(ort_err("disable CPU fallback for", path))?;
     }
-    b.commit_from_file(path)
-        .map_err(|x| x.to_string())
-        .map_err(ort_err("cannot load graph", path))
+    Ok(b)
 }
 
 #[cfg(test)]

@@ -12,9 +12,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ort::session::Session;
-use ort::value::TensorRef;
+use ort::value::{DynValue, Tensor, TensorRef};
 use tokio::sync::oneshot;
 
+use super::resident::{DeviceIo, Out, Rows};
 use crate::batch::{Job, JobTiming, Queued, Reject, Runner, StageError};
 
 /// Normalised, padded views of one pair, `[3, H, W]` each.
@@ -70,8 +71,22 @@ impl Slab {
         let value = outputs
             .remove(name)
             .ok_or_else(|| StageError::Runtime(format!("the graph has no output {name}")))?;
-        let (shape, data) = value.try_extract_tensor::<f32>().map_err(ort_error)?;
-        if data.len() != r * per {
+        Slab::split_value(value, name, r, per)
+    }
+
+    /// Splits a stage output of `r` pairs, `per` values each, wherever it lives (the size is
+    /// checked from its shape: a device value cannot be read here).
+    fn split_value(
+        value: DynValue,
+        name: &str,
+        r: usize,
+        per: usize,
+    ) -> Result<Vec<Slab>, StageError> {
+        let shape: Vec<i64> = match value.dtype() {
+            ort::value::ValueType::Tensor { shape, .. } => shape.iter().copied().collect(),
+            _ => Vec::new(),
+        };
+        if shape.iter().product::<i64>() != (r * per) as i64 || shape.first() != Some(&(r as i64)) {
             return Err(StageError::Runtime(format!(
                 "output {name} has shape {shape:?}, expected {r}x{per}"
             )));
@@ -86,6 +101,16 @@ impl Slab {
             .collect())
     }
 
+    /// This pair's row of the stage output, for a device-resident hand-off.
+    pub fn rows(&self) -> Rows {
+        Rows {
+            value: self.batch.clone(),
+            start: self.index,
+            n: 1,
+        }
+    }
+
+    /// The values (host memory: the host path's outputs).
     pub fn data(&self) -> &[f32] {
         let (_, all) = self
             .batch
@@ -206,6 +231,8 @@ impl JobInput for FeatInput {
 pub type FeatJob = StageJob<FeatInput>;
 
 pub struct FeatRunner {
+    /// Device-resident outputs (declared first: its allocators go before the sessions).
+    pub io: Option<DeviceIo>,
     pub sessions: Vec<Session>,
     pub stride: usize,
     pub channels: usize,
@@ -222,6 +249,9 @@ impl FeatRunner {
         graph: usize,
         jobs: &[Queued<FeatJob>],
     ) -> Result<Vec<Features>, StageError> {
+        if self.io.is_some() {
+            return self.run_graph_device(graph, jobs);
+        }
         let (hh, ww) = (jobs[0].job.input.pair.height, jobs[0].job.input.pair.width);
         let r = jobs.len();
         let plane = 3 * hh * ww;
@@ -277,24 +307,106 @@ impl FeatRunner {
                 .collect(),
             None => (0..r).map(|_| None).collect(),
         };
-        Ok(lf
-            .into_iter()
-            .zip(rf)
-            .zip(guides)
-            .zip(pairs)
-            .map(|(((left, right), guide), pair)| Features {
-                channels: c,
-                h,
-                w,
-                height: hh,
-                width: ww,
-                left,
-                right,
-                guide,
-                pair,
-            })
-            .collect())
+        Ok(assemble(c, lf, rf, guides, pairs, (h, w, hh, ww)))
     }
+
+    /// The device-resident run: the views uploaded from page-locked memory, every output left on
+    /// the device (the features and guide for SegNet and SegRefine, the matching cost computed
+    /// from the features where they are).
+    fn run_graph_device(
+        &mut self,
+        graph: usize,
+        jobs: &[Queued<FeatJob>],
+    ) -> Result<Vec<Features>, StageError> {
+        let io = self.io.as_mut().expect("checked by run_graph");
+        let (hh, ww) = (jobs[0].job.input.pair.height, jobs[0].job.input.pair.width);
+        let r = jobs.len();
+        let plane = 3 * hh * ww;
+        let (h, w) = (hh / self.stride, ww / self.stride);
+        let c = self.channels;
+        let guide_c = self.guide_channels[graph];
+        let session = &mut self.sessions[graph];
+        let fill = |side: fn(&PairTensor) -> &[f32]| {
+            move |buf: &mut [f32]| {
+                for (q, dst) in jobs.iter().zip(buf.chunks_mut(plane)) {
+                    dst.copy_from_slice(side(&q.job.input.pair));
+                }
+            }
+        };
+        let left = io.upload(session, [r, 3, hh, ww], fill(|p| &p.left))?;
+        let right = io.upload(session, [r, 3, hh, ww], fill(|p| &p.right))?;
+        let mut wanted = vec![Out::Device("left_features"), Out::Device("right_features")];
+        if guide_c.is_some() {
+            wanted.push(Out::Device("left_guide"));
+        }
+        let mut outs = io
+            .run(session, &[("left", &left), ("right", &right)], &wanted)?
+            .into_iter();
+        let (lf, rf) = (outs.next(), outs.next());
+        let (Some(lf), Some(rf)) = (lf, rf) else {
+            return Err(StageError::Runtime("featnet gave no features".into()));
+        };
+        let guide = outs.next();
+        let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
+        if let Some(pair_session) = self.pair_sessions[graph].as_mut() {
+            let names: Vec<Out<'_>> = self.pair_outputs[graph]
+                .iter()
+                .map(|(n, _)| Out::Device(n.as_str()))
+                .collect();
+            let values = io.run(
+                pair_session,
+                &[("left_features", &lf), ("right_features", &rf)],
+                &names,
+            )?;
+            for ((name, pc), value) in self.pair_outputs[graph].iter().zip(values) {
+                let slabs = Slab::split_value(value, name, r, pc * h * w)?;
+                for (slot, data) in pairs.iter_mut().zip(slabs) {
+                    slot.push(PairInput {
+                        name: name.clone(),
+                        channels: *pc,
+                        data,
+                    });
+                }
+            }
+        }
+        let lf = Slab::split_value(lf, "left_features", r, c * h * w)?;
+        let rf = Slab::split_value(rf, "right_features", r, c * h * w)?;
+        let guides: Vec<Option<(usize, Slab)>> = match (guide_c, guide) {
+            (Some(g), Some(v)) => Slab::split_value(v, "left_guide", r, g * hh * ww)?
+                .into_iter()
+                .map(|v| Some((g, v)))
+                .collect(),
+            _ => (0..r).map(|_| None).collect(),
+        };
+        Ok(assemble(c, lf, rf, guides, pairs, (h, w, hh, ww)))
+    }
+}
+
+/// Per pair: its features, guide and per-pair tensors.
+fn assemble(
+    c: usize,
+    lf: Vec<Slab>,
+    rf: Vec<Slab>,
+    guides: Vec<Option<(usize, Slab)>>,
+    pairs: Vec<Vec<PairInput>>,
+    (h, w, hh, ww): (usize, usize, usize, usize),
+) -> Vec<Features> {
+    lf.into_iter()
+        .zip(rf)
+        .zip(guides)
+        .zip(pairs)
+        .map(|(((left, right), guide), pair)| Features {
+            channels: c,
+            h,
+            w,
+            height: hh,
+            width: ww,
+            left,
+            right,
+            guide,
+            pair,
+        })
+        .collect()
 }
 
 impl Runner for FeatRunner {
@@ -319,7 +431,44 @@ pub enum PlaneOutput {
     /// `[n, H, W]` refined confidence of "closer" (binary head).
     Confidence(Vec<f32>),
     /// `[n, h, w]` raw SegNet logits (continuous head).
-    Logits(Vec<f32>),
+    Logits(Planes),
+}
+
+/// Planes a request's jobs produced: host values, and rows of SegNet outputs left on the device
+/// (device-resident hand-off: the continuous head reads them there).
+#[derive(Debug, Default)]
+pub struct Planes {
+    pub host: Vec<f32>,
+    pub device: Vec<Rows>,
+}
+
+impl Planes {
+    /// The values, when they are in host memory.
+    pub fn host(&self) -> Result<&[f32], StageError> {
+        if self.device.is_empty() {
+            Ok(&self.host)
+        } else {
+            Err(StageError::Runtime(
+                "planes left on the device were read as host values".into(),
+            ))
+        }
+    }
+
+    pub fn extend(&mut self, other: Planes) {
+        self.host.extend_from_slice(&other.host);
+        self.device.extend(other.device);
+    }
+
+    /// The planes as rows of values `[1, h, w]` each, host ones uploaded as one value.
+    fn rows(&self, h: usize, w: usize) -> Result<Vec<Rows>, StageError> {
+        let mut out = self.device.clone();
+        if !self.host.is_empty() {
+            let n = self.host.len() / (h * w);
+            let t = Tensor::from_array(([n, 1, h, w], self.host.clone())).map_err(ort_error)?;
+            out.push(Rows::all(Arc::new(t.into_dyn()))?);
+        }
+        Ok(out)
+    }
 }
 
 /// Planes of one request: SegNet on graph `graph` at these feature shifts, and SegRefine after it
@@ -346,6 +495,8 @@ impl JobInput for SegInput {
 pub type SegJob = StageJob<SegInput>;
 
 pub struct SegRunner {
+    /// Device-resident hand-off (declared first: dropped before the sessions).
+    pub io: Option<DeviceIo>,
     pub segnet: Vec<Session>,
     /// SegRefine session for graphs whose trunk feeds the binary head.
     pub segrefine: Vec<Option<Session>>,
@@ -446,6 +597,9 @@ impl SegRunner {
         graph: usize,
         jobs: &[Queued<SegJob>],
     ) -> Result<Vec<PlaneOutput>, StageError> {
+        if self.io.is_some() {
+            return self.run_graph_device(graph, jobs);
+        }
         let f0 = &jobs[0].job.input.features;
         let (c, h, w, hh, ww) = (f0.channels, f0.h, f0.w, f0.height, f0.width);
         let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
@@ -552,7 +706,133 @@ impl SegRunner {
                 (Some(r0), Some(conf)) => {
                     PlaneOutput::Confidence(conf[r0 * hh * ww..(r0 + n) * hh * ww].to_vec())
                 }
-                _ => PlaneOutput::Logits(planes_of((start, n)).to_vec()),
+                _ => PlaneOutput::Logits(Planes {
+                    host: planes_of((start, n)).to_vec(),
+                    device: Vec::new(),
+                }),
+            })
+            .collect())
+    }
+
+    /// The device-resident run: features, matching cost and guide read where FeatNet left them
+    /// (rows of several FeatNet runs assembled on the device), the logits kept there for SegRefine
+    /// and the continuous head; only the refined confidences come back to the host.
+    fn run_graph_device(
+        &mut self,
+        graph: usize,
+        jobs: &[Queued<SegJob>],
+    ) -> Result<Vec<PlaneOutput>, StageError> {
+        let io = self.io.as_mut().expect("checked by run_graph");
+        let f0 = &jobs[0].job.input.features;
+        let (hh, ww) = (f0.height, f0.width);
+        let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
+        let described: Vec<(usize, &[i64], bool)> = jobs
+            .iter()
+            .zip(&set_of_job)
+            .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
+            .collect();
+        let pack = SegPacking::new(&described);
+        let lf = io.gather(
+            &uniq.iter().map(|f| f.left.rows()).collect::<Vec<_>>(),
+            None,
+        )?;
+        let rf = io.gather(
+            &uniq.iter().map(|f| f.right.rows()).collect::<Vec<_>>(),
+            None,
+        )?;
+        let mut pair = Vec::new();
+        for k in 0..f0.pair.len() {
+            let rows: Vec<Rows> = uniq.iter().map(|f| f.pair[k].data.rows()).collect();
+            pair.push((f0.pair[k].name.as_str(), io.gather(&rows, None)?));
+        }
+        let p = pack.plane_request.len();
+        let request = Tensor::from_array(([p], pack.plane_request.clone()))
+            .map_err(ort_error)?
+            .into_dyn();
+        let shift = Tensor::from_array(([p], pack.plane_shift.clone()))
+            .map_err(ort_error)?
+            .into_dyn();
+        let mut inputs: Vec<(&str, &DynValue)> = vec![
+            ("left_features", &lf),
+            ("right_features", &rf),
+            ("plane_request", &request),
+            ("plane_shift", &shift),
+        ];
+        for (name, v) in &pair {
+            inputs.push((name, v));
+        }
+        let logits = io
+            .run(&mut self.segnet[graph], &inputs, &[Out::Device("logits")])?
+            .remove(0);
+        let logits = Arc::new(logits);
+        let mut refined: Option<Vec<f32>> = None;
+        if !pack.refine_sets.is_empty() {
+            let Some(session) = self.segrefine[graph].as_mut() else {
+                return Err(StageError::Runtime(
+                    "this trunk has no SegRefine graph".into(),
+                ));
+            };
+            let selected: Vec<Rows> = pack
+                .spans
+                .iter()
+                .zip(&pack.refine_start)
+                .filter(|(_, start)| start.is_some())
+                .map(|(&(start, n), _)| Rows {
+                    value: logits.clone(),
+                    start,
+                    n,
+                })
+                .collect();
+            let sel = io.gather(&selected, None)?;
+            let mut guides = Vec::new();
+            for &set in &pack.refine_sets {
+                let Some((_, g)) = &uniq[set].guide else {
+                    return Err(StageError::Runtime(
+                        "features of this trunk carry no guide for SegRefine".into(),
+                    ));
+                };
+                guides.push(g.rows());
+            }
+            let guide = io.gather(&guides, None)?;
+            let pr = pack.refine_request.len();
+            let request = Tensor::from_array(([pr], pack.refine_request.clone()))
+                .map_err(ort_error)?
+                .into_dyn();
+            let conf = io
+                .run(
+                    session,
+                    &[
+                        ("logits", &sel),
+                        ("left_guide", &guide),
+                        ("plane_request", &request),
+                    ],
+                    &[Out::Host("confidence")],
+                )?
+                .remove(0);
+            let (_, conf) = conf.try_extract_tensor::<f32>().map_err(ort_error)?;
+            if conf.len() != pr * hh * ww {
+                return Err(StageError::Runtime(
+                    "segrefine confidence has an unexpected size".into(),
+                ));
+            }
+            refined = Some(conf.to_vec());
+        }
+        Ok(pack
+            .spans
+            .iter()
+            .zip(&pack.refine_start)
+            .map(|(&(start, n), refine)| match (refine, &refined) {
+                (Some(r0), Some(conf)) => {
+                    PlaneOutput::Confidence(conf[r0 * hh * ww..(r0 + n) * hh * ww].to_vec())
+                }
+                _ => PlaneOutput::Logits(Planes {
+                    host: Vec::new(),
+                    device: vec![Rows {
+                        value: logits.clone(),
+                        start,
+                        n,
+                    }],
+                }),
             })
             .collect())
     }
@@ -582,7 +862,7 @@ pub struct ContinuousOutput {
 
 pub struct RegInput {
     /// `[N, h, w]` logits of the uniform planes d_min, d_min + step, ...
-    pub logits: Vec<f32>,
+    pub logits: Planes,
     /// Run the head's paper graph (raw curve + DispRefine) instead of the monotone AUC.
     pub paper: bool,
     pub planes: usize,
@@ -613,6 +893,8 @@ impl JobInput for RegInput {
 pub type RegJob = StageJob<RegInput>;
 
 pub struct RegRunner {
+    /// Device-resident hand-off (declared first: dropped before the sessions).
+    pub io: Option<DeviceIo>,
     pub session: Session,
     /// The head's paper graph (`cdf=paper`), when the bundle has one; same inputs and outputs.
     pub paper: Option<Session>,
@@ -633,8 +915,11 @@ impl RegRunner {
         let mut d_min = Vec::with_capacity(r);
         let mut d_step = Vec::with_capacity(r);
         let mut feats = Vec::new();
+        if self.io.is_some() {
+            return self.run_batch_device(jobs);
+        }
         for q in jobs {
-            logits.extend_from_slice(&q.job.input.logits);
+            logits.extend_from_slice(q.job.input.logits.host()?);
             image.extend_from_slice(&q.job.input.left_image);
             d_min.push(q.job.input.d_min);
             d_step.push(q.job.input.d_step);
@@ -673,34 +958,125 @@ impl RegRunner {
             }
         };
         let outputs = session.run(inputs).map_err(ort_error)?;
-        let per = hh * ww;
-        let split = |name: &str| -> Result<Vec<Vec<f32>>, StageError> {
-            let (_, d) = outputs[name]
-                .try_extract_tensor::<f32>()
-                .map_err(ort_error)?;
-            if d.len() != r * per {
-                return Err(StageError::Runtime(format!(
-                    "regnet output {name} has an unexpected size"
-                )));
-            }
-            Ok(d.chunks(per).map(|c| c.to_vec()).collect())
-        };
-        let disp = split("disparity")?;
-        let cmin = split("confidence_min")?;
-        let cmax = split("confidence_max")?;
-        Ok(disp
-            .into_iter()
-            .zip(cmin)
-            .zip(cmax)
-            .map(
-                |((disparity, confidence_min), confidence_max)| ContinuousOutput {
-                    disparity,
-                    confidence_min,
-                    confidence_max,
-                },
-            )
-            .collect())
+        split_continuous(
+            [
+                &outputs["disparity"],
+                &outputs["confidence_min"],
+                &outputs["confidence_max"],
+            ],
+            r,
+            hh * ww,
+        )
     }
+
+    /// The device-resident run: the logits and features read where SegNet and FeatNet left them,
+    /// the left image uploaded from page-locked memory, the maps back to the host.
+    fn run_batch_device(
+        &mut self,
+        jobs: &[Queued<RegJob>],
+    ) -> Result<Vec<ContinuousOutput>, StageError> {
+        let io = self.io.as_mut().expect("checked by run_batch");
+        let j0 = &jobs[0].job.input;
+        let f0 = &j0.features;
+        let (n, h, w, hh, ww) = (j0.planes, f0.h, f0.w, f0.height, f0.width);
+        let r = jobs.len();
+        let mut rows = Vec::new();
+        for q in jobs {
+            rows.extend(q.job.input.logits.rows(h, w)?);
+        }
+        let logits = io.gather(&rows, Some([r, n, h, w]))?;
+        let session = match (j0.paper, self.paper.as_mut()) {
+            (false, _) => &mut self.session,
+            (true, Some(s)) => s,
+            (true, None) => {
+                return Err(StageError::Runtime(
+                    "this bundle's continuous head has no paper graph".into(),
+                ))
+            }
+        };
+        let plane = 3 * hh * ww;
+        let image = io.upload(session, [r, 3, hh, ww], |buf| {
+            for (q, dst) in jobs.iter().zip(buf.chunks_mut(plane)) {
+                dst.copy_from_slice(&q.job.input.left_image);
+            }
+        })?;
+        let d_min = Tensor::from_array((
+            [r],
+            jobs.iter().map(|q| q.job.input.d_min).collect::<Vec<f32>>(),
+        ))
+        .map_err(ort_error)?
+        .into_dyn();
+        let d_step = Tensor::from_array((
+            [r],
+            jobs.iter()
+                .map(|q| q.job.input.d_step)
+                .collect::<Vec<f32>>(),
+        ))
+        .map_err(ort_error)?
+        .into_dyn();
+        let feats = if self.wants_features {
+            let rows: Vec<Rows> = jobs
+                .iter()
+                .map(|q| q.job.input.features.left.rows())
+                .collect();
+            Some(io.gather(&rows, None)?)
+        } else {
+            None
+        };
+        let mut inputs: Vec<(&str, &DynValue)> = vec![
+            ("logits", &logits),
+            ("left_image", &image),
+            ("d_min", &d_min),
+        ];
+        if self.takes_step {
+            inputs.push(("d_step", &d_step));
+        }
+        if let Some(f) = &feats {
+            inputs.push(("left_features", f));
+        }
+        let outs = io.run(
+            session,
+            &inputs,
+            &[
+                Out::Host("disparity"),
+                Out::Host("confidence_min"),
+                Out::Host("confidence_max"),
+            ],
+        )?;
+        split_continuous([&outs[0], &outs[1], &outs[2]], r, hh * ww)
+    }
+}
+
+/// The continuous head's three host outputs of `r` requests, `per` values each, per request.
+fn split_continuous(
+    outputs: [&DynValue; 3],
+    r: usize,
+    per: usize,
+) -> Result<Vec<ContinuousOutput>, StageError> {
+    let split = |v: &DynValue| -> Result<Vec<Vec<f32>>, StageError> {
+        let (_, d) = v.try_extract_tensor::<f32>().map_err(ort_error)?;
+        if d.len() != r * per {
+            return Err(StageError::Runtime(
+                "regnet output has an unexpected size".into(),
+            ));
+        }
+        Ok(d.chunks(per).map(|c| c.to_vec()).collect())
+    };
+    let disp = split(outputs[0])?;
+    let cmin = split(outputs[1])?;
+    let cmax = split(outputs[2])?;
+    Ok(disp
+        .into_iter()
+        .zip(cmin)
+        .zip(cmax)
+        .map(
+            |((disparity, confidence_min), confidence_max)| ContinuousOutput {
+                disparity,
+                confidence_min,
+                confidence_max,
+            },
+        )
+        .collect())
 }
 
 impl Runner for RegRunner {

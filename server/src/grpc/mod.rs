@@ -129,6 +129,7 @@ impl Depth for DepthService {
             shared_trunk: s.shared_trunk,
             execution_provider: s.execution_provider.clone(),
             inference_precision: s.inference_precision.clone(),
+            stage_io: s.stage_io.clone(),
             summary_json: serde_json::to_string(s).unwrap_or_default(),
             cost_model: s
                 .cost_model

@@ -1,0 +1,133 @@
+//! Device-resident stage hand-off (`--stage-io device`), run on the CPU provider where the
+//! "device" is host memory: the same IoBinding path a GPU takes (outputs bound where the provider
+//! computes them, rows of several stage outputs assembled by the assembling graph, only the answer
+//! copied back) must give exactly the host path's answers, alone and batched across clients.
+
+mod common;
+
+use common::*;
+
+const QUERIES: [&str; 6] = [
+    "mode=binary&disparity=9",
+    "mode=quantized&levels=8",
+    "mode=quantized&planes=6,12,18",
+    "mode=selective&min=3&max=21",
+    "mode=full",
+    "mode=full&cdf=paper",
+];
+
+async fn stage_io(server: &Server) -> String {
+    let v: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    v["stage_io"].as_str().unwrap_or_default().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
+    let host = Server::start(&[]);
+    // SegNet runs of at most 4 planes: a 7-plane selective range and the full range reach the
+    // continuous head as rows of several SegNet outputs, assembled on the device
+    let device = Server::start(&["--stage-io", "device", "--segnet-max-batch", "4"]);
+    assert_eq!(stage_io(&host).await, "host", "the CPU provider's default");
+    assert_eq!(stage_io(&device).await, "device");
+    assert!(
+        device.log().contains("stage tensors stay in device memory"),
+        "the start-up log does not say where stage tensors live:\n{}",
+        device.log()
+    );
+    for pair in ["middlebury2001_tsukuba", "middlebury2001_venus"] {
+        let (l, r) = dev_pair(pair);
+        for q in QUERIES {
+            let a = depth_npy(&host, q, &l, &r).await;
+            let b = depth_npy(&device, q, &l, &r).await;
+            assert_eq!(a.len(), b.len(), "{pair} {q}");
+            let d = max_abs_diff(&a, &b);
+            assert!(
+                d <= 1e-5,
+                "{pair} {q}: device-resident answer differs by {d}"
+            );
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
+    // a generous batch window so concurrent requests share FeatNet and SegNet runs: SegNet then
+    // reads rows of several FeatNet outputs and SegRefine a subset of a run's logits
+    let server = Server::start(&[
+        "--stage-io",
+        "device",
+        "--max-batch-wait-us",
+        "40000",
+        "--segnet-max-batch",
+        "16",
+        "--featnet-max-batch",
+        "4",
+    ]);
+    let queries = [
+        ("mode=binary&disparity=9", "middlebury2001_tsukuba"),
+        ("mode=quantized&levels=4", "middlebury2001_venus"),
+        ("mode=selective&min=3&max=21", "middlebury2001_tsukuba"),
+        ("mode=quantized&planes=6,12,18", "middlebury2001_tsukuba"),
+    ];
+    let mut solo = Vec::new();
+    for (q, p) in &queries {
+        let (l, r) = dev_pair(p);
+        solo.push(depth_npy(&server, q, &l, &r).await);
+    }
+    let before = metrics(&server).await;
+    let mut tasks = Vec::new();
+    for i in 0..8 {
+        let (q, p) = queries[i % queries.len()];
+        let http = server.http.clone();
+        tasks.push(tokio::spawn(async move {
+            let (l, r) = dev_pair(p);
+            let form = reqwest::multipart::Form::new()
+                .part(
+                    "left",
+                    reqwest::multipart::Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+                )
+                .part(
+                    "right",
+                    reqwest::multipart::Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+                );
+            let resp = reqwest::Client::new()
+                .post(format!("{http}/depth?{q}&format=npy"))
+                .multipart(form)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(resp.status(), 200);
+            (i, read_npy(&resp.bytes().await.unwrap()).0)
+        }));
+    }
+    for t in tasks {
+        let (i, got) = t.await.unwrap();
+        let d = max_abs_diff(&got, &solo[i % queries.len()]);
+        assert!(
+            d <= 1e-4,
+            "client {i} ({}): batched device-resident answer differs from its solo answer by {d}",
+            queries[i % queries.len()].0
+        );
+    }
+    let after = metrics(&server).await;
+    let over_one = |m: &str, stage: &str| {
+        metric(m, "bi3d_batch_size_count", &[("stage", stage)])
+            - metric(
+                m,
+                "bi3d_batch_size_bucket",
+                &[("stage", stage), ("le", "1.0")],
+            )
+    };
+    let seg = over_one(&after, "segnet") - over_one(&before, "segnet");
+    let feat = over_one(&after, "featnet") - over_one(&before, "featnet");
+    println!("batches larger than one during the burst: segnet {seg}, featnet {feat}");
+    assert!(
+        seg >= 1.0,
+        "no SegNet batch packed more than one request's planes"
+    );
+}
