@@ -11,7 +11,9 @@
 # of binary decisions, >= 99 % of quantized levels, <= 0.1 px mean disparity difference, like the
 # bf16 guard of the CPU path); (4) the latency table of bi3d-bench (per stage, fixed + per plane)
 # at 576x960 (the FlyingThings3D pair, 960x540 padded), for comparison with the paper's 5.3 ms binary
-# and 2.19 ms per plane (V100 + TensorRT); (5) batched vs unbatched throughput at 1, 4, 16 clients.
+# and 2.19 ms per plane (V100 + TensorRT); (5) batched vs unbatched throughput at 1, 4, 16 clients,
+# and batched with every stage output copied back to the host (--stage-io host: what the
+# device-resident hand-off saves).
 # Everything it prints also lands in --out (default runs/gpu-check/).
 #
 # What the machine needs:
@@ -142,8 +144,9 @@ start_server 18180 "$CPU_LIB" cpu
 REF_PID=${PIDS[-1]}
 rc=0
 for ep in "${PROVIDERS[@]}"; do
-    flags=()
-    [[ $ep == tensorrt ]] && flags=(--trt-fp16 true --trt-cache-dir "$OUT/tensorrt-cache")
+    # device-resident stage hand-off, said explicitly: the dry run checks that path on the CPU
+    flags=(--stage-io device)
+    [[ $ep == tensorrt ]] && flags+=(--trt-fp16 true --trt-cache-dir "$OUT/tensorrt-cache")
     start_server 18181 "$ORT_GPU" "$ep" "${flags[@]}"
     label=$ep; [[ $ep == tensorrt ]] && label="tensorrt fp16"
     "$PY" deploy/gpu_parity.py --reference http://127.0.0.1:18180 --candidate http://127.0.0.1:18181 \
@@ -163,7 +166,9 @@ say "(paper, V100 + TensorRT at 576x960: binary 5.3 ms, 2.19 ms per plane)"
 # ---------------------------------------------------------------------------------------------
 say "== 5. batched vs unbatched, ${CLIENTS[*]} clients (bi3d-load, binary + quantized4)"
 ep=${PROVIDERS[0]}
-for cfg in "batching on|" "batching off|--featnet-max-batch 1 --segnet-max-batch 1 --regnet-max-batch 1 --max-batch-wait-us 0"; do
+# the third row: batching on with every stage output copied back to the host (what the device-
+# resident hand-off saves)
+for cfg in "batching on|--stage-io device" "batching off|--featnet-max-batch 1 --segnet-max-batch 1 --regnet-max-batch 1 --max-batch-wait-us 0" "stage-io host|--stage-io host"; do
     label=${cfg%%|*}
     read -r -a flags <<<"${cfg#*|}"
     start_server 18182 "$ORT_GPU" "$ep" "${flags[@]}"

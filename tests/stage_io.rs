@@ -131,3 +131,99 @@ async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
         "no SegNet batch packed more than one request's planes"
     );
 }
+
+async fn post(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) {
+    let (l, r) = dev_pair(pair);
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "left",
+            reqwest::multipart::Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+        )
+        .part(
+            "right",
+            reqwest::multipart::Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+        );
+    let resp = reqwest::Client::new()
+        .post(format!("{http}/depth?{q}&format=json"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    (status, resp.json().await.unwrap_or_default())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_held() {
+    // at 288x384 (tsukuba) a request's stage tensors take about 12 MiB, at 576x960 (flyingthings)
+    // about 61 MiB: with a 40 MiB budget three tsukuba requests fit at once and no flyingthings one
+    let server = Server::start(&["--stage-io", "device", "--device-memory-budget-mb", "40"]);
+    let model: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        model["limits"]["device_memory_budget_bytes"],
+        40u64 << 20,
+        "{model}"
+    );
+    let (status, _) = post(
+        &server.http,
+        "mode=binary&disparity=9",
+        "middlebury2001_tsukuba",
+    )
+    .await;
+    assert_eq!(status, 200);
+    let (status, body) = post(
+        &server.http,
+        "mode=binary&disparity=9",
+        "flyingthings3d_TRAIN_A_0000_0006",
+    )
+    .await;
+    assert_eq!(status, 413, "{body}");
+    assert_eq!(body["error"]["code"], "over_memory_budget");
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("576x960") && msg.contains("40.0 MiB"),
+        "the refusal does not say what was needed of what: {msg}"
+    );
+    // 8 at once: some run, the ones that find the budget taken get 429 with the reason
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let http = server.http.clone();
+        tasks.push(tokio::spawn(async move {
+            post(&http, "mode=quantized&levels=16", "middlebury2001_tsukuba").await
+        }));
+    }
+    let mut statuses = Vec::new();
+    for t in tasks {
+        let (status, body) = t.await.unwrap();
+        if status == 429 {
+            let msg = body["error"]["message"].as_str().unwrap();
+            assert!(msg.contains("stage-tensor budget"), "{msg}");
+        } else {
+            assert_eq!(status, 200, "{body}");
+        }
+        statuses.push(status);
+    }
+    assert!(statuses.contains(&200), "{statuses:?}");
+    assert!(
+        statuses.contains(&429),
+        "8 concurrent 12 MiB requests against a 40 MiB budget were never refused: {statuses:?}"
+    );
+    // every reservation was returned
+    let m = metrics(&server).await;
+    assert_eq!(
+        metric(&m, "bi3d_device_memory_reserved_bytes", &[]),
+        0.0,
+        "{m}"
+    );
+    assert_eq!(
+        metric(&m, "bi3d_device_memory_budget_bytes", &[]),
+        (40u64 << 20) as f64
+    );
+    let (status, _) = post(&server.http, "mode=full", "middlebury2001_tsukuba").await;
+    assert_eq!(status, 200);
+}

@@ -187,4 +187,7 @@ pub struct ModelSummary {
 pub struct Limits {
     pub max_pixels: u64,
     pub max_body_bytes: u64,
+    /// The memory budget requests' stage tensors are admitted against (0: none).
+    #[serde(default)]
+    pub device_memory_budget_bytes: u64,
 }

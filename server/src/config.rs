@@ -178,6 +178,14 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_INFLIGHT", value_parser = positive(), default_value_t = 64)]
     pub max_inflight: usize,
 
+    /// Memory, MiB, that the stage tensors of requests in flight may hold (0: no budget). Each
+    /// request reserves what its pair's features, matching cost, guide and logits take at its
+    /// size and plane count (from the manifest's shapes) before it runs: one that needs more than
+    /// the whole budget gets 413, one that finds it taken gets 429 (stream frames wait). On a GPU
+    /// set it below --gpu-mem-limit-mb by what the weights and one batch's activations need.
+    #[arg(long, env = "BI3D_DEVICE_MEMORY_BUDGET_MB", default_value_t = 0)]
+    pub device_memory_budget_mb: u64,
+
     /// Default per-request deadline in milliseconds when the client sets none (0: none).
     #[arg(long, env = "BI3D_DEFAULT_TIMEOUT_MS", default_value_t = 60_000)]
     pub default_timeout_ms: u64,

@@ -34,6 +34,15 @@ pub enum ServiceError {
         message: String,
         predicted_min_ms: f64,
     },
+    /// The request's stage tensors alone need more than the whole memory budget.
+    #[error("at {height}x{width} (padded) with {planes} planes this request's stage tensors need {need_mib:.1} MiB, over the server's budget of {budget_mib:.1} MiB (--device-memory-budget-mb); send a smaller image or fewer planes")]
+    OverMemoryBudget {
+        height: u32,
+        width: u32,
+        planes: usize,
+        need_mib: f64,
+        budget_mib: f64,
+    },
     #[error("the request was cancelled")]
     Cancelled,
     #[error("the server is not ready: {0}")]
@@ -67,6 +76,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "deadline_exceeded",
             ServiceError::BudgetTooSmall { .. } => "budget_too_small",
+            ServiceError::OverMemoryBudget { .. } => "over_memory_budget",
             ServiceError::Cancelled => "cancelled",
             ServiceError::Unavailable(_) => "unavailable",
             ServiceError::Internal(_) => "internal",
@@ -82,7 +92,9 @@ impl ServiceError {
             ServiceError::Request(_) | ServiceError::Decode(_) | ServiceError::Upload { .. } => {
                 "bad_request"
             }
-            ServiceError::BodyTooLarge { .. } => "too_large",
+            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
+                "too_large"
+            }
             ServiceError::BodyTimeout(_) | ServiceError::QueryTooLong { .. } => "bad_request",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "timeout",
@@ -101,7 +113,9 @@ impl ServiceError {
                 DecodeError::TooLarge { .. } | DecodeError::OverProfile { .. },
             ) => S::PAYLOAD_TOO_LARGE,
             ServiceError::Decode(_) => S::BAD_REQUEST,
-            ServiceError::BodyTooLarge { .. } => S::PAYLOAD_TOO_LARGE,
+            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
+                S::PAYLOAD_TOO_LARGE
+            }
             ServiceError::BodyTimeout(_) => S::REQUEST_TIMEOUT,
             ServiceError::QueryTooLong { .. } => S::URI_TOO_LONG,
             ServiceError::Overloaded(_) => S::TOO_MANY_REQUESTS,
@@ -120,7 +134,9 @@ impl ServiceError {
             ServiceError::Request(_) | ServiceError::Decode(_) | ServiceError::Upload { .. } => {
                 C::InvalidArgument
             }
-            ServiceError::BodyTooLarge { .. } => C::ResourceExhausted,
+            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
+                C::ResourceExhausted
+            }
             ServiceError::BodyTimeout(_) => C::DeadlineExceeded,
             ServiceError::QueryTooLong { .. } => C::InvalidArgument,
             ServiceError::Overloaded(_) => C::ResourceExhausted,

@@ -110,6 +110,7 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
             max_body_bytes: config.max_body_bytes,
             default_timeout_ms: config.default_timeout_ms,
             max_input: sessions.trt_shapes.as_ref().map(|l| l.max_size),
+            device_memory_budget: config.device_memory_budget_mb << 20,
         },
     )))
 }

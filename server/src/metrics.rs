@@ -30,6 +30,8 @@ pub mod names {
     pub const READY: &str = "bi3d_ready";
     pub const MODEL_INFO: &str = "bi3d_model_info";
     pub const OPEN_STREAMS: &str = "bi3d_grpc_open_streams";
+    pub const DEVICE_MEMORY_RESERVED: &str = "bi3d_device_memory_reserved";
+    pub const DEVICE_MEMORY_BUDGET: &str = "bi3d_device_memory_budget";
     pub const STREAM_FRAMES: &str = "bi3d_grpc_stream_frames";
     pub const STREAM_DROPPED_FRAMES: &str = "bi3d_grpc_stream_dropped_frames";
     pub const ADAPTIVE_EXTENSIONS: &str = "bi3d_adaptive_range_extensions";
@@ -59,6 +61,8 @@ pub mod names {
         "bi3d_ready",
         "bi3d_model_info",
         "bi3d_grpc_open_streams",
+        "bi3d_device_memory_reserved_bytes",
+        "bi3d_device_memory_budget_bytes",
         "bi3d_grpc_stream_frames",
         "bi3d_grpc_stream_dropped_frames_total",
         "bi3d_adaptive_range_extensions_total",
@@ -183,6 +187,8 @@ pub struct Metrics {
     ready: Gauge,
     model_info: Family<ModelLabels, Gauge>,
     open_streams: Gauge,
+    device_reserved: Gauge,
+    device_budget: Gauge,
     stream_frames: Histogram,
     stream_dropped: Counter,
     adaptive_extensions: Counter,
@@ -222,6 +228,8 @@ impl Metrics {
             ready: Gauge::default(),
             model_info: Family::default(),
             open_streams: Gauge::default(),
+            device_reserved: Gauge::default(),
+            device_budget: Gauge::default(),
             stream_frames: frame_buckets(),
             stream_dropped: Counter::default(),
             adaptive_extensions: Counter::default(),
@@ -318,6 +326,18 @@ impl Metrics {
             MODEL_INFO,
             "The model served and how (value is always 1)",
             m.model_info.clone(),
+        );
+        r.register_with_unit(
+            DEVICE_MEMORY_RESERVED,
+            "Stage tensors reserved by requests in flight against --device-memory-budget-mb",
+            Unit::Bytes,
+            m.device_reserved.clone(),
+        );
+        r.register_with_unit(
+            DEVICE_MEMORY_BUDGET,
+            "The stage-tensor memory budget requests are admitted against (0: none)",
+            Unit::Bytes,
+            m.device_budget.clone(),
         );
         r.register(
             OPEN_STREAMS,
@@ -523,6 +543,12 @@ impl Metrics {
         self.sessions_busy
             .get_or_create(&StageLabels { stage })
             .inc_by(delta);
+    }
+
+    /// The stage-tensor memory budget and a gauge of what requests in flight hold of it.
+    pub fn device_memory(&self, budget: u64) -> Gauge {
+        self.device_budget.set(budget as i64);
+        self.device_reserved.clone()
     }
 
     pub fn stream_opened(&self) {

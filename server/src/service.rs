@@ -95,6 +95,21 @@ impl Work {
         }
     }
 
+    /// The heads it runs, its binary planes and its continuous range's planes.
+    fn footprint(&self) -> (Vec<Head>, usize, usize) {
+        match self {
+            Work::Depth(r) if self.head() == Head::Binary => {
+                (vec![Head::Binary], r.plan.planes().len(), 0)
+            }
+            Work::Depth(r) => (vec![Head::Continuous], 0, r.plan.planes().len()),
+            Work::Adaptive { plan, .. } => (
+                vec![Head::Continuous, Head::Binary],
+                1,
+                range_of(plan).planes().len(),
+            ),
+        }
+    }
+
     /// Planes SegNet runs (adaptive frames: the range and the fence).
     fn plane_count(&self) -> usize {
         match self {
@@ -241,6 +256,7 @@ pub struct Service {
     ready: AtomicBool,
     admission: Arc<Semaphore>,
     max_inflight: usize,
+    memory: Option<MemoryBudget>,
     stream_frames: Arc<Semaphore>,
     streams: Arc<Semaphore>,
     /// The pixel limit on the padded network input (`--max-pixels`, the bundle's padding).
@@ -267,6 +283,28 @@ pub struct ServiceLimits {
     pub default_timeout_ms: u64,
     /// The largest padded input (height, width) the engines take (TensorRT), if bounded.
     pub max_input: Option<(u32, u32)>,
+    /// Bytes the stage tensors of requests in flight may hold (0: no budget).
+    pub device_memory_budget: u64,
+}
+
+/// The stage-tensor memory budget: permits of 1 KiB.
+struct MemoryBudget {
+    permits: Arc<Semaphore>,
+    kib: u32,
+    reserved: Gauge,
+}
+
+/// A request's reservation of the memory budget, returned when it ends.
+struct MemoryHold {
+    _permit: OwnedSemaphorePermit,
+    bytes: i64,
+    reserved: Gauge,
+}
+
+impl Drop for MemoryHold {
+    fn drop(&mut self) {
+        self.reserved.dec_by(self.bytes);
+    }
 }
 
 /// Holds one admitted request's slot and its in-flight gauge.
@@ -438,17 +476,28 @@ impl Service {
             limits: Limits {
                 max_pixels: limits.max_pixels,
                 max_body_bytes: limits.max_body_bytes as u64,
+                device_memory_budget_bytes: limits.device_memory_budget,
             },
             cost_model: Vec::new(),
             queue_factor: 1.0,
             budget_margin: 1.1,
         };
+        let reserved = metrics.device_memory(limits.device_memory_budget);
+        let memory = (limits.device_memory_budget > 0).then(|| {
+            let kib = (limits.device_memory_budget >> 10).min(u32::MAX as u64) as u32;
+            MemoryBudget {
+                permits: Arc::new(Semaphore::new(kib as usize)),
+                kib,
+                reserved,
+            }
+        });
         Service {
             engine,
             metrics,
             ready: AtomicBool::new(false),
             admission: Arc::new(Semaphore::new(limits.max_inflight)),
             max_inflight: limits.max_inflight,
+            memory,
             stream_frames: Arc::new(Semaphore::new(limits.stream_frame_slots)),
             streams: Arc::new(Semaphore::new(limits.max_streams)),
             size_limit,
@@ -547,7 +596,10 @@ impl Service {
             Ok(p) => p,
             Err(e) => return Err(guard.failed(e)),
         };
-        match self.execute(&work, pair, call.output, arrived).await {
+        match self
+            .execute(&work, pair, call.output, Some(call.admit), arrived)
+            .await
+        {
             Ok(answer) => {
                 guard.succeeded(&answer);
                 Ok(answer)
@@ -659,6 +711,66 @@ impl Service {
         })
     }
 
+    /// Reserves what `work`'s stage tensors hold at `padded` size against the memory budget:
+    /// refused when it alone is over the budget (413), or when requests in flight hold the rest
+    /// and `admit` refuses (429); stream frames wait for it.
+    async fn reserve_memory(
+        &self,
+        work: &Work,
+        padded: (u32, u32),
+        admit: Admit,
+    ) -> Result<Option<MemoryHold>, ServiceError> {
+        let Some(budget) = &self.memory else {
+            return Ok(None);
+        };
+        let (heads, binary_planes, range_planes) = work.footprint();
+        let bytes = self
+            .engine
+            .request_bytes(&heads, padded, binary_planes, range_planes)
+            .map_err(|e| ServiceError::Internal(format!("stage tensor sizes: {e}")))?;
+        let kib = bytes.div_ceil(1024);
+        let mib = |k: u64| k as f64 / 1024.0;
+        if kib > budget.kib as u64 {
+            return Err(ServiceError::OverMemoryBudget {
+                height: padded.0,
+                width: padded.1,
+                planes: work.plane_count(),
+                need_mib: mib(kib),
+                budget_mib: mib(budget.kib as u64),
+            });
+        }
+        let n = kib as u32;
+        let permit = match admit {
+            Admit::Refuse => budget
+                .permits
+                .clone()
+                .try_acquire_many_owned(n)
+                .map_err(|_| {
+                    let free = budget.permits.available_permits() as u64;
+                    ServiceError::Overloaded(format!(
+                        "requests in flight hold {:.1} of the {:.1} MiB stage-tensor budget \
+                     (--device-memory-budget-mb) and this one needs {:.1}",
+                        mib(budget.kib as u64 - free.min(budget.kib as u64)),
+                        mib(budget.kib as u64),
+                        mib(kib)
+                    ))
+                })?,
+            Admit::StreamFrame => budget
+                .permits
+                .clone()
+                .acquire_many_owned(n)
+                .await
+                .map_err(|_| ServiceError::Unavailable("the server is shutting down".into()))?,
+        };
+        let bytes = (kib << 10) as i64;
+        budget.reserved.inc_by(bytes);
+        Ok(Some(MemoryHold {
+            _permit: permit,
+            bytes,
+            reserved: budget.reserved.clone(),
+        }))
+    }
+
     /// A place for one stream among `--max-streams`, from the moment the call arrives (before its
     /// config) to its end, counted in the open-streams gauge.
     pub fn open_stream(&self) -> Result<StreamSlot, ServiceError> {
@@ -695,6 +807,8 @@ impl Service {
         work: &Work,
         pair: Pair,
         output: Output,
+        // None: outside admission (warm-up), no memory reservation
+        admit: Option<Admit>,
         arrived: Instant,
     ) -> Result<Answer, ServiceError> {
         let padded = self
@@ -713,6 +827,10 @@ impl Service {
         };
         let (planned, grant, reservation) = self.plan(work, padded, arrived)?;
         let work = &planned;
+        let _memory = match admit {
+            Some(a) => self.reserve_memory(work, padded, a).await?,
+            None => None,
+        };
         let started = Instant::now();
         let timeout = self.deadline(work);
         let deadline = timeout.map(|t| started + t);
@@ -885,7 +1003,7 @@ impl Service {
                         right: img,
                         decode: Duration::ZERO,
                     };
-                    self.execute(&work, pair, Output::Arrays, Instant::now())
+                    self.execute(&work, pair, Output::Arrays, None, Instant::now())
                         .await
                         .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
                     anyhow::Ok(())
@@ -942,7 +1060,7 @@ impl Service {
                     right: img.clone(),
                     decode: Duration::ZERO,
                 };
-                self.execute(&work, pair, Output::Arrays, Instant::now())
+                self.execute(&work, pair, Output::Arrays, None, Instant::now())
                     .await
                     .map_err(|e| anyhow::anyhow!("calibrating {h}x{w} {q:?}: {e}"))?;
             }

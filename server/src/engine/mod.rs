@@ -448,6 +448,76 @@ impl Engine {
         ))
     }
 
+    /// Bytes of stage tensors one request holds on the device (with `--stage-io device`) or in host
+    /// memory while it is in flight, from the manifest's output shapes at `padded` size: per trunk
+    /// it uses, its pair's FeatNet outputs (features, guide) and per-pair matching cost; with the
+    /// continuous head, the SegNet logits of its `range_planes` (kept until the head runs); with
+    /// the binary head, one SegNet run's logits (`binary_planes`, at most a batch).
+    pub fn request_bytes(
+        &self,
+        heads: &[Head],
+        padded: (u32, u32),
+        binary_planes: usize,
+        range_planes: usize,
+    ) -> Result<u64, String> {
+        let m = &self.bundle.manifest;
+        let stride = m.feature_stride.max(1) as u64;
+        let (hh, ww) = (padded.0 as u64, padded.1 as u64);
+        let bytes = |t: &bundle::TensorSpec, planes: u64| -> Result<u64, String> {
+            let mut n: u64 = match t.dtype.as_str() {
+                "float32" | "int32" => 4,
+                "float16" | "bfloat16" => 2,
+                "int64" | "float64" => 8,
+                other => return Err(format!("{}: dtype {other}", t.name)),
+            };
+            for d in &t.shape {
+                n *= match (d.as_u64(), d.as_str()) {
+                    (Some(v), _) => v,
+                    (None, Some("R")) => 1,
+                    (None, Some("P" | "N")) => planes,
+                    (None, Some("H")) => hh,
+                    (None, Some("W")) => ww,
+                    (None, Some("h")) => hh / stride,
+                    (None, Some("w")) => ww / stride,
+                    _ => return Err(format!("{}: dimension {d}", t.name)),
+                };
+            }
+            Ok(n)
+        };
+        let mut featnets: Vec<&str> = Vec::new();
+        let mut total = 0;
+        for &head in heads {
+            let t = self.trunk(head).map_err(|e| e.to_string())?;
+            if !featnets.contains(&t.featnet.as_str()) {
+                featnets.push(&t.featnet);
+                for o in &m.graphs[&t.featnet].outputs {
+                    total += bytes(o, 0)?;
+                }
+                if let Some(pg) = &t.pair_graph {
+                    for o in m.graphs[pg]
+                        .outputs
+                        .iter()
+                        .filter(|o| t.pair_inputs.contains(&o.name))
+                    {
+                        total += bytes(o, 0)?;
+                    }
+                }
+            }
+            let planes = match head {
+                Head::Binary => binary_planes.min(self.segnet_chunk.max(1)),
+                Head::Continuous => range_planes,
+            } as u64;
+            if let Some(o) = m.graphs[&t.segnet]
+                .outputs
+                .iter()
+                .find(|o| o.name == "logits")
+            {
+                total += bytes(o, planes)?;
+            }
+        }
+        Ok(total)
+    }
+
     /// Whether the binary and continuous heads share one FeatNet graph (so one FeatNet run serves both).
     pub fn same_trunk_features(&self) -> bool {
         let m = &self.bundle.manifest;

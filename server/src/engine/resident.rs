@@ -10,7 +10,7 @@
 //! - outputs another stage reads are bound to the device and handed on as [`Rows`] of the stage's
 //!   output value, never copied to the host;
 //! - where a stage's batch reads rows of several earlier outputs (planes of several requests, the
-//!   planes of a range computed in several SegNet runs), one small graph built at start-up
+//!   planes of a range computed in several SegNet runs), one small graph (built on first use)
 //!   (Gather per source, Concat, Reshape) assembles them on the device: a device-to-device copy;
 //!   a whole output read as it is is bound as it is;
 //! - only what the answer needs is bound to host memory: the refined confidences and the

@@ -36,6 +36,16 @@ configMapGenerator:
       - BI3D_INTRA_THREADS=2
       # Keep the CUDA JIT cache on the writable /tmp volume (the root filesystem is read-only).
       - CUDA_CACHE_PATH=/tmp/cuda-cache
+      # Stage tensors stay on the GPU between stages; only the answer is copied back (the
+      # default with cuda/tensorrt, said here so the pod's config shows it).
+      - BI3D_STAGE_IO=device
+      # Sized for a 16 GB card (T4): ONNX Runtime's arena may take 12 GiB, and requests are
+      # admitted while their stage tensors (features, matching cost, guide, logits: about 110 MiB
+      # per megapixel of padded input) fit in 6 GiB, leaving the rest for the weights and one
+      # batch's activations; over it a request gets 429, alone over it 413. Raise both with the
+      # card (24 GB: 20480 / 12288).
+      - BI3D_GPU_MEM_LIMIT_MB=12288
+      - BI3D_DEVICE_MEMORY_BUDGET_MB=6144
 
 patches:
   - path: deployment-gpu.yaml
