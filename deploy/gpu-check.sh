@@ -155,6 +155,20 @@ for ep in "${PROVIDERS[@]}"; do
 done
 stop_server "$REF_PID"
 [[ $rc -eq 0 ]] || { say "gpu-check: parity FAILED (see the rows above)"; exit 1; }
+if [[ $DRY -eq 0 ]]; then
+    # informational: whether these graphs start with no node on the CPU (ONNX Runtime's CUDA
+    # provider may keep shape computations there; the refusal names them)
+    for ep in "${PROVIDERS[@]}"; do
+        if ORT_DYLIB_PATH="$ORT_GPU" timeout 1800 "$BIN/bi3d-server" --execution-provider "$ep" \
+            --disallow-cpu-fallback --warmup 288x384 --exit-after-warmup --http-addr 127.0.0.1:18183 \
+            --grpc-addr off --trt-cache-dir "$OUT/tensorrt-cache" >"$OUT/no-cpu-fallback-$ep.log" 2>&1; then
+            say "--disallow-cpu-fallback on $ep: starts (every node on the GPU provider)"
+        else
+            say "--disallow-cpu-fallback on $ep: refused; ONNX Runtime said:"
+            grep -m3 -i -E "fallback|assigned|error" "$OUT/no-cpu-fallback-$ep.log" | cut -c1-400 | tee -a "$LOG" || true
+        fi
+    done
+fi
 
 # ---------------------------------------------------------------------------------------------
 say "== 4. latency per stage and per plane (bi3d-bench, $BENCH_PAIR)"
