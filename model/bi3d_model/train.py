@@ -9,6 +9,7 @@ Checkpoints keep model, optimizer, step and the best validation score, so `--res
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -20,6 +21,7 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from .bi3d import Bi3DJoint
@@ -78,6 +80,9 @@ class Recipe:
     low_contrast: float = 0.0
     # Held-out synthetic scenes for checkpoint selection, rendered at this size (HxW).
     validation_size: tuple[int, int] = (192, 384)
+    # Exponential moving average of the weights (0: off): w_avg <- d * w_avg + (1 - d) * w after every
+    # step. Validated beside the raw weights; the better of the two becomes best.pt.
+    ema_decay: float = 0.0
     # Start a new run from this checkpoint's weights (architectures may differ by the wide SegNet cues,
     # which start at zero weight); the optimizer and the step count start fresh.
     init_from: str = ""
@@ -420,9 +425,38 @@ def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]
     return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
 
 
+class WeightAverage:
+    """Exponential moving average of a model's floating-point state (integer buffers are copied)."""
+
+    def __init__(self, model: nn.Module, decay: float, state: dict[str, torch.Tensor] | None = None) -> None:
+        self.decay = decay
+        own = model.state_dict()
+        if state is not None and state.keys() == own.keys():
+            self.state = {k: v.detach().clone() for k, v in state.items()}
+        else:
+            self.state = {k: v.detach().clone() for k, v in own.items()}
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        for k, v in model.state_dict().items():
+            a = self.state[k]
+            if a.is_floating_point():
+                a.mul_(self.decay).add_(v.detach(), alpha=1.0 - self.decay)
+            else:
+                a.copy_(v)
+
+    def model(self, model: Bi3DJoint) -> Bi3DJoint:
+        """A copy of `model` holding the averaged weights."""
+        m = copy.deepcopy(model)
+        m.load_state_dict(self.state)
+        return m
+
+
 def save_checkpoint(
-    path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe, best: dict, history: list, stages: list | None = None
+    path: Path, model: Bi3DJoint, opt, step: int, recipe: Recipe, best: dict, history: list, stages: list | None = None,
+    average: WeightAverage | None = None, weights: dict[str, torch.Tensor] | None = None,
 ) -> None:
+    """`weights`: the state to store instead of the model's (best.pt of the averaged weights)."""
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
@@ -430,8 +464,9 @@ def save_checkpoint(
             "config": model.cfg.to_dict(),
             "regularization": model.regularization,
             "step": step,
-            "state_dict": model.state_dict(),
+            "state_dict": weights if weights is not None else model.state_dict(),
             "optimizer": opt.state_dict() if opt is not None else None,
+            "ema_state": average.state if average is not None else None,
             "recipe": recipe.to_dict(),
             "best": best,
             "history": history,
@@ -499,9 +534,12 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     history: list[dict[str, Any]] = []
     stages: list[dict[str, Any]] = []
     last = out / "last.pt"
+    average: WeightAverage | None = None
     if resume and last.exists():
         ck = read_checkpoint(last)
         model.load_state_dict(ck["state_dict"])
+        if recipe.ema_decay > 0:
+            average = WeightAverage(model, recipe.ema_decay, ck.get("ema_state"))
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
         best = ck.get("best", {})
@@ -517,6 +555,8 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     elif recipe.init_from:
         model.load_state_dict(init_state(model, recipe.init_from))
         stages.append({"from_step": 0, "init_from": str(recipe.init_from), "recipe": recipe.to_dict()})
+    if recipe.ema_decay > 0 and average is None:
+        average = WeightAverage(model, recipe.ema_decay)
     (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
     data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch,
                            scales=recipe.scene_scales,
@@ -542,6 +582,8 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         for g in opt.param_groups:
             g["lr"] = lr_at(step, recipe)
         stats = train_step(model, opt, batch, recipe, step, gen)
+        if average is not None:
+            average.update(model)
         step += 1
         for k, v in stats.items():
             if not math.isnan(v):
@@ -553,24 +595,33 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
                         pairs_s=f"{rate:.1f}", refresh=False)
         bar.update(1)
         if step % recipe.checkpoint_every == 0:
-            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages, average)
         if step % recipe.validate_every == 0 or step == recipe.steps or step == recipe.stop_at:
             v = validate(model, val, dev)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
-            history.append(v)
             # Score: binary accuracy first (the floor), EPE as the tie-breaker.
             score = v["val_binary_acc_decidable"] - 0.002 * v["val_epe"]
+            weights, chosen = None, "raw"
+            if average is not None:
+                va = validate(average.model(model), val, dev)
+                v.update({f"avg_{k}": x for k, x in va.items()})
+                avg_score = va["val_binary_acc_decidable"] - 0.002 * va["val_epe"]
+                v["avg_score"] = avg_score
+                if avg_score > score:
+                    score, weights, chosen = avg_score, average.state, "average"
+            v["score"] = score
+            history.append(v)
             if step <= recipe.binary_only_steps and recipe.continuous_samples > 0:
                 pass  # phase 1: the continuous head is untrained, so no checkpoint competes yet
             elif not best or score > best["score"]:
-                best = {"score": score, "step": step, **v, "stale": 0}
+                best = {"score": score, "step": step, **v, "stale": 0, "weights": chosen}
                 stale = 0
-                save_checkpoint(out / "best.pt", model, None, step, recipe, best, history, stages)
+                save_checkpoint(out / "best.pt", model, None, step, recipe, best, history, stages, weights=weights)
             else:
                 stale += 1
                 best["stale"] = stale
-            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages, average)
             (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
             bar.write(json.dumps({k: round(x, 4) if isinstance(x, float) else x for k, x in v.items()}))
             if recipe.patience and stale >= recipe.patience:
@@ -578,7 +629,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
                 break
         if recipe.max_hours and (time.time() - started) / 3600 > recipe.max_hours:
             bar.write(f"time limit of {recipe.max_hours} h reached at step {step}")
-            save_checkpoint(last, model, opt, step, recipe, best, history, stages)
+            save_checkpoint(last, model, opt, step, recipe, best, history, stages, average)
             break
     bar.close()
     return {"step": step, "best": best, "history": history, "stages": stages}

@@ -88,3 +88,39 @@ def test_bf16_autocast_only_where_the_cpu_does_bf16():
     assert not cpu_has_bf16(amd)
     assert cpu_has_bf16(xeon)
     assert not cpu_has_bf16("")
+
+
+def test_weight_average_follows_the_weights_and_resumes(tmp_path):
+    from bi3d_model.train import WeightAverage, read_checkpoint, train
+
+    # the average by hand: d * a + (1 - d) * w, integer buffers copied
+    m = torch.nn.Linear(2, 1)
+    avg = WeightAverage(m, 0.75)
+    before = m.weight.detach().clone()
+    with torch.no_grad():
+        m.weight.add_(4.0)
+    avg.update(m)
+    assert torch.allclose(avg.state["weight"], before + 1.0)
+
+    r = Recipe(config="tiny", steps=4, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
+               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0,
+               monitor_dev=False, ema_decay=0.5)
+    out = train(r, tmp_path, progress=False)
+    # both sets of weights were validated, and the chosen one is recorded
+    assert all("avg_score" in h and "score" in h for h in out["history"])
+    assert out["best"]["weights"] in ("raw", "average")
+    ck = read_checkpoint(tmp_path / "last.pt")
+    state, ema = ck["state_dict"], ck["ema_state"]
+    assert ema.keys() == state.keys()
+    assert any(not torch.equal(ema[k], state[k]) for k in state if state[k].is_floating_point())
+    best = read_checkpoint(tmp_path / "best.pt")
+    chosen = ema if out["best"]["weights"] == "average" and out["best"]["step"] == 4 else None
+    if chosen is not None:
+        assert all(torch.equal(best["state_dict"][k], chosen[k]) for k in chosen)
+    # a resume carries the average on instead of restarting it from the weights
+    r.steps = 6
+    train(r, tmp_path, resume=True, progress=False)
+    ck = read_checkpoint(tmp_path / "last.pt")
+    assert ck["step"] == 6
+    assert any(not torch.equal(ck["ema_state"][k], ck["state_dict"][k]) for k in ck["state_dict"]
+               if ck["state_dict"][k].is_floating_point())
