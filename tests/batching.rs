@@ -5,19 +5,9 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
-use reqwest::multipart::{Form, Part};
 
-fn form(pair: &str) -> Form {
-    let (l, r) = dev_pair(pair);
-    Form::new()
-        .part(
-            "left",
-            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
-        )
-        .part(
-            "right",
-            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
-        )
+fn form(pair: &str) -> reqwest::multipart::Form {
+    pair_form(pair)
 }
 
 async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {

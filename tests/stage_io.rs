@@ -17,13 +17,25 @@ const QUERIES: [&str; 6] = [
 ];
 
 async fn stage_io(server: &Server) -> String {
-    let v: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
+    let v = get_json(&format!("{}/v1/model", server.http)).await;
+    v["stage_io"].as_str().unwrap_or_default().to_string()
+}
+
+/// POST /depth with dev pair `pair`: the status and the body as bytes.
+async fn post(http: &str, q: &str, pair: &str) -> (u16, bytes::Bytes) {
+    let resp = reqwest::Client::new()
+        .post(format!("{http}/depth?{q}"))
+        .multipart(pair_form(pair))
+        .send()
         .await
         .unwrap();
-    v["stage_io"].as_str().unwrap_or_default().to_string()
+    (resp.status().as_u16(), resp.bytes().await.unwrap())
+}
+
+/// As `post`, `format=json`, the body parsed.
+async fn post_json(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) {
+    let (status, body) = post(http, &format!("{q}&format=json"), pair).await;
+    (status, serde_json::from_slice(&body).unwrap_or_default())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -85,24 +97,9 @@ async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
         let (q, p) = queries[i % queries.len()];
         let http = server.http.clone();
         tasks.push(tokio::spawn(async move {
-            let (l, r) = dev_pair(p);
-            let form = reqwest::multipart::Form::new()
-                .part(
-                    "left",
-                    reqwest::multipart::Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
-                )
-                .part(
-                    "right",
-                    reqwest::multipart::Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
-                );
-            let resp = reqwest::Client::new()
-                .post(format!("{http}/depth?{q}&format=npy"))
-                .multipart(form)
-                .send()
-                .await
-                .unwrap();
-            assert_eq!(resp.status(), 200);
-            (i, read_npy(&resp.bytes().await.unwrap()).0)
+            let (status, body) = post(&http, &format!("{q}&format=npy"), p).await;
+            assert_eq!(status, 200);
+            (i, read_npy(&body).0)
         }));
     }
     for t in tasks {
@@ -132,38 +129,12 @@ async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
     );
 }
 
-async fn post(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) {
-    let (l, r) = dev_pair(pair);
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "left",
-            reqwest::multipart::Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
-        )
-        .part(
-            "right",
-            reqwest::multipart::Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
-        );
-    let resp = reqwest::Client::new()
-        .post(format!("{http}/depth?{q}&format=json"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    let status = resp.status().as_u16();
-    (status, resp.json().await.unwrap_or_default())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_held() {
     // at 288x384 (tsukuba) a request's stage tensors take about 12 MiB, at 576x960 (flyingthings)
     // about 61 MiB: with a 40 MiB budget three tsukuba requests fit at once and no flyingthings one
     let server = Server::start(&["--stage-io", "device", "--device-memory-budget-mb", "40"]);
-    let model: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = get_json(&format!("{}/v1/model", server.http)).await;
     assert_eq!(
         model["limits"]["device_memory_budget_bytes"],
         40u64 << 20,
@@ -176,7 +147,7 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
     )
     .await;
     assert_eq!(status, 200);
-    let (status, body) = post(
+    let (status, body) = post_json(
         &server.http,
         "mode=binary&disparity=9",
         "flyingthings3d_TRAIN_A_0000_0006",
@@ -194,7 +165,7 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
     for _ in 0..8 {
         let http = server.http.clone();
         tasks.push(tokio::spawn(async move {
-            post(&http, "mode=quantized&levels=16", "middlebury2001_tsukuba").await
+            post_json(&http, "mode=quantized&levels=16", "middlebury2001_tsukuba").await
         }));
     }
     let mut statuses = Vec::new();
@@ -224,6 +195,6 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
         metric(&m, "bi3d_device_memory_budget_bytes", &[]),
         (40u64 << 20) as f64
     );
-    let (status, _) = post(&server.http, "mode=full", "middlebury2001_tsukuba").await;
+    let (status, _) = post_json(&server.http, "mode=full", "middlebury2001_tsukuba").await;
     assert_eq!(status, 200);
 }

@@ -323,6 +323,26 @@ pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
         .sum()
 }
 
+/// A multipart upload of dev pair `pair`'s left and right PNGs.
+pub fn pair_form(pair: &str) -> reqwest::multipart::Form {
+    use reqwest::multipart::{Form, Part};
+    let (l, r) = dev_pair(pair);
+    Form::new()
+        .part(
+            "left",
+            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+        )
+        .part(
+            "right",
+            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+        )
+}
+
+/// GET `url` as JSON.
+pub async fn get_json(url: &str) -> serde_json::Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
 /// POST /depth with `query&format=npy` and a pair of image files; asserts 200 and returns the array.
 pub async fn depth_npy(server: &Server, query: &str, left: &Path, right: &Path) -> Vec<f32> {
     use reqwest::multipart::{Form, Part};

@@ -688,30 +688,14 @@ impl SegRunner {
                     "plane_request" => TensorRef::from_array_view(([pr], &pack.refine_request[..])).map_err(ort_error)?,
                 ])
                 .map_err(ort_error)?;
-            let (_, conf) = outputs["confidence"]
-                .try_extract_tensor::<f32>()
-                .map_err(ort_error)?;
-            if conf.len() != pr * hh * ww {
-                return Err(StageError::Runtime(
-                    "segrefine confidence has an unexpected size".into(),
-                ));
-            }
-            refined = Some(conf.to_vec());
+            refined = Some(confidence(&outputs["confidence"], pr * hh * ww)?);
         }
-        Ok(pack
-            .spans
-            .iter()
-            .zip(&pack.refine_start)
-            .map(|(&(start, n), refine)| match (refine, &refined) {
-                (Some(r0), Some(conf)) => {
-                    PlaneOutput::Confidence(conf[r0 * hh * ww..(r0 + n) * hh * ww].to_vec())
-                }
-                _ => PlaneOutput::Logits(Planes {
-                    host: planes_of((start, n)).to_vec(),
-                    device: Vec::new(),
-                }),
-            })
-            .collect())
+        Ok(answers(&pack, refined.as_deref(), hh * ww, |start, n| {
+            Planes {
+                host: planes_of((start, n)).to_vec(),
+                device: Vec::new(),
+            }
+        }))
     }
 
     /// The device-resident run: features, matching cost and guide read where FeatNet left them
@@ -809,33 +793,50 @@ impl SegRunner {
                     &[Out::Host("confidence")],
                 )?
                 .remove(0);
-            let (_, conf) = conf.try_extract_tensor::<f32>().map_err(ort_error)?;
-            if conf.len() != pr * hh * ww {
-                return Err(StageError::Runtime(
-                    "segrefine confidence has an unexpected size".into(),
-                ));
-            }
-            refined = Some(conf.to_vec());
+            refined = Some(confidence(&conf, pr * hh * ww)?);
         }
-        Ok(pack
-            .spans
-            .iter()
-            .zip(&pack.refine_start)
-            .map(|(&(start, n), refine)| match (refine, &refined) {
-                (Some(r0), Some(conf)) => {
-                    PlaneOutput::Confidence(conf[r0 * hh * ww..(r0 + n) * hh * ww].to_vec())
-                }
-                _ => PlaneOutput::Logits(Planes {
-                    host: Vec::new(),
-                    device: vec![Rows {
-                        value: logits.clone(),
-                        start,
-                        n,
-                    }],
-                }),
-            })
-            .collect())
+        Ok(answers(&pack, refined.as_deref(), hh * ww, |start, n| {
+            Planes {
+                host: Vec::new(),
+                device: vec![Rows {
+                    value: logits.clone(),
+                    start,
+                    n,
+                }],
+            }
+        }))
     }
+}
+
+/// SegRefine's confidence output (host memory), checked to hold `len` values.
+fn confidence(value: &DynValue, len: usize) -> Result<Vec<f32>, StageError> {
+    let (_, conf) = value.try_extract_tensor::<f32>().map_err(ort_error)?;
+    if conf.len() != len {
+        return Err(StageError::Runtime(
+            "segrefine confidence has an unexpected size".into(),
+        ));
+    }
+    Ok(conf.to_vec())
+}
+
+/// Each job's answer from a SegNet (+ SegRefine) run packed by `pack`: its refined confidences
+/// (`plane` values a plane), or the logits of its planes `start..start + n` as `logits` gives them.
+fn answers(
+    pack: &SegPacking,
+    refined: Option<&[f32]>,
+    plane: usize,
+    logits: impl Fn(usize, usize) -> Planes,
+) -> Vec<PlaneOutput> {
+    pack.spans
+        .iter()
+        .zip(&pack.refine_start)
+        .map(|(&(start, n), refine)| match (refine, refined) {
+            (Some(r0), Some(conf)) => {
+                PlaneOutput::Confidence(conf[r0 * plane..(r0 + n) * plane].to_vec())
+            }
+            _ => PlaneOutput::Logits(logits(start, n)),
+        })
+        .collect()
 }
 
 impl Runner for SegRunner {
