@@ -15,16 +15,6 @@ async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
     depth_npy(server, q, &l, &r).await
 }
 
-/// Batches of a stage larger than one item, from the batch-size histogram.
-fn batches_over_one(m: &str, stage: &str) -> f64 {
-    metric(m, "bi3d_batch_size_count", &[("stage", stage)])
-        - metric(
-            m,
-            "bi3d_batch_size_bucket",
-            &[("stage", stage), ("le", "1.0")],
-        )
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
     // a generous batch window so that concurrent requests share runs
@@ -42,43 +32,11 @@ async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
         ("mode=quantized&planes=6,12,18", "middlebury2001_tsukuba"),
         ("mode=selective&min=3&max=21", "middlebury2001_tsukuba"),
     ];
-    let mut solo = Vec::new();
-    for (q, p) in &queries {
-        solo.push(npy(&server, q, p).await);
-    }
-    let before = metrics(&server).await;
     // 8 clients at once, two of each kind
-    let mut tasks = Vec::new();
-    for i in 0..8 {
-        let (q, p) = queries[i % queries.len()];
-        let url = format!("{}/depth?{q}&format=npy", server.http);
-        tasks.push(tokio::spawn(async move {
-            let r = reqwest::Client::new()
-                .post(url)
-                .multipart(form(p))
-                .send()
-                .await
-                .unwrap();
-            assert_eq!(r.status(), 200);
-            (i, read_npy(&r.bytes().await.unwrap()).0)
-        }));
-    }
-    for t in tasks {
-        let (i, got) = t.await.unwrap();
-        let d = max_abs_diff(&got, &solo[i % queries.len()]);
-        assert!(
-            d <= 1e-4,
-            "client {i} ({}): batched result differs from its solo result by {d}",
-            queries[i % queries.len()].0
-        );
-    }
-    let after = metrics(&server).await;
-    let seg = batches_over_one(&after, "segnet") - batches_over_one(&before, "segnet");
-    let feat = batches_over_one(&after, "featnet") - batches_over_one(&before, "featnet");
-    println!("batches larger than one during the burst: segnet {seg}, featnet {feat}");
+    let (seg, feat) = burst_matches_solo(&server, &queries, 8).await;
     assert!(
         seg >= 1.0,
-        "no SegNet batch packed more than one request's planes:\n{after}"
+        "no SegNet batch packed more than one request's planes"
     );
     assert!(feat >= 1.0, "no FeatNet batch carried more than one pair");
 }

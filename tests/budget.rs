@@ -12,7 +12,6 @@ use bi3d_api::proto as pb;
 use bi3d_server::grpc::DepthClient;
 use common::*;
 use futures::StreamExt;
-use reqwest::multipart::{Form, Part};
 
 const TSUKUBA: &str = "middlebury2001_tsukuba";
 
@@ -42,16 +41,7 @@ impl Reply {
 }
 
 async fn post(client: &reqwest::Client, server: &Server, query: &str) -> Reply {
-    let (l, r) = dev_pair(TSUKUBA);
-    let form = Form::new()
-        .part(
-            "left",
-            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
-        )
-        .part(
-            "right",
-            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
-        );
+    let form = pair_form(TSUKUBA);
     let r = client
         .post(format!("{}/depth?{query}", server.http))
         .multipart(form)

@@ -86,43 +86,7 @@ async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
         ("mode=selective&min=3&max=21", "middlebury2001_tsukuba"),
         ("mode=quantized&planes=6,12,18", "middlebury2001_tsukuba"),
     ];
-    let mut solo = Vec::new();
-    for (q, p) in &queries {
-        let (l, r) = dev_pair(p);
-        solo.push(depth_npy(&server, q, &l, &r).await);
-    }
-    let before = metrics(&server).await;
-    let mut tasks = Vec::new();
-    for i in 0..8 {
-        let (q, p) = queries[i % queries.len()];
-        let http = server.http.clone();
-        tasks.push(tokio::spawn(async move {
-            let (status, body) = post(&http, &format!("{q}&format=npy"), p).await;
-            assert_eq!(status, 200);
-            (i, read_npy(&body).0)
-        }));
-    }
-    for t in tasks {
-        let (i, got) = t.await.unwrap();
-        let d = max_abs_diff(&got, &solo[i % queries.len()]);
-        assert!(
-            d <= 1e-4,
-            "client {i} ({}): batched device-resident answer differs from its solo answer by {d}",
-            queries[i % queries.len()].0
-        );
-    }
-    let after = metrics(&server).await;
-    let over_one = |m: &str, stage: &str| {
-        metric(m, "bi3d_batch_size_count", &[("stage", stage)])
-            - metric(
-                m,
-                "bi3d_batch_size_bucket",
-                &[("stage", stage), ("le", "1.0")],
-            )
-    };
-    let seg = over_one(&after, "segnet") - over_one(&before, "segnet");
-    let feat = over_one(&after, "featnet") - over_one(&before, "featnet");
-    println!("batches larger than one during the burst: segnet {seg}, featnet {feat}");
+    let (seg, _) = burst_matches_solo(&server, &queries, 8).await;
     assert!(
         seg >= 1.0,
         "no SegNet batch packed more than one request's planes"

@@ -323,19 +323,77 @@ pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
         .sum()
 }
 
-/// A multipart upload of dev pair `pair`'s left and right PNGs.
-pub fn pair_form(pair: &str) -> reqwest::multipart::Form {
+/// A multipart upload of two image files as `left` and `right`.
+pub fn upload_form(left: &Path, right: &Path) -> reqwest::multipart::Form {
     use reqwest::multipart::{Form, Part};
-    let (l, r) = dev_pair(pair);
     Form::new()
         .part(
             "left",
-            Part::bytes(std::fs::read(l).unwrap()).file_name("l.png"),
+            Part::bytes(std::fs::read(left).unwrap()).file_name("l.png"),
         )
         .part(
             "right",
-            Part::bytes(std::fs::read(r).unwrap()).file_name("r.png"),
+            Part::bytes(std::fs::read(right).unwrap()).file_name("r.png"),
         )
+}
+
+/// A multipart upload of dev pair `pair`'s left and right PNGs.
+pub fn pair_form(pair: &str) -> reqwest::multipart::Form {
+    let (l, r) = dev_pair(pair);
+    upload_form(&l, &r)
+}
+
+/// Every query once alone, then `clients` at once (query `i % n` each): each concurrent answer
+/// must equal its solo answer within 1e-4. Returns the stages' batches of more than one item during
+/// the burst, (segnet, featnet).
+pub async fn burst_matches_solo(
+    server: &Server,
+    queries: &[(&'static str, &'static str)],
+    clients: usize,
+) -> (f64, f64) {
+    let mut solo = Vec::new();
+    for (q, p) in queries {
+        let (l, r) = dev_pair(p);
+        solo.push(depth_npy(server, q, &l, &r).await);
+    }
+    let over_one = |m: &str, stage: &str| {
+        metric(m, "bi3d_batch_size_count", &[("stage", stage)])
+            - metric(
+                m,
+                "bi3d_batch_size_bucket",
+                &[("stage", stage), ("le", "1.0")],
+            )
+    };
+    let before = metrics(server).await;
+    let mut tasks = Vec::new();
+    for i in 0..clients {
+        let (q, p) = queries[i % queries.len()];
+        let url = format!("{}/depth?{q}&format=npy", server.http);
+        tasks.push(tokio::spawn(async move {
+            let r = reqwest::Client::new()
+                .post(url)
+                .multipart(pair_form(p))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            (i, read_npy(&r.bytes().await.unwrap()).0)
+        }));
+    }
+    for t in tasks {
+        let (i, got) = t.await.unwrap();
+        let d = max_abs_diff(&got, &solo[i % queries.len()]);
+        assert!(
+            d <= 1e-4,
+            "client {i} ({}): batched result differs from its solo result by {d}",
+            queries[i % queries.len()].0
+        );
+    }
+    let after = metrics(server).await;
+    let seg = over_one(&after, "segnet") - over_one(&before, "segnet");
+    let feat = over_one(&after, "featnet") - over_one(&before, "featnet");
+    println!("batches larger than one during the burst: segnet {seg}, featnet {feat}");
+    (seg, feat)
 }
 
 /// GET `url` as JSON.
@@ -345,16 +403,7 @@ pub async fn get_json(url: &str) -> serde_json::Value {
 
 /// POST /depth with `query&format=npy` and a pair of image files; asserts 200 and returns the array.
 pub async fn depth_npy(server: &Server, query: &str, left: &Path, right: &Path) -> Vec<f32> {
-    use reqwest::multipart::{Form, Part};
-    let form = Form::new()
-        .part(
-            "left",
-            Part::bytes(std::fs::read(left).unwrap()).file_name("l.png"),
-        )
-        .part(
-            "right",
-            Part::bytes(std::fs::read(right).unwrap()).file_name("r.png"),
-        );
+    let form = upload_form(left, right);
     let r = reqwest::Client::new()
         .post(format!("{}/depth?{query}&format=npy", server.http))
         .multipart(form)

@@ -298,16 +298,17 @@ impl FeatRunner {
                 }
             }
         }
-        let lf = Slab::split(&mut outputs, "left_features", r, c * h * w)?;
-        let rf = Slab::split(&mut outputs, "right_features", r, c * h * w)?;
-        let guides: Vec<Option<(usize, Slab)>> = match guide_c {
-            Some(g) => Slab::split(&mut outputs, "left_guide", r, g * hh * ww)?
-                .into_iter()
-                .map(|v| Some((g, v)))
-                .collect(),
-            None => (0..r).map(|_| None).collect(),
+        let mut take = |name: &str| {
+            outputs
+                .remove(name)
+                .ok_or_else(|| StageError::Runtime(format!("the graph has no output {name}")))
         };
-        Ok(assemble(c, lf, rf, guides, pairs, (h, w, hh, ww)))
+        let (lf, rf) = (take("left_features")?, take("right_features")?);
+        let guide = match guide_c {
+            Some(_) => Some(take("left_guide")?),
+            None => None,
+        };
+        per_pair(c, lf, rf, guide_c.zip(guide), pairs, (r, h, w, hh, ww))
     }
 
     /// The device-resident run: the views uploaded from page-locked memory, every output left on
@@ -369,29 +370,31 @@ impl FeatRunner {
                 }
             }
         }
-        let lf = Slab::split_value(lf, "left_features", r, c * h * w)?;
-        let rf = Slab::split_value(rf, "right_features", r, c * h * w)?;
-        let guides: Vec<Option<(usize, Slab)>> = match (guide_c, guide) {
-            (Some(g), Some(v)) => Slab::split_value(v, "left_guide", r, g * hh * ww)?
-                .into_iter()
-                .map(|v| Some((g, v)))
-                .collect(),
-            _ => (0..r).map(|_| None).collect(),
-        };
-        Ok(assemble(c, lf, rf, guides, pairs, (h, w, hh, ww)))
+        per_pair(c, lf, rf, guide_c.zip(guide), pairs, (r, h, w, hh, ww))
     }
 }
 
-/// Per pair: its features, guide and per-pair tensors.
-fn assemble(
+/// FeatNet's outputs of a run over `r` pairs (features, and the guide with its channel count)
+/// split per pair, with each pair's per-pair tensors.
+fn per_pair(
     c: usize,
-    lf: Vec<Slab>,
-    rf: Vec<Slab>,
-    guides: Vec<Option<(usize, Slab)>>,
+    lf: DynValue,
+    rf: DynValue,
+    guide: Option<(usize, DynValue)>,
     pairs: Vec<Vec<PairInput>>,
-    (h, w, hh, ww): (usize, usize, usize, usize),
-) -> Vec<Features> {
-    lf.into_iter()
+    (r, h, w, hh, ww): (usize, usize, usize, usize, usize),
+) -> Result<Vec<Features>, StageError> {
+    let lf = Slab::split_value(lf, "left_features", r, c * h * w)?;
+    let rf = Slab::split_value(rf, "right_features", r, c * h * w)?;
+    let guides: Vec<Option<(usize, Slab)>> = match guide {
+        Some((g, v)) => Slab::split_value(v, "left_guide", r, g * hh * ww)?
+            .into_iter()
+            .map(|v| Some((g, v)))
+            .collect(),
+        None => (0..r).map(|_| None).collect(),
+    };
+    Ok(lf
+        .into_iter()
         .zip(rf)
         .zip(guides)
         .zip(pairs)
@@ -406,7 +409,7 @@ fn assemble(
             guide,
             pair,
         })
-        .collect()
+        .collect())
 }
 
 impl Runner for FeatRunner {
