@@ -78,6 +78,9 @@ class Recipe:
     # Share of surfaces whose texture contrast is cut to 5-40 % (SceneGenerator.low_contrast): plain walls
     # and boxes, where a match far from the plane is ambiguous and the answer must come from context.
     low_contrast: float = 0.0
+    # Share of training pairs given real-camera artefacts (camera_artifacts: vignetting, sub-pixel
+    # vertical misalignment, JPEG); validation scenes never get them.
+    camera: float = 0.0
     # Held-out synthetic scenes for checkpoint selection, rendered at this size (HxW).
     validation_size: tuple[int, int] = (192, 384)
     # Exponential moving average of the weights (0: off): w_avg <- d * w_avg + (1 - d) * w after every
@@ -113,8 +116,10 @@ class SyntheticStereo(IterableDataset):
         start: int = 0,
         scales: tuple[float, ...] = (1.0,),
         low_contrast: float = 0.0,
+        camera: float = 0.0,
     ) -> None:
         self.height, self.width = height, width
+        self.camera = camera
         self.max_disparity = max_disparity
         self.seed = seed
         self.start = start
@@ -142,6 +147,11 @@ class SyntheticStereo(IterableDataset):
             y0 = int(rng.integers(0, ch - h + 1))
             x0 = int(rng.integers(0, cw - w + 1))
             s = {k: v[y0 : y0 + h, x0 : x0 + w] for k, v in s.items()}
+        if self.camera > 0:
+            # its own random stream: the scene, the crop and the rest of the sample stay what they were
+            rng = np.random.default_rng([seed, 11])
+            if rng.random() < self.camera:
+                s = {**s, **camera_artifacts(rng, s["left"], s["right"])}
         return {
             "left": normalize(s["left"]),
             "right": normalize(s["right"]),
@@ -155,6 +165,38 @@ class SyntheticStereo(IterableDataset):
         while True:
             yield self.pair(i)
             i += nw
+
+
+def camera_artifacts(rng: np.random.Generator, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+    """What real rigs add that the renderer does not, on RGB [H,W,3] views in [0,1]: vignetting (each
+    lens its own strength and centre), a sub-pixel vertical misalignment of the right view (rectification
+    is never exact; the ground truth stays horizontal), and JPEG compression of both views at one
+    quality. The ground truth is unchanged."""
+    from PIL import Image
+    import io
+
+    h, w = left.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    k = rng.uniform(0.0, 0.35)
+    out = []
+    for img in (left, right):
+        cy, cx = h / 2 * rng.uniform(0.9, 1.1), w / 2 * rng.uniform(0.9, 1.1)
+        r2 = ((ys - cy) ** 2 + (xs - cx) ** 2) / (0.25 * (h * h + w * w))
+        out.append(img * (1.0 - k * rng.uniform(0.8, 1.2) * r2)[..., None])
+    dy = rng.uniform(-0.6, 0.6)
+    if abs(dy) > 0.05:
+        # row y of the new view samples row y + dy of the old one (edge rows repeat)
+        y0 = np.clip(np.floor(np.arange(h) + dy).astype(int), 0, h - 1)
+        y1 = np.clip(y0 + 1, 0, h - 1)
+        f = np.float32((dy % 1.0))
+        out[1] = out[1][y0] * (1 - f) + out[1][y1] * f
+    if rng.random() < 0.5:
+        q = int(rng.integers(55, 96))
+        for i, img in enumerate(out):
+            buf = io.BytesIO()
+            Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, "JPEG", quality=q)
+            out[i] = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"), np.float32) / 255.0
+    return {"left": np.clip(out[0], 0, 1).astype(np.float32), "right": np.clip(out[1], 0, 1).astype(np.float32)}
 
 
 def normalize(img: np.ndarray) -> np.ndarray:
@@ -560,7 +602,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2) + "\n")
     data = SyntheticStereo(recipe.crop_height, recipe.crop_width, cfg.max_disparity, recipe.seed, start=step * recipe.batch,
                            scales=recipe.scene_scales,
-                           low_contrast=recipe.low_contrast)
+                           low_contrast=recipe.low_contrast, camera=recipe.camera)
     loader = DataLoader(
         data,
         batch_size=recipe.batch,

@@ -124,3 +124,22 @@ def test_weight_average_follows_the_weights_and_resumes(tmp_path):
     assert ck["step"] == 6
     assert any(not torch.equal(ck["ema_state"][k], ck["state_dict"][k]) for k in ck["state_dict"]
                if ck["state_dict"][k].is_floating_point())
+
+
+def test_camera_artifacts_change_the_views_not_the_ground_truth():
+    plain = SyntheticStereo(96, 192, 192.0, seed=5, scales=(1.0, 2.0))
+    cam = SyntheticStereo(96, 192, 192.0, seed=5, scales=(1.0, 2.0), camera=1.0)
+    a, b = plain.pair(7), cam.pair(7)
+    assert np.array_equal(a["disparity"], b["disparity"])  # the same scene and crop
+    assert not np.array_equal(a["left"], b["left"]) and not np.array_equal(a["right"], b["right"])
+    assert b["left"].dtype == np.float32 and b["left"].min() >= -1 and b["left"].max() <= 1
+    # small changes of the picture, not a different one
+    assert np.abs(a["left"] - b["left"]).mean() < 0.25
+    assert np.array_equal(b["right"], cam.pair(7)["right"])  # a pure function of the index
+    # a vignette darkens corners more than the centre
+    from bi3d_model.train import camera_artifacts
+
+    flat = np.full((64, 96, 3), 0.8, np.float32)
+    for seed in range(20):
+        out = camera_artifacts(np.random.default_rng(seed), flat, flat)["left"]
+        assert out[0, 0].mean() <= out[32, 48].mean() + 0.02
