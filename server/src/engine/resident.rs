@@ -281,7 +281,7 @@ impl DeviceIo {
             .ok_or_else(|| StageError::Runtime("nothing to gather".into()))?;
         let src_dims = dims(&first.value)?;
         let rows: usize = parts.iter().map(|p| p.n).sum();
-        let mut out_dims: Vec<i64> = match shape {
+        let out_dims: Vec<i64> = match shape {
             Some(s) => s.iter().map(|&d| d as i64).collect(),
             None => std::iter::once(rows as i64)
                 .chain(src_dims.iter().skip(1).copied())
@@ -324,8 +324,10 @@ impl DeviceIo {
                     .map_err(ort_error)
             })
             .collect::<Result<_, _>>()?;
-        if out_dims.len() != 4 {
-            out_dims.resize(4, 1);
+        if out_dims.len() != 4 || src_dims.len() != 4 {
+            return Err(StageError::Runtime(format!(
+                "rows of a {src_dims:?} tensor into {out_dims:?}: the assembling graph takes 4-d tensors"
+            )));
         }
         let shape_value = Tensor::from_array(([4usize], out_dims))
             .map_err(ort_error)?
