@@ -627,6 +627,34 @@ async fn image_variants_and_operational_endpoints() {
         serde_json::json!(["binary", "quantized", "selective", "full"])
     );
     assert_eq!(model["pad_multiple"], 96);
+    // each mode's formats as the API takes them (the page builds its downloads from these)
+    let names = |mode: &str| -> Vec<String> {
+        model["formats"][mode]
+            .as_array()
+            .unwrap_or(&Vec::new())
+            .iter()
+            .map(|f| f["format"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(
+        names("binary"),
+        ["png", "confidence", "color", "npy", "json", "ply"]
+    );
+    assert_eq!(
+        names("selective"),
+        ["png", "labels", "color", "npy", "json", "depth", "depth16", "pfm", "ply"]
+    );
+    for f in model["formats"]["full"].as_array().unwrap() {
+        let metric = ["depth", "depth16", "ply"].contains(&f["format"].as_str().unwrap());
+        assert_eq!(f["metric"], metric, "{f}");
+    }
+    assert_eq!(
+        model["formats"]["quantized"][0]["content_type"],
+        "image/png"
+    );
+    assert_eq!(model["formats"]["quantized"][2]["extension"], "npy");
+    let ramp = model["color_ramp"].as_array().unwrap();
+    assert!(ramp.len() >= 2 && ramp[0]["at"] == 0.0 && ramp[ramp.len() - 1]["at"] == 1.0);
     let m = reqwest::get(format!("{}/metrics", server.http))
         .await
         .unwrap();

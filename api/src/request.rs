@@ -220,6 +220,17 @@ impl OutputFormat {
             })
     }
 
+    /// The file name extension of an answer in this format.
+    pub fn extension(&self) -> &'static str {
+        match self.content_type() {
+            "image/png" => "png",
+            "application/x-npy" => "npy",
+            "application/json" => "json",
+            "image/x-portable-floatmap" => "pfm",
+            _ => "ply",
+        }
+    }
+
     pub fn content_type(&self) -> &'static str {
         match self {
             OutputFormat::Png

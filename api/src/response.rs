@@ -144,6 +144,23 @@ pub struct HeadSummary {
     pub max_levels: Option<u32>,
 }
 
+/// One answer format of a mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FormatSummary {
+    pub format: String,
+    pub content_type: String,
+    pub extension: String,
+    /// Needs the rig's calibration (metres, points).
+    pub metric: bool,
+}
+
+/// A stop of the colour ramp.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RampStop {
+    pub at: f32,
+    pub rgb: [u8; 3],
+}
+
 /// `GET /v1/model`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSummary {
@@ -171,6 +188,13 @@ pub struct ModelSummary {
     pub provenance: serde_json::Value,
     pub metrics: serde_json::Value,
     pub limits: Limits,
+    /// Each mode's answer formats, in the README's order (what `format=` takes for that mode).
+    #[serde(default)]
+    pub formats: std::collections::BTreeMap<String, Vec<FormatSummary>>,
+    /// The colour ramp of `format=color` answers: stops at 0..1 of the colour range (`x-bi3d-color-range`;
+    /// far / low first), RGB, linear between stops.
+    #[serde(default)]
+    pub color_ramp: Vec<RampStop>,
     /// The latency budget's cost model, per padded size and head (learned while serving).
     #[serde(default)]
     pub cost_model: Vec<CostEntry>,

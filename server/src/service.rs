@@ -478,6 +478,30 @@ impl Service {
                 max_body_bytes: limits.max_body_bytes as u64,
                 device_memory_budget_bytes: limits.device_memory_budget,
             },
+            formats: capabilities
+                .modes()
+                .iter()
+                .map(|mode| {
+                    let formats = mode
+                        .formats()
+                        .iter()
+                        .map(|f| bi3d_api::response::FormatSummary {
+                            format: f.as_str().to_string(),
+                            content_type: f.content_type().to_string(),
+                            extension: f.extension().to_string(),
+                            metric: mode.encoding(*f).is_some_and(|e| e.metric()),
+                        })
+                        .collect();
+                    (mode.to_string(), formats)
+                })
+                .collect(),
+            color_ramp: crate::codec::encode::RAMP
+                .iter()
+                .map(|&(at, c)| bi3d_api::response::RampStop {
+                    at,
+                    rgb: c.map(|v| v as u8),
+                })
+                .collect(),
             cost_model: Vec::new(),
             queue_factor: 1.0,
             budget_margin: 1.1,

@@ -17,37 +17,29 @@
     viewUrls: [],
   };
 
-  // The answer formats of each mode (README "format="), in the order the buttons appear; metric ones
-  // need a calibration.
-  const FORMATS = {
-    binary: [['png', 'mask PNG', 'png'], ['confidence', 'confidence PNG', 'png'], ['color', 'overlay PNG', 'png'],
-      ['npy', 'P(closer) NPY', 'npy'], ['json', 'JSON', 'json'], ['ply', 'closer points PLY', 'ply', true]],
-    quantized: [['png', 'levels PNG', 'png'], ['color', 'colour PNG', 'png'], ['npy', 'disparity NPY', 'npy'],
-      ['json', 'JSON', 'json'], ['pfm', 'disparity PFM', 'pfm'], ['depth', 'depth NPY (m)', 'npy', true],
-      ['depth16', 'depth PNG (mm)', 'png', true], ['ply', 'point cloud PLY', 'ply', true]],
-    selective: [['png', 'KITTI disparity PNG', 'png'], ['labels', 'labels PNG', 'png'], ['color', 'colour PNG', 'png'],
-      ['npy', 'disparity NPY', 'npy'], ['json', 'JSON', 'json'], ['pfm', 'disparity PFM', 'pfm'],
-      ['depth', 'depth NPY (m)', 'npy', true], ['depth16', 'depth PNG (mm)', 'png', true],
-      ['ply', 'point cloud PLY', 'ply', true]],
-    full: [['png', 'KITTI disparity PNG', 'png'], ['color', 'colour PNG', 'png'], ['npy', 'disparity NPY', 'npy'],
-      ['json', 'JSON', 'json'], ['pfm', 'disparity PFM', 'pfm'], ['depth', 'depth NPY (m)', 'npy', true],
-      ['depth16', 'depth PNG (mm)', 'png', true], ['ply', 'point cloud PLY', 'ply', true]],
+  // Button labels of the answer formats; which formats a mode has, their file extension and whether
+  // they need a calibration come from GET /v1/model (`formats`), the colours from its `color_ramp`.
+  const LABELS = {
+    binary: { png: 'mask PNG', confidence: 'confidence PNG', color: 'overlay PNG', npy: 'P(closer) NPY',
+      ply: 'closer points PLY' },
+    quantized: { png: 'levels PNG', npy: 'disparity NPY' },
+    selective: { png: 'KITTI disparity PNG', labels: 'labels PNG' },
+    full: { png: 'KITTI disparity PNG' },
+    any: { color: 'colour PNG', npy: 'disparity NPY', json: 'JSON', pfm: 'disparity PFM',
+      depth: 'depth NPY (m)', depth16: 'depth PNG (mm)', ply: 'point cloud PLY' },
   };
-
-  // The server's colour ramp (server/src/codec/encode.rs RAMP): far / low = dark blue, near / high =
-  // dark red, piecewise linear.
-  const RAMP = [
-    [0.000, [48, 18, 59]], [0.125, [65, 85, 205]], [0.250, [56, 150, 250]], [0.375, [26, 210, 210]],
-    [0.500, [80, 245, 120]], [0.625, [175, 245, 55]], [0.750, [245, 190, 50]], [0.875, [235, 95, 25]],
-    [1.000, [122, 4, 3]],
-  ];
+  const label = (m, f) => (LABELS[m] && LABELS[m][f]) || LABELS.any[f] || f;
+  const formatsOf = (m) => (state.model && state.model.formats && state.model.formats[m]) || [];
+  const RAMP = () => ((state.model && state.model.color_ramp) || []).map((s) => [s.at, s.rgb]);
   function ramp(t) {
+    const stops = RAMP();
+    if (stops.length < 2) return [128, 128, 128];
     t = Number.isFinite(t) ? Math.min(1, Math.max(0, t)) : 0;
-    let i = RAMP.findIndex(([x]) => x >= t);
-    if (i < 0) i = RAMP.length - 1;
+    let i = stops.findIndex(([x]) => x >= t);
+    if (i < 0) i = stops.length - 1;
     i = Math.max(i, 1);
-    const [x0, c0] = RAMP[i - 1];
-    const [x1, c1] = RAMP[i];
+    const [x0, c0] = stops[i - 1];
+    const [x1, c1] = stops[i];
     const f = (t - x0) / (x1 - x0);
     return c0.map((c, k) => Math.round(c + f * (c1[k] - c)));
   }
@@ -234,7 +226,7 @@
 
   function showControls() {
     const m = mode();
-    for (const name of Object.keys(FORMATS)) $(`controls-${name}`).hidden = name !== m;
+    for (const name of ['binary', 'quantized', 'selective', 'full']) $(`controls-${name}`).hidden = name !== m;
     $('controls-cdf').hidden = m === 'binary';
   }
 
@@ -440,11 +432,12 @@
   function showDownloads() {
     const box = $('downloads');
     const cal = calibration();
-    box.replaceChildren(...FORMATS[mode()]
-      .filter(([, , , metric]) => !metric || cal)
-      .map(([format, label, ext]) => {
-        const b = el('button', { type: 'button', 'data-format': format, text: label });
-        b.addEventListener('click', () => download(format, ext, b));
+    const m = mode();
+    box.replaceChildren(...formatsOf(m)
+      .filter((f) => !f.metric || cal)
+      .map((f) => {
+        const b = el('button', { type: 'button', 'data-format': f.format, text: label(m, f.format) });
+        b.addEventListener('click', () => download(f.format, f.extension, b));
         return b;
       }));
   }

@@ -122,7 +122,7 @@ pub fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
 }
 
 /// A turbo-like colour ramp (dark blue = far / low, dark red = near / high), piecewise linear.
-const RAMP: [(f32, [f32; 3]); 9] = [
+pub const RAMP: [(f32, [f32; 3]); 9] = [
     (0.000, [48.0, 18.0, 59.0]),
     (0.125, [65.0, 85.0, 205.0]),
     (0.250, [56.0, 150.0, 250.0]),
