@@ -168,6 +168,20 @@ impl ServiceError {
     }
 }
 
+/// The JSON error envelope every HTTP error answers with: `{"error": {"code", "message"}}`.
+pub fn error_response(
+    status: axum::http::StatusCode,
+    code: &str,
+    message: &str,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    (
+        status,
+        axum::Json(serde_json::json!({ "error": { "code": code, "message": message } })),
+    )
+        .into_response()
+}
+
 impl axum::response::IntoResponse for ServiceError {
     fn into_response(self) -> axum::response::Response {
         let mut body =

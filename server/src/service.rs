@@ -886,14 +886,15 @@ impl Service {
             other => other,
         })?;
         drop(right);
-        let (encoding, cdf, calibration) = match work {
+        let (encoding, cdf) = match work {
             Work::Depth(r) => (
                 r.encoding,
                 (r.mode() != Mode::Binary).then(|| r.cdf.as_str().to_string()),
-                r.calibration,
             ),
-            Work::Adaptive { calibration, .. } => (Encoding::Disparity16, None, *calibration),
+            Work::Adaptive { .. } => (Encoding::Disparity16, None),
         };
+        // the calibration as read (and checked against the image) before the planes ran
+        let calibration = rig.as_ref().map(|r| r.cal);
         let (cloud_max_depth_m, want_cloud) = match work {
             Work::Depth(r) => (
                 r.cloud_max_depth_m,

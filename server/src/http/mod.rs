@@ -21,7 +21,7 @@ use tower_http::trace::TraceLayer;
 
 use crate::codec::decode::{decode_encoded, same_size, RgbImage, SizeLimit};
 use crate::config::HttpOptions;
-use crate::error::ServiceError;
+use crate::error::{error_response, ServiceError};
 use crate::service::{Admit, Answer, Call, Output, Service, Transport, Work};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
@@ -145,13 +145,19 @@ async fn model(State(s): State<Arc<Service>>) -> Response {
 }
 
 async fn not_found() -> Response {
-    let body = serde_json::json!({ "error": { "code": "not_found", "message": "no such endpoint; use POST /depth, GET /healthz, /readyz, /metrics, /v1/model, or / (the page to try it)" } });
-    (StatusCode::NOT_FOUND, Json(body)).into_response()
+    error_response(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        "no such endpoint; use POST /depth, GET /healthz, /readyz, /metrics, /v1/model, or / (the page to try it)",
+    )
 }
 
 async fn method_not_allowed() -> Response {
-    let body = serde_json::json!({ "error": { "code": "method_not_allowed", "message": "this endpoint does not take that method; POST /depth, GET for the rest" } });
-    (StatusCode::METHOD_NOT_ALLOWED, Json(body)).into_response()
+    error_response(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        "this endpoint does not take that method; POST /depth, GET for the rest",
+    )
 }
 
 /// Both views, as uploaded, and the rig's calibration file when one was sent.

@@ -175,8 +175,7 @@ fn clip(s: &str) -> String {
 }
 
 fn not_found(message: String) -> Response {
-    let body = serde_json::json!({ "error": { "code": "not_found", "message": message } });
-    (StatusCode::NOT_FOUND, Json(body)).into_response()
+    crate::error::error_response(StatusCode::NOT_FOUND, "not_found", &message)
 }
 
 #[cfg(test)]
