@@ -82,13 +82,19 @@ impl Slab {
         r: usize,
         per: usize,
     ) -> Result<Vec<Slab>, StageError> {
-        let shape: Vec<i64> = match value.dtype() {
-            ort::value::ValueType::Tensor { shape, .. } => shape.iter().copied().collect(),
-            _ => Vec::new(),
+        let (shape, f32s): (Vec<i64>, bool) = match value.dtype() {
+            ort::value::ValueType::Tensor { shape, ty, .. } => (
+                shape.iter().copied().collect(),
+                *ty == ort::value::TensorElementType::Float32,
+            ),
+            _ => (Vec::new(), false),
         };
-        if shape.iter().product::<i64>() != (r * per) as i64 || shape.first() != Some(&(r as i64)) {
+        if !f32s
+            || shape.iter().product::<i64>() != (r * per) as i64
+            || shape.first() != Some(&(r as i64))
+        {
             return Err(StageError::Runtime(format!(
-                "output {name} has shape {shape:?}, expected {r}x{per}"
+                "output {name} has shape {shape:?}, expected {r}x{per} float32"
             )));
         }
         let batch = Arc::new(value);
