@@ -78,6 +78,8 @@ model-test: model-env
 
 rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env
 	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --workspace --release
+	# the gRPC suite again with every server on the device-resident path (adaptive streams included)
+	BI3D_STAGE_IO=device ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --release -p bi3d-server --test grpc
 
 ## The page at GET / in headless Chromium: Debian's chromium + chromium-driver and selenium from PyPI,
 ## installed by tests/ui/setup.sh; the server binary is the one rust-test built. Screenshots go to
