@@ -188,11 +188,13 @@ STAGE4 = --resume --steps 1900 --low-contrast 0.3 $(DATA3)
 # Stage 5 (a longer, lower-rate run from the shipped weights with the stage-4 data), resumable across
 # sessions: model/checkpoints/bi3d-small-synth.pt holds its training state (weights, optimizer, step,
 # history), which this copies into runs/ the first time; stop it any time, it resumes from there.
-STAGE5 = $(DATA3) --steps 1600 --lr 2.5e-4 --warmup-steps 50 --low-contrast 0.3 --validate-every 150 --checkpoint-every 25 --ema-decay 0.99 --camera 0.5
+STAGE5 = $(DATA3) --steps 1600 --lr 2.5e-4 --warmup-steps 50 --low-contrast 0.3 --validate-every 150 --checkpoint-every 25
+# how the run continues from step 925 (the shipped model came from the run before it: STAGE5 alone)
+STAGE5B = --ema-decay 0.99 --camera 0.5
 train-stage5: model-env
 	mkdir -p runs/small-stage5
 	test -f runs/small-stage5/last.pt || cp model/checkpoints/bi3d-small-synth.pt runs/small-stage5/last.pt
-	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(ARGS)
+	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) $(ARGS)
 
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
