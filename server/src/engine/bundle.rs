@@ -64,6 +64,25 @@ pub struct TensorSpec {
     pub shape: Vec<serde_json::Value>,
 }
 
+impl TensorSpec {
+    /// Whether every dimension is a number.
+    pub fn is_static(&self) -> bool {
+        self.shape.iter().all(|d| d.is_u64())
+    }
+
+    /// The shape with each symbolic dimension (`R`, `P`, `H`, …) given by `symbol`.
+    pub fn dims(&self, symbol: impl Fn(&str) -> Result<u64, String>) -> Result<Vec<u64>, String> {
+        self.shape
+            .iter()
+            .map(|d| match (d.as_u64(), d.as_str()) {
+                (Some(n), _) => Ok(n),
+                (None, Some(s)) => symbol(s),
+                _ => Err(format!("dimension {d} is neither a number nor a symbol")),
+            })
+            .collect()
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct GraphSpec {
     pub file: String,

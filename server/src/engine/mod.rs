@@ -464,25 +464,24 @@ impl Engine {
         let stride = m.feature_stride.max(1) as u64;
         let (hh, ww) = (padded.0 as u64, padded.1 as u64);
         let bytes = |t: &bundle::TensorSpec, planes: u64| -> Result<u64, String> {
-            let mut n: u64 = match t.dtype.as_str() {
+            let size: u64 = match t.dtype.as_str() {
                 "float32" | "int32" => 4,
                 "float16" | "bfloat16" => 2,
                 "int64" | "float64" => 8,
                 other => return Err(format!("{}: dtype {other}", t.name)),
             };
-            for d in &t.shape {
-                n *= match (d.as_u64(), d.as_str()) {
-                    (Some(v), _) => v,
-                    (None, Some("R")) => 1,
-                    (None, Some("P" | "N")) => planes,
-                    (None, Some("H")) => hh,
-                    (None, Some("W")) => ww,
-                    (None, Some("h")) => hh / stride,
-                    (None, Some("w")) => ww / stride,
-                    _ => return Err(format!("{}: dimension {d}", t.name)),
-                };
-            }
-            Ok(n)
+            let dims = t
+                .dims(|s| match s {
+                    "R" => Ok(1),
+                    "P" | "N" => Ok(planes),
+                    "H" => Ok(hh),
+                    "W" => Ok(ww),
+                    "h" => Ok(hh / stride),
+                    "w" => Ok(ww / stride),
+                    other => Err(format!("unknown dimension {other:?}")),
+                })
+                .map_err(|e| format!("{}: {e}", t.name))?;
+            Ok(size * dims.iter().product::<u64>())
         };
         let mut featnets: Vec<&str> = Vec::new();
         let mut total = 0;

@@ -98,23 +98,13 @@ pub fn profile(graph: &GraphSpec, limits: &ShapeLimits) -> Result<Profile, Strin
     let corner = |c: Corner| -> Result<String, String> {
         let mut parts = Vec::new();
         for input in &graph.inputs {
-            if input.shape.iter().all(|d| d.is_u64()) {
+            if input.is_static() {
                 continue; // static: TensorRT needs no profile for it
             }
             let dims = input
-                .shape
-                .iter()
-                .map(|d| match (d.as_u64(), d.as_str()) {
-                    (Some(n), _) => Ok(n as u32),
-                    (None, Some(s)) => dim(s, &graph.stage, c, limits)
-                        .map_err(|e| format!("graph {} input {}: {e}", graph.file, input.name)),
-                    _ => Err(format!(
-                        "graph {} input {}: dimension {d} is neither a number nor a symbol",
-                        graph.file, input.name
-                    )),
-                })
-                .collect::<Result<Vec<u32>, String>>()?;
-            let dims: Vec<String> = dims.iter().map(u32::to_string).collect();
+                .dims(|s| dim(s, &graph.stage, c, limits).map(u64::from))
+                .map_err(|e| format!("graph {} input {}: {e}", graph.file, input.name))?;
+            let dims: Vec<String> = dims.iter().map(u64::to_string).collect();
             parts.push(format!("{}:{}", input.name, dims.join("x")));
         }
         Ok(parts.join(","))
