@@ -82,14 +82,6 @@ impl Rows {
         let n = dims(&value)?.first().copied().unwrap_or(0) as usize;
         Ok(Rows { value, start: 0, n })
     }
-
-    /// The rows as host values (host memory only).
-    pub fn host(&self) -> Result<&[f32], StageError> {
-        let (shape, data) = self.value.try_extract_tensor::<f32>().map_err(ort_error)?;
-        let per = row_len(shape);
-        data.get(self.start * per..(self.start + self.n) * per)
-            .ok_or_else(|| StageError::Runtime("rows outside their tensor".into()))
-    }
 }
 
 impl std::fmt::Debug for Rows {
@@ -109,10 +101,6 @@ fn dims(value: &DynValue) -> Result<Vec<i64>, StageError> {
             "expected a tensor, got {other:?}"
         ))),
     }
-}
-
-fn row_len(shape: &Shape) -> usize {
-    shape.iter().skip(1).product::<i64>().max(0) as usize
 }
 
 /// How rows of several sources become one tensor: maximal runs of consecutive rows of one source

@@ -548,6 +548,17 @@ fn pack_features<'a>(
     (index, uniq)
 }
 
+/// A SegNet batch's distinct feature sets and how its planes are packed over them.
+fn pack_jobs(jobs: &[Queued<SegJob>]) -> (Vec<&Arc<Features>>, SegPacking) {
+    let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
+    let described: Vec<(usize, &[i64], bool)> = jobs
+        .iter()
+        .zip(&set_of_job)
+        .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
+        .collect();
+    (uniq, SegPacking::new(&described))
+}
+
 /// How one SegNet batch is packed (pure index arithmetic, unit-tested below).
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct SegPacking {
@@ -611,13 +622,7 @@ impl SegRunner {
         }
         let f0 = &jobs[0].job.input.features;
         let (c, h, w, hh, ww) = (f0.channels, f0.h, f0.w, f0.height, f0.width);
-        let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
-        let described: Vec<(usize, &[i64], bool)> = jobs
-            .iter()
-            .zip(&set_of_job)
-            .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
-            .collect();
-        let pack = SegPacking::new(&described);
+        let (uniq, pack) = pack_jobs(jobs);
         let r = uniq.len();
         let lf = concat(&uniq, |f| f.left.data());
         let rf = concat(&uniq, |f| f.right.data());
@@ -718,13 +723,7 @@ impl SegRunner {
         let io = self.io.as_mut().expect("checked by run_graph");
         let f0 = &jobs[0].job.input.features;
         let (hh, ww) = (f0.height, f0.width);
-        let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
-        let described: Vec<(usize, &[i64], bool)> = jobs
-            .iter()
-            .zip(&set_of_job)
-            .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
-            .collect();
-        let pack = SegPacking::new(&described);
+        let (uniq, pack) = pack_jobs(jobs);
         let lf = io.gather(
             &uniq.iter().map(|f| f.left.rows()).collect::<Vec<_>>(),
             None,
@@ -916,6 +915,9 @@ pub struct RegRunner {
 
 impl RegRunner {
     fn run_batch(&mut self, jobs: &[Queued<RegJob>]) -> Result<Vec<ContinuousOutput>, StageError> {
+        if self.io.is_some() {
+            return self.run_batch_device(jobs);
+        }
         let j0 = &jobs[0].job.input;
         let f0 = &j0.features;
         let (n, c, h, w, hh, ww) = (j0.planes, f0.channels, f0.h, f0.w, f0.height, f0.width);
@@ -925,9 +927,6 @@ impl RegRunner {
         let mut d_min = Vec::with_capacity(r);
         let mut d_step = Vec::with_capacity(r);
         let mut feats = Vec::new();
-        if self.io.is_some() {
-            return self.run_batch_device(jobs);
-        }
         for q in jobs {
             logits.extend_from_slice(q.job.input.logits.host()?);
             image.extend_from_slice(&q.job.input.left_image);
@@ -958,22 +957,10 @@ impl RegRunner {
                     .into(),
             ));
         }
-        let session = match (j0.paper, self.paper.as_mut()) {
-            (false, _) => &mut self.session,
-            (true, Some(s)) => s,
-            (true, None) => {
-                return Err(StageError::Runtime(
-                    "this bundle's continuous head has no paper graph".into(),
-                ))
-            }
-        };
+        let session = head_session(&mut self.session, self.paper.as_mut(), j0.paper)?;
         let outputs = session.run(inputs).map_err(ort_error)?;
         split_continuous(
-            [
-                &outputs["disparity"],
-                &outputs["confidence_min"],
-                &outputs["confidence_max"],
-            ],
+            CONTINUOUS_OUTPUTS.map(|name| (name, &outputs[name])),
             r,
             hh * ww,
         )
@@ -995,15 +982,7 @@ impl RegRunner {
             rows.extend(q.job.input.logits.rows(h, w)?);
         }
         let logits = io.gather(&rows, Some([r, n, h, w]))?;
-        let session = match (j0.paper, self.paper.as_mut()) {
-            (false, _) => &mut self.session,
-            (true, Some(s)) => s,
-            (true, None) => {
-                return Err(StageError::Runtime(
-                    "this bundle's continuous head has no paper graph".into(),
-                ))
-            }
-        };
+        let session = head_session(&mut self.session, self.paper.as_mut(), j0.paper)?;
         let plane = 3 * hh * ww;
         let image = io.upload(session, [r, 3, hh, ww], |buf| {
             for (q, dst) in jobs.iter().zip(buf.chunks_mut(plane)) {
@@ -1044,31 +1023,42 @@ impl RegRunner {
         if let Some(f) = &feats {
             inputs.push(("left_features", f));
         }
-        let outs = io.run(
-            session,
-            &inputs,
-            &[
-                Out::Host("disparity"),
-                Out::Host("confidence_min"),
-                Out::Host("confidence_max"),
-            ],
-        )?;
-        split_continuous([&outs[0], &outs[1], &outs[2]], r, hh * ww)
+        let outs = io.run(session, &inputs, &CONTINUOUS_OUTPUTS.map(Out::Host))?;
+        let outs: Vec<(&str, &DynValue)> = CONTINUOUS_OUTPUTS.into_iter().zip(&outs).collect();
+        split_continuous([outs[0], outs[1], outs[2]], r, hh * ww)
     }
 }
 
-/// The continuous head's three host outputs of `r` requests, `per` values each, per request.
+/// The continuous head's outputs, in the order `split_continuous` takes them.
+const CONTINUOUS_OUTPUTS: [&str; 3] = ["disparity", "confidence_min", "confidence_max"];
+
+/// The continuous head's graph: its paper graph (`cdf=paper`) or the monotone one.
+fn head_session<'a>(
+    monotone: &'a mut Session,
+    paper_graph: Option<&'a mut Session>,
+    paper: bool,
+) -> Result<&'a mut Session, StageError> {
+    match (paper, paper_graph) {
+        (false, _) => Ok(monotone),
+        (true, Some(s)) => Ok(s),
+        (true, None) => Err(StageError::Runtime(
+            "this bundle's continuous head has no paper graph".into(),
+        )),
+    }
+}
+
+/// The continuous head's three host outputs (named) of `r` requests, `per` values each, per request.
 fn split_continuous(
-    outputs: [&DynValue; 3],
+    outputs: [(&str, &DynValue); 3],
     r: usize,
     per: usize,
 ) -> Result<Vec<ContinuousOutput>, StageError> {
-    let split = |v: &DynValue| -> Result<Vec<Vec<f32>>, StageError> {
+    let split = |(name, v): (&str, &DynValue)| -> Result<Vec<Vec<f32>>, StageError> {
         let (_, d) = v.try_extract_tensor::<f32>().map_err(ort_error)?;
         if d.len() != r * per {
-            return Err(StageError::Runtime(
-                "regnet output has an unexpected size".into(),
-            ));
+            return Err(StageError::Runtime(format!(
+                "regnet output {name} has an unexpected size"
+            )));
         }
         Ok(d.chunks(per).map(|c| c.to_vec()).collect())
     };
