@@ -18,14 +18,7 @@ async fn npy(server: &Server, q: &str, pair: &str) -> Vec<f32> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
     // a generous batch window so that concurrent requests share runs
-    let server = Server::start(&[
-        "--max-batch-wait-us",
-        "40000",
-        "--segnet-max-batch",
-        "16",
-        "--featnet-max-batch",
-        "4",
-    ]);
+    let server = Server::start(&BATCH_WINDOW);
     let queries = [
         ("mode=binary&disparity=9", "middlebury2001_tsukuba"),
         ("mode=quantized&levels=4", "middlebury2001_tsukuba"),

@@ -70,16 +70,7 @@ async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
 async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
     // a generous batch window so concurrent requests share FeatNet and SegNet runs: SegNet then
     // reads rows of several FeatNet outputs and SegRefine a subset of a run's logits
-    let server = Server::start(&[
-        "--stage-io",
-        "device",
-        "--max-batch-wait-us",
-        "40000",
-        "--segnet-max-batch",
-        "16",
-        "--featnet-max-batch",
-        "4",
-    ]);
+    let server = Server::start(&[&["--stage-io", "device"][..], &BATCH_WINDOW].concat());
     let queries = [
         ("mode=binary&disparity=9", "middlebury2001_tsukuba"),
         ("mode=quantized&levels=4", "middlebury2001_venus"),

@@ -343,6 +343,17 @@ pub fn pair_form(pair: &str) -> reqwest::multipart::Form {
     upload_form(&l, &r)
 }
 
+/// Server flags that make concurrent requests share runs: a generous batch window, SegNet batches of
+/// up to 16 planes, FeatNet batches of up to 4 pairs.
+pub const BATCH_WINDOW: [&str; 6] = [
+    "--max-batch-wait-us",
+    "40000",
+    "--segnet-max-batch",
+    "16",
+    "--featnet-max-batch",
+    "4",
+];
+
 /// Every query once alone, then `clients` at once (query `i % n` each): each concurrent answer
 /// must equal its solo answer within 1e-4. Returns the stages' batches of more than one item during
 /// the burst, (segnet, featnet).
