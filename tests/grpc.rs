@@ -888,3 +888,97 @@ async fn shutdown_answers_the_received_frames_then_says_where_to_resume() {
     let exit = server.child.wait().unwrap();
     assert!(exit.success(), "{exit:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_frame_waiting_for_the_memory_budget_keeps_its_deadline() {
+    // at 576x960 a request's stage tensors take about 61 MiB, at 288x384 about 12: with a 64 MiB
+    // budget a tsukuba frame cannot start while a flyingthings request runs, and waits for it
+    let server = Server::start(&["--device-memory-budget-mb", "64"]);
+    let http = server.http.clone();
+    let holder = tokio::spawn(async move {
+        reqwest::Client::new()
+            .post(format!(
+                "{http}/depth?mode=quantized&levels=16&timeout_ms=60000&format=json"
+            ))
+            .multipart(pair_form("flyingthings3d_TRAIN_A_0000_0006"))
+            .send()
+            .await
+            .unwrap()
+            .status()
+    });
+    let waited = Instant::now();
+    loop {
+        let m = metrics(&server).await;
+        if metric(&m, "bi3d_device_memory_reserved_bytes", &[]) > 0.0 {
+            break;
+        }
+        assert!(
+            waited.elapsed() < Duration::from_secs(30),
+            "the flyingthings request never reserved its memory"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let stream = |timeout_ms| {
+        vec![
+            config(
+                pb::DepthParams {
+                    disparity: Some(9.0),
+                    timeout_ms,
+                    ..params(pb::Mode::Binary)
+                },
+                1,
+                pb::OverflowPolicy::Block,
+            ),
+            frame(0, &l, &r),
+        ]
+    };
+    let sent = Instant::now();
+    let mut out = c
+        .stream_estimate(futures::stream::iter(stream(250)))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = out
+        .message()
+        .await
+        .unwrap()
+        .expect("no answer to the frame");
+    let after = sent.elapsed();
+    match answer.result {
+        Some(pb::stream_response::Result::Error(e)) => {
+            assert_eq!(e.code, "deadline_exceeded", "{e:?}");
+            assert!(e.message.contains("250ms"), "{e:?}");
+        }
+        Some(pb::stream_response::Result::Depth(d)) => panic!(
+            "a frame that could not start within its 250 ms deadline was answered after {after:?} \
+             ({}x{} depth)",
+            d.width, d.height
+        ),
+        other => panic!("no result in the answer: {other:?}"),
+    }
+    assert!(
+        !holder.is_finished(),
+        "the flyingthings request ended first: the frame did not wait for the budget"
+    );
+    assert_eq!(holder.await.unwrap(), 200);
+    // with the budget free again the same frame is answered
+    let mut out = c
+        .stream_estimate(futures::stream::iter(stream(60_000)))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = out
+        .message()
+        .await
+        .unwrap()
+        .expect("no answer to the frame");
+    match answer.result {
+        Some(pb::stream_response::Result::Depth(d)) => assert_eq!((d.width, d.height), (384, 288)),
+        Some(pb::stream_response::Result::Error(e)) => panic!("the frame was refused: {e:?}"),
+        other => panic!("no result in the answer: {other:?}"),
+    }
+    let m = metrics(&server).await;
+    assert_eq!(metric(&m, "bi3d_device_memory_reserved_bytes", &[]), 0.0);
+}

@@ -181,8 +181,9 @@ pub struct Config {
     /// Memory, MiB, that the stage tensors of requests in flight may hold (0: no budget). Each
     /// request reserves what its pair's features, matching cost, guide and logits take at its
     /// size and plane count (from the manifest's shapes) before it runs: one that needs more than
-    /// the whole budget gets 413, one that finds it taken gets 429 (stream frames wait). On a GPU
-    /// set it below --gpu-mem-limit-mb by what the weights and one batch's activations need.
+    /// the whole budget gets 413, one that finds it taken gets 429 (stream frames wait for it,
+    /// within their deadline). On a GPU set it below --gpu-mem-limit-mb by what the weights and
+    /// one batch's activations need.
     #[arg(long, env = "BI3D_DEVICE_MEMORY_BUDGET_MB", default_value_t = 0)]
     pub device_memory_budget_mb: u64,
 

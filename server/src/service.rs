@@ -737,7 +737,8 @@ impl Service {
 
     /// Reserves what `work`'s stage tensors hold at `padded` size against the memory budget:
     /// refused when it alone is over the budget (413), or when requests in flight hold the rest
-    /// and `admit` refuses (429); stream frames wait for it.
+    /// and `admit` refuses (429); stream frames wait for it (the caller bounds the wait by the
+    /// request's deadline).
     async fn reserve_memory(
         &self,
         work: &Work,
@@ -851,13 +852,22 @@ impl Service {
         };
         let (planned, grant, reservation) = self.plan(work, padded, arrived)?;
         let work = &planned;
-        let _memory = match admit {
-            Some(a) => self.reserve_memory(work, padded, a).await?,
-            None => None,
-        };
+        // the deadline covers a stream frame's wait for the memory budget as well as the run
         let started = Instant::now();
         let timeout = self.deadline(work);
         let deadline = timeout.map(|t| started + t);
+        let _memory = match admit {
+            Some(a) => {
+                let reserve = self.reserve_memory(work, padded, a);
+                match timeout {
+                    Some(t) => tokio::time::timeout(t, reserve)
+                        .await
+                        .map_err(|_| ServiceError::Timeout(t))??,
+                    None => reserve.await?,
+                }
+            }
+            None => None,
+        };
         let Pair {
             left,
             right,
@@ -875,11 +885,11 @@ impl Service {
                 }
             }
         };
-        let (result, fence) = match timeout {
-            Some(t) => tokio::time::timeout(t, run)
+        let (result, fence) = match (timeout, deadline) {
+            (Some(t), Some(at)) => tokio::time::timeout_at(at.into(), run)
                 .await
                 .map_err(|_| ServiceError::Timeout(t))?,
-            None => run.await,
+            _ => run.await,
         }
         .map_err(|e| match ServiceError::from(e) {
             ServiceError::Timeout(_) => ServiceError::Timeout(timeout.unwrap_or_default()),
