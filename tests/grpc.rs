@@ -920,43 +920,19 @@ async fn a_frame_waiting_for_the_memory_budget_keeps_its_deadline() {
     }
     let mut c = client(&server).await;
     let (l, r) = png(TSUKUBA);
-    let stream = |timeout_ms| {
-        vec![
-            config(
-                pb::DepthParams {
-                    disparity: Some(9.0),
-                    timeout_ms,
-                    ..params(pb::Mode::Binary)
-                },
-                1,
-                pb::OverflowPolicy::Block,
-            ),
-            frame(0, &l, &r),
-        ]
-    };
     let sent = Instant::now();
-    let mut out = c
-        .stream_estimate(futures::stream::iter(stream(250)))
-        .await
-        .unwrap()
-        .into_inner();
-    let answer = out
-        .message()
-        .await
-        .unwrap()
-        .expect("no answer to the frame");
+    let answer = one_binary_frame(&mut c, &l, &r, 250).await;
     let after = sent.elapsed();
-    match answer.result {
-        Some(pb::stream_response::Result::Error(e)) => {
+    match answer {
+        pb::stream_response::Result::Error(e) => {
             assert_eq!(e.code, "deadline_exceeded", "{e:?}");
             assert!(e.message.contains("250ms"), "{e:?}");
         }
-        Some(pb::stream_response::Result::Depth(d)) => panic!(
+        pb::stream_response::Result::Depth(d) => panic!(
             "a frame that could not start within its 250 ms deadline was answered after {after:?} \
              ({}x{} depth)",
             d.width, d.height
         ),
-        other => panic!("no result in the answer: {other:?}"),
     }
     assert!(
         !holder.is_finished(),
@@ -964,8 +940,29 @@ async fn a_frame_waiting_for_the_memory_budget_keeps_its_deadline() {
     );
     assert_eq!(holder.await.unwrap(), 200);
     // with the budget free again the same frame is answered
+    match one_binary_frame(&mut c, &l, &r, 60_000).await {
+        pb::stream_response::Result::Depth(d) => assert_eq!((d.width, d.height), (384, 288)),
+        pb::stream_response::Result::Error(e) => panic!("the frame was refused: {e:?}"),
+    }
+    let m = metrics(&server).await;
+    assert_eq!(metric(&m, "bi3d_device_memory_reserved_bytes", &[]), 0.0);
+}
+
+/// Streams one binary frame (plane 9, one in flight) with `timeout_ms` and returns its answer.
+async fn one_binary_frame(
+    c: &mut DepthClient<tonic::transport::Channel>,
+    l: &[u8],
+    r: &[u8],
+    timeout_ms: u64,
+) -> pb::stream_response::Result {
+    let p = pb::DepthParams {
+        disparity: Some(9.0),
+        timeout_ms,
+        ..params(pb::Mode::Binary)
+    };
+    let msgs = vec![config(p, 1, pb::OverflowPolicy::Block), frame(0, l, r)];
     let mut out = c
-        .stream_estimate(futures::stream::iter(stream(60_000)))
+        .stream_estimate(futures::stream::iter(msgs))
         .await
         .unwrap()
         .into_inner();
@@ -974,11 +971,5 @@ async fn a_frame_waiting_for_the_memory_budget_keeps_its_deadline() {
         .await
         .unwrap()
         .expect("no answer to the frame");
-    match answer.result {
-        Some(pb::stream_response::Result::Depth(d)) => assert_eq!((d.width, d.height), (384, 288)),
-        Some(pb::stream_response::Result::Error(e)) => panic!("the frame was refused: {e:?}"),
-        other => panic!("no result in the answer: {other:?}"),
-    }
-    let m = metrics(&server).await;
-    assert_eq!(metric(&m, "bi3d_device_memory_reserved_bytes", &[]), 0.0);
+    answer.result.expect("an answer without a result")
 }
