@@ -189,8 +189,8 @@ STAGE4 = --resume --steps 1900 --low-contrast 0.3 $(DATA3)
 # sessions: model/checkpoints/bi3d-small-synth.pt holds its training state (weights, optimizer, step,
 # history), which this copies into runs/ the first time; stop it any time, it resumes from there.
 STAGE5 = $(DATA3) --steps 1600 --lr 2.5e-4 --warmup-steps 50 --low-contrast 0.3 --validate-every 150 --checkpoint-every 25
-# how the run continues from step 925 (the shipped model came from the run before it: STAGE5 alone)
-STAGE5B = --ema-decay 0.99 --camera 0.5
+# how the run continues from step 925, validated every 75 steps (the shipped model is its best.pt, at step 975)
+STAGE5B = --ema-decay 0.99 --camera 0.5 --validate-every 75
 train-stage5: model-env
 	mkdir -p runs/small-stage5
 	test -f runs/small-stage5/last.pt || cp model/checkpoints/bi3d-small-synth.pt runs/small-stage5/last.pt
@@ -202,9 +202,10 @@ train-default: model-env
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3)
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE3B)
 	$(PY) -m bi3d_model train --config small --out runs/small-wide $(STAGE4)
-	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 500
+	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 925
+	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) --stop-at 975
 	$(PY) -m bi3d_model export --weights runs/small-stage5/best.pt --out $(MODEL) --name bi3d-small-synth \
-	  --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~5.8 CPU hours); binary head is the product, see the README model card for metrics and limits"
+	  --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
 	$(MAKE) eval-default
 
 eval-default: model-env
