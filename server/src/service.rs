@@ -855,17 +855,10 @@ impl Service {
         // the deadline covers a stream frame's wait for the memory budget as well as the run
         let started = Instant::now();
         let timeout = self.deadline(work);
-        let deadline = timeout.map(|t| started + t);
+        let limit = timeout.map(|t| (t, started + t));
+        let deadline = limit.map(|(_, at)| at);
         let _memory = match admit {
-            Some(a) => {
-                let reserve = self.reserve_memory(work, padded, a);
-                match timeout {
-                    Some(t) => tokio::time::timeout(t, reserve)
-                        .await
-                        .map_err(|_| ServiceError::Timeout(t))??,
-                    None => reserve.await?,
-                }
-            }
+            Some(a) => within(limit, self.reserve_memory(work, padded, a)).await??,
             None => None,
         };
         let Pair {
@@ -885,16 +878,13 @@ impl Service {
                 }
             }
         };
-        let (result, fence) = match (timeout, deadline) {
-            (Some(t), Some(at)) => tokio::time::timeout_at(at.into(), run)
-                .await
-                .map_err(|_| ServiceError::Timeout(t))?,
-            _ => run.await,
-        }
-        .map_err(|e| match ServiceError::from(e) {
-            ServiceError::Timeout(_) => ServiceError::Timeout(timeout.unwrap_or_default()),
-            other => other,
-        })?;
+        let (result, fence) =
+            within(limit, run)
+                .await?
+                .map_err(|e| match ServiceError::from(e) {
+                    ServiceError::Timeout(_) => ServiceError::Timeout(timeout.unwrap_or_default()),
+                    other => other,
+                })?;
         drop(right);
         let (encoding, cdf) = match work {
             Work::Depth(r) => (
@@ -1111,6 +1101,20 @@ impl Service {
 }
 
 /// The request's stage times so far (encode and total are filled in last).
+/// `fut` bounded by a request's deadline, `(its timeout, the instant it ends)`: past it,
+/// `ServiceError::Timeout` with the timeout; no deadline, unbounded.
+async fn within<T>(
+    limit: Option<(Duration, Instant)>,
+    fut: impl Future<Output = T>,
+) -> Result<T, ServiceError> {
+    match limit {
+        Some((t, at)) => tokio::time::timeout_at(at.into(), fut)
+            .await
+            .map_err(|_| ServiceError::Timeout(t)),
+        None => Ok(fut.await),
+    }
+}
+
 fn stage_timings(decode: Duration, result: &DepthResult) -> StageTimings {
     StageTimings {
         decode_ms: ms(decode),

@@ -1024,8 +1024,8 @@ impl RegRunner {
             inputs.push(("left_features", f));
         }
         let outs = io.run(session, &inputs, &CONTINUOUS_OUTPUTS.map(Out::Host))?;
-        let outs: Vec<(&str, &DynValue)> = CONTINUOUS_OUTPUTS.into_iter().zip(&outs).collect();
-        split_continuous([outs[0], outs[1], outs[2]], r, hh * ww)
+        let named = std::array::from_fn(|i| (CONTINUOUS_OUTPUTS[i], &outs[i]));
+        split_continuous(named, r, hh * ww)
     }
 }
 
