@@ -81,6 +81,11 @@ class Recipe:
     # Share of training pairs given real-camera artefacts (camera_artifacts: vignetting, sub-pixel
     # vertical misalignment, JPEG); validation scenes never get them.
     camera: float = 0.0
+    # Extra weight of the binary BCE on pixels within `boundary_radius` px of a change of the plane's label
+    # (w = 1 + boundary_weight there, the loss normalised by the mean weight): the band beside depth edges
+    # where the foreground's "closer" spreads over the background and half-occluded pixels have no match.
+    boundary_weight: float = 0.0
+    boundary_radius: int = 8
     # Held-out synthetic scenes for checkpoint selection, rendered at this size (HxW).
     validation_size: tuple[int, int] = (192, 384)
     # Exponential moving average of the weights (0: off): w_avg <- d * w_avg + (1 - d) * w after every
@@ -230,6 +235,20 @@ def trunk_autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
+def boundary_band(target: torch.Tensor, radius: int) -> torch.Tensor:
+    """[N,1,H,W] 0/1 labels -> [N,1,H,W] bool: pixels with both labels within `radius` px (a square window)."""
+    k = 2 * radius + 1
+    hi = F.max_pool2d(target, k, stride=1, padding=radius)
+    lo = -F.max_pool2d(-target, k, stride=1, padding=radius)
+    return hi > lo
+
+
+def weighted_bce(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    if weight is None:
+        return F.binary_cross_entropy_with_logits(logits, target)
+    return (F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight).sum() / weight.sum()
+
+
 def binary_loss(
     model: Bi3DJoint,
     feats: torch.Tensor,
@@ -237,6 +256,8 @@ def binary_loss(
     disparity: torch.Tensor,
     shifts: torch.Tensor,
     bf16: bool = False,
+    boundary_weight: float = 0.0,
+    boundary_radius: int = 8,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     cfg = model.cfg
     b, k = shifts.shape
@@ -255,11 +276,18 @@ def binary_loss(
     refined = refined.float()
     planes = (sh * cfg.feature_stride).float().reshape(-1, 1, 1, 1)
     target = (disparity.index_select(0, req).unsqueeze(1) > planes).float()
-    l_ref = F.binary_cross_entropy_with_logits(refined, target)
-    l_raw = F.binary_cross_entropy_with_logits(up, target)
+    weight, band = None, None
+    if boundary_weight > 0:
+        band = boundary_band(target, boundary_radius)
+        weight = 1.0 + boundary_weight * band.float()
+    l_ref = weighted_bce(refined, target, weight)
+    l_raw = weighted_bce(up, target, weight)
     with torch.no_grad():
-        acc = ((refined >= 0).float() == target).float().mean().item()
-    return l_ref + 0.5 * l_raw, {"bin_bce": l_ref.item(), "bin_acc": acc}
+        right = (refined >= 0).float() == target
+        stats = {"bin_bce": l_ref.item(), "bin_acc": right.float().mean().item()}
+        if band is not None and band.any():
+            stats["band_acc"] = right[band].float().mean().item()
+    return l_ref + 0.5 * l_raw, stats
 
 
 def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
@@ -354,7 +382,7 @@ def train_step(
     feats = feats.float()
     guide = guide.float()
     shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen, 1.0 - r.uniform_planes)
-    loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk)
+    loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk, r.boundary_weight, r.boundary_radius)
     if r.continuous_samples > 0 and step >= r.binary_only_steps:
         c = min(r.continuous_samples, b)
         s = cfg.feature_stride

@@ -143,3 +143,45 @@ def test_camera_artifacts_change_the_views_not_the_ground_truth():
     for seed in range(20):
         out = camera_artifacts(np.random.default_rng(seed), flat, flat)["left"]
         assert out[0, 0].mean() <= out[32, 48].mean() + 0.02
+
+
+def test_boundary_band_marks_both_sides_of_a_label_change():
+    from bi3d_model.train import boundary_band
+
+    target = torch.zeros(1, 1, 4, 20)
+    target[..., 10:] = 1.0  # "farther" from column 10 on
+    band = boundary_band(target, 3)[0, 0]
+    assert band[:, 7:13].all(), band[0]
+    assert not band[:, :7].any() and not band[:, 13:].any(), band[0]
+    assert not boundary_band(torch.ones(1, 1, 4, 20), 3).any()
+
+
+def test_boundary_weight_puts_the_loss_on_the_edge_band():
+    from bi3d_model.train import weighted_bce
+
+    target = torch.zeros(1, 1, 1, 20)
+    target[..., 10:] = 1.0
+    # right everywhere except two pixels beside the edge, which are confidently wrong
+    logits = torch.where(target > 0, 4.0, -4.0)
+    logits[..., 8:10] = 4.0
+    plain = weighted_bce(logits, target, None)
+    band = torch.zeros_like(target, dtype=torch.bool)
+    band[..., 7:13] = True
+    weighted = weighted_bce(logits, target, 1.0 + 3.0 * band.float())
+    # the wrong pixels sit in the band, so weighting it raises their share of the (normalised) loss
+    assert weighted > 1.5 * plain, (weighted, plain)
+    # uniform weights change nothing
+    assert torch.allclose(weighted_bce(logits, target, torch.full_like(target, 2.0)), plain)
+
+
+def test_boundary_weighted_training_steps_run_and_report_the_band():
+    torch.manual_seed(0)
+    model = Bi3DJoint(TINY)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    r = Recipe(config="tiny", batch=2, crop_height=96, crop_width=192, planes_per_sample=4, continuous_samples=0,
+               binary_only_steps=0, boundary_weight=3.0, boundary_radius=4)
+    data = iter(SyntheticStereo(96, 192, 192.0, seed=5))
+    samples = [next(data) for _ in range(2)]
+    batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ("left", "right", "disparity")}
+    stats = train_step(model, opt, batch, r, 0, torch.Generator().manual_seed(0))
+    assert np.isfinite(stats["loss"]) and 0.0 <= stats["band_acc"] <= 1.0, stats
