@@ -149,7 +149,7 @@ def test_boundary_band_marks_both_sides_of_a_label_change():
     from bi3d_model.train import boundary_band
 
     target = torch.zeros(1, 1, 4, 20)
-    target[..., 10:] = 1.0  # "farther" from column 10 on
+    target[..., 10:] = 1.0  # "closer" from column 10 on
     band = boundary_band(target, 3)[0, 0]
     assert band[:, 7:13].all(), band[0]
     assert not band[:, :7].any() and not band[:, 13:].any(), band[0]
