@@ -1100,7 +1100,6 @@ impl Service {
     }
 }
 
-/// The request's stage times so far (encode and total are filled in last).
 /// `fut` bounded by a request's deadline, `(its timeout, the instant it ends)`: past it,
 /// `ServiceError::Timeout` with the timeout; no deadline, unbounded.
 async fn within<T>(
@@ -1115,6 +1114,7 @@ async fn within<T>(
     }
 }
 
+/// The request's stage times so far (encode and total are filled in last).
 fn stage_timings(decode: Duration, result: &DepthResult) -> StageTimings {
     StageTimings {
         decode_ms: ms(decode),
