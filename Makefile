@@ -196,6 +196,9 @@ train-stage5: model-env
 	test -f runs/small-stage5/last.pt || cp model/checkpoints/bi3d-small-synth.pt runs/small-stage5/last.pt
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) $(ARGS)
 
+# the binary head's guided filter (radius px, eps, subsample), chosen on 16 tuning scenes (README)
+GUIDED_FILTER := 12,0.001,4
+
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume $(STAGE2)
@@ -205,7 +208,7 @@ train-default: model-env
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 925
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) --stop-at 975
 	$(PY) -m bi3d_model export --weights runs/small-stage5/best.pt --out $(MODEL) --name bi3d-small-synth \
-	  --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
+	  --guided-filter $(GUIDED_FILTER) --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
 	$(MAKE) eval-default
 
 eval-default: model-env

@@ -29,6 +29,7 @@ def cmd_export(a: argparse.Namespace) -> int:
     from .bi3d import Bi3DJoint
     from .config import get_config
     from .export import BundleSpec, export_bundle
+    from .refine import GuidedFilter
 
     if a.weights:
         from .train import load_joint
@@ -46,7 +47,12 @@ def cmd_export(a: argparse.Namespace) -> int:
         weights = f"random initialisation (torch.manual_seed({a.seed}))"
         licence = a.licence or "Apache-2.0"
         seed = str(a.seed)
-    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "")
+    try:
+        gf = GuidedFilter.parse(a.guided_filter) if a.guided_filter else None
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "", gf)
     manifest = export_bundle(spec, a.out, seed_note=seed)
     print(json.dumps({"bundle": a.out, "graphs": {k: v["file"] for k, v in manifest["graphs"].items()},
                       "modes": manifest["modes"]}, indent=2))
@@ -55,9 +61,11 @@ def cmd_export(a: argparse.Namespace) -> int:
 
 def cmd_upgrade(a: argparse.Namespace) -> int:
     from .export import upgrade_bundle
+    from .refine import GuidedFilter
 
     try:
-        m = upgrade_bundle(a.bundle, a.out or a.bundle)
+        gf = "keep" if a.guided_filter is None else None if a.guided_filter == "none" else GuidedFilter.parse(a.guided_filter)
+        m = upgrade_bundle(a.bundle, a.out or a.bundle, gf)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -207,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--name")
     s.add_argument("--description")
     s.add_argument("--licence")
+    s.add_argument("--guided-filter", metavar="R,EPS,S",
+                   help="the binary head's guided filter on the left image: radius px, eps, subsample (default: none)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("bench-eager", help="time the bundle's networks in PyTorch eager, the reference demo's way")
@@ -233,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("upgrade", help="format-1 bundle -> format 2 (matching cost once per pair), same weights")
     s.add_argument("--bundle", required=True)
     s.add_argument("--out", help="default: upgrade in place")
+    s.add_argument("--guided-filter", metavar="R,EPS,S|none", help="the binary head's guided filter (default: as the bundle has it)")
     s.set_defaults(func=cmd_upgrade)
 
     s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")

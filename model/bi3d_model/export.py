@@ -19,6 +19,7 @@ import torch
 
 from .bi3d import Bi3DBinary, Bi3DContinuous, Bi3DJoint, count_parameters
 from .config import ModelConfig
+from .refine import GuidedFilter
 from .summary import macs_per_pixel
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
 from .serving import FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
@@ -41,10 +42,17 @@ class BundleSpec:
     weights: str
     licence: str
     description: str = ""
+    # the binary head's guided filter ({"radius", "eps", "subsample"}, refine.GuidedFilter), or none
+    guided_filter: dict[str, Any] | None = None
 
     @staticmethod
-    def from_joint(model: Bi3DJoint, name: str, weights: str, licence: str, description: str = "") -> "BundleSpec":
-        return BundleSpec(model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description)
+    def from_joint(
+        model: Bi3DJoint, name: str, weights: str, licence: str, description: str = "",
+        guided_filter: dict[str, Any] | None = None,
+    ) -> "BundleSpec":
+        return BundleSpec(
+            model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description, guided_filter
+        )
 
     @property
     def shared_trunk(self) -> bool:
@@ -168,6 +176,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
     trunks: dict[str, dict[str, Any]] = {}
     trunk_pair: dict[str, list[str]] = {}
     shared = spec.shared_trunk
+    gf = GuidedFilter.from_spec(spec.guided_filter) if spec.guided_filter and spec.binary is not None else None
 
     def trunk(kind: str, featnet, featnethr, segnet) -> None:
         suffix = "" if shared else f"_{kind}"
@@ -182,7 +191,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
                 "left_guide": {0: "R", 2: "H", 3: "W"},
             }
             graphs[fname] = _export(
-                FeatNetGraph(featnet, featnethr), (img, img.clone()), out / f"{fname}.onnx", ["left", "right"], outs, axes
+                FeatNetGraph(featnet, featnethr, image_guide=gf is not None and featnethr is not None), (img, img.clone()), out / f"{fname}.onnx", ["left", "right"], outs, axes
             )
             graphs[fname]["stage"] = "featnet"
             seg_graph = SegNetGraph(segnet, cfg.max_shift)
@@ -210,12 +219,13 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "confidence": {0: "P", 2: "H", 3: "W"},
         }
         graphs["segrefine"] = _export(
-            SegRefineGraph(b.refinenet),
-            (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels, hh, ww), torch.tensor([0, 1, 1])),
+            SegRefineGraph(b.refinenet, gf),
+            (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels + (3 if gf else 0), hh, ww), torch.tensor([0, 1, 1])),
             out / "segrefine.onnx",
             ["logits", "left_guide", "plane_request"],
             ["confidence"],
             axes,
+            fixed={"confidence": {1: 1}},
         )
         graphs["segrefine"]["stage"] = "segrefine"
         heads["binary"] = {
@@ -226,6 +236,9 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "max_disparity": cfg.max_disparity,
             "output": "confidence of 'closer than the plane' at full padded resolution",
         }
+        if gf is not None:
+            # in the graph: the guide's last 3 channels are the left image's colour
+            heads["binary"]["guided_filter"] = gf.spec()
         modes += ["binary", "quantized"]
     if spec.continuous is not None:
         m = spec.continuous
@@ -359,20 +372,29 @@ def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
     return model.eval()
 
 
-def upgrade_bundle(src: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
+def upgrade_bundle(
+    src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep"
+) -> dict[str, Any]:
     """A bundle exported by an older version of this package -> the current format and graphs, with the
     same weights (`joint_from_bundle`): the per-pair matching cost, the monotone continuous head and
     its paper variant. Name, description, provenance and measured metrics carry over; outputs of the
-    graphs that did not change equal the old bundle's within float rounding (tests/test_export.py)."""
+    graphs that did not change equal the old bundle's within float rounding (tests/test_export.py).
+    `guided_filter`: the binary head's filter; "keep" (default) keeps the old bundle's, None drops it."""
     src, out = Path(src), Path(out_dir)
     old = read_manifest(src)
     model = joint_from_bundle(src)
     prov = old.get("provenance", {})
-    spec = BundleSpec.from_joint(model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""))
+    if guided_filter == "keep":
+        guided_filter = old.get("heads", {}).get("binary", {}).get("guided_filter")
+    spec = BundleSpec.from_joint(
+        model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""),
+        guided_filter,
+    )
     m = export_bundle(spec, out, seed_note=prov.get("seed"))
     m["provenance"] = {**prov, "exporter": m["provenance"]["exporter"]}
     m["provenance"]["upgraded"] = (
         f"format {old['format_version']} -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}), same weights"
+        + (f", binary head's guided filter {guided_filter['radius']},{guided_filter['eps']},{guided_filter['subsample']}" if guided_filter else "")
     )
     m["metrics"] = old.get("metrics", {})
     write_manifest(out, m)

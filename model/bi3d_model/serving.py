@@ -20,16 +20,20 @@ from torch import nn
 
 from .config import ModelConfig
 from .featnet import FeatNet, FeatNetHR
-from .refine import DispRefine, SegRefine
+from .refine import DispRefine, GuidedFilter, SegRefine
 from .regnet import RegNet3D
 from .segnet import SegNet2D
 
 
 class FeatNetGraph(nn.Module):
-    def __init__(self, featnet: FeatNet, featnethr: FeatNetHR | None) -> None:
+    """With `image_guide` the left guide also carries the left image's colour in [0, 1] (3 channels after
+    FeatNetHR's), for the binary head's guided filter."""
+
+    def __init__(self, featnet: FeatNet, featnethr: FeatNetHR | None, image_guide: bool = False) -> None:
         super().__init__()
         self.featnet = featnet
         self.featnethr = featnethr
+        self.image_guide = image_guide
 
     def forward(self, left: torch.Tensor, right: torch.Tensor):
         r = left.shape[0]
@@ -38,7 +42,10 @@ class FeatNetGraph(nn.Module):
         rf = feats[r:]
         if self.featnethr is None:
             return lf, rf
-        return lf, rf, self.featnethr(left)
+        guide = self.featnethr(left)
+        if self.image_guide:
+            guide = torch.cat([guide, left * 0.5 + 0.5], 1)  # the input's normalisation (mean = std = 0.5) undone
+        return lf, rf, guide
 
 
 def plane_sweep_canvas(
@@ -147,15 +154,22 @@ class SegNetGraph(nn.Module):
 
 
 class SegRefineGraph(nn.Module):
-    def __init__(self, segrefine: SegRefine) -> None:
+    """Binary head: SegRefine on the up-sampled logits and FeatNetHR's guide, then (with `guided_filter`)
+    the guided filter on the confidence with the image channels of the guide (the last 3)."""
+
+    def __init__(self, segrefine: SegRefine, guided_filter: GuidedFilter | None = None) -> None:
         super().__init__()
         self.segrefine = segrefine
+        self.guided_filter = guided_filter
 
     def forward(self, logits, left_guide, plane_request):
         size = left_guide.shape[2:]
         up = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
         guide = left_guide.index_select(0, plane_request)
-        return torch.sigmoid(self.segrefine(torch.cat([up, guide], 1)))
+        if self.guided_filter is None:
+            return torch.sigmoid(self.segrefine(torch.cat([up, guide], 1)))
+        conf = torch.sigmoid(self.segrefine(torch.cat([up, guide[:, :-3]], 1)))
+        return self.guided_filter(conf, guide[:, -3:])
 
 
 def running_min(x: torch.Tensor, max_len: int) -> torch.Tensor:

@@ -263,3 +263,65 @@ def test_a_bundle_gives_back_its_exact_weights_as_a_training_checkpoint(small_bu
     again, ck = load_joint(tmp_path / "ck.pt")
     assert ck["stages"][0]["from_bundle"] == "test-small" and ck["optimizer"] is None
     assert all(torch.equal(v, want[k]) for k, v in again.state_dict().items())
+
+
+def test_guided_filter_snaps_a_misplaced_transition_to_the_colour_edge():
+    from bi3d_model.refine import GuidedFilter
+
+    h, w, edge = 96, 192, 96
+    rng = np.random.default_rng(0)
+    img = np.empty((1, 3, h, w), np.float32)
+    img[..., :edge] = np.array([0.8, 0.3, 0.2], np.float32)[:, None, None]
+    img[..., edge:] = np.array([0.2, 0.4, 0.7], np.float32)[:, None, None]
+    img += rng.normal(0, 0.01, img.shape).astype(np.float32)
+    # a coarse network's "closer" region spilling 6 px over the background (foreground fattening)
+    conf = np.zeros((1, 1, h, w), np.float32)
+    conf[..., : edge + 6] = 0.9
+    gf = GuidedFilter(12, 1e-3, 4)
+    with torch.no_grad():
+        out = gf(torch.from_numpy(conf), torch.from_numpy(img)).numpy()
+        flat = gf(torch.full((1, 1, h, w), 0.7), torch.from_numpy(img)).numpy()
+    closer = out[0, 0] >= 0.5
+    assert closer[:, : edge - 1].all() and not closer[:, edge + 1 :].any(), closer[h // 2, edge - 4 : edge + 8]
+    assert out.min() >= 0 and out.max() <= 1
+    np.testing.assert_allclose(flat, 0.7, atol=1e-3)  # a uniform confidence stays as it is
+
+
+def test_guided_filter_rejects_a_bad_spec():
+    import pytest
+
+    from bi3d_model.refine import GuidedFilter
+
+    assert GuidedFilter.parse("12,0.001,4")["radius"] == 12
+    for bad in ("12,0.001", "10,0.001,4", "12,0,4", "a,b,c"):
+        with pytest.raises(ValueError):
+            GuidedFilter.parse(bad)
+
+
+def test_bundle_with_guided_filter_matches_torch_and_keeps_it_on_upgrade(small_model, tmp_path):
+    from bi3d_model.export import read_manifest, upgrade_bundle
+    from bi3d_model.refine import GuidedFilter
+
+    spec = GuidedFilter.parse("12,0.001,4")
+    out = tmp_path / "gf"
+    export_bundle(BundleSpec.from_joint(small_model, "test-gf", "random", "n/a", guided_filter=spec), out)
+    m = read_manifest(out)
+    assert m["heads"]["binary"]["guided_filter"] == spec
+    assert m["graphs"]["featnet"]["outputs"][2]["shape"] == ["R", 7, "H", "W"]
+    torch.manual_seed(7)
+    left, right = torch.rand(1, 3, 288, 384) * 2 - 1, torch.rand(1, 3, 288, 384) * 2 - 1
+    guide = _session(out / "featnet.onnx").run(None, {"left": left.numpy(), "right": right.numpy()})[2]
+    _check("featnet.left_guide image", guide[:, 4:], (left * 0.5 + 0.5).numpy(), 1e-6)
+    logits = torch.randn(3, 1, 96, 128) * 4
+    req = torch.tensor([0, 0, 0])
+    with torch.no_grad():
+        want = SegRefineGraph(small_model.segrefine, GuidedFilter.from_spec(spec))(logits, torch.from_numpy(guide), req).numpy()
+        plain = SegRefineGraph(small_model.segrefine)(logits, torch.from_numpy(guide[:, :4]), req).numpy()
+    got = _session(out / "segrefine.onnx").run(None, {"logits": logits.numpy(), "left_guide": guide, "plane_request": req.numpy()})[0]
+    _check("segrefine+guided filter", got, want)
+    assert float(np.abs(got - plain).max()) > 0.05  # the filter is in the graph
+    kept = upgrade_bundle(out, tmp_path / "kept")
+    assert kept["heads"]["binary"]["guided_filter"] == spec
+    dropped = upgrade_bundle(out, tmp_path / "dropped", guided_filter=None)
+    assert "guided_filter" not in dropped["heads"]["binary"]
+    assert dropped["graphs"]["featnet"]["outputs"][2]["shape"] == ["R", 4, "H", "W"]
