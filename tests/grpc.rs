@@ -891,9 +891,10 @@ async fn shutdown_answers_the_received_frames_then_says_where_to_resume() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_frame_waiting_for_the_memory_budget_keeps_its_deadline() {
-    // at 576x960 a request's stage tensors take about 61 MiB, at 288x384 about 12: with a 64 MiB
-    // budget a tsukuba frame cannot start while a flyingthings request runs, and waits for it
-    let server = Server::start(&["--device-memory-budget-mb", "64"]);
+    // at 576x960 a request's stage tensors take about 71 MiB, at 288x384 about 14 (the guide carries
+    // the image for the guided filter): with an 80 MiB budget a tsukuba frame cannot start while a
+    // flyingthings request runs, and waits for it
+    let server = Server::start(&["--device-memory-budget-mb", "80"]);
     let http = server.http.clone();
     let holder = tokio::spawn(async move {
         reqwest::Client::new()

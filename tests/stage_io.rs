@@ -86,8 +86,8 @@ async fn device_resident_batches_of_several_clients_match_their_solo_answers() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_held() {
-    // at 288x384 (tsukuba) a request's stage tensors take about 12 MiB, at 576x960 (flyingthings)
-    // about 61 MiB: with a 40 MiB budget three tsukuba requests fit at once and no flyingthings one
+    // at 288x384 (tsukuba) a request's stage tensors take about 14 MiB, at 576x960 (flyingthings)
+    // about 71 MiB: with a 40 MiB budget two tsukuba requests fit at once and no flyingthings one
     let server = Server::start(&["--stage-io", "device", "--device-memory-budget-mb", "40"]);
     let model = get_json(&format!("{}/v1/model", server.http)).await;
     assert_eq!(
@@ -137,7 +137,7 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
     assert!(statuses.contains(&200), "{statuses:?}");
     assert!(
         statuses.contains(&429),
-        "8 concurrent 12 MiB requests against a 40 MiB budget were never refused: {statuses:?}"
+        "8 concurrent 14 MiB requests against a 40 MiB budget were never refused: {statuses:?}"
     );
     // every reservation was returned
     let m = metrics(&server).await;

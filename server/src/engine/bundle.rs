@@ -128,6 +128,9 @@ pub struct HeadSpec {
     /// The paper's head (raw confidences + DispRefine), served for `cdf=paper`; same inputs/outputs.
     #[serde(default)]
     pub paper_graph: Option<String>,
+    /// The binary head's guided filter, inside its graph (radius, eps, subsample: descriptive here).
+    #[serde(default)]
+    pub guided_filter: Option<serde_json::Value>,
 }
 
 impl HeadSpec {

@@ -179,6 +179,24 @@ impl Engine {
                     })
                     .transpose()
             };
+        // A binary head with a guided filter fits a 3x3 colour covariance per window; in bf16 (or fp16)
+        // the variance's cancellation is as large as the filter's eps, so that graph runs in f32, and
+        // with OpenVINO on ONNX Runtime's CPU kernels like the memory-bound graphs above (its
+        // full-resolution element-wise work: +29 ms a plane at 1248x384 on OpenVINO, +12 on those).
+        let refine_cfg = match m
+            .heads
+            .binary
+            .as_ref()
+            .and_then(|h| h.guided_filter.as_ref())
+        {
+            Some(_) if sessions.provider == ExecutionProvider::Openvino => memory_bound_cfg.clone(),
+            Some(_) => runtime::SessionConfig {
+                precision: InferencePrecision::F32,
+                trt_fp16: false,
+                ..sessions.clone()
+            },
+            None => sessions.clone(),
+        };
         let n = batching.sessions_per_stage;
         // one device-resident I/O per runner (each owns its allocators and assembling graphs)
         let io = || -> Result<Option<resident::DeviceIo>, EngineError> {
@@ -230,7 +248,7 @@ impl Engine {
                         env,
                         &bundle.graph_path(&h.graph),
                         &m.graphs[&h.graph],
-                        sessions,
+                        &refine_cfg,
                     )?),
                     _ => None,
                 };
