@@ -627,6 +627,19 @@ async fn image_variants_and_operational_endpoints() {
         serde_json::json!(["binary", "quantized", "selective", "full"])
     );
     assert_eq!(model["pad_multiple"], 96);
+    // the binary head's guided filter, as the bundle's manifest has it
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(common::model_dir().join("manifest.json")).unwrap())
+            .unwrap();
+    let gf = &manifest["heads"]["binary"]["guided_filter"];
+    assert!(gf.is_object(), "the shipped bundle has a guided filter");
+    assert_eq!(model["binary"]["guided_filter"]["radius_px"], gf["radius"]);
+    assert_eq!(model["binary"]["guided_filter"]["eps"], gf["eps"]);
+    assert_eq!(
+        model["binary"]["guided_filter"]["subsample"],
+        gf["subsample"]
+    );
+    assert!(model["continuous"].get("guided_filter").is_none());
     // each mode's formats as the API takes them (the page builds its downloads from these)
     let names = |mode: &str| -> Vec<String> {
         model["formats"][mode]

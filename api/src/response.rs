@@ -142,6 +142,17 @@ pub struct HeadSummary {
     pub regularization: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_levels: Option<u32>,
+    /// The binary head's edge-aware refinement, where the model has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guided_filter: Option<GuidedFilterSummary>,
+}
+
+/// A colour guided filter with the left image as guide, applied to every plane's confidence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuidedFilterSummary {
+    pub radius_px: u32,
+    pub eps: f64,
+    pub subsample: u32,
 }
 
 /// One answer format of a mode.

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bi3d_api::request::Capabilities;
-use bi3d_api::response::{BudgetReport, HeadSummary, Limits, StageTimings};
+use bi3d_api::response::{BudgetReport, GuidedFilterSummary, HeadSummary, Limits, StageTimings};
 use bi3d_api::{
     Calibration, DepthParams, DepthRequest, DepthSummary, Encoding, Mode, ModelSummary,
 };
@@ -446,6 +446,11 @@ impl Service {
                     range_multiple_px: r.range_multiple,
                     regularization: h.regularization.clone(),
                     max_levels: binary.then(|| r.max_levels()),
+                    guided_filter: h.guided_filter.as_ref().map(|g| GuidedFilterSummary {
+                        radius_px: g.radius,
+                        eps: g.eps,
+                        subsample: g.subsample,
+                    }),
                 }
             })
         };

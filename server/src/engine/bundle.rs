@@ -128,9 +128,21 @@ pub struct HeadSpec {
     /// The paper's head (raw confidences + DispRefine), served for `cdf=paper`; same inputs/outputs.
     #[serde(default)]
     pub paper_graph: Option<String>,
-    /// The binary head's guided filter, inside its graph (radius, eps, subsample: descriptive here).
+    /// The binary head's guided filter, inside its graph.
     #[serde(default)]
-    pub guided_filter: Option<serde_json::Value>,
+    pub guided_filter: Option<GuidedFilterSpec>,
+}
+
+/// The binary head's guided filter on the left image (in its graph; the server reports it and runs
+/// that graph in f32).
+#[derive(Debug, Clone, Deserialize)]
+pub struct GuidedFilterSpec {
+    /// Window radius, px at full resolution.
+    pub radius: u32,
+    /// Regularisation of the window's colour covariance ([0, 1] colour units).
+    pub eps: f64,
+    /// The local linear fit's grid is this many times smaller than the image.
+    pub subsample: u32,
 }
 
 impl HeadSpec {
