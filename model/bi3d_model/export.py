@@ -22,7 +22,7 @@ from .config import ModelConfig
 from .refine import GuidedFilter
 from .summary import macs_per_pixel
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
-from .serving import FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+from .serving import IMAGE_GUIDE_CHANNELS, FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
 
 OPSET = 17
 
@@ -220,7 +220,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
         }
         graphs["segrefine"] = _export(
             SegRefineGraph(b.refinenet, gf),
-            (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels + (3 if gf else 0), hh, ww), torch.tensor([0, 1, 1])),
+            (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels + (IMAGE_GUIDE_CHANNELS if gf else 0), hh, ww), torch.tensor([0, 1, 1])),
             out / "segrefine.onnx",
             ["logits", "left_guide", "plane_request"],
             ["confidence"],

@@ -25,9 +25,13 @@ from .regnet import RegNet3D
 from .segnet import SegNet2D
 
 
+# With a guided filter the left guide ends with the left image's colour: its last IMAGE_GUIDE_CHANNELS.
+IMAGE_GUIDE_CHANNELS = 3
+
+
 class FeatNetGraph(nn.Module):
-    """With `image_guide` the left guide also carries the left image's colour in [0, 1] (3 channels after
-    FeatNetHR's), for the binary head's guided filter."""
+    """With `image_guide` the left guide also carries the left image's colour in [0, 1]
+    (IMAGE_GUIDE_CHANNELS after FeatNetHR's), for the binary head's guided filter."""
 
     def __init__(self, featnet: FeatNet, featnethr: FeatNetHR | None, image_guide: bool = False) -> None:
         super().__init__()
@@ -155,7 +159,7 @@ class SegNetGraph(nn.Module):
 
 class SegRefineGraph(nn.Module):
     """Binary head: SegRefine on the up-sampled logits and FeatNetHR's guide, then (with `guided_filter`)
-    the guided filter on the confidence with the image channels of the guide (the last 3)."""
+    the guided filter on the confidence with the image channels of the guide (the last IMAGE_GUIDE_CHANNELS)."""
 
     def __init__(self, segrefine: SegRefine, guided_filter: GuidedFilter | None = None) -> None:
         super().__init__()
@@ -168,8 +172,9 @@ class SegRefineGraph(nn.Module):
         guide = left_guide.index_select(0, plane_request)
         if self.guided_filter is None:
             return torch.sigmoid(self.segrefine(torch.cat([up, guide], 1)))
-        conf = torch.sigmoid(self.segrefine(torch.cat([up, guide[:, :-3]], 1)))
-        return self.guided_filter(conf, guide[:, -3:])
+        n = IMAGE_GUIDE_CHANNELS
+        conf = torch.sigmoid(self.segrefine(torch.cat([up, guide[:, :-n]], 1)))
+        return self.guided_filter(conf, guide[:, -n:])
 
 
 def running_min(x: torch.Tensor, max_len: int) -> torch.Tensor:
