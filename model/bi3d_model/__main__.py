@@ -30,6 +30,7 @@ def cmd_export(a: argparse.Namespace) -> int:
     from .config import get_config
     from .export import BundleSpec, export_bundle
     from .refine import GuidedFilter
+    from .upscale import UpscaleRule
 
     if a.weights:
         from .train import load_joint
@@ -49,10 +50,11 @@ def cmd_export(a: argparse.Namespace) -> int:
         seed = str(a.seed)
     try:
         gf = GuidedFilter.parse(a.guided_filter) if a.guided_filter else None
+        up = UpscaleRule.parse(a.upscale).spec() if a.upscale else None
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "", gf)
+    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "", gf, up)
     manifest = export_bundle(spec, a.out, seed_note=seed)
     print(json.dumps({"bundle": a.out, "graphs": {k: v["file"] for k, v in manifest["graphs"].items()},
                       "modes": manifest["modes"]}, indent=2))
@@ -62,10 +64,12 @@ def cmd_export(a: argparse.Namespace) -> int:
 def cmd_upgrade(a: argparse.Namespace) -> int:
     from .export import upgrade_bundle
     from .refine import GuidedFilter
+    from .upscale import UpscaleRule
 
     try:
         gf = "keep" if a.guided_filter is None else None if a.guided_filter == "none" else GuidedFilter.parse(a.guided_filter)
-        m = upgrade_bundle(a.bundle, a.out or a.bundle, gf)
+        up = "keep" if a.upscale is None else None if a.upscale == "none" else UpscaleRule.parse(a.upscale).spec()
+        m = upgrade_bundle(a.bundle, a.out or a.bundle, gf, up)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -113,6 +117,8 @@ def cmd_infer(a: argparse.Namespace) -> int:
         kw["min"], kw["max"] = a.min, a.max
     if a.mode != "binary":
         kw["cdf"] = a.cdf
+    if a.upscale != "1":
+        kw["upscale"] = a.upscale if a.upscale == "auto" else int(a.upscale)
     try:
         r = b.infer(a.mode, left, right, **kw)
     except (PlaneError, ValueError) as e:
@@ -122,7 +128,7 @@ def cmd_infer(a: argparse.Namespace) -> int:
     np.save(a.out, np.ascontiguousarray(out, dtype=np.float32))
     if a.labels:
         np.save(a.labels, r.labels)
-    print(json.dumps({"mode": r.mode, "planes": r.planes, "shape": list(out.shape),
+    print(json.dumps({"mode": r.mode, "planes": r.planes, "upscale": r.upscale, "shape": list(out.shape),
                       "timings_ms": {k: round(v, 2) for k, v in r.timings_ms.items()}}))
     return 0
 
@@ -137,16 +143,30 @@ def cmd_synth(a: argparse.Namespace) -> int:
     gen = SceneGenerator(a.height, a.width, a.max_disparity)
     out = Path(a.out)
     start = VALIDATION_SEED + a.offset if a.held_out else a.offset
+    f = a.downscale
+    if f < 1 or a.height % f or a.width % f:
+        print(f"error: --downscale must be a whole factor of the height and width, got {f}", file=sys.stderr)
+        return 2
     for i in range(a.count):
         seed = start + i
         s = gen.sample(seed)
+        if f > 1:
+            # a sensor with f times fewer pixels a side: each pixel the mean of its f x f block; the
+            # disparity (in the small image's pixels) sampled at the block's centre
+            h, w = a.height // f, a.width // f
+            s = {
+                "left": s["left"].reshape(h, f, w, f, 3).mean(axis=(1, 3)),
+                "right": s["right"].reshape(h, f, w, f, 3).mean(axis=(1, 3)),
+                "disparity": s["disparity"][f // 2 :: f, f // 2 :: f] / f,
+            }
         d = out / f"synth_{seed}"
         d.mkdir(parents=True, exist_ok=True)
         Image.fromarray((s["left"] * 255).round().astype(np.uint8)).save(d / "left.png")
         Image.fromarray((s["right"] * 255).round().astype(np.uint8)).save(d / "right.png")
         np.save(d / "disp.npy", s["disparity"].astype(np.float32))
         (d / "meta.json").write_text(json.dumps({"source": "bi3d_model.synth", "seed": seed,
-                                                 "height": a.height, "width": a.width}) + "\n")
+                                                 "height": a.height // f, "width": a.width // f,
+                                                 **({"downscale": f} if f > 1 else {})}) + "\n")
     print(json.dumps({"out": str(out), "count": a.count, "first_seed": start}))
     return 0
 
@@ -217,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--licence")
     s.add_argument("--guided-filter", metavar="R,EPS,S",
                    help="the binary head's guided filter on the left image: radius px, eps, subsample (default: none)")
+    s.add_argument("--upscale", metavar="PIXELS,MAX",
+                   help="the binary head's rule for upscale=auto: factor round(sqrt(PIXELS / (H*W))), at most MAX (default: none)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("bench-eager", help="time the bundle's networks in PyTorch eager, the reference demo's way")
@@ -244,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--bundle", required=True)
     s.add_argument("--out", help="default: upgrade in place")
     s.add_argument("--guided-filter", metavar="R,EPS,S|none", help="the binary head's guided filter (default: as the bundle has it)")
+    s.add_argument("--upscale", metavar="PIXELS,MAX|none", help="the binary head's upscale rule (default: as the bundle has it)")
     s.set_defaults(func=cmd_upgrade)
 
     s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")
@@ -267,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--max", type=float)
     s.add_argument("--out", required=True)
     s.add_argument("--labels", help="also write the labels (.npy uint8): quantized level / selective 0,1,2")
+    s.add_argument("--upscale", default="1", choices=["auto", "1", "2", "3", "4", "5", "6", "7", "8"],
+                   help="binary, quantized: run on the pair upsampled this many times (auto: the bundle's rule; default 1)")
     s.add_argument("--threads", type=int, default=None)
     s.set_defaults(func=cmd_infer)
 
@@ -278,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--max-disparity", type=float, default=192.0)
     s.add_argument("--offset", type=int, default=0)
     s.add_argument("--held-out", action="store_true", help="use the validation seed range (never trained on)")
+    s.add_argument("--downscale", type=int, default=1,
+                   help="render at --height x --width, write f times smaller a side (block means; disparity / f)")
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("train", help="train a joint (binary + continuous) model on synthetic stereo")

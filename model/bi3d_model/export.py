@@ -23,6 +23,7 @@ from .refine import GuidedFilter
 from .summary import macs_per_pixel
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
 from .serving import IMAGE_GUIDE_CHANNELS, FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+from .upscale import UpscaleRule
 
 OPSET = 17
 
@@ -44,14 +45,18 @@ class BundleSpec:
     description: str = ""
     # the binary head's guided filter ({"radius", "eps", "subsample"}, refine.GuidedFilter), or none
     guided_filter: dict[str, Any] | None = None
+    # the binary head's rule for upscaling small pairs ({"reference_pixels", "max_factor"},
+    # upscale.UpscaleRule), or none
+    upscale: dict[str, Any] | None = None
 
     @staticmethod
     def from_joint(
         model: Bi3DJoint, name: str, weights: str, licence: str, description: str = "",
-        guided_filter: dict[str, Any] | None = None,
+        guided_filter: dict[str, Any] | None = None, upscale: dict[str, Any] | None = None,
     ) -> "BundleSpec":
         return BundleSpec(
-            model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description, guided_filter
+            model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description, guided_filter,
+            upscale,
         )
 
     @property
@@ -239,6 +244,8 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
         if gf is not None:
             # in the graph: the guide's last 3 channels are the left image's colour
             heads["binary"]["guided_filter"] = gf.spec()
+        if spec.upscale:
+            heads["binary"]["upscale"] = UpscaleRule.from_spec(spec.upscale).spec()
         modes += ["binary", "quantized"]
     if spec.continuous is not None:
         m = spec.continuous
@@ -373,22 +380,26 @@ def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
 
 
 def upgrade_bundle(
-    src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep"
+    src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep",
+    upscale: dict[str, Any] | None | str = "keep",
 ) -> dict[str, Any]:
     """A bundle exported by an older version of this package -> the current format and graphs, with the
     same weights (`joint_from_bundle`): the per-pair matching cost, the monotone continuous head and
     its paper variant. Name, description, provenance and measured metrics carry over; outputs of the
     graphs that did not change equal the old bundle's within float rounding (tests/test_export.py).
-    `guided_filter`: the binary head's filter; "keep" (default) keeps the old bundle's, None drops it."""
+    `guided_filter`: the binary head's filter; "keep" (default) keeps the old bundle's, None drops it.
+    `upscale`: the binary head's upscale rule, the same way."""
     src, out = Path(src), Path(out_dir)
     old = read_manifest(src)
     model = joint_from_bundle(src)
     prov = old.get("provenance", {})
     if guided_filter == "keep":
         guided_filter = old.get("heads", {}).get("binary", {}).get("guided_filter")
+    if upscale == "keep":
+        upscale = old.get("heads", {}).get("binary", {}).get("upscale")
     spec = BundleSpec.from_joint(
         model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""),
-        guided_filter,
+        guided_filter, upscale,
     )
     m = export_bundle(spec, out, seed_note=prov.get("seed"))
     m["provenance"] = {**prov, "exporter": m["provenance"]["exporter"]}

@@ -27,6 +27,7 @@ from PIL import Image
 
 from .manifest import read_manifest
 from .planes import PlaneRules, bin_midpoints
+from .upscale import UpscaleRule, box_down, choose_factor, upsample
 
 LABEL_FARTHER = 0
 LABEL_IN_RANGE = 1
@@ -75,6 +76,7 @@ class Result:
     confidence: np.ndarray | None = None  # binary: [H,W]; quantized: [N,H,W]
     labels: np.ndarray | None = None  # quantized: level index; selective: 0 farther, 1 in range, 2 closer
     timings_ms: dict[str, float] = field(default_factory=dict)
+    upscale: int = 1  # binary, quantized: the factor the pair ran at
 
 
 class Bundle:
@@ -157,14 +159,18 @@ class Bundle:
             feeds[name] = feats[name]
         return self._run(g, feeds)[0]
 
-    def binary_confidence(self, p: Prepared, planes: list[int], timings: dict[str, float] | None = None) -> np.ndarray:
-        """Refined confidence of "closer" for each plane (already snapped), cropped: [N,H,W]."""
+    def binary_confidence(
+        self, p: Prepared, planes: list[int], timings: dict[str, float] | None = None, scale: int = 1
+    ) -> np.ndarray:
+        """Refined confidence of "closer" for each plane (already snapped), cropped: [N,H,W]. `scale`: `p`
+        holds the pair upsampled that many times (`upscale.upsample`); the planes are tested at `scale`
+        times their disparity and the confidences averaged back over scale x scale blocks."""
         t = timings if timings is not None else {}
         head = self.manifest["heads"]["binary"]
         t0 = time.perf_counter()
         feats = self.features(head["trunk"], p)
         t1 = time.perf_counter()
-        logits = self.plane_logits(head["trunk"], feats, [d // self.stride for d in planes])
+        logits = self.plane_logits(head["trunk"], feats, [d * scale // self.stride for d in planes])
         conf = self._run(
             head["graph"],
             {"logits": logits, "left_guide": feats["left_guide"], "plane_request": np.zeros(len(planes), np.int64)},
@@ -172,7 +178,7 @@ class Bundle:
         t2 = time.perf_counter()
         t["featnet"] = (t1 - t0) * 1e3
         t["planes"] = (t2 - t1) * 1e3
-        return p.crop(conf[:, 0])
+        return box_down(p.crop(conf[:, 0]), scale)
 
     def continuous(
         self,
@@ -215,24 +221,29 @@ class Bundle:
         return p.crop(disp[0, 0]), p.crop(cmin[0, 0]), p.crop(cmax[0, 0])
 
     # -- modes --------------------------------------------------------------------------------------------
-    def binary(self, p: Prepared, disparity: float) -> Result:
+    def binary(self, p: Prepared, disparity: float, scale: int = 1) -> Result:
         plane = self.rules("binary").snap(disparity)
         t: dict[str, float] = {}
-        conf = self.binary_confidence(p, [plane], t)[0]
-        return Result("binary", [plane], confidence=conf, labels=(conf >= 0.5).astype(np.uint8), timings_ms=t)
+        conf = self.binary_confidence(p, [plane], t, scale)[0]
+        return Result("binary", [plane], confidence=conf, labels=(conf >= 0.5).astype(np.uint8), timings_ms=t, upscale=scale)
 
-    def quantized(self, p: Prepared, levels: int | None = None, planes: list[float] | None = None, cdf: str = "monotone") -> Result:
+    def quantized_planes(self, levels: int | None = None, planes: list[float] | None = None) -> list[int]:
         rules = self.rules("binary")
         if planes is not None:
-            used = rules.explicit_planes(list(planes))
-        elif levels is not None:
-            used = rules.uniform_levels(levels)
-        else:
-            raise ValueError("quantized needs levels or planes")
+            return rules.explicit_planes(list(planes))
+        if levels is not None:
+            return rules.uniform_levels(levels)
+        raise ValueError("quantized needs levels or planes")
+
+    def quantized(
+        self, p: Prepared, levels: int | None = None, planes: list[float] | None = None, cdf: str = "monotone", scale: int = 1
+    ) -> Result:
+        rules = self.rules("binary")
+        used = self.quantized_planes(levels, planes)
         t: dict[str, float] = {}
-        conf = self.binary_confidence(p, used, t)
+        conf = self.binary_confidence(p, used, t, scale)
         labels, disp = quantize(conf, used, rules.max_disparity, cdf)
-        return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t)
+        return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t, upscale=scale)
 
     def selective(self, p: Prepared, lo: float, hi: float, cdf: str = "monotone") -> Result:
         d_min, d_max = self.rules("continuous").selective_range(lo, hi)
@@ -253,14 +264,38 @@ class Bundle:
         planes = self.rules("continuous").range_planes(d_min, d_max)
         return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
 
+    @property
+    def upscale_rule(self) -> UpscaleRule | None:
+        spec = self.manifest["heads"].get("binary", {}).get("upscale")
+        return UpscaleRule.from_spec(spec) if spec else None
+
+    def upscale_factor(self, height: int, width: int, planes: list[int], requested: str | int = 1) -> int:
+        """The factor binary and quantized requests run at (`upscale.choose_factor`, the server's rule)."""
+        return choose_factor(self.upscale_rule, requested, height, width, max(planes), self.rules("binary").max_disparity)
+
+    def prepare_scaled(self, left: np.ndarray, right: np.ndarray, planes: list[int], requested: str | int) -> tuple[Prepared, int]:
+        """The pair prepared at the factor `requested` resolves to, and that factor."""
+        if left.shape != right.shape:
+            raise ValueError(f"left {left.shape[:2]} and right {right.shape[:2]} differ in size")
+        s = self.upscale_factor(left.shape[0], left.shape[1], planes, requested)
+        return self.prepare(upsample(left, s), upsample(right, s)), s
+
     def infer(self, mode: str, left: np.ndarray, right: np.ndarray, **kw: Any) -> Result:
+        """`upscale` (binary, quantized): "auto", or a whole factor (default 1: the input's size)."""
         if mode not in self.modes:
             raise ValueError(f"bundle {self.manifest['name']!r} does not support mode {mode!r} ({self.modes})")
-        p = self.prepare(left, right)
+        upscale = kw.get("upscale", 1)
         if mode == "binary":
-            return self.binary(p, float(kw["disparity"]))
+            plane = self.rules("binary").snap(float(kw["disparity"]))
+            p, s = self.prepare_scaled(left, right, [plane], upscale)
+            return self.binary(p, plane, s)
         if mode == "quantized":
-            return self.quantized(p, kw.get("levels"), kw.get("planes"), kw.get("cdf") or "monotone")
+            used = self.quantized_planes(kw.get("levels"), kw.get("planes"))
+            p, s = self.prepare_scaled(left, right, used, upscale)
+            return self.quantized(p, planes=used, cdf=kw.get("cdf") or "monotone", scale=s)
+        if upscale not in (1, "1"):
+            raise ValueError(f"upscale applies to binary and quantized; {mode} runs at the input's size")
+        p = self.prepare(left, right)
         cdf = kw.get("cdf") or "monotone"
         if mode == "selective":
             return self.selective(p, float(kw["min"]), float(kw["max"]), cdf)
