@@ -198,6 +198,8 @@ train-stage5: model-env
 
 # the binary head's guided filter (radius px, eps, subsample), chosen on 16 tuning scenes (README)
 GUIDED_FILTER := 12,0.001,4
+# the binary head's rule for upscale=auto (reference pixels, largest factor), from 48 tuning scenes (README)
+UPSCALE := 290000,3
 
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
@@ -208,13 +210,15 @@ train-default: model-env
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 925
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) --stop-at 975
 	$(PY) -m bi3d_model export --weights runs/small-stage5/best.pt --out $(MODEL) --name bi3d-small-synth \
-	  --guided-filter $(GUIDED_FILTER) --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
+	  --guided-filter $(GUIDED_FILTER) --upscale $(UPSCALE) --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
 	$(MAKE) eval-default
 
 eval-default: model-env
 	$(PY) -m bi3d_model synth --held-out --count 16 --height 384 --width 640 --out runs/synth-heldout
 	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs tests/data --json runs/eval-dev.json --write-metrics --metrics-key dev
 	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout --json runs/eval-synth.json --write-metrics --metrics-key synthetic_heldout
+	$(PY) -m bi3d_model synth --held-out --count 16 --height 384 --width 640 --downscale 2 --out runs/synth-heldout-small
+	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout-small --json runs/eval-synth-small.json --write-metrics --metrics-key synthetic_heldout_small
 
 fmt:
 	$(CARGO) fmt --all

@@ -113,6 +113,24 @@ def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.nda
     return res
 
 
+def evaluate_pair_upscaled(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, base: dict[str, Any]) -> dict[str, Any]:
+    """The binary planes of `base` (an `evaluate_pair_bundle` result) again with `upscale=auto`, each
+    plane at the factor a binary request for it runs at. The quantized levels span 0..max_disparity,
+    which no factor above 1 fits, and selective/full run at the input's size: those figures are
+    `base`'s."""
+    h, w = gt.shape
+    res = {k: v for k, v in base.items() if k not in ("binary_acc", "runtime_ms")}
+    res["binary_acc"], res["upscale"], res["runtime_ms"] = {}, {}, {}
+    for k, v in base["binary_planes"].items():
+        p, s = bundle.prepare_scaled(left, right, [v], "auto")
+        conf, ms = _timed(lambda: bundle.binary_confidence(p, [v], scale=s)[0])
+        res["binary_acc"][k] = binary_accuracy(conf >= 0.5, gt, v)
+        res["upscale"][k] = s
+        if k == "p50":
+            res["runtime_ms"]["binary"] = ms
+    return res
+
+
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int) -> tuple[np.ndarray, float]:
     import cv2
 
@@ -213,7 +231,7 @@ def format_table(results: dict[str, Any]) -> str:
                 f"{a['p25'] * 100:6.1f} {a['p50'] * 100:6.1f} {a['p75'] * 100:6.1f} {m['4'] * 100:6.1f} "
                 f"{m['8'] * 100:6.1f} {m['16'] * 100:6.1f} {rt:8.0f}")
 
-    methods = [("bi3d", "bi3d"), ("bi3d_paper", "paper"), ("sgbm", "sgbm"), ("sgbm_tuned", "sgbm*")]
+    methods = [("bi3d", "bi3d"), ("bi3d_upscale", "up"), ("bi3d_paper", "paper"), ("sgbm", "sgbm"), ("sgbm_tuned", "sgbm*")]
     for name in results["bi3d"]["pairs"]:
         for key, label in methods:
             if key in results:
@@ -222,6 +240,11 @@ def format_table(results: dict[str, Any]) -> str:
     for key, label in methods:
         if key in results:
             lines.append(row("MEAN", label, results[key]["mean"]))
+    if "bi3d_upscale" in results:
+        factors = [v["upscale"]["p50"] for v in results["bi3d_upscale"]["pairs"].values()]
+        lines.append("up: binary planes with upscale=auto (the median plane's factor: "
+                     + ", ".join(f"{f}x on {factors.count(f)} pairs" for f in sorted(set(factors)))
+                     + "); the other figures are bi3d's")
     if "bi3d_paper" in results:
         lines.append("paper: the same weights read the paper's way (cdf=paper: raw confidences, AUC + DispRefine), as served before")
     if "sgbm" in results:
@@ -240,6 +263,7 @@ def evaluate(
     rules = bundle.rules("binary")
     per_bi3d: dict[str, Any] = {}
     per_paper: dict[str, Any] = {}
+    per_up: dict[str, Any] = {}
     per_sgbm: dict[str, Any] = {}
     per_sgbm_tuned: dict[str, Any] = {}
     for folder in pair_folders:
@@ -249,6 +273,8 @@ def evaluate(
             gt = np.load(pair / "disp.npy").astype(np.float32)
             name = pair.name
             per_bi3d[name] = evaluate_pair_bundle(bundle, left, right, gt)
+            if bundle.upscale_rule is not None:
+                per_up[name] = evaluate_pair_upscaled(bundle, left, right, gt, per_bi3d[name])
             if paper:
                 per_paper[name] = evaluate_pair_bundle(bundle, left, right, gt, cdf="paper")
             if sgbm:
@@ -264,6 +290,8 @@ def evaluate(
         "bundle": bundle.manifest["name"],
         "bi3d": {"pairs": per_bi3d, "mean": summarize(per_bi3d)},
     }
+    if per_up:
+        out["bi3d_upscale"] = {"pairs": per_up, "mean": summarize(per_up), "rule": bundle.upscale_rule.spec()}
     if paper:
         out["bi3d_paper"] = {"pairs": per_paper, "mean": summarize(per_paper)}
     if sgbm:
@@ -284,7 +312,7 @@ def evaluate_command(a) -> int:
         m = read_manifest(a.bundle)
         key = a.metrics_key or Path(a.pairs[0]).name
         entry: dict[str, Any] = {"pairs": a.pairs, "bi3d": results["bi3d"]["mean"]}
-        for method in ("bi3d_paper", "sgbm", "sgbm_tuned"):
+        for method in ("bi3d_upscale", "bi3d_paper", "sgbm", "sgbm_tuned"):
             if method in results:
                 entry[method] = results[method]["mean"]
         entry["per_pair"] = {
