@@ -208,6 +208,10 @@ fn fuzz_query_parsing_and_validation() {
         }),
         coarser_steps: true,
         paper_cdf: false,
+        upscale: Some(bi3d_api::upscale::UpscaleRule {
+            reference_pixels: 290_000,
+            max_factor: 3,
+        }),
     };
     let seeds: Vec<Vec<u8>> = [
         "mode=binary&disparity=30",
@@ -218,6 +222,8 @@ fn fuzz_query_parsing_and_validation() {
         "mode=selective&min=17&max=61&format=labels",
         "mode=selective&min_depth_m=5&max_depth_m=20&focal_px=720&baseline_m=0.5",
         "mode=full&format=npy&timeout_ms=500",
+        "mode=binary&disparity=9&upscale=auto",
+        "mode=quantized&planes=10,20,40&upscale=2",
     ]
     .iter()
     .map(|s| s.as_bytes().to_vec())

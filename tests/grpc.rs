@@ -114,6 +114,14 @@ async fn unary_estimate_matches_http_for_every_mode() {
             },
         ),
         ("mode=full", params(pb::Mode::Full)),
+        (
+            "mode=binary&disparity=6&upscale=auto",
+            pb::DepthParams {
+                disparity: Some(6.0),
+                upscale: Some("auto".into()),
+                ..params(pb::Mode::Binary)
+            },
+        ),
     ];
     for (q, p) in cases {
         let resp = c
@@ -139,6 +147,12 @@ async fn unary_estimate_matches_http_for_every_mode() {
         let d = max_abs_diff(&read_f32(arr), &http);
         assert!(d <= 1e-5, "{q}: gRPC and HTTP differ by {d}");
         assert!(!resp.planes_px.is_empty());
+        let upscale = match q {
+            _ if q.contains("upscale=auto") => 2, // tsukuba is small: the bundle's rule runs it at 2x
+            _ if q.starts_with("mode=binary") || q.starts_with("mode=quantized") => 1,
+            _ => 0,
+        };
+        assert_eq!(resp.upscale, upscale, "{q}");
         assert!(resp.timings.unwrap().total_ms > 0.0);
         // PNG output is the HTTP format=png image
         let png_resp = c

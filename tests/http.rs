@@ -216,6 +216,109 @@ async fn outputs_match_the_python_reference() {
     }
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upscaled_pairs_match_the_python_reference_at_the_input_size() {
+    let server = Server::start(&[]);
+    // tsukuba (384x288) is small: upscale=auto runs it at 2x by the bundle's rule
+    let (l, r) = dev_pair(TSUKUBA);
+    let cases: &[(&str, &[&str], u64)] = &[
+        (
+            "mode=binary&disparity=6&upscale=auto",
+            &["--mode", "binary", "--disparity", "6", "--upscale", "auto"],
+            2,
+        ),
+        (
+            "mode=quantized&planes=3,6,9,12&upscale=auto",
+            &[
+                "--mode",
+                "quantized",
+                "--planes",
+                "3,6,9,12",
+                "--upscale",
+                "auto",
+            ],
+            2,
+        ),
+        (
+            "mode=binary&disparity=30&upscale=3",
+            &["--mode", "binary", "--disparity", "30", "--upscale", "3"],
+            3,
+        ),
+        // 2 x 168 > 192: auto stays at the input's size
+        (
+            "mode=quantized&levels=8&upscale=auto",
+            &["--mode", "quantized", "--levels", "8", "--upscale", "auto"],
+            1,
+        ),
+    ];
+    for (q, args, factor) in cases {
+        let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;
+        assert_eq!(rep.status, 200, "{q}");
+        let (ours, h, w) = read_npy(&rep.body);
+        assert_eq!((h, w), (288, 384), "{q}: the answer is at the input's size");
+        let reference = python_infer(&l, &r, args);
+        let d = max_abs_diff(&ours, &reference);
+        println!("{q}: max |server - reference| = {d:e}");
+        assert!(d <= 1e-3, "{q}: server and reference differ by {d}");
+        let rep = post(&server, &format!("{q}&format=json"), form(&l, &r)).await;
+        let summary: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
+        assert_eq!(summary["upscale"], *factor, "{q}: {summary}");
+        assert_eq!(
+            (summary["width"].as_u64(), summary["height"].as_u64()),
+            (Some(384), Some(288))
+        );
+    }
+    // upscaling changes the answer (the network sees the pair at another resolution)
+    let q = |u: &str| format!("mode=binary&disparity=6&format=npy&upscale={u}");
+    let once = read_npy(&post(&server, &q("1"), form(&l, &r)).await.body).0;
+    let twice = read_npy(&post(&server, &q("2"), form(&l, &r)).await.body).0;
+    assert!(max_abs_diff(&once, &twice) > 0.05);
+    // without upscale= the pair runs at its size
+    let rep = post(&server, "mode=binary&disparity=6&format=json", form(&l, &r)).await;
+    let summary: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
+    assert_eq!(summary["upscale"], 1);
+    // venus (434x383) is over the rule's size for 2x: auto runs it as it is
+    let (vl, vr) = dev_pair(VENUS);
+    let rep = post(
+        &server,
+        "mode=binary&disparity=6&format=json&upscale=auto",
+        form(&vl, &vr),
+    )
+    .await;
+    let summary: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
+    assert_eq!(summary["upscale"], 1);
+    // what cannot run is refused with the reason
+    for (q, code, says) in [
+        (
+            "mode=binary&disparity=6&upscale=4",
+            "bad_upscale",
+            "within 1..3",
+        ),
+        (
+            "mode=binary&disparity=96&upscale=3",
+            "bad_upscale",
+            "96 px plane at 288 px",
+        ),
+        (
+            "mode=quantized&levels=8&upscale=2",
+            "bad_upscale",
+            "beyond the model's 192 px",
+        ),
+        ("mode=full&upscale=2", "bad_parameter", "upscale"),
+        (
+            "mode=binary&disparity=6&upscale=1.5",
+            "bad_parameter",
+            "upscale",
+        ),
+    ] {
+        let rep = post(&server, q, form(&l, &r)).await;
+        assert_eq!(rep.status, 400, "{q}");
+        assert_eq!(error_code(&rep), code, "{q}");
+        let body = String::from_utf8_lossy(&rep.body);
+        assert!(body.contains(says), "{q}: {body}");
+    }
+}
+
 fn closer(v: &[f32]) -> Vec<bool> {
     v.iter().map(|&c| c >= 0.5).collect()
 }
@@ -640,6 +743,11 @@ async fn image_variants_and_operational_endpoints() {
         gf["subsample"]
     );
     assert!(model["continuous"].get("guided_filter").is_none());
+    // and its rule for upscale=auto
+    let up = &manifest["heads"]["binary"]["upscale"];
+    assert!(up.is_object(), "the shipped bundle has an upscale rule");
+    assert_eq!(model["binary"]["upscale"], *up);
+    assert!(model["continuous"].get("upscale").is_none());
     // each mode's formats as the API takes them (the page builds its downloads from these)
     let names = |mode: &str| -> Vec<String> {
         model["formats"][mode]

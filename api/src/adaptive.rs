@@ -167,6 +167,7 @@ mod tests {
         continuous: Some(RULES),
         coarser_steps: true,
         paper_cdf: true,
+        upscale: None,
     };
 
     fn cfg() -> pb::AdaptiveConfig {

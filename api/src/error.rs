@@ -37,6 +37,9 @@ pub enum RequestError {
     Planes(String),
     #[error("{0}")]
     Calibration(String),
+    /// An `upscale=` factor this model or this pair cannot run at.
+    #[error("{0}")]
+    Upscale(String),
 }
 
 /// A client's value as an error message quotes it: at most 64 characters (then how long it was), so
@@ -63,6 +66,7 @@ impl RequestError {
             RequestError::Conflict(..) => "conflicting_parameters",
             RequestError::Planes(_) => "bad_planes",
             RequestError::Calibration(_) => "bad_calibration",
+            RequestError::Upscale(_) => "bad_upscale",
         }
     }
 }

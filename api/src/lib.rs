@@ -18,6 +18,7 @@ pub mod planes;
 pub mod request;
 pub mod response;
 pub mod units;
+pub mod upscale;
 
 pub use error::RequestError;
 pub use planes::{PlanePlan, PlaneRange, PlaneRules};

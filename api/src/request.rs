@@ -5,6 +5,7 @@ use std::fmt;
 
 use crate::planes::fmt_num;
 use crate::planes::PlaneRange;
+use crate::upscale::{Upscale, UpscaleRule};
 use crate::{Calibration, PlanePlan, PlaneRules, RequestError};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -265,6 +266,8 @@ pub struct Capabilities {
     pub coarser_steps: bool,
     /// The continuous head has the paper's graph, so `cdf=paper` works for selective and full.
     pub paper_cdf: bool,
+    /// The binary head's rule for `upscale=auto` (and the largest factor `upscale=` accepts).
+    pub upscale: Option<UpscaleRule>,
 }
 
 impl Capabilities {
@@ -309,6 +312,9 @@ pub struct DepthRequest {
     pub cloud_max_depth_m: Option<f64>,
     /// gRPC raw answers: include the point cloud (needs calibration).
     pub point_cloud: bool,
+    /// binary, quantized: run on the pair upsampled (`upscale=`; the factor is chosen once the
+    /// image's size is known, [`Upscale::factor`]).
+    pub upscale: Upscale,
 }
 
 impl DepthRequest {
@@ -389,6 +395,8 @@ pub struct DepthParams {
     pub cdf: Option<String>,
     /// Latency budget in milliseconds, from the moment the images have arrived to the answer.
     pub budget_ms: Option<f64>,
+    /// binary, quantized: `auto`, `1` (default: the input's size) or a whole factor
+    pub upscale: Option<String>,
     /// gRPC: raw answers carry the point cloud too.
     pub point_cloud: bool,
 }
@@ -414,6 +422,7 @@ pub const PARAMETERS: &[&str] = &[
     "timeout_ms",
     "cdf",
     "budget_ms",
+    "upscale",
 ];
 
 fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
@@ -490,6 +499,7 @@ impl DepthParams {
                 "max_depth_m" => p.max_depth_m = Some(parse_f64(name, v)?),
                 "focal_px" => p.focal_px = Some(parse_f64(name, v)?),
                 "cdf" => p.cdf = Some(v.to_string()),
+                "upscale" => p.upscale = Some(v.to_string()),
                 "budget_ms" => {
                     p.budget_ms =
                         Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
@@ -610,14 +620,22 @@ impl DepthParams {
             ("min_depth_m", self.min_depth_m.is_some()),
             ("max_depth_m", self.max_depth_m.is_some()),
             ("cdf", self.cdf.is_some()),
+            ("upscale", self.upscale.is_some()),
         ];
         // a point cloud may be cut at a depth (selective: its range does that)
         let cloud = format == OutputFormat::Ply && mode != Mode::Selective;
         let allowed: &[&str] = match (mode, cloud) {
-            (Mode::Binary, false) => &["disparity", "depth_m"],
-            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m"],
-            (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf"],
-            (Mode::Quantized, true) => &["levels", "planes", "depths_m", "cdf", "max_depth_m"],
+            (Mode::Binary, false) => &["disparity", "depth_m", "upscale"],
+            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m", "upscale"],
+            (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf", "upscale"],
+            (Mode::Quantized, true) => &[
+                "levels",
+                "planes",
+                "depths_m",
+                "cdf",
+                "max_depth_m",
+                "upscale",
+            ],
             (Mode::Selective, _) => &["min", "max", "min_depth_m", "max_depth_m", "cdf"],
             (Mode::Full, false) => &["cdf"],
             (Mode::Full, true) => &["cdf", "max_depth_m"],
@@ -760,6 +778,12 @@ impl DepthParams {
                 value: "paper".into(),
             });
         }
+        let upscale = match &self.upscale {
+            None => Upscale::Off,
+            Some(u) => Upscale::parse(u)?,
+        };
+        let max_plane = plan.planes().last().copied().unwrap_or(0);
+        upscale.check(caps.upscale.as_ref(), max_plane, rules.max_disparity)?;
         Ok(DepthRequest {
             plan,
             cdf,
@@ -770,6 +794,7 @@ impl DepthParams {
             budget_ms,
             cloud_max_depth_m,
             point_cloud: self.point_cloud,
+            upscale,
         })
     }
 }
@@ -808,6 +833,10 @@ mod tests {
         continuous: Some(RULES),
         coarser_steps: true,
         paper_cdf: true,
+        upscale: Some(UpscaleRule {
+            reference_pixels: 290_000,
+            max_factor: 3,
+        }),
     };
 
     fn parse(q: &str) -> Result<DepthRequest, RequestError> {
@@ -978,6 +1007,46 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.code(), "mode_not_supported");
         assert!(e.to_string().contains("binary, quantized"));
+    }
+
+    #[test]
+    fn upscale_is_for_the_binary_head_and_checked_against_its_rule() {
+        assert_eq!(
+            parse("mode=binary&disparity=9").unwrap().upscale,
+            Upscale::Off
+        );
+        assert_eq!(
+            parse("mode=binary&disparity=9&upscale=auto")
+                .unwrap()
+                .upscale,
+            Upscale::Auto
+        );
+        assert_eq!(
+            parse("mode=quantized&planes=6,12&upscale=3")
+                .unwrap()
+                .upscale,
+            Upscale::Factor(3)
+        );
+        for (q, code) in [
+            ("mode=selective&min=4&max=20&upscale=2", "bad_parameter"),
+            ("mode=full&upscale=auto", "bad_parameter"),
+            ("mode=binary&disparity=9&upscale=4", "bad_upscale"),
+            ("mode=binary&disparity=99&upscale=2", "bad_upscale"),
+            ("mode=binary&disparity=9&upscale=0", "bad_parameter"),
+        ] {
+            assert_eq!(parse(q).unwrap_err().code(), code, "{q}");
+        }
+        // a model without a rule: only the input's size
+        let caps = Capabilities {
+            upscale: None,
+            ..CAPS
+        };
+        let pairs = [("mode", "binary"), ("disparity", "9"), ("upscale", "2")];
+        let e = DepthParams::from_pairs(pairs)
+            .unwrap()
+            .validate(&caps)
+            .unwrap_err();
+        assert!(e.to_string().contains("no upscale rule"), "{e}");
     }
 
     #[test]

@@ -59,6 +59,10 @@ pub struct DepthSummary {
     pub label_fractions: Option<LabelFractions>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub disparity: Option<DisparityStats>,
+    /// binary, quantized: the factor the pair was upsampled by before the planes ran (`upscale=`;
+    /// 1: the input's size).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upscale: Option<u32>,
     /// quantized, selective, full: how the plane confidences were read, "monotone" or "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cdf: Option<String>,
@@ -145,6 +149,9 @@ pub struct HeadSummary {
     /// The binary head's edge-aware refinement, where the model has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_filter: Option<GuidedFilterSummary>,
+    /// The binary head's rule for `upscale=auto`, where the model has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upscale: Option<crate::upscale::UpscaleRule>,
 }
 
 /// A colour guided filter with the left image as guide, applied to every plane's confidence.

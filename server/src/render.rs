@@ -377,6 +377,7 @@ pub fn summarize(
         level_fractions,
         label_fractions,
         disparity,
+        upscale: (!result.mode.uses_continuous_head()).then_some(result.upscale),
         cdf: None,
         depth: rig
             .filter(|_| result.mode != Mode::Binary)
@@ -430,6 +431,7 @@ mod tests {
             range: mode.uses_continuous_head().then_some([18, 63]),
             map,
             timings: Timings::default(),
+            upscale: 1,
         }
     }
 

@@ -11,8 +11,10 @@ use std::time::{Duration, Instant};
 
 use bi3d_api::request::Capabilities;
 use bi3d_api::response::{BudgetReport, GuidedFilterSummary, HeadSummary, Limits, StageTimings};
+use bi3d_api::upscale::Upscale;
 use bi3d_api::{
     Calibration, DepthParams, DepthRequest, DepthSummary, Encoding, Mode, ModelSummary,
+    RequestError,
 };
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
@@ -451,6 +453,7 @@ impl Service {
                         eps: g.eps,
                         subsample: g.subsample,
                     }),
+                    upscale: h.upscale,
                 }
             })
         };
@@ -822,6 +825,42 @@ impl Service {
         })
     }
 
+    /// The factor a request's pair runs upsampled by (`upscale=`): the request's fixed factor, or
+    /// `auto`'s from the bundle's rule, lowered until the largest plane fits the head and the
+    /// upsampled pair fits the server's input limits (`--max-pixels`, TensorRT's profiles); a fixed
+    /// factor over those limits is refused with the reason.
+    fn upscale_factor(&self, work: &Work, height: u32, width: u32) -> Result<u32, ServiceError> {
+        let Work::Depth(r) = work else {
+            return Ok(1);
+        };
+        let Some(rules) = self.capabilities.rules(r.mode()) else {
+            return Ok(1);
+        };
+        let max_plane = r.plan.planes().last().copied().unwrap_or(0);
+        let rule = self.capabilities.upscale.as_ref();
+        let mut s = r
+            .upscale
+            .factor(rule, height, width, max_plane, rules.max_disparity);
+        while s > 1 {
+            match self.size_limit.check("upscale", width * s, height * s) {
+                Ok(()) => break,
+                Err(_) if r.upscale == Upscale::Auto => s -= 1,
+                Err(_) => {
+                    return Err(RequestError::Upscale(format!(
+                        "upscale {s} makes the {width}x{height} pair {}x{}, over the server's input limit \
+                         ({} pixels of padded network input, --max-pixels, or the TensorRT profiles); \
+                         use a smaller factor or upscale=auto",
+                        width * s,
+                        height * s,
+                        self.size_limit.max_pixels
+                    ))
+                    .into())
+                }
+            }
+        }
+        Ok(s)
+    }
+
     fn deadline(&self, work: &Work) -> Option<Duration> {
         match work {
             Work::Depth(r) => r.timeout_ms.map(Duration::from_millis),
@@ -841,10 +880,13 @@ impl Service {
         admit: Option<Admit>,
         arrived: Instant,
     ) -> Result<Answer, ServiceError> {
+        let (height, width) = (pair.left.height, pair.left.width);
+        let upscale = self.upscale_factor(work, height, width)?;
+        // everything the request's stages hold and cost is at the size they run at
         let padded = self
             .engine
             .bundle
-            .padded_size(pair.left.height, pair.left.width);
+            .padded_size(height * upscale, width * upscale);
         // the calibration must describe the image as sent: checked before any planes run
         let rig = match work.calibration() {
             Some(cal) => {
@@ -873,9 +915,11 @@ impl Service {
         } = pair;
         let run = async {
             match work {
-                Work::Depth(r) => depth::estimate(&self.engine, r, &left, &right, deadline)
-                    .await
-                    .map(|result| (result, None)),
+                Work::Depth(r) => {
+                    depth::estimate(&self.engine, r, &left, &right, deadline, upscale)
+                        .await
+                        .map(|result| (result, None))
+                }
                 Work::Adaptive { plan, .. } => {
                     depth::estimate_adaptive(&self.engine, plan, &left, &right, deadline)
                         .await

@@ -228,6 +228,13 @@
     const m = mode();
     for (const name of ['binary', 'quantized', 'selective', 'full']) $(`controls-${name}`).hidden = name !== m;
     $('controls-cdf').hidden = m === 'binary';
+    // the model's rule for small pairs (binary and quantized), and the factors it accepts
+    const rule = state.model && state.model.binary && state.model.binary.upscale;
+    $('controls-upscale').hidden = !rule || !(m === 'binary' || m === 'quantized');
+    for (const o of $('upscale').options) {
+      const f = Number(o.value);
+      o.disabled = Number.isFinite(f) && f > 1 && (!rule || f > rule.max_factor);
+    }
   }
 
   // ---------------------------------------------------------------- the request
@@ -250,6 +257,9 @@
       p.set('max', $('sel-max').value);
     }
     if (m !== 'binary' && $('cdf').value !== 'monotone') p.set('cdf', $('cdf').value);
+    if ((m === 'binary' || m === 'quantized') && !$('controls-upscale').hidden && $('upscale').value !== '1') {
+      p.set('upscale', $('upscale').value);
+    }
     if (cal) {
       p.set('focal_px', String(cal.f));
       p.set('baseline_m', String(cal.b));
@@ -370,6 +380,7 @@
       text = `${m} disparity over [${range.join(', ')}] px`;
     }
     if (h('cdf')) text += `; confidences read ${h('cdf')}`;
+    if (Number(h('upscale')) > 1) text += `; the pair ran upsampled ${h('upscale')}×`;
     $('result-caption').textContent = text;
   }
 
@@ -531,6 +542,7 @@
     $('sel-min').addEventListener('input', (e) => { showRange(e.target); schedule(); });
     $('sel-max').addEventListener('input', (e) => { showRange(e.target); schedule(); });
     $('cdf').addEventListener('change', () => run());
+    $('upscale').addEventListener('change', () => run());
     for (const id of ['focal', 'baseline']) {
       $(id).addEventListener('change', () => { configureFence(); showRange(); showLevels(); schedule(0); });
     }

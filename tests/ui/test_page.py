@@ -152,6 +152,36 @@ def test_the_fence_slider_moves_the_mask_at_the_cost_of_one_plane(browser, serve
     shot(browser, "03-binary-moved")
 
 
+def test_small_pairs_can_run_upsampled(browser, server, network):
+    # tsukuba is the uploaded pair; binary mode, the fence where the previous test left it
+    from selenium.webdriver.support.ui import Select
+
+    assert by_id(browser, "controls-upscale").is_displayed()
+    before = picture(browser)
+    n = seq(browser)
+    Select(by_id(browser, "upscale")).select_by_value("auto")
+    n = wait_answer(browser, n, mode="binary")
+    url, status, headers = network.last_depth_response()
+    assert status == 200 and "upscale=auto" in url
+    assert headers["x-bi3d-upscale"] == "2"  # 384x288 is small: the model's rule runs it at 2x
+    assert "upsampled 2×" in text(browser, "result-caption")
+    after = picture(browser)
+    assert (after["width"], after["height"]) == (384, 288) and after["hash"] != before["hash"]
+    # the model's largest factor is offered, larger ones are not
+    options = {o.get_attribute("value"): o.is_enabled()
+               for o in by_id(browser, "upscale").find_elements(By.TAG_NAME, "option")}
+    assert options == {"1": True, "auto": True, "2": True, "3": True}, options
+    shot(browser, "03b-binary-upscaled")
+    Select(by_id(browser, "upscale")).select_by_value("1")
+    wait_answer(browser, n, mode="binary")
+    _, _, headers = network.last_depth_response()
+    assert headers["x-bi3d-upscale"] == "1"
+    # selective and full run at the input's size: no control there
+    choose_mode(browser, "full")
+    assert not by_id(browser, "controls-upscale").is_displayed()
+    choose_mode(browser, "binary")
+
+
 def test_quantized_selective_and_full_show_pictures_and_legends(browser, server, network):
     n = seq(browser)
     choose_mode(browser, "quantized")

@@ -127,6 +127,7 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
         min_depth_m: p.min_depth_m,
         max_depth_m: p.max_depth_m,
         cdf: p.cdf,
+        upscale: p.upscale,
         calibration: match (p.focal_px, p.baseline_m) {
             (Some(f), Some(b)) => Some(pb::Calibration {
                 focal_px: f,

@@ -115,7 +115,7 @@ impl SizeLimit {
         (up(width, self.min_width), up(height, self.min_height))
     }
 
-    fn check(&self, field: &'static str, width: u32, height: u32) -> Result<(), DecodeError> {
+    pub fn check(&self, field: &'static str, width: u32, height: u32) -> Result<(), DecodeError> {
         if width == 0 || height == 0 {
             return Err(DecodeError::Empty { field });
         }

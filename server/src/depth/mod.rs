@@ -55,6 +55,8 @@ pub struct DepthResult {
     pub range: Option<[u32; 2]>,
     pub map: DepthMap,
     pub timings: Timings,
+    /// binary, quantized: the factor the pair ran upsampled by (1: the input's size).
+    pub upscale: u32,
 }
 
 /// Normalised, padded network inputs of a pair and where the image sits inside them.
@@ -98,16 +100,41 @@ fn continuous_map(crop: &Crop, out: ContinuousOutput, full: bool) -> (Vec<f32>, 
 
 /// Runs one request through the engine. Dropping the returned future (client gone) stops its
 /// remaining work: queued jobs whose requester went away are discarded before they run.
+///
+/// `upscale` (binary and quantized; the service chose it, [`bi3d_api::upscale::Upscale::factor`]):
+/// the pair runs upsampled that many times, the planes at that many times their disparity, and each
+/// plane's confidence is averaged back over the factor's blocks before the head reads it, so the
+/// result is at the input's size.
 pub async fn estimate(
     engine: &Engine,
     request: &DepthRequest,
     left: &RgbImage,
     right: &RgbImage,
     deadline: Option<Instant>,
+    upscale: u32,
 ) -> Result<DepthResult, StageError> {
     let bundle = &engine.bundle;
-    let (pair, crop) = prepare(engine, left, right);
     let mode = request.mode();
+    if upscale > 1 && mode.uses_continuous_head() {
+        return Err(StageError::Runtime(format!(
+            "upscale applies to binary and quantized, not {mode}"
+        )));
+    }
+    let (pair, crop) = if upscale > 1 {
+        prepare(
+            engine,
+            &input::upsample(left, upscale),
+            &input::upsample(right, upscale),
+        )
+    } else {
+        prepare(engine, left, right)
+    };
+    let (height, width) = (
+        crop.height / upscale as usize,
+        crop.width / upscale as usize,
+    );
+    // a plane's confidence at the input's size
+    let at_input = |plane: &[f32]| input::box_down(&crop.apply(plane), height, width, upscale);
     let rules = bundle
         .capabilities()
         .rules(mode)
@@ -115,7 +142,10 @@ pub async fn estimate(
         .ok_or_else(|| StageError::Runtime(format!("the bundle has no head for {mode}")))?;
     let planes = request.plan.planes();
     let stride = bundle.manifest.feature_stride;
-    let shifts: Vec<i64> = planes.iter().map(|&d| (d / stride) as i64).collect();
+    let shifts: Vec<i64> = planes
+        .iter()
+        .map(|&d| (d * upscale / stride) as i64)
+        .collect();
     let head = match request.plan {
         PlanePlan::Binary { .. } | PlanePlan::Quantized { .. } => Head::Binary,
         PlanePlan::Selective(_) | PlanePlan::Full(_) => Head::Continuous,
@@ -135,7 +165,7 @@ pub async fn estimate(
     let (map, range) = match &request.plan {
         PlanePlan::Binary { .. } => {
             let t = Instant::now();
-            let confidence = crop.apply(&plane_out.host()?[..hw]);
+            let confidence = at_input(&plane_out.host()?[..hw]);
             timings.head = t.elapsed();
             (DepthMap::Binary { confidence }, None)
         }
@@ -143,7 +173,7 @@ pub async fn estimate(
             let t = Instant::now();
             let conf = plane_out.host()?;
             let cropped: Vec<f32> = (0..n)
-                .flat_map(|i| crop.apply(&conf[i * hw..(i + 1) * hw]))
+                .flat_map(|i| at_input(&conf[i * hw..(i + 1) * hw]))
                 .collect();
             let mids = bin_midpoints(planes_px, rules.max_disparity);
             let (levels, disparity) = heads::quantize(&cropped, n, &mids, request.cdf);
@@ -173,12 +203,13 @@ pub async fn estimate(
     };
     Ok(DepthResult {
         mode,
-        width: crop.width,
-        height: crop.height,
+        width,
+        height,
         planes,
         range,
         map,
         timings,
+        upscale,
     })
 }
 
@@ -251,6 +282,7 @@ pub async fn estimate_adaptive(
                 head: t_head.wall,
                 queue: t_feat.queue + t_planes.queue + t_head.queue,
             },
+            upscale: 1,
         },
         fence_confidence: crop.apply(fence.host()?),
     })
@@ -265,7 +297,7 @@ fn assert_send(
     rr: RgbImage,
 ) -> impl std::future::Future + Send {
     async move {
-        let _ = estimate(&engine, &r, &l, &rr, None).await;
+        let _ = estimate(&engine, &r, &l, &rr, None, 1).await;
         let plan = adaptive::AdaptivePlan {
             d_min_px: 0,
             d_max_px: 3,

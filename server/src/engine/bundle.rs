@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use bi3d_api::request::Capabilities;
+use bi3d_api::upscale::UpscaleRule;
 use bi3d_api::PlaneRules;
 use serde::Deserialize;
 
@@ -131,6 +132,9 @@ pub struct HeadSpec {
     /// The binary head's guided filter, inside its graph.
     #[serde(default)]
     pub guided_filter: Option<GuidedFilterSpec>,
+    /// The binary head's rule for upscaling small pairs (`upscale=auto`).
+    #[serde(default)]
+    pub upscale: Option<UpscaleRule>,
 }
 
 /// The binary head's guided filter on the left image (in its graph; the server reports it and runs
@@ -396,6 +400,7 @@ impl Bundle {
             continuous: continuous.map(HeadSpec::rules),
             coarser_steps: continuous.is_some_and(|h| m.graphs[&h.graph].has_input("d_step")),
             paper_cdf: continuous.is_some_and(|h| h.paper_graph.is_some()),
+            upscale: m.heads.binary.as_ref().and_then(|h| h.upscale),
         }
     }
 

@@ -53,6 +53,7 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         max_depth_m: p.max_depth_m,
         timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
         cdf: p.cdf.clone(),
+        upscale: p.upscale.clone(),
         budget_ms: p.budget_ms,
         point_cloud: p.point_cloud,
         ..Default::default()
@@ -245,6 +246,7 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
             planes_used: b.planes_used,
             step_px: b.step_px.unwrap_or(0),
         }),
+        upscale: summary.upscale.unwrap_or(0),
         ..Default::default()
     };
     if let Some(bytes) = png {

@@ -385,6 +385,9 @@ fn respond(s: &Service, answer: Answer) -> Response {
     if let Some(cdf) = &summary.cdf {
         put("x-bi3d-cdf", cdf.clone());
     }
+    if let Some(u) = summary.upscale {
+        put("x-bi3d-upscale", u.to_string());
+    }
     if let Some([lo, hi]) = rendered.color_range {
         put("x-bi3d-color-range", format!("{lo:.2},{hi:.2}"));
     }
