@@ -287,6 +287,28 @@ async fn upscaled_pairs_match_the_python_reference_at_the_input_size() {
     .await;
     let summary: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
     assert_eq!(summary["upscale"], 1);
+    // operations see how many requests ran upsampled, by factor (the loop above ran 2x twice and
+    // 3x twice, binary and quantized, plus the 2x binary just now)
+    let m = common::metrics(&server).await;
+    let count = |series: &str| -> f64 {
+        m.lines()
+            .find_map(|l| l.strip_prefix(series))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or(0.0)
+    };
+    assert_eq!(
+        count(r#"bi3d_upscaled_requests_total{mode="binary",factor="2"}"#),
+        3.0,
+        "{m}"
+    );
+    assert_eq!(
+        count(r#"bi3d_upscaled_requests_total{mode="binary",factor="3"}"#),
+        2.0
+    );
+    assert_eq!(
+        count(r#"bi3d_upscaled_requests_total{mode="quantized",factor="2"}"#),
+        2.0
+    );
     // what cannot run is refused with the reason
     for (q, code, says) in [
         (

@@ -41,6 +41,7 @@ pub mod names {
     pub const BUDGET_PLANES_GRANTED: &str = "bi3d_budget_planes_granted";
     pub const BUDGET_REJECTIONS: &str = "bi3d_budget_rejections";
     pub const BUDGET_OVERRUNS: &str = "bi3d_budget_overruns";
+    pub const UPSCALED: &str = "bi3d_upscaled_requests";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
     pub const EXPORTED: &[&str] = &[
@@ -72,6 +73,7 @@ pub mod names {
         "bi3d_budget_planes_granted_total",
         "bi3d_budget_rejections_total",
         "bi3d_budget_overruns_total",
+        "bi3d_upscaled_requests_total",
     ];
 }
 
@@ -156,6 +158,13 @@ pub struct BudgetLabels {
     pub mode: &'static str,
 }
 
+/// `factor` is bounded by the bundle's `max_factor` (at most 8).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct UpscaleLabels {
+    pub mode: &'static str,
+    pub factor: u32,
+}
+
 fn batch_buckets() -> Histogram {
     Histogram::new([
         1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0,
@@ -198,6 +207,7 @@ pub struct Metrics {
     budget_granted: Family<BudgetLabels, Counter>,
     budget_rejections: Family<BudgetLabels, Counter>,
     budget_overruns: Family<BudgetLabels, Counter>,
+    upscaled: Family<UpscaleLabels, Counter>,
 }
 
 impl Default for Metrics {
@@ -239,6 +249,7 @@ impl Metrics {
             budget_granted: Family::default(),
             budget_rejections: Family::default(),
             budget_overruns: Family::default(),
+            upscaled: Family::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -389,6 +400,11 @@ impl Metrics {
             BUDGET_OVERRUNS,
             "Requests with a budget answered later than the budget",
             m.budget_overruns.clone(),
+        );
+        r.register(
+            UPSCALED,
+            "Binary and quantized requests answered on their pair upsampled (upscale=), by factor",
+            m.upscaled.clone(),
         );
         let m = Metrics { registry: r, ..m };
         // Series that alerts, dashboards and the autoscaler read exist from the start at 0, so rate()
@@ -593,6 +609,25 @@ impl Metrics {
     pub fn budget_rejected(&self, mode: &'static str) {
         self.budget_rejections
             .get_or_create(&BudgetLabels { mode })
+            .inc();
+    }
+
+    /// The upscale series at 0 for every factor the model allows (binary and quantized), so that
+    /// rate() works before the first upsampled request.
+    pub fn upscale_factors(&self, max_factor: u32) {
+        for mode in ["binary", "quantized"] {
+            for factor in 2..=max_factor {
+                self.upscaled
+                    .get_or_create(&UpscaleLabels { mode, factor })
+                    .inc_by(0);
+            }
+        }
+    }
+
+    /// A request answered on its pair upsampled `factor` (> 1) times.
+    pub fn upscaled(&self, mode: &'static str, factor: u32) {
+        self.upscaled
+            .get_or_create(&UpscaleLabels { mode, factor })
             .inc();
     }
 }

@@ -439,6 +439,9 @@ impl Service {
         let bundle = &engine.bundle;
         let m = &bundle.manifest;
         let capabilities = bundle.capabilities();
+        if let Some(rule) = &capabilities.upscale {
+            metrics.upscale_factors(rule.max_factor);
+        }
         let head = |h: &Option<crate::engine::bundle::HeadSpec>, binary: bool| {
             h.as_ref().map(|h| {
                 let r = h.rules();
@@ -935,6 +938,9 @@ impl Service {
                     other => other,
                 })?;
         drop(right);
+        if upscale > 1 {
+            self.metrics.upscaled(work.mode_label(), upscale);
+        }
         let (encoding, cdf) = match work {
             Work::Depth(r) => (
                 r.encoding,

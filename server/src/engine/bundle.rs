@@ -389,6 +389,25 @@ impl Bundle {
         if m.heads.binary.is_none() && m.heads.continuous.is_none() {
             return Err(bad(d, "the manifest has no head"));
         }
+        if let Some(u) = m.heads.binary.as_ref().and_then(|h| h.upscale) {
+            // the factor is a metric label and multiplies the pixels: bounded as the exporter bounds it
+            if u.reference_pixels == 0 || !(1..=8).contains(&u.max_factor) {
+                return Err(bad(
+                    d,
+                    "the binary head's upscale rule needs reference_pixels >= 1 and max_factor in 1..=8",
+                ));
+            }
+        }
+        if m.heads
+            .continuous
+            .as_ref()
+            .is_some_and(|h| h.upscale.is_some())
+        {
+            return Err(bad(
+                d,
+                "upscale is a rule of the binary head, not the continuous one",
+            ));
+        }
         Ok(())
     }
 
@@ -466,11 +485,22 @@ mod tests {
             .join(crate::DEFAULT_MODEL)
             .join("manifest.json");
         let mut m: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(src).unwrap()).unwrap();
+            serde_json::from_str(&std::fs::read_to_string(&src).unwrap()).unwrap();
         m["format_version"] = serde_json::json!(99);
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("format_version 99"), "{e}");
+        // an upscale rule out of bounds (its factor multiplies the pixels and labels a metric)
+        m["format_version"] = serde_json::json!(2);
+        m["heads"]["binary"]["upscale"]["max_factor"] = serde_json::json!(1000);
+        let shipped = src.parent().unwrap();
+        for g in m["graphs"].as_object().unwrap().values() {
+            let f = g["file"].as_str().unwrap();
+            std::os::unix::fs::symlink(shipped.join(f), dir.join(f)).unwrap();
+        }
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("upscale rule"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }
