@@ -655,7 +655,9 @@ mod tests {
         m.adaptive_extended();
         m.budget_answered("quantized", 7, 3, 0.2, 0.25, 0.3);
         m.budget_rejected("binary");
+        m.upscaled("binary", 2);
         let text = m.encode();
+        assert!(text.contains("bi3d_upscaled_requests_total{mode=\"binary\",factor=\"2\"} 1"));
         for name in names::EXPORTED {
             assert!(
                 text.contains(&format!("# TYPE {name} ")),
