@@ -118,7 +118,6 @@ def evaluate_pair_upscaled(bundle, left: np.ndarray, right: np.ndarray, gt: np.n
     plane at the factor a binary request for it runs at. The quantized levels span 0..max_disparity,
     which no factor above 1 fits, and selective/full run at the input's size: those figures are
     `base`'s."""
-    h, w = gt.shape
     res = {k: v for k, v in base.items() if k not in ("binary_acc", "runtime_ms")}
     res["binary_acc"], res["upscale"], res["runtime_ms"] = {}, {}, {}
     for k, v in base["binary_planes"].items():
