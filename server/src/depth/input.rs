@@ -110,11 +110,12 @@ pub fn upsample(img: &RgbImage, s: u32) -> RgbImage {
     }
 }
 
-/// A `[s·height, s·width]` plane back to `[height, width]`: the mean of each `s`×`s` block.
-pub fn box_down(plane: &[f32], height: usize, width: usize, s: u32) -> Vec<f32> {
+/// A `[s·height, s·width]` plane back to `[height, width]`: the mean of each `s`×`s` block (at
+/// factor 1 the plane itself, not a copy).
+pub fn box_down(plane: Vec<f32>, height: usize, width: usize, s: u32) -> Vec<f32> {
     let s = s as usize;
     if s == 1 {
-        return plane.to_vec();
+        return plane;
     }
     let sw = width * s;
     let mut out = vec![0f32; height * width];
@@ -149,8 +150,8 @@ mod tests {
         let red: Vec<f32> = up.pixels.iter().step_by(3).copied().collect();
         assert_eq!(&red[..4], &[0.0, 0.25, 0.75, 1.0]);
         assert_eq!(&red[..4], &red[4..], "both rows sample the one source row");
-        assert_eq!(box_down(&red, 1, 2, 2), vec![0.125, 0.875]);
-        assert_eq!(box_down(&[1.0, 2.0, 3.0, 4.0], 1, 1, 2), vec![2.5]);
+        assert_eq!(box_down(red, 1, 2, 2), vec![0.125, 0.875]);
+        assert_eq!(box_down(vec![1.0, 2.0, 3.0, 4.0], 1, 1, 2), vec![2.5]);
         let three = upsample(&img, 3);
         assert_eq!((three.width, three.height), (6, 3));
     }

@@ -134,7 +134,7 @@ pub async fn estimate(
         crop.width / upscale as usize,
     );
     // a plane's confidence at the input's size
-    let at_input = |plane: &[f32]| input::box_down(&crop.apply(plane), height, width, upscale);
+    let at_input = |plane: &[f32]| input::box_down(crop.apply(plane), height, width, upscale);
     let rules = bundle
         .capabilities()
         .rules(mode)
