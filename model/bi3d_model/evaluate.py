@@ -23,6 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .planes import PlaneRules
+from .upscale import upsample
 
 
 def disparity_metrics(pred: np.ndarray, gt: np.ndarray, max_disparity: float) -> dict[str, float]:
@@ -118,15 +119,22 @@ def evaluate_pair_upscaled(bundle, left: np.ndarray, right: np.ndarray, gt: np.n
     plane at the factor a binary request for it runs at. The quantized levels span 0..max_disparity,
     which no factor above 1 fits, and selective/full run at the input's size: those figures are
     `base`'s."""
+    planes = base["binary_planes"]
+    h, w = gt.shape
+    factor = {v: bundle.upscale_factor(h, w, [v], "auto") for v in set(planes.values())}
+    # FeatNet once per factor for the planes that run at it, as the base row runs it once
+    conf: dict[int, np.ndarray] = {}
+    prepared = {}
+    for s in sorted(set(factor.values())):
+        vs = sorted(v for v, f in factor.items() if f == s)
+        prepared[s] = bundle.prepare(upsample(left, s), upsample(right, s))
+        conf.update(zip(vs, bundle.binary_confidence(prepared[s], vs, scale=s)))
     res = {k: v for k, v in base.items() if k not in ("binary_acc", "runtime_ms")}
-    res["binary_acc"], res["upscale"], res["runtime_ms"] = {}, {}, {}
-    for k, v in base["binary_planes"].items():
-        p, s = bundle.prepare_scaled(left, right, [v], "auto")
-        conf, ms = _timed(lambda: bundle.binary_confidence(p, [v], scale=s)[0])
-        res["binary_acc"][k] = binary_accuracy(conf >= 0.5, gt, v)
-        res["upscale"][k] = s
-        if k == "p50":
-            res["runtime_ms"]["binary"] = ms
+    res["binary_acc"] = {k: binary_accuracy(conf[v] >= 0.5, gt, v) for k, v in planes.items()}
+    res["upscale"] = {k: factor[v] for k, v in planes.items()}
+    s50 = res["upscale"]["p50"]
+    _, ms = _timed(lambda: bundle.binary(prepared[s50], planes["p50"], s50), 2)
+    res["runtime_ms"] = {"binary": ms}
     return res
 
 
