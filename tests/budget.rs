@@ -59,6 +59,11 @@ async fn post(client: &reqwest::Client, server: &Server, query: &str) -> Reply {
 
 /// The server's cost model line for the dev pair's padded size (288x384) and `head`: (fixed, per plane) ms.
 async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
+    cost_line_at(server, head, [288, 384]).await
+}
+
+/// The same at another padded size.
+async fn cost_line_at(server: &Server, head: &str, padded: [u32; 2]) -> (f64, f64) {
     let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
         .await
         .unwrap()
@@ -69,8 +74,8 @@ async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
         .as_array()
         .unwrap()
         .iter()
-        .find(|e| e["head"] == head && e["padded"] == serde_json::json!([288, 384]))
-        .unwrap_or_else(|| panic!("no {head} cost model at 288x384: {m}"));
+        .find(|e| e["head"] == head && e["padded"] == serde_json::json!(padded))
+        .unwrap_or_else(|| panic!("no {head} cost model at {padded:?}: {m}"));
     let (f, s) = (
         e["fixed_ms"].as_f64().unwrap(),
         e["per_plane_ms"].as_f64().unwrap(),
@@ -247,6 +252,79 @@ async fn budgets_over_http() {
         1.0
     );
     assert!(metric(&m, "bi3d_budget_error_seconds_count", &q) >= 3.0);
+}
+
+/// Under `upscale=auto` a budget gives up the upsampling before it gives up planes; a fixed factor is
+/// kept (the request said so), so the same budget refuses it. The warm-up ran the 2x size.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_lowers_upscale_before_planes() {
+    let server = Server::start(&["--warmup-upscale", "true"]);
+    let c = reqwest::Client::new();
+    // before any request: the warm-up measured 288x384 upsampled 2x (what upscale=auto runs it at)
+    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let up = m["cost_model"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["padded"] == serde_json::json!([576, 768]) && e["head"] == "binary")
+        .unwrap();
+    assert_eq!(up["samples"], 2, "binary and quantized calibrated at 2x: {up}");
+    assert!(
+        !m["cost_model"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["padded"] == serde_json::json!([576, 768]) && e["head"] == "continuous"),
+        "the continuous head never runs upsampled: {m}"
+    );
+    let q = "mode=binary&disparity=9&upscale=auto&format=npy";
+    let json = "mode=binary&disparity=9&upscale=auto&format=json";
+    // tsukuba (288x384) runs at 2x under auto: a generous budget keeps it, and teaches the 576x768 cost
+    let plain = post(&c, &server, q).await;
+    let generous = post(&c, &server, &format!("{q}&budget_ms=600000")).await;
+    assert_eq!((plain.status, generous.status), (200, 200));
+    assert_eq!(generous.header("x-bi3d-upscale"), "2");
+    assert_eq!(generous.header("x-bi3d-upscale-asked"), "2");
+    assert_eq!(plain.body, generous.body, "a generous budget changed the answer");
+    assert!(plain.header("x-bi3d-upscale-asked").is_empty());
+
+    // a budget between the predicted work at 1x and at 2x: the plane at the input's size
+    let at = |(f, s): (f64, f64)| f + s;
+    let one = at(cost_line(&server, "binary").await);
+    let two = at(cost_line_at(&server, "binary", [576, 768]).await);
+    assert!(two > one * 1.5, "2x predicted {two} ms vs 1x {one} ms");
+    let budget = ((one + two) / 2.0).round();
+    let tight = post(&c, &server, &format!("{json}&budget_ms={budget}")).await;
+    assert_eq!(tight.status, 200, "{}", String::from_utf8_lossy(&tight.body));
+    let s = tight.json();
+    assert_eq!(s["upscale"], 1, "budget {budget} ms (1x {one}, 2x {two}): {s}");
+    assert_eq!(s["budget"]["upscale_asked"], 2);
+    assert_eq!(s["budget"]["planes_used"], 1);
+    assert!(s["budget"]["predicted_ms"].as_f64().unwrap() <= budget);
+    assert_eq!(tight.header("x-bi3d-upscale"), "1");
+    let npy = post(&c, &server, &format!("{q}&budget_ms={budget}")).await;
+    let input_size = post(&c, &server, "mode=binary&disparity=9&format=npy").await;
+    if npy.header("x-bi3d-upscale") == "1" {
+        assert_eq!(npy.body, input_size.body, "the 1x answer differs from upscale=1's");
+    }
+
+    // the same budget with upscale=2 fixed: refused, the cheapest plan named at its size
+    let r = post(
+        &c,
+        &server,
+        &format!("mode=binary&disparity=9&upscale=2&budget_ms={budget}"),
+    )
+    .await;
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    let e = r.json();
+    assert_eq!(e["error"]["code"], "budget_too_small");
+    let msg = e["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("576x768"), "{msg}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -109,6 +109,10 @@ pub struct BudgetReport {
     /// Planes the request asked for, and the planes run.
     pub planes_asked: u32,
     pub planes_used: u32,
+    /// binary / quantized: the factor `upscale=` came to before the budget (the factor run is the
+    /// summary's `upscale`: under `upscale=auto` a budget lowers it before it drops planes).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub upscale_asked: Option<u32>,
     /// selective / full: the plane spacing used, px.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub step_px: Option<u32>,

@@ -182,7 +182,12 @@ pub struct Predictor<'a> {
 impl Predictor<'_> {
     /// Predicted own work of `planes` planes, ms (None: nothing measured for this head yet).
     pub fn work_ms(&self, planes: usize) -> Option<f64> {
-        self.inner.work_ms(Key::new(self.padded, self.head), planes)
+        self.work_ms_at(self.padded, planes)
+    }
+
+    /// The same at another padded size (a budgeted `upscale=auto` weighs the smaller factors).
+    pub fn work_ms_at(&self, padded: (u32, u32), planes: usize) -> Option<f64> {
+        self.inner.work_ms(Key::new(padded, self.head), planes)
     }
 }
 

@@ -226,6 +226,12 @@ pub struct Config {
     )]
     pub warmup: Vec<String>,
 
+    /// Also warm up each --warmup size the bundle's `upscale=auto` rule upsamples, at its factor
+    /// (binary head): the first `upscale=auto` request of that size then pays no first-run cost, and
+    /// ONNX Runtime's arena is sized for it before ready.
+    #[arg(long, env = "BI3D_WARMUP_UPSCALE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub warmup_upscale: bool,
+
     /// gRPC: frames in flight per stream when the client does not say.
     #[arg(long, env = "BI3D_STREAM_INFLIGHT", value_parser = positive(), default_value_t = 4)]
     pub stream_inflight: usize,

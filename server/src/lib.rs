@@ -240,10 +240,11 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
     let warm = {
         let service = service.clone();
         let sizes = config.warmup_sizes()?;
+        let upscale = config.warmup_upscale;
         let batching = config.batch_options();
         tokio::spawn(async move {
             // warm-up calls the service directly, before readiness and admission
-            let r = service.warm_up(&sizes, &batching).await;
+            let r = service.warm_up(&sizes, upscale, &batching).await;
             service.set_ready(r.is_ok());
             r
         })

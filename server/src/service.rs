@@ -83,6 +83,11 @@ impl Work {
         }
     }
 
+    /// Runs on a pair upsampled by `upscale=` (binary and quantized).
+    fn upscales(&self) -> bool {
+        matches!(self, Work::Depth(_)) && self.head() == Head::Binary
+    }
+
     fn calibration(&self) -> Option<Calibration> {
         match self {
             Work::Depth(r) => r.calibration,
@@ -180,6 +185,18 @@ struct Grant {
     predicted_ms: f64,
     queued_ms: f64,
     planes_asked: usize,
+    /// binary / quantized: the factor the request's `upscale` came to before the budget.
+    upscale_asked: Option<u32>,
+}
+
+/// The plan a request runs: its work (the rung a budget chose), the factor its pair runs upsampled
+/// by, the padded network input at that factor, what a budget granted, and its place in the queue.
+struct Planned {
+    work: Work,
+    upscale: u32,
+    padded: (u32, u32),
+    grant: Option<Grant>,
+    reservation: Reservation,
 }
 
 /// How the answer leaves the service.
@@ -649,71 +666,93 @@ impl Service {
     }
 
     /// Chooses the plan a request runs and puts its predicted work in the queue. Without a budget
-    /// the work as asked; with one, the finest rung of its ladder predicted to finish within the
-    /// budget (from `arrived`), or `BudgetTooSmall` with the cheapest rung's prediction.
+    /// the work as asked, at `upscale`; with one, the first option predicted to finish within the
+    /// budget (from `arrived`), or `BudgetTooSmall` with the cheapest option's prediction. The options,
+    /// best first: the rungs of the work's ladder at `upscale`; under `upscale=auto` instead the
+    /// planes asked at `upscale` and at each smaller factor, then the ladder at the input's size (a
+    /// budget gives up resolution before it gives up planes).
     fn plan(
         &self,
         work: &Work,
-        padded: (u32, u32),
+        (height, width): (u32, u32),
+        upscale: u32,
         arrived: Instant,
-    ) -> Result<(Work, Option<Grant>, Reservation), ServiceError> {
+    ) -> Result<Planned, ServiceError> {
         let head = work.head();
+        let padded_at = |s: u32| self.engine.bundle.padded_size(height * s, width * s);
+        let padded = padded_at(upscale);
         let Some(budget_ms) = work.budget_ms() else {
             let n = work.plane_count();
-            let ((), r) = self
+            let ((), reservation) = self
                 .cost
                 .reserve::<_, ServiceError>(padded, head, |p| Ok(((), p.work_ms(n))))?;
-            return Ok((work.clone(), None, r));
+            return Ok(Planned {
+                work: work.clone(),
+                upscale,
+                padded,
+                grant: None,
+                reservation,
+            });
         };
         let ladder = work.ladder(&self.capabilities);
+        let auto = matches!(work, Work::Depth(r) if r.upscale == Upscale::Auto);
+        let mut options: Vec<(u32, &Work)> = Vec::new();
+        if auto {
+            options.extend((2..=upscale).rev().map(|s| (s, &ladder[0])));
+        }
+        let base = if auto { 1 } else { upscale };
+        options.extend(ladder.iter().map(|rung| (base, rung)));
         let planes_asked = work.plane_count();
+        let upscale_asked = work.upscales().then_some(upscale);
         let spent_ms = arrived.elapsed().as_secs_f64() * 1e3;
-        let ((chosen, grant), r) = self.cost.reserve(padded, head, |p| {
+        let grant = |predicted_ms, queued_ms| Grant {
+            budget_ms,
+            predicted_ms,
+            queued_ms,
+            planes_asked,
+            upscale_asked,
+        };
+        let ((chosen, s, grant), reservation) = self.cost.reserve(padded, head, |p| {
             let queued_ms = p.queued_ms;
             let mut cheapest = None;
-            for rung in &ladder {
-                let Some(work_ms) = p.work_ms(rung.plane_count()) else {
+            for &(s, rung) in &options {
+                let Some(work_ms) = p.work_ms_at(padded_at(s), rung.plane_count()) else {
                     break;
                 };
                 // fits when it would nine times in ten (the margin), not on average
                 let needed_ms = spent_ms + (queued_ms + work_ms) * p.margin;
-                let grant = Grant {
-                    budget_ms,
-                    predicted_ms: spent_ms + queued_ms + work_ms,
-                    queued_ms,
-                    planes_asked,
-                };
                 if needed_ms <= budget_ms {
-                    return Ok(((rung.clone(), grant), Some(work_ms)));
+                    let g = grant(spent_ms + queued_ms + work_ms, queued_ms);
+                    return Ok(((rung.clone(), s, g), Some(work_ms)));
                 }
-                cheapest = Some((rung, needed_ms, work_ms));
+                cheapest = Some((rung, s, needed_ms, work_ms));
             }
             match cheapest {
-                Some((rung, predicted_ms, work_ms)) => Err(ServiceError::BudgetTooSmall {
+                Some((rung, s, predicted_ms, work_ms)) => Err(ServiceError::BudgetTooSmall {
                     message: bi3d_api::budget::too_small_message(
                         budget_ms,
                         predicted_ms,
-                        &describe(rung, padded),
+                        &describe(rung, padded_at(s)),
                         work_ms,
                         queued_ms,
                         spent_ms,
                     ),
                     predicted_min_ms: (predicted_ms * 10.0).round() / 10.0,
                 }),
-                // nothing measured for this head yet (no warm-up): the cheapest plan, unpredicted
+                // nothing measured for this head yet (no warm-up): the cheapest option, unpredicted
                 None => {
-                    let rung = ladder.last().cloned().unwrap_or_else(|| work.clone());
-                    let grant = Grant {
-                        budget_ms,
-                        predicted_ms: spent_ms + queued_ms,
-                        queued_ms,
-                        planes_asked,
-                    };
-                    Ok(((rung, grant), None))
+                    let &(s, rung) = options.last().expect("a ladder has a rung");
+                    Ok(((rung.clone(), s, grant(spent_ms + queued_ms, queued_ms)), None))
                 }
             }
         })?;
-        Ok((chosen, Some(grant), r))
+        Ok(Planned {
+            work: chosen,
+            upscale: s,
+            padded: padded_at(s),
+            grant: Some(grant),
+            reservation,
+        })
     }
 
     /// A slot for one request: at once or refused (`Admit::Refuse`), or when one frees (`Admit::Wait`).
@@ -885,11 +924,6 @@ impl Service {
     ) -> Result<Answer, ServiceError> {
         let (height, width) = (pair.left.height, pair.left.width);
         let upscale = self.upscale_factor(work, height, width)?;
-        // everything the request's stages hold and cost is at the size they run at
-        let padded = self
-            .engine
-            .bundle
-            .padded_size(height * upscale, width * upscale);
         // the calibration must describe the image as sent: checked before any planes run
         let rig = match work.calibration() {
             Some(cal) => {
@@ -900,7 +934,15 @@ impl Service {
             }
             None => None,
         };
-        let (planned, grant, reservation) = self.plan(work, padded, arrived)?;
+        // everything the request's stages hold and cost is at the size they run at (`padded`: the
+        // network input at the factor the plan runs at)
+        let Planned {
+            work: planned,
+            upscale,
+            padded,
+            grant,
+            reservation,
+        } = self.plan(work, (height, width), upscale, arrived)?;
         let work = &planned;
         // the deadline covers a stream frame's wait for the memory budget as well as the run
         let started = Instant::now();
@@ -1012,6 +1054,7 @@ impl Service {
                 actual_ms: round1(actual_ms),
                 planes_asked: g.planes_asked as u32,
                 planes_used: planes_used as u32,
+                upscale_asked: g.upscale_asked,
                 step_px: (work.step_px() > 0).then(|| work.step_px()),
             });
         }
@@ -1041,13 +1084,16 @@ impl Service {
     /// and ONNX Runtime's memory arena reaches its working size before ready, so the server's memory
     /// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
     /// middle of serving would show as a step of hundreds of MB). Outside admission and the request
-    /// metrics.
+    /// metrics. With `upscale` (`--warmup-upscale`), a size `upscale=auto` would upsample is warmed
+    /// up at that factor too (binary head only).
     pub async fn warm_up(
         &self,
         sizes: &[(u32, u32)],
+        upscale: bool,
         batching: &BatchConfig,
     ) -> anyhow::Result<()> {
-        for &(h, w) in sizes {
+        let sizes = self.warm_up_sizes(sizes, upscale);
+        for &((h, w), upscaled) in &sizes {
             let img = RgbImage {
                 width: w,
                 height: h,
@@ -1065,7 +1111,7 @@ impl Service {
                     ..Default::default()
                 }));
             }
-            if let Some(rules) = self.capabilities.continuous {
+            if let Some(rules) = self.capabilities.continuous.filter(|_| !upscaled) {
                 // the smallest legal range: exercises SegNet logits and the continuous head at this size
                 queries.extend((0..batching.regnet_max_batch).map(|_| DepthParams {
                     mode: Some("selective".into()),
@@ -1096,12 +1142,36 @@ impl Service {
             }
             tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
         }
-        self.calibrate(sizes).await
+        self.calibrate(&sizes).await
+    }
+
+    /// The warm-up sizes, each followed (marked true) by the size `upscale=auto` runs it at where the
+    /// bundle's rule upsamples it and the upsampled pair fits the input limits: a pair upsampled S
+    /// times has the same network inputs as a request at that factor, so the first such request pays
+    /// no first-run cost and the latency budget knows its cost.
+    fn warm_up_sizes(&self, sizes: &[(u32, u32)], upscale: bool) -> Vec<((u32, u32), bool)> {
+        let mut out: Vec<((u32, u32), bool)> = sizes.iter().map(|&s| (s, false)).collect();
+        let rule = self.capabilities.upscale;
+        let Some(rule) = rule.filter(|_| upscale && self.capabilities.binary.is_some()) else {
+            return out;
+        };
+        for &(h, w) in sizes {
+            let s = rule.auto_factor(h, w);
+            let up = (h * s, w * s);
+            if s > 1
+                && self.size_limit.check("--warmup", up.1, up.0).is_ok()
+                && !out.iter().any(|(size, _)| *size == up)
+            {
+                out.push((up, true));
+            }
+        }
+        out
     }
 
     /// Seeds the latency budget's cost model: after the warm-up's one-off costs are forgotten, each
-    /// head runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run costs).
-    async fn calibrate(&self, sizes: &[(u32, u32)]) -> anyhow::Result<()> {
+    /// head runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run
+    /// costs); at an upsampled size (marked true), the binary head only.
+    async fn calibrate(&self, sizes: &[((u32, u32), bool)]) -> anyhow::Result<()> {
         self.cost.forget();
         let mut queries = Vec::new();
         if let Some(rules) = self.capabilities.binary {
@@ -1116,6 +1186,7 @@ impl Service {
                 ..Default::default()
             });
         }
+        let binary = queries.len();
         if let Some(rules) = self.capabilities.continuous {
             for span in [rules.range_multiple, 8 * rules.plane_step] {
                 queries.push(DepthParams {
@@ -1126,14 +1197,15 @@ impl Service {
                 });
             }
         }
-        for &(h, w) in sizes {
+        for &((h, w), upscaled) in sizes {
             let t = Instant::now();
             let img = RgbImage {
                 width: w,
                 height: h,
                 pixels: vec![0.5; (w * h * 3) as usize],
             };
-            for q in &queries {
+            let queries = if upscaled { &queries[..binary] } else { &queries[..] };
+            for q in queries {
                 let work = Work::Depth(self.validate(q)?);
                 let pair = Pair {
                     left: img.clone(),

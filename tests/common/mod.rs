@@ -81,6 +81,9 @@ impl Server {
         .arg(model_dir())
         .args(extra)
         .env("ORT_DYLIB_PATH", ort_lib())
+        // 288x384 is a size `upscale=auto` upsamples: its 2x warm-up (on by default) only where a
+        // test asks for it (`--warmup-upscale true`), so every other server starts sooner
+        .env("BI3D_WARMUP_UPSCALE", "false")
         .env(
             "BI3D_LOG",
             std::env::var("BI3D_TEST_LOG").unwrap_or_else(|_| "info,ort=warn".into()),

@@ -245,6 +245,7 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
             planes_asked: b.planes_asked,
             planes_used: b.planes_used,
             step_px: b.step_px.unwrap_or(0),
+            upscale_asked: b.upscale_asked.unwrap_or(0),
         }),
         upscale: summary.upscale.unwrap_or(0),
         ..Default::default()

@@ -408,6 +408,9 @@ fn respond(s: &Service, answer: Answer) -> Response {
         if let Some(step) = b.step_px {
             put("x-bi3d-step-px", step.to_string());
         }
+        if let Some(s) = b.upscale_asked {
+            put("x-bi3d-upscale-asked", s.to_string());
+        }
     }
     (StatusCode::OK, headers, Body::from(rendered.body)).into_response()
 }
