@@ -85,7 +85,9 @@ impl Upscale {
         Ok(())
     }
 
-    /// The factor a checked request runs at on a `height`×`width` pair.
+    /// The factor a checked request runs at on a `height`×`width` pair: a fixed factor as asked;
+    /// `auto`'s lowered until the largest plane times it is within the head's maximum disparity and
+    /// `fits` (the server's input limits at that factor) holds.
     pub fn factor(
         &self,
         rule: Option<&UpscaleRule>,
@@ -93,6 +95,7 @@ impl Upscale {
         width: u32,
         max_plane: u32,
         max_disparity: u32,
+        fits: impl Fn(u32) -> bool,
     ) -> u32 {
         match *self {
             Upscale::Off => 1,
@@ -100,7 +103,7 @@ impl Upscale {
             Upscale::Auto => {
                 let Some(rule) = rule else { return 1 };
                 let mut s = rule.auto_factor(height, width);
-                while s > 1 && max_plane as u64 * s as u64 > max_disparity as u64 {
+                while s > 1 && (max_plane as u64 * s as u64 > max_disparity as u64 || !fits(s)) {
                     s -= 1;
                 }
                 s
@@ -138,16 +141,21 @@ mod tests {
         assert_eq!(RULE.auto_factor(16, 16), 3, "clamped to max_factor");
         assert_eq!(RULE.auto_factor(2160, 3840), 1);
         let a = Upscale::Auto;
-        assert_eq!(a.factor(Some(&RULE), 128, 213, 60, 192), 3);
+        let any = |_| true;
+        assert_eq!(a.factor(Some(&RULE), 128, 213, 60, 192, any), 3);
         // 3 x 96 > 192 and 2 x 96 = 192: lowered to 2; 2 x 120 > 192: to 1
-        assert_eq!(a.factor(Some(&RULE), 128, 213, 96, 192), 2);
-        assert_eq!(a.factor(Some(&RULE), 128, 213, 120, 192), 1);
+        assert_eq!(a.factor(Some(&RULE), 128, 213, 96, 192, any), 2);
+        assert_eq!(a.factor(Some(&RULE), 128, 213, 120, 192, any), 1);
+        // the server's limits lower it the same way
+        assert_eq!(a.factor(Some(&RULE), 128, 213, 60, 192, |s| s <= 2), 2);
+        assert_eq!(a.factor(Some(&RULE), 128, 213, 60, 192, |_| false), 1);
         assert_eq!(
-            a.factor(None, 128, 213, 6, 192),
+            a.factor(None, 128, 213, 6, 192, any),
             1,
             "no rule: the input's size"
         );
-        assert_eq!(Upscale::Off.factor(Some(&RULE), 16, 16, 6, 192), 1);
+        assert_eq!(Upscale::Off.factor(Some(&RULE), 16, 16, 6, 192, any), 1);
+        assert_eq!(Upscale::Factor(3).factor(Some(&RULE), 16, 16, 6, 192, |_| false), 3);
     }
 
     #[test]

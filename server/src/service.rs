@@ -880,25 +880,25 @@ impl Service {
         };
         let max_plane = r.plan.planes().last().copied().unwrap_or(0);
         let rule = self.capabilities.upscale.as_ref();
-        let mut s = r
+        let fits = |s: u32| {
+            self.size_limit
+                .check("upscale", width * s, height * s)
+                .is_ok()
+        };
+        let s = r
             .upscale
-            .factor(rule, height, width, max_plane, rules.max_disparity);
-        while s > 1 {
-            match self.size_limit.check("upscale", width * s, height * s) {
-                Ok(()) => break,
-                Err(_) if r.upscale == Upscale::Auto => s -= 1,
-                Err(_) => {
-                    return Err(RequestError::Upscale(format!(
-                        "upscale {s} makes the {width}x{height} pair {}x{}, over the server's input limit \
-                         ({} pixels of padded network input, --max-pixels, or the TensorRT profiles); \
-                         use a smaller factor or upscale=auto",
-                        width * s,
-                        height * s,
-                        self.size_limit.max_pixels
-                    ))
-                    .into())
-                }
-            }
+            .factor(rule, height, width, max_plane, rules.max_disparity, fits);
+        // only a fixed factor comes back over the limits
+        if s > 1 && !fits(s) {
+            return Err(RequestError::Upscale(format!(
+                "upscale {s} makes the {width}x{height} pair {}x{}, over the server's input limit \
+                 ({} pixels of padded network input, --max-pixels, or the TensorRT profiles); \
+                 use a smaller factor or upscale=auto",
+                width * s,
+                height * s,
+                self.size_limit.max_pixels
+            ))
+            .into());
         }
         Ok(s)
     }
