@@ -64,24 +64,31 @@ async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
 
 /// The same at another padded size.
 async fn cost_line_at(server: &Server, head: &str, padded: [u32; 2]) -> (f64, f64) {
-    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+    let e = cost_entry(server, head, padded)
         .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let e = m["cost_model"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|e| e["head"] == head && e["padded"] == serde_json::json!(padded))
-        .unwrap_or_else(|| panic!("no {head} cost model at {padded:?}: {m}"));
+        .unwrap_or_else(|| panic!("no {head} cost model at {padded:?}"));
     let (f, s) = (
         e["fixed_ms"].as_f64().unwrap(),
         e["per_plane_ms"].as_f64().unwrap(),
     );
     assert!(f >= 0.0 && s > 0.0, "{e}");
     (f, s)
+}
+
+/// The cost model's entry for a padded size and head, as `/v1/model` reports it (None: not measured).
+async fn cost_entry(server: &Server, head: &str, padded: [u32; 2]) -> Option<serde_json::Value> {
+    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    m["cost_model"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["head"] == head && e["padded"] == serde_json::json!(padded))
+        .cloned()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -261,26 +268,16 @@ async fn a_budget_lowers_upscale_before_planes() {
     let server = Server::start(&["--warmup-upscale", "true"]);
     let c = reqwest::Client::new();
     // before any request: the warm-up measured 288x384 upsampled 2x (what upscale=auto runs it at)
-    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let up = m["cost_model"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|e| e["padded"] == serde_json::json!([576, 768]) && e["head"] == "binary")
-        .unwrap();
-    assert_eq!(up["samples"], 2, "binary and quantized calibrated at 2x: {up}");
+    let up = cost_entry(&server, "binary", [576, 768]).await.unwrap();
+    assert_eq!(
+        up["samples"], 2,
+        "binary and quantized calibrated at 2x: {up}"
+    );
     assert!(
-        !m["cost_model"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|e| e["padded"] == serde_json::json!([576, 768]) && e["head"] == "continuous"),
-        "the continuous head never runs upsampled: {m}"
+        cost_entry(&server, "continuous", [576, 768])
+            .await
+            .is_none(),
+        "the continuous head never runs upsampled"
     );
     let q = "mode=binary&disparity=9&upscale=auto&format=npy";
     let json = "mode=binary&disparity=9&upscale=auto&format=json";
@@ -290,7 +287,10 @@ async fn a_budget_lowers_upscale_before_planes() {
     assert_eq!((plain.status, generous.status), (200, 200));
     assert_eq!(generous.header("x-bi3d-upscale"), "2");
     assert_eq!(generous.header("x-bi3d-upscale-asked"), "2");
-    assert_eq!(plain.body, generous.body, "a generous budget changed the answer");
+    assert_eq!(
+        plain.body, generous.body,
+        "a generous budget changed the answer"
+    );
     assert!(plain.header("x-bi3d-upscale-asked").is_empty());
 
     // a budget between the predicted work at 1x and at 2x: the plane at the input's size
@@ -300,9 +300,17 @@ async fn a_budget_lowers_upscale_before_planes() {
     assert!(two > one * 1.5, "2x predicted {two} ms vs 1x {one} ms");
     let budget = ((one + two) / 2.0).round();
     let tight = post(&c, &server, &format!("{json}&budget_ms={budget}")).await;
-    assert_eq!(tight.status, 200, "{}", String::from_utf8_lossy(&tight.body));
+    assert_eq!(
+        tight.status,
+        200,
+        "{}",
+        String::from_utf8_lossy(&tight.body)
+    );
     let s = tight.json();
-    assert_eq!(s["upscale"], 1, "budget {budget} ms (1x {one}, 2x {two}): {s}");
+    assert_eq!(
+        s["upscale"], 1,
+        "budget {budget} ms (1x {one}, 2x {two}): {s}"
+    );
     assert_eq!(s["budget"]["upscale_asked"], 2);
     assert_eq!(s["budget"]["planes_used"], 1);
     assert!(s["budget"]["predicted_ms"].as_f64().unwrap() <= budget);
@@ -310,7 +318,10 @@ async fn a_budget_lowers_upscale_before_planes() {
     let npy = post(&c, &server, &format!("{q}&budget_ms={budget}")).await;
     let input_size = post(&c, &server, "mode=binary&disparity=9&format=npy").await;
     if npy.header("x-bi3d-upscale") == "1" {
-        assert_eq!(npy.body, input_size.body, "the 1x answer differs from upscale=1's");
+        assert_eq!(
+            npy.body, input_size.body,
+            "the 1x answer differs from upscale=1's"
+        );
     }
 
     // the same budget with upscale=2 fixed: refused, the cheapest plan named at its size

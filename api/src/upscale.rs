@@ -155,7 +155,10 @@ mod tests {
             "no rule: the input's size"
         );
         assert_eq!(Upscale::Off.factor(Some(&RULE), 16, 16, 6, 192, any), 1);
-        assert_eq!(Upscale::Factor(3).factor(Some(&RULE), 16, 16, 6, 192, |_| false), 3);
+        assert_eq!(
+            Upscale::Factor(3).factor(Some(&RULE), 16, 16, 6, 192, |_| false),
+            3
+        );
     }
 
     #[test]

@@ -742,7 +742,10 @@ impl Service {
                 // nothing measured for this head yet (no warm-up): the cheapest option, unpredicted
                 None => {
                     let &(s, rung) = options.last().expect("a ladder has a rung");
-                    Ok(((rung.clone(), s, grant(spent_ms + queued_ms, queued_ms)), None))
+                    Ok((
+                        (rung.clone(), s, grant(spent_ms + queued_ms, queued_ms)),
+                        None,
+                    ))
                 }
             }
         })?;
@@ -1145,8 +1148,8 @@ impl Service {
         self.calibrate(&sizes).await
     }
 
-    /// The warm-up sizes, each followed (marked true) by the size `upscale=auto` runs it at where the
-    /// bundle's rule upsamples it and the upsampled pair fits the input limits: a pair upsampled S
+    /// The warm-up sizes, then (marked true) the size `upscale=auto` runs each at, where the bundle's
+    /// rule upsamples it and the upsampled pair fits the input limits: a pair upsampled S
     /// times has the same network inputs as a request at that factor, so the first such request pays
     /// no first-run cost and the latency budget knows its cost.
     fn warm_up_sizes(&self, sizes: &[(u32, u32)], upscale: bool) -> Vec<((u32, u32), bool)> {
@@ -1204,7 +1207,11 @@ impl Service {
                 height: h,
                 pixels: vec![0.5; (w * h * 3) as usize],
             };
-            let queries = if upscaled { &queries[..binary] } else { &queries[..] };
+            let queries = if upscaled {
+                &queries[..binary]
+            } else {
+                &queries[..]
+            };
             for q in queries {
                 let work = Work::Depth(self.validate(q)?);
                 let pair = Pair {
