@@ -12,7 +12,10 @@
 //!   (`fixed + n · per_plane`). A size measured at one plane count borrows the slope of the nearest
 //!   measured size, scaled by the pixel count; an unmeasured size scales the nearest size's line.
 //! - **Work ahead** is a fluid queue in the same unit: every admitted request adds its predicted own
-//!   work, the server drains it at one ms per ms, and it empties when nothing is in flight. The queue
+//!   work, the server drains it at one ms per ms, it never holds more than the predicted work of the
+//!   requests still in flight (batching runs several at once, faster than one ms of own work per ms:
+//!   drained by the clock alone it would grow without bound under sustained load), and it empties when
+//!   nothing is in flight. The queue
 //!   factor — how many ms a request is delayed per ms of work ahead (below 1 where stages overlap on the
 //!   cores, above 1 where they contend) — is learned from requests that had work ahead: (time from
 //!   plan to answer − predicted own work) / work ahead.
@@ -105,6 +108,8 @@ struct Queue {
     work_ms: f64,
     at: Instant,
     inflight: usize,
+    /// The predicted own work of the requests in flight, ms: the most `work_ms` can be.
+    inflight_ms: f64,
     /// Reservations made so far (a request ran alone when none was made while it ran).
     epoch: u64,
 }
@@ -209,10 +214,14 @@ pub struct Reservation {
 impl Drop for Reservation {
     fn drop(&mut self) {
         let mut g = self.model.lock();
-        g.queue.inflight = g.queue.inflight.saturating_sub(1);
-        if g.queue.inflight == 0 {
-            g.queue.work_ms = 0.0;
+        let q = &mut g.queue;
+        q.inflight = q.inflight.saturating_sub(1);
+        q.inflight_ms = (q.inflight_ms - self.work_ms.unwrap_or(0.0).max(0.0)).max(0.0);
+        if q.inflight == 0 {
+            q.inflight_ms = 0.0;
         }
+        // a finished request's work is no longer ahead of anyone
+        q.work_ms = q.work_ms.min(q.inflight_ms);
     }
 }
 
@@ -230,6 +239,7 @@ impl Default for CostModel {
                     work_ms: 0.0,
                     at: Instant::now(),
                     inflight: 0,
+                    inflight_ms: 0.0,
                     epoch: 0,
                 },
                 queue_factor: 1.0,
@@ -265,7 +275,9 @@ impl CostModel {
             margin: g.margin,
         };
         let (choice, work) = choose(&p)?;
-        g.queue.work_ms += work.unwrap_or(0.0).max(0.0);
+        let work_ms = work.unwrap_or(0.0).max(0.0);
+        g.queue.work_ms += work_ms;
+        g.queue.inflight_ms += work_ms;
         let first = g.queue.inflight == 0;
         g.queue.inflight += 1;
         g.queue.epoch += 1;
@@ -456,6 +468,32 @@ mod tests {
         // a refusal queues nothing
         let e = m.reserve::<(), _>((96, 96), Head::Binary, |_| Err("too small"));
         assert!(e.is_err());
+    }
+
+    #[test]
+    fn work_ahead_is_bounded_by_the_work_in_flight() {
+        let m = Arc::new(CostModel::default());
+        let reserve = |work: f64| {
+            m.reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(work))))
+                .unwrap()
+        };
+        // two clients back to back, each answer finishing faster than the clock drains its work
+        // (batching): what is ahead never exceeds the other client's request
+        let (_, mut a) = reserve(100.0);
+        let (_, mut b) = reserve(100.0);
+        for _ in 0..50 {
+            drop(a);
+            let (ahead, next) = reserve(100.0);
+            assert!(
+                ahead <= 100.0 + 1e-9,
+                "{ahead} ms ahead with one request in flight"
+            );
+            (a, b) = (b, next);
+        }
+        drop(a);
+        drop(b);
+        let (ahead, _r) = reserve(1.0);
+        assert_eq!(ahead, 0.0);
     }
 
     #[test]
