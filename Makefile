@@ -142,15 +142,18 @@ load-bench: $(ORT_LIB)
 	done
 
 ## Latency budgets: planes granted and p50/p95 latency for budgets on the KITTI-size frame, idle and with
-## 4 busy clients (quantized 4 levels, unbudgeted), on the provider `make run` serves (EP=...).
+## 4 busy clients (quantized 4 levels, unbudgeted), on the provider `make run` serves (EP=...). BUDGET_PAIR and
+## BUDGET_WARMUP (its size) pick another pair: the upscaling table runs tsukuba (288x384).
 BUDGET_ARGS ?= --budgets 100,250,500,1000,2000,4000 --busy 0,4 --requests 12
+BUDGET_PAIR ?= $(BENCH_KITTI)
+BUDGET_WARMUP ?= 375x1242
 budget-bench: $(RUN_LIB) model-env
 	$(CARGO) build --release -p bi3d-server
 	test -f $(BENCH_KITTI)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 375 --width 1242 --out runs/bench/kitti
 	ORT_DYLIB_PATH=$(CURDIR)/$(RUN_LIB) ./target/release/bi3d-server --model $(MODEL) --execution-provider $(EP) \
-	  --http-addr 127.0.0.1:18082 --grpc-addr off --log warn --warmup 375x1242 & pid=$$!; \
+	  --http-addr 127.0.0.1:18082 --grpc-addr off --log warn --warmup $(BUDGET_WARMUP) & pid=$$!; \
 	until curl -sf 127.0.0.1:18082/readyz >/dev/null; do sleep 0.5; done; \
-	./target/release/bi3d-budget --url http://127.0.0.1:18082 --pair $(BENCH_KITTI) $(BUDGET_ARGS); \
+	./target/release/bi3d-budget --url http://127.0.0.1:18082 --pair $(BUDGET_PAIR) $(BUDGET_ARGS); \
 	curl -s 127.0.0.1:18082/v1/model | $(PY) -c 'import json,sys; m=json.load(sys.stdin); print(json.dumps({"cost_model": m["cost_model"], "queue_factor": m["queue_factor"]}))'; \
 	kill $$pid; wait $$pid || true
 

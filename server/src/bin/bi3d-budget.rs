@@ -60,6 +60,12 @@ struct Sample {
     planes: Option<u32>,
     asked: Option<u32>,
     predicted: Option<f64>,
+    /// binary / quantized: the factor the pair ran upsampled by, and what `upscale` came to before
+    /// the budget
+    upscale: Option<u32>,
+    upscale_asked: Option<u32>,
+    /// A refusal's body (its code and reason).
+    error: Option<String>,
 }
 
 async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> Sample {
@@ -72,6 +78,9 @@ async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> 
             planes: None,
             asked: None,
             predicted: None,
+            upscale: None,
+            upscale_asked: None,
+            error: None,
         };
     };
     let status = r.status().as_u16();
@@ -84,13 +93,19 @@ async fn one(client: &reqwest::Client, url: &str, left: &[u8], right: &[u8]) -> 
     let planes = h("x-bi3d-planes-used").and_then(|v| v.parse().ok());
     let asked = h("x-bi3d-planes-asked").and_then(|v| v.parse().ok());
     let predicted = h("x-bi3d-predicted-ms").and_then(|v| v.parse().ok());
-    let _ = r.bytes().await;
+    let upscale = h("x-bi3d-upscale").and_then(|v| v.parse().ok());
+    let upscale_asked = h("x-bi3d-upscale-asked").and_then(|v| v.parse().ok());
+    let body = r.bytes().await.unwrap_or_default();
+    let error = (status != 200).then(|| String::from_utf8_lossy(&body).into_owned());
     Sample {
         ms: t.elapsed().as_secs_f64() * 1e3,
         status,
         planes,
         asked,
         predicted,
+        upscale,
+        upscale_asked,
+        error,
     }
 }
 
@@ -103,9 +118,9 @@ async fn main() -> anyhow::Result<()> {
         .timeout(Duration::from_secs(120))
         .build()?;
     println!(
-        "| query | busy clients | budget ms | answered | budget_too_small | planes granted (of asked) | p50 ms | p95 ms | p95 / budget | mean predicted ms |"
+        "| query | busy clients | budget ms | answered | budget_too_small | planes granted (of asked) | upscale run (of asked) | p50 ms | p95 ms | p95 / budget | mean predicted ms |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for q in &a.queries {
         for &busy in &a.busy {
             // background load
@@ -130,6 +145,9 @@ async fn main() -> anyhow::Result<()> {
                 let mut lat = Vec::new();
                 let mut planes = Vec::new();
                 let mut predicted = Vec::new();
+                let mut factors = Vec::new();
+                let mut factor_asked = None;
+                let mut first_error = None;
                 let (mut rejected, mut asked, mut other) = (0, 0, 0);
                 for _ in 0..a.requests {
                     let s = one(&client, &url, &left, &right).await;
@@ -139,9 +157,14 @@ async fn main() -> anyhow::Result<()> {
                             planes.extend(s.planes);
                             predicted.extend(s.predicted);
                             asked = s.asked.unwrap_or(asked);
+                            factors.extend(s.upscale);
+                            factor_asked = s.upscale_asked.or(factor_asked);
                         }
                         422 => rejected += 1,
                         _ => other += 1,
+                    }
+                    if first_error.is_none() {
+                        first_error = s.error;
                     }
                 }
                 lat.sort_by(|x, y| x.total_cmp(y));
@@ -154,6 +177,12 @@ async fn main() -> anyhow::Result<()> {
                             planes[planes.len() / 2]
                         )
                     }
+                    _ => "–".into(),
+                };
+                factors.sort();
+                let upscale = match (factors.first(), factors.last(), factor_asked) {
+                    (Some(lo), Some(hi), Some(of)) if lo == hi => format!("{lo}× (of {of}×)"),
+                    (Some(lo), Some(hi), Some(of)) => format!("{lo}–{hi}× (of {of}×)"),
                     _ => "–".into(),
                 };
                 let mean_pred = if predicted.is_empty() {
@@ -169,7 +198,7 @@ async fn main() -> anyhow::Result<()> {
                     }
                 };
                 println!(
-                    "| `{q}` | {busy} | {b} | {} | {rejected}{} | {granted} | {} | {} | {} | {} |",
+                    "| `{q}` | {busy} | {b} | {} | {rejected}{} | {granted} | {upscale} | {} | {} | {} | {} |",
                     lat.len(),
                     if other > 0 {
                         format!(" (+{other} other failures)")
@@ -181,6 +210,9 @@ async fn main() -> anyhow::Result<()> {
                     num(pct(&lat, 0.95) / b, 2),
                     num(mean_pred, 0)
                 );
+                if let Some(e) = first_error {
+                    eprintln!("budget {b} ms, {busy} busy clients: first refusal {e}");
+                }
             }
             stop.store(true, Ordering::Relaxed);
             for t in bg {
