@@ -324,6 +324,27 @@ async fn a_budget_lowers_upscale_before_planes() {
         );
     }
 
+    // over gRPC the same: EstimateResponse.upscale is the factor run, Budget.upscale_asked auto's
+    let mut g = DepthClient::connect(server.grpc.clone()).await.unwrap();
+    let (l, r) = pair();
+    let resp = g
+        .estimate(pb::EstimateRequest {
+            left: image(l),
+            right: image(r),
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Binary as i32,
+                disparity: Some(9.0),
+                upscale: Some("auto".into()),
+                budget_ms: Some(budget),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resp.upscale, 1);
+    assert_eq!(resp.budget.unwrap().upscale_asked, 2);
+
     // the same budget with upscale=2 fixed: refused, the cheapest plan named at its size
     let r = post(
         &c,
