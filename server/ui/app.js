@@ -264,6 +264,9 @@
       p.set('focal_px', String(cal.f));
       p.set('baseline_m', String(cal.b));
     }
+    // an empty or unreadable budget is none; the server checks the range and says why
+    const budget = $('budget').value.trim();
+    if (budget !== '') p.set('budget_ms', budget);
     p.set('format', format);
     return p;
   }
@@ -365,6 +368,15 @@
     $('cost-queue').textContent = ms('queue');
     $('cost-total').textContent = ms('total');
     $('cost-roundtrip').textContent = `${roundTrip.toFixed(1)} ms`;
+    // what a latency budget did: its planes (and factor) against what was asked, predicted vs taken
+    const budget = h('budget-ms');
+    $('cost-budget-row').hidden = budget === null;
+    if (budget !== null) {
+      let t = `${budget} ms: ${h('planes-used')} of ${h('planes-asked')} planes`;
+      if (h('upscale-asked') !== null) t += `, ${h('upscale')}× of ${h('upscale-asked')}×`;
+      t += `; predicted ${h('predicted-ms')} ms, took ${h('actual-ms')} ms`;
+      $('cost-budget').textContent = t;
+    }
   }
 
   function showCaption(h, planes) {
@@ -543,6 +555,7 @@
     $('sel-max').addEventListener('input', (e) => { showRange(e.target); schedule(); });
     $('cdf').addEventListener('change', () => run());
     $('upscale').addEventListener('change', () => run());
+    $('budget').addEventListener('change', () => run());
     for (const id of ['focal', 'baseline']) {
       $(id).addEventListener('change', () => { configureFence(); showRange(); showLevels(); schedule(0); });
     }

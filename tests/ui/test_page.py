@@ -182,6 +182,52 @@ def test_small_pairs_can_run_upsampled(browser, server, network):
     choose_mode(browser, "binary")
 
 
+def test_a_latency_budget_is_sent_and_reported(browser, server, network):
+    # binary on tsukuba with upscale=auto (2x); the budget box sends budget_ms
+    from selenium.webdriver.support.ui import Select
+
+    Select(by_id(browser, "upscale")).select_by_value("auto")
+    n = wait_answer(browser, seq(browser), mode="binary")
+    assert not by_id(browser, "cost-budget-row").is_displayed()
+    box = by_id(browser, "budget")
+    # far below any answer: the server's refusal, with its prediction, shown as the error
+    box.send_keys("1", Keys.ENTER)
+    message = wait_error(browser)
+    url, status, _ = network.last_depth_response()
+    assert status == 422 and "budget_ms=1" in url, (status, url)
+    assert "budget_too_small" in message and "predicted minimum" in message, message
+    # a generous one: answered at 2x with every plane, and the cost table says so (clearing the box
+    # may send a request of its own first: wait for the budgeted answer)
+    box.clear()
+    box.send_keys("60000", Keys.ENTER)
+    WebDriverWait(browser, 120, poll_frequency=0.1).until(
+        lambda d: by_id(d, "cost-budget-row").is_displayed()
+        and text(d, "cost-budget").startswith("60000 ms"))
+    n = wait_answer(browser, n, mode="binary")
+    _, status, headers = network.last_depth_response()
+    assert status == 200 and headers["x-bi3d-budget-ms"] == "60000"
+    assert not by_id(browser, "error").is_displayed()
+    row = text(browser, "cost-budget")
+    assert row.startswith("60000 ms: 1 of 1 planes, 2× of 2×; predicted "), row
+    shot(browser, "03c-binary-budget")
+    # emptied: no budget sent, no row
+    box.clear()
+    Select(by_id(browser, "upscale")).select_by_value("1")
+
+    def settled(d):
+        if by_id(d, "cost-budget-row").is_displayed():
+            return False
+        try:
+            url, _, headers = network.last_depth_response()
+        except AssertionError:  # still in flight
+            return False
+        return "budget_ms" not in url and headers.get("x-bi3d-upscale") == "1"
+
+    WebDriverWait(browser, 120, poll_frequency=0.2).until(settled)
+    wait_answer(browser, n, mode="binary")
+    assert "x-bi3d-budget-ms" not in network.last_depth_response()[2]
+
+
 def test_quantized_selective_and_full_show_pictures_and_legends(browser, server, network):
     n = seq(browser)
     choose_mode(browser, "quantized")
