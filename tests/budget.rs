@@ -357,6 +357,24 @@ async fn a_budget_lowers_upscale_before_planes() {
     assert_eq!(e["error"]["code"], "budget_too_small");
     let msg = e["error"]["message"].as_str().unwrap();
     assert!(msg.contains("576x768"), "{msg}");
+
+    // the factor lowered, counted: the tight HTTP JSON and (if it ran at 1x) npy answers, and gRPC's
+    let m = metrics(&server).await;
+    let lowered = metric(
+        &m,
+        "bi3d_budget_upscale_lowered_total",
+        &[("mode", "binary")],
+    );
+    let expect = 2.0 + f64::from(npy.header("x-bi3d-upscale") == "1");
+    assert_eq!(lowered, expect, "{m}");
+    assert_eq!(
+        metric(
+            &m,
+            "bi3d_budget_upscale_lowered_total",
+            &[("mode", "quantized")]
+        ),
+        0.0
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

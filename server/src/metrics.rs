@@ -41,6 +41,7 @@ pub mod names {
     pub const BUDGET_PLANES_GRANTED: &str = "bi3d_budget_planes_granted";
     pub const BUDGET_REJECTIONS: &str = "bi3d_budget_rejections";
     pub const BUDGET_OVERRUNS: &str = "bi3d_budget_overruns";
+    pub const BUDGET_UPSCALE_LOWERED: &str = "bi3d_budget_upscale_lowered";
     pub const UPSCALED: &str = "bi3d_upscaled_requests";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
@@ -73,6 +74,7 @@ pub mod names {
         "bi3d_budget_planes_granted_total",
         "bi3d_budget_rejections_total",
         "bi3d_budget_overruns_total",
+        "bi3d_budget_upscale_lowered_total",
         "bi3d_upscaled_requests_total",
     ];
 }
@@ -207,6 +209,7 @@ pub struct Metrics {
     budget_granted: Family<BudgetLabels, Counter>,
     budget_rejections: Family<BudgetLabels, Counter>,
     budget_overruns: Family<BudgetLabels, Counter>,
+    budget_upscale_lowered: Family<BudgetLabels, Counter>,
     upscaled: Family<UpscaleLabels, Counter>,
 }
 
@@ -249,6 +252,7 @@ impl Metrics {
             budget_granted: Family::default(),
             budget_rejections: Family::default(),
             budget_overruns: Family::default(),
+            budget_upscale_lowered: Family::default(),
             upscaled: Family::default(),
             registry: Registry::default(),
         };
@@ -402,6 +406,11 @@ impl Metrics {
             m.budget_overruns.clone(),
         );
         r.register(
+            BUDGET_UPSCALE_LOWERED,
+            "Binary and quantized requests with a budget that ran at a smaller factor than upscale=auto chose",
+            m.budget_upscale_lowered.clone(),
+        );
+        r.register(
             UPSCALED,
             "Binary and quantized requests answered on their pair upsampled (upscale=), by factor",
             m.upscaled.clone(),
@@ -441,6 +450,11 @@ impl Metrics {
             let _ = m.budget_granted.get_or_create(&l);
             let _ = m.budget_rejections.get_or_create(&l);
             let _ = m.budget_overruns.get_or_create(&l);
+        }
+        for mode in ["binary", "quantized"] {
+            let _ = m
+                .budget_upscale_lowered
+                .get_or_create(&BudgetLabels { mode });
         }
         for stage in STAGES {
             for reason in ["abandoned", "deadline"] {
@@ -604,6 +618,13 @@ impl Metrics {
         if actual > budget {
             self.budget_overruns.get_or_create(&l).inc();
         }
+    }
+
+    /// A budget ran a request at a smaller factor than `upscale=auto` chose for it.
+    pub fn budget_lowered_upscale(&self, mode: &'static str) {
+        self.budget_upscale_lowered
+            .get_or_create(&BudgetLabels { mode })
+            .inc();
     }
 
     pub fn budget_rejected(&self, mode: &'static str) {

@@ -1050,6 +1050,9 @@ impl Service {
                 actual_ms / 1e3,
                 g.budget_ms / 1e3,
             );
+            if g.upscale_asked.is_some_and(|s| s > upscale) {
+                self.metrics.budget_lowered_upscale(work.mode_label());
+            }
             summary.budget = Some(BudgetReport {
                 budget_ms: g.budget_ms,
                 predicted_ms: round1(g.predicted_ms),
