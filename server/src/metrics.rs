@@ -89,6 +89,8 @@ pub const MODES: [&str; 6] = [
     "adaptive",
     "unknown",
 ];
+/// The modes that run on the binary head, the only ones `upscale=` applies to.
+pub const UPSCALE_MODES: [&str; 2] = ["binary", "quantized"];
 pub const STAGES: [&str; 3] = ["featnet", "segnet", "regnet"];
 /// The parts of a request's time (`bi3d_request_stage_duration_seconds{stage}`).
 pub const REQUEST_STAGES: [&str; 5] = ["decode", "featnet", "planes", "head", "encode"];
@@ -451,7 +453,7 @@ impl Metrics {
             let _ = m.budget_rejections.get_or_create(&l);
             let _ = m.budget_overruns.get_or_create(&l);
         }
-        for mode in ["binary", "quantized"] {
+        for mode in UPSCALE_MODES {
             let _ = m
                 .budget_upscale_lowered
                 .get_or_create(&BudgetLabels { mode });
@@ -636,7 +638,7 @@ impl Metrics {
     /// The upscale series at 0 for every factor the model allows (binary and quantized), so that
     /// rate() works before the first upsampled request.
     pub fn upscale_factors(&self, max_factor: u32) {
-        for mode in ["binary", "quantized"] {
+        for mode in UPSCALE_MODES {
             for factor in 2..=max_factor {
                 self.upscaled
                     .get_or_create(&UpscaleLabels { mode, factor })
