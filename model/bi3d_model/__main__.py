@@ -51,14 +51,30 @@ def cmd_export(a: argparse.Namespace) -> int:
     try:
         gf = GuidedFilter.parse(a.guided_filter) if a.guided_filter else None
         up = UpscaleRule.parse(a.upscale).spec() if a.upscale else None
+        lb = _left_border(a.left_border)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    spec = BundleSpec.from_joint(model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "", gf, up)
+    spec = BundleSpec.from_joint(
+        model.eval(), a.name or Path(a.out).name, weights, licence, a.description or "", gf, up, lb
+    )
     manifest = export_bundle(spec, a.out, seed_note=seed)
     print(json.dumps({"bundle": a.out, "graphs": {k: v["file"] for k, v in manifest["graphs"].items()},
                       "modes": manifest["modes"]}, indent=2))
     return 0
+
+
+def _left_border(text: str | None) -> int | None:
+    """--left-border: a margin in pixels (>= 0), or "none"/absent for no left border."""
+    if text is None or text == "none":
+        return None
+    try:
+        margin = int(text)
+    except ValueError:
+        raise ValueError(f"--left-border: a whole number of pixels or none, got {text!r}") from None
+    if margin < 0:
+        raise ValueError(f"--left-border must be >= 0 px, got {margin}")
+    return margin
 
 
 def cmd_upgrade(a: argparse.Namespace) -> int:
@@ -69,7 +85,8 @@ def cmd_upgrade(a: argparse.Namespace) -> int:
     try:
         gf = "keep" if a.guided_filter is None else None if a.guided_filter == "none" else GuidedFilter.parse(a.guided_filter)
         up = "keep" if a.upscale is None else None if a.upscale == "none" else UpscaleRule.parse(a.upscale).spec()
-        m = upgrade_bundle(a.bundle, a.out or a.bundle, gf, up)
+        lb = "keep" if a.left_border is None else _left_border(a.left_border)
+        m = upgrade_bundle(a.bundle, a.out or a.bundle, gf, up, lb)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -239,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the binary head's guided filter on the left image: radius px, eps, subsample (default: none)")
     s.add_argument("--upscale", metavar="PIXELS,MAX",
                    help="the binary head's rule for upscale=auto: factor round(sqrt(PIXELS / (H*W))), at most MAX (default: none)")
+    s.add_argument("--left-border", metavar="PX",
+                   help="SegNet's left border: each plane's logits left of its first possible match + PX px come from that column (default: none)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("bench-eager", help="time the bundle's networks in PyTorch eager, the reference demo's way")
@@ -267,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--out", help="default: upgrade in place")
     s.add_argument("--guided-filter", metavar="R,EPS,S|none", help="the binary head's guided filter (default: as the bundle has it)")
     s.add_argument("--upscale", metavar="PIXELS,MAX|none", help="the binary head's upscale rule (default: as the bundle has it)")
+    s.add_argument("--left-border", metavar="PX|none", help="SegNet's left-border margin (default: as the bundle has it)")
     s.set_defaults(func=cmd_upgrade)
 
     s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")

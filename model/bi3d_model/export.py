@@ -48,15 +48,17 @@ class BundleSpec:
     # the binary head's rule for upscaling small pairs ({"reference_pixels", "max_factor"},
     # upscale.UpscaleRule), or none
     upscale: dict[str, Any] | None = None
+    # SegNet's left border (serving.SegNetGraph): the margin in input pixels, or none
+    left_border: int | None = None
 
     @staticmethod
     def from_joint(
         model: Bi3DJoint, name: str, weights: str, licence: str, description: str = "",
-        guided_filter: dict[str, Any] | None = None, upscale: dict[str, Any] | None = None,
+        guided_filter: dict[str, Any] | None = None, upscale: dict[str, Any] | None = None, left_border: int | None = None,
     ) -> "BundleSpec":
         return BundleSpec(
             model.cfg, model.binary_model(), model.continuous_model(), name, weights, licence, description, guided_filter,
-            upscale,
+            upscale, left_border,
         )
 
     @property
@@ -138,7 +140,8 @@ def _export_pair_cost(path: Path, cost: PairCostGraph, c: int, h: int, w: int) -
 
 
 def _export_segnet(graph: SegNetGraph, path: Path, c: int, h: int, w: int) -> dict:
-    """Export a SegNet graph (with its `pair_cost` input when it gathers the cues from it)."""
+    """Export a SegNet graph (with its `pair_cost` input when it gathers the cues from it, and its
+    `plane_pad_left` input when it has a left border)."""
     feats, rfeats = torch.randn(2, c, h, w), torch.randn(2, c, h, w)
     planes = torch.tensor([0, 1, 1], dtype=torch.int64), torch.tensor([0, 5, graph.max_shift], dtype=torch.int64)
     args: tuple = (feats, rfeats, *planes)
@@ -147,15 +150,19 @@ def _export_segnet(graph: SegNetGraph, path: Path, c: int, h: int, w: int) -> di
         with torch.no_grad():
             args = args + (matching_cost(feats, rfeats, graph.d_lo, graph.d_hi),)
         names.append("pair_cost")
+    if graph.left_border is not None:
+        args = args + (torch.tensor([0, 7, 2], dtype=torch.int64),)
+        names.append("plane_pad_left")
     axes = {
         "left_features": {0: "R", 2: "h", 3: "w"},
         "right_features": {0: "R", 2: "h", 3: "w"},
         "plane_request": {0: "P"},
         "plane_shift": {0: "P"},
         "pair_cost": {0: "R", 2: "h", 3: "w"},
+        "plane_pad_left": {0: "P"},
         "logits": {0: "P", 2: "h", 3: "w"},
     }
-    info = _export(graph, args, path, names, ["logits"], axes)
+    info = _export(graph, args, path, names, ["logits"], axes, fixed={"logits": {1: 1}})
     info["stage"] = "segnet"
     return info
 
@@ -199,7 +206,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
                 FeatNetGraph(featnet, featnethr, image_guide=gf is not None and featnethr is not None), (img, img.clone()), out / f"{fname}.onnx", ["left", "right"], outs, axes
             )
             graphs[fname]["stage"] = "featnet"
-            seg_graph = SegNetGraph(segnet, cfg.max_shift)
+            seg_graph = SegNetGraph(segnet, cfg.max_shift, spec.left_border, s)
             pair = ["pair_cost"] if seg_graph.uses_cost else []
             if pair:
                 pname = f"paircost{suffix}"
@@ -211,6 +218,10 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             # the per-pair graph run after FeatNet, and its outputs SegNet takes (bundle format 2)
             trunks[kind]["pair_graph"] = f"paircost{suffix}"
             trunks[kind]["pair_inputs"] = trunk_pair[fname]
+        if spec.left_border is not None:
+            # SegNet takes plane_pad_left and fills each plane's columns left of its first possible
+            # match (+ margin px) from that column (serving.SegNetGraph)
+            trunks[kind]["left_border"] = {"margin": spec.left_border}
 
     heads: dict[str, dict[str, Any]] = {}
     modes: list[str] = []
@@ -381,14 +392,14 @@ def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
 
 def upgrade_bundle(
     src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep",
-    upscale: dict[str, Any] | None | str = "keep",
+    upscale: dict[str, Any] | None | str = "keep", left_border: int | None | str = "keep",
 ) -> dict[str, Any]:
     """A bundle exported by an older version of this package -> the current format and graphs, with the
     same weights (`joint_from_bundle`): the per-pair matching cost, the monotone continuous head and
     its paper variant. Name, description, provenance and measured metrics carry over; outputs of the
     graphs that did not change equal the old bundle's within float rounding (tests/test_export.py).
     `guided_filter`: the binary head's filter; "keep" (default) keeps the old bundle's, None drops it.
-    `upscale`: the binary head's upscale rule, the same way."""
+    `upscale`: the binary head's upscale rule, and `left_border`: SegNet's left-border margin, the same way."""
     src, out = Path(src), Path(out_dir)
     old = read_manifest(src)
     model = joint_from_bundle(src)
@@ -397,15 +408,18 @@ def upgrade_bundle(
         guided_filter = old.get("heads", {}).get("binary", {}).get("guided_filter")
     if upscale == "keep":
         upscale = old.get("heads", {}).get("binary", {}).get("upscale")
+    if left_border == "keep":
+        left_border = next((t["left_border"]["margin"] for t in old.get("trunks", {}).values() if "left_border" in t), None)
     spec = BundleSpec.from_joint(
         model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""),
-        guided_filter, upscale,
+        guided_filter, upscale, left_border,
     )
     m = export_bundle(spec, out, seed_note=prov.get("seed"))
     m["provenance"] = {**prov, "exporter": m["provenance"]["exporter"]}
     m["provenance"]["upgraded"] = (
         f"format {old['format_version']} -> {FORMAT_VERSION} by bi3d_model upgrade (torch {torch.__version__}), same weights"
         + (f", binary head's guided filter {guided_filter['radius']},{guided_filter['eps']},{guided_filter['subsample']}" if guided_filter else "")
+        + (f", SegNet left border {left_border} px" if left_border is not None else "")
     )
     m["metrics"] = old.get("metrics", {})
     write_manifest(out, m)

@@ -147,13 +147,16 @@ class Bundle:
             feats.update(zip([o["name"] for o in self.manifest["graphs"][pg]["outputs"]], outs))
         return feats
 
-    def plane_logits(self, trunk: str, feats: dict[str, np.ndarray], shifts: list[int]) -> np.ndarray:
+    def plane_logits(self, trunk: str, feats: dict[str, np.ndarray], shifts: list[int], pad_left: int = 0) -> np.ndarray:
+        """SegNet's logits of one pair's planes; `pad_left`: the padding columns left of the image
+        (`Prepared.pad_left`), which a SegNet with a left border takes as `plane_pad_left`."""
         g = self.manifest["trunks"][trunk]["segnet"]
         feeds = {
             "left_features": feats["left_features"],
             "right_features": feats["right_features"],
             "plane_request": np.zeros(len(shifts), np.int64),
             "plane_shift": np.asarray(shifts, np.int64),
+            "plane_pad_left": np.full(len(shifts), pad_left, np.int64),
         }
         for name in self.manifest["trunks"][trunk].get("pair_inputs", []):
             feeds[name] = feats[name]
@@ -170,7 +173,7 @@ class Bundle:
         t0 = time.perf_counter()
         feats = self.features(head["trunk"], p)
         t1 = time.perf_counter()
-        logits = self.plane_logits(head["trunk"], feats, [d * scale // self.stride for d in planes])
+        logits = self.plane_logits(head["trunk"], feats, [d * scale // self.stride for d in planes], p.pad_left)
         conf = self._run(
             head["graph"],
             {"logits": logits, "left_guide": feats["left_guide"], "plane_request": np.zeros(len(planes), np.int64)},
@@ -199,7 +202,7 @@ class Bundle:
         t1 = time.perf_counter()
         step = step or int(head["plane_step"])
         shifts = [d // self.stride for d in range(d_min, d_max + 1, step)]
-        logits = self.plane_logits(head["trunk"], feats, shifts)  # [N,1,h,w]
+        logits = self.plane_logits(head["trunk"], feats, shifts, p.pad_left)  # [N,1,h,w]
         t2 = time.perf_counter()
         if cdf not in CDF_MODES:
             raise ValueError(f"cdf must be one of {CDF_MODES}, got {cdf!r}")

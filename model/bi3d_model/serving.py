@@ -129,19 +129,40 @@ class PairCostGraph(nn.Module):
 
 class SegNetGraph(nn.Module):
     """Planes of many requests in one run. With matching cues the cosine cues are gathered from the
-    request's `pair_cost` (one Gather per run) instead of being recomputed for every plane."""
+    request's `pair_cost` (one Gather per run) instead of being recomputed for every plane.
 
-    def __init__(self, segnet: SegNet2D, max_shift: int) -> None:
+    With `left_border` (a margin in input pixels; `stride`: the feature stride) the graph takes one more
+    input, `plane_pad_left` [P] (the padding columns left of the image in each plane's pair, input
+    pixels), and replaces the logits of a plane with shift > 0 left of feature column
+    ceil((pad + shift * stride + margin) / stride) with that column's logit, row by row. Left of
+    pad + disparity the plane's match lies outside the right image, so the network can only guess
+    there (about chance on synthetic scenes), and the margin covers the columns its receptive field
+    still sees that edge from. A surface that is closer than the plane where the match is first
+    possible and runs on to the image's left edge stays closer; one that is farther stays farther."""
+
+    def __init__(self, segnet: SegNet2D, max_shift: int, left_border: int | None = None, stride: int = 1) -> None:
         super().__init__()
         self.segnet = segnet
         self.max_shift = max_shift
         self.uses_cost = bool(segnet.correlation)
+        self.left_border = left_border
+        self.stride = stride
         if self.uses_cost:
             self.d_lo, self.d_hi = segnet.cost_range(max_shift)
             offsets, _ = segnet.cue_offsets()
             self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
 
-    def forward(self, left_features, right_features, plane_request, plane_shift, pair_cost=None):
+    def forward(self, left_features, right_features, plane_request, plane_shift, *extra):
+        """`extra`: `pair_cost` when the graph uses the matching cost, then `plane_pad_left` with a
+        `left_border`."""
+        extra = list(extra)
+        pair_cost = extra.pop(0) if self.uses_cost else None
+        logits = self._logits(left_features, right_features, plane_request, plane_shift, pair_cost)
+        if self.left_border is None:
+            return logits
+        return border_fill(logits, plane_shift.clamp(0, self.max_shift), extra.pop(0), self.left_border, self.stride)
+
+    def _logits(self, left_features, right_features, plane_request, plane_shift, pair_cost):
         w = left_features.shape[3]
         canvas = plane_sweep_canvas(left_features, right_features, plane_request, plane_shift, self.max_shift)
         if not self.uses_cost:
@@ -155,6 +176,18 @@ class SegNetGraph(nn.Module):
         cosine = F.pad(cosine, (0, self.max_shift))  # canvas columns beyond the left image: no match
         cues = self.segnet.cues_from_cost(canvas, cosine)
         return self.segnet.forward_cues(canvas, cues)[..., :w]
+
+
+def border_fill(logits: torch.Tensor, shift: torch.Tensor, pad_left: torch.Tensor, margin: int, stride: int) -> torch.Tensor:
+    """[P, 1, h, w] logits -> the same with each plane's columns left of
+    c = ceil((pad_left + shift * stride + margin) / stride) (clamped to the last column) set to column c,
+    for the planes with shift > 0 (`SegNetGraph`'s left border)."""
+    p, _, h, w = logits.shape
+    first = torch.div(pad_left + shift * stride + (margin + stride - 1), stride, rounding_mode="floor").clamp(max=w - 1)
+    source = logits.gather(3, first.view(p, 1, 1, 1).expand(p, 1, h, 1))
+    cols = torch.arange(w, device=logits.device).view(1, 1, 1, w)
+    fill = (cols < first.view(p, 1, 1, 1)) & (shift > 0).view(p, 1, 1, 1)
+    return torch.where(fill, source, logits)
 
 
 class SegRefineGraph(nn.Module):

@@ -325,3 +325,41 @@ def test_bundle_with_guided_filter_matches_torch_and_keeps_it_on_upgrade(small_m
     dropped = upgrade_bundle(out, tmp_path / "dropped", guided_filter=None)
     assert "guided_filter" not in dropped["heads"]["binary"]
     assert dropped["graphs"]["featnet"]["outputs"][2]["shape"] == ["R", 4, "H", "W"]
+
+
+def test_left_border_fills_each_plane_from_its_first_possible_match_and_survives_upgrade(small_bundle, small_model, tmp_path):
+    from bi3d_model.export import read_manifest, upgrade_bundle
+
+    out = tmp_path / "border"
+    export_bundle(BundleSpec.from_joint(small_model, "test-border", "random", "n/a", left_border=8), out)
+    m = read_manifest(out)
+    assert all(t["left_border"] == {"margin": 8} for t in m["trunks"].values())
+    seg = m["graphs"]["segnet"]
+    assert [i["name"] for i in seg["inputs"]][-2:] == ["pair_cost", "plane_pad_left"]
+    assert seg["inputs"][-1]["shape"] == ["P"] and seg["inputs"][-1]["dtype"] == "int64"
+    assert seg["outputs"][0]["shape"] == ["P", 1, "h", "w"]
+    torch.manual_seed(5)
+    lf, rf = torch.randn(2, 16, 96, 128), torch.randn(2, 16, 96, 128)
+    req = np.array([0, 1, 1, 0, 1])
+    shift = np.array([0, 3, 64, 17, 40])
+    pad = np.array([30, 0, 7, 2, 54])
+    with torch.no_grad():
+        cost = PairCostGraph(small_model.segnet, 64)(lf, rf).numpy()
+    feeds = {"left_features": lf.numpy(), "right_features": rf.numpy(), "plane_request": req, "plane_shift": shift, "pair_cost": cost}
+    plain = _session(small_bundle / "segnet.onnx").run(None, feeds)[0]
+    got = _session(out / "segnet.onnx").run(None, {**feeds, "plane_pad_left": pad})[0]
+    # by hand: left of feature column ceil((pad + 3 * shift + 8) / 3), that column, for shift > 0
+    want = plain.copy()
+    for i, (s, p) in enumerate(zip(shift, pad)):
+        first = min(-(-(p + 3 * s + 8) // 3), 127)
+        if s > 0:
+            want[i, :, :, :first] = plain[i, :, :, first : first + 1]
+    _check("segnet with a left border", got, want, 0.0)
+    assert np.array_equal(got[0], plain[0])  # shift 0: nothing to fill
+    # shift 64, pad 7: columns from ceil((7 + 192 + 8) / 3) = 69 on are the network's
+    assert np.array_equal(got[2, ..., 69:], plain[2, ..., 69:]) and not np.array_equal(got[2, ..., :69], plain[2, ..., :69])
+    kept = upgrade_bundle(out, tmp_path / "kept")
+    assert kept["trunks"]["binary"]["left_border"] == {"margin": 8}
+    dropped = upgrade_bundle(out, tmp_path / "dropped", left_border=None)
+    assert "left_border" not in dropped["trunks"]["binary"]
+    assert "plane_pad_left" not in [i["name"] for i in dropped["graphs"]["segnet"]["inputs"]]
