@@ -35,6 +35,36 @@ async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn pairs_padded_differently_to_one_size_batch_and_keep_their_own_padding() {
+    // tsukuba (384 wide: no padding) and its right 360 columns (24 columns of padding to 384): one
+    // padded size, so their planes share SegNet runs, and each plane's left border must use its
+    // own pair's padding
+    let dir = std::env::temp_dir().join(format!("bi3d-batch-pad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (l, r) = dev_pair("middlebury2001_tsukuba");
+    for (src, name) in [(l, "left.png"), (r, "right.png")] {
+        let img = image::open(src).unwrap();
+        img.crop_imm(24, 0, 360, img.height())
+            .save(dir.join(name))
+            .unwrap();
+    }
+    let cropped: &'static str = Box::leak(dir.to_string_lossy().into_owned().into_boxed_str());
+    let server = Server::start(&BATCH_WINDOW);
+    let queries = [
+        ("mode=binary&disparity=30", "middlebury2001_tsukuba"),
+        ("mode=binary&disparity=30", cropped),
+        ("mode=quantized&levels=4", "middlebury2001_tsukuba"),
+        ("mode=quantized&levels=4", cropped),
+    ];
+    let (seg, _) = burst_matches_solo(&server, &queries, 8).await;
+    assert!(
+        seg >= 1.0,
+        "no SegNet batch packed more than one request's planes"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_full_server_answers_429_with_retry_after_and_recovers() {
     let server = Server::start(&["--max-inflight", "2"]);
     let mut tasks = Vec::new();

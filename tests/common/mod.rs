@@ -13,6 +13,7 @@ pub fn repo() -> PathBuf {
         .to_path_buf()
 }
 
+/// Dev pair `name` (tests/data), or the pair in folder `name` when it is an absolute path.
 pub fn dev_pair(name: &str) -> (PathBuf, PathBuf) {
     let d = repo().join("tests/data").join(name);
     assert!(

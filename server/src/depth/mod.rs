@@ -71,6 +71,7 @@ fn prepare(engine: &Engine, left: &RgbImage, right: &RgbImage) -> (PairTensor, C
     let pair = PairTensor {
         height: crop.padded_height,
         width: crop.padded_width,
+        pad_left: crop.left,
         left: to_network_input(left, spec, &crop),
         right: to_network_input(right, spec, &crop),
     };

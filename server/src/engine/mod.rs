@@ -117,6 +117,12 @@ impl Engine {
                 segnet_graphs.push(t.segnet.clone());
             }
         }
+        // which SegNet graphs take each plane's left padding (a trunk with a left border; checked
+        // against the graph's inputs when the bundle loaded)
+        let pad_input: Vec<bool> = segnet_graphs
+            .iter()
+            .map(|g| m.graphs[g].has_input("plane_pad_left"))
+            .collect();
         let binary_trunk = m.heads.binary.as_ref().map(|h| m.trunks[&h.trunk].clone());
         let guide_channels: Vec<Option<usize>> = featnet_graphs
             .iter()
@@ -258,6 +264,7 @@ impl Engine {
                 io: io()?,
                 segnet: ss,
                 segrefine: rs,
+                pad_input: pad_input.clone(),
             });
             if let Some(h) = &m.heads.continuous {
                 let g = &m.graphs[&h.graph];

@@ -23,6 +23,9 @@ use crate::batch::{Job, JobTiming, Queued, Reject, Runner, StageError};
 pub struct PairTensor {
     pub height: usize,
     pub width: usize,
+    /// Padding columns left of the image (the pad side is top-left), which a SegNet with a left
+    /// border takes per plane as `plane_pad_left`.
+    pub pad_left: usize,
     pub left: Arc<[f32]>,
     pub right: Arc<[f32]>,
 }
@@ -35,6 +38,8 @@ pub struct Features {
     pub w: usize,
     pub height: usize,
     pub width: usize,
+    /// The pair's padding columns left of the image ([`PairTensor::pad_left`]).
+    pub pad_left: usize,
     pub left: Slab,
     pub right: Slab,
     /// `[G, H, W]` guide features for SegRefine, when the trunk feeds the binary head.
@@ -314,7 +319,15 @@ impl FeatRunner {
             Some(_) => Some(take("left_guide")?),
             None => None,
         };
-        per_pair(c, lf, rf, guide_c.zip(guide), pairs, (r, h, w, hh, ww))
+        per_pair(
+            c,
+            lf,
+            rf,
+            guide_c.zip(guide),
+            pairs,
+            pads(jobs),
+            (r, h, w, hh, ww),
+        )
     }
 
     /// The device-resident run: the views uploaded from page-locked memory, every output left on
@@ -376,18 +389,32 @@ impl FeatRunner {
                 }
             }
         }
-        per_pair(c, lf, rf, guide_c.zip(guide), pairs, (r, h, w, hh, ww))
+        per_pair(
+            c,
+            lf,
+            rf,
+            guide_c.zip(guide),
+            pairs,
+            pads(jobs),
+            (r, h, w, hh, ww),
+        )
     }
 }
 
+/// Each job's left padding, in the batch's order.
+fn pads(jobs: &[Queued<FeatJob>]) -> Vec<usize> {
+    jobs.iter().map(|q| q.job.input.pair.pad_left).collect()
+}
+
 /// FeatNet's outputs of a run over `r` pairs (features, and the guide with its channel count)
-/// split per pair, with each pair's per-pair tensors.
+/// split per pair, with each pair's per-pair tensors and left padding.
 fn per_pair(
     c: usize,
     lf: DynValue,
     rf: DynValue,
     guide: Option<(usize, DynValue)>,
     pairs: Vec<Vec<PairInput>>,
+    pads: Vec<usize>,
     (r, h, w, hh, ww): (usize, usize, usize, usize, usize),
 ) -> Result<Vec<Features>, StageError> {
     let lf = Slab::split_value(lf, "left_features", r, c * h * w)?;
@@ -404,12 +431,14 @@ fn per_pair(
         .zip(rf)
         .zip(guides)
         .zip(pairs)
-        .map(|(((left, right), guide), pair)| Features {
+        .zip(pads)
+        .map(|((((left, right), guide), pair), pad_left)| Features {
             channels: c,
             h,
             w,
             height: hh,
             width: ww,
+            pad_left,
             left,
             right,
             guide,
@@ -509,6 +538,8 @@ pub struct SegRunner {
     pub segnet: Vec<Session>,
     /// SegRefine session for graphs whose trunk feeds the binary head.
     pub segrefine: Vec<Option<Session>>,
+    /// Per SegNet graph: whether it takes `plane_pad_left` (its trunk has a `left_border`).
+    pub pad_input: Vec<bool>,
 }
 
 /// One tensor of the distinct feature sets of a batch, concatenated; borrowed when there is one set
@@ -551,20 +582,38 @@ fn pack_features<'a>(
 /// A SegNet batch's distinct feature sets and how its planes are packed over them.
 fn pack_jobs(jobs: &[Queued<SegJob>]) -> (Vec<&Arc<Features>>, SegPacking) {
     let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
-    let described: Vec<(usize, &[i64], bool)> = jobs
+    let described: Vec<JobPlanes<'_>> = jobs
         .iter()
         .zip(&set_of_job)
-        .map(|(q, &set)| (set, &q.job.input.shifts[..], q.job.input.refine))
+        .map(|(q, &set)| JobPlanes {
+            set,
+            shifts: &q.job.input.shifts[..],
+            refine: q.job.input.refine,
+            pad_left: q.job.input.features.pad_left as i64,
+        })
         .collect();
     (uniq, SegPacking::new(&described))
+}
+
+/// One job of a SegNet batch as [`SegPacking`] sees it.
+struct JobPlanes<'a> {
+    /// The index of its feature set among the batch's distinct ones.
+    set: usize,
+    shifts: &'a [i64],
+    /// Whether it wants SegRefine.
+    refine: bool,
+    /// Its pair's left padding, px.
+    pad_left: i64,
 }
 
 /// How one SegNet batch is packed (pure index arithmetic, unit-tested below).
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct SegPacking {
-    /// Per plane of the SegNet run: the distinct feature set it reads, and its feature shift.
+    /// Per plane of the SegNet run: the distinct feature set it reads, its feature shift and its
+    /// pair's left padding.
     plane_request: Vec<i64>,
     plane_shift: Vec<i64>,
+    plane_pad_left: Vec<i64>,
     /// Per job: its first plane in the run and its plane count.
     spans: Vec<(usize, usize)>,
     /// The SegRefine run over the jobs that want binary confidences: the feature sets it reads
@@ -576,22 +625,29 @@ struct SegPacking {
 }
 
 impl SegPacking {
-    /// `jobs`: per job, the index of its feature set among the batch's distinct ones, its shifts,
-    /// and whether it wants SegRefine.
-    fn new(jobs: &[(usize, &[i64], bool)]) -> SegPacking {
+    fn new(jobs: &[JobPlanes<'_>]) -> SegPacking {
         let mut p = SegPacking {
             plane_request: Vec::new(),
             plane_shift: Vec::new(),
+            plane_pad_left: Vec::new(),
             spans: Vec::new(),
             refine_sets: Vec::new(),
             refine_request: Vec::new(),
             refine_start: Vec::new(),
         };
-        for &(set, shifts, refine) in jobs {
+        for &JobPlanes {
+            set,
+            shifts,
+            refine,
+            pad_left,
+        } in jobs
+        {
             p.spans.push((p.plane_shift.len(), shifts.len()));
             p.plane_request
                 .extend(std::iter::repeat_n(set as i64, shifts.len()));
             p.plane_shift.extend_from_slice(shifts);
+            p.plane_pad_left
+                .extend(std::iter::repeat_n(pad_left, shifts.len()));
             if refine {
                 let k = match p.refine_sets.iter().position(|&s| s == set) {
                     Some(k) => k,
@@ -647,6 +703,14 @@ impl SegRunner {
                 "plane_request" => TensorRef::from_array_view(([p], &pack.plane_request[..])).map_err(ort_error)?,
                 "plane_shift" => TensorRef::from_array_view(([p], &pack.plane_shift[..])).map_err(ort_error)?,
             ];
+            if self.pad_input[graph] {
+                inputs.push((
+                    "plane_pad_left".into(),
+                    TensorRef::from_array_view(([p], &pack.plane_pad_left[..]))
+                        .map_err(ort_error)?
+                        .into(),
+                ));
+            }
             for (name, pc, data) in &pair {
                 inputs.push((
                     name.to_string().into(),
@@ -744,12 +808,18 @@ impl SegRunner {
         let shift = Tensor::from_array(([p], pack.plane_shift.clone()))
             .map_err(ort_error)?
             .into_dyn();
+        let pad = Tensor::from_array(([p], pack.plane_pad_left.clone()))
+            .map_err(ort_error)?
+            .into_dyn();
         let mut inputs: Vec<(&str, &DynValue)> = vec![
             ("left_features", &lf),
             ("right_features", &rf),
             ("plane_request", &request),
             ("plane_shift", &shift),
         ];
+        if self.pad_input[graph] {
+            inputs.push(("plane_pad_left", &pad));
+        }
         for (name, v) in &pair {
             inputs.push((name, v));
         }
@@ -1093,9 +1163,23 @@ impl Runner for RegRunner {
 mod tests {
     use super::*;
 
+    /// `jobs` as (feature set, shifts, refine); each set's pair has 7 × its index columns of padding.
+    fn packing(jobs: &[(usize, &[i64], bool)]) -> SegPacking {
+        let described: Vec<JobPlanes<'_>> = jobs
+            .iter()
+            .map(|&(set, shifts, refine)| JobPlanes {
+                set,
+                shifts,
+                refine,
+                pad_left: 7 * set as i64,
+            })
+            .collect();
+        SegPacking::new(&described)
+    }
+
     #[test]
     fn one_request_packs_its_planes_in_order() {
-        let p = SegPacking::new(&[(0, &[4, 8, 12], true)]);
+        let p = packing(&[(0, &[4, 8, 12], true)]);
         assert_eq!(p.plane_request, vec![0, 0, 0]);
         assert_eq!(p.plane_shift, vec![4, 8, 12]);
         assert_eq!(p.spans, vec![(0, 3)]);
@@ -1107,7 +1191,7 @@ mod tests {
     #[test]
     fn planes_of_several_requests_in_one_run() {
         // three requests (feature sets 0, 1, 2), the second sending two chunks that share its set
-        let p = SegPacking::new(&[
+        let p = packing(&[
             (0, &[10, 20], true),
             (1, &[5], true),
             (1, &[6, 7], true),
@@ -1115,6 +1199,8 @@ mod tests {
         ]);
         assert_eq!(p.plane_request, vec![0, 0, 1, 1, 1, 2, 2, 2]);
         assert_eq!(p.plane_shift, vec![10, 20, 5, 6, 7, 1, 2, 3]);
+        // every plane carries its own pair's left padding
+        assert_eq!(p.plane_pad_left, vec![0, 0, 7, 7, 7, 14, 14, 14]);
         assert_eq!(p.spans, vec![(0, 2), (2, 1), (3, 2), (5, 3)]);
         assert_eq!(p.refine_sets, vec![0, 1, 2]);
         assert_eq!(p.refine_request, p.plane_request);
@@ -1124,7 +1210,7 @@ mod tests {
     #[test]
     fn mixed_heads_refine_only_the_binary_jobs() {
         // a shared trunk: a continuous range (logits) of set 0, then binary planes of sets 1 and 0
-        let p = SegPacking::new(&[(0, &[0, 1, 2, 3], false), (1, &[9], true), (0, &[4], true)]);
+        let p = packing(&[(0, &[0, 1, 2, 3], false), (1, &[9], true), (0, &[4], true)]);
         assert_eq!(p.plane_request, vec![0, 0, 0, 0, 1, 0]);
         assert_eq!(p.spans, vec![(0, 4), (4, 1), (5, 1)]);
         // the refine run reads sets 1 and 0, in that order, and only the binary jobs' planes
@@ -1135,7 +1221,7 @@ mod tests {
 
     #[test]
     fn logits_only_batches_run_no_refine() {
-        let p = SegPacking::new(&[(0, &[1], false), (1, &[2, 3], false)]);
+        let p = packing(&[(0, &[1], false), (1, &[2, 3], false)]);
         assert!(p.refine_sets.is_empty() && p.refine_request.is_empty());
         assert_eq!(p.refine_start, vec![None, None]);
         assert_eq!(p.spans, vec![(0, 1), (1, 2)]);
