@@ -203,6 +203,8 @@ train-stage5: model-env
 GUIDED_FILTER := 12,0.001,4
 # the binary head's rule for upscale=auto (reference pixels, largest factor), from 48 tuning scenes (README)
 UPSCALE := 290000,3
+# SegNet's left border (margin px past each plane's first possible match), from 48 tuning scenes (README)
+LEFT_BORDER := 32
 
 train-default: model-env
 	$(PY) -m bi3d_model train --config small-local --out runs/small-synth --resume
@@ -213,7 +215,7 @@ train-default: model-env
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --init-from runs/small-wide/best.pt $(STAGE5) --stop-at 925
 	$(PY) -m bi3d_model train --config small --out runs/small-stage5 --resume $(STAGE5) $(STAGE5B) --stop-at 975
 	$(PY) -m bi3d_model export --weights runs/small-stage5/best.pt --out $(MODEL) --name bi3d-small-synth \
-	  --guided-filter $(GUIDED_FILTER) --upscale $(UPSCALE) --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
+	  --guided-filter $(GUIDED_FILTER) --upscale $(UPSCALE) --left-border $(LEFT_BORDER) --description "Bi3D (CVPR 2020) config small, trained on synthetic stereo only (make train-default then make train-stage5, 5 stages, ~7 CPU hours); binary head is the product, see the README model card for metrics and limits"
 	$(MAKE) eval-default
 
 eval-default: model-env

@@ -112,6 +112,17 @@ pub struct TrunkSpec {
     /// Its outputs `[R, C, h, w]` that SegNet also takes, computed once per pair (format 2).
     #[serde(default)]
     pub pair_inputs: Vec<String>,
+    /// SegNet fills each plane's logits left of its first possible match (+ a margin) from that
+    /// column, and takes `plane_pad_left` `[P]` for it: the padding columns left of each plane's image.
+    #[serde(default)]
+    pub left_border: Option<LeftBorder>,
+}
+
+/// A trunk's left border: the margin past a plane's first possible match, in input pixels (what the
+/// graph does with it is in the graph; the server only feeds `plane_pad_left`).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+pub struct LeftBorder {
+    pub margin: u32,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -289,6 +300,30 @@ impl Bundle {
                 ],
                 &["logits"],
             )?;
+            // one logit per plane and pixel: the stages size their tensors from this shape
+            let logits = s
+                .outputs
+                .iter()
+                .find(|o| o.name == "logits")
+                .expect("checked");
+            if logits.shape.len() != 4 || logits.shape[1].as_u64() != Some(1) {
+                return Err(bad(
+                    d,
+                    format!(
+                        "graph {}: logits must be [P, 1, h, w], manifest says {:?}",
+                        t.segnet, logits.shape
+                    ),
+                ));
+            }
+            if t.left_border.is_some() != s.has_input("plane_pad_left") {
+                return Err(bad(
+                    d,
+                    format!(
+                        "trunk {tname}: a left_border and graph {}'s plane_pad_left input come together",
+                        t.segnet
+                    ),
+                ));
+            }
             if (t.pair_graph.is_some() || !t.pair_inputs.is_empty()) && m.format_version < 2 {
                 return Err(bad(
                     d,
@@ -492,6 +527,7 @@ mod tests {
         assert!(e.contains("format_version 99"), "{e}");
         // an upscale rule out of bounds (its factor multiplies the pixels and labels a metric)
         m["format_version"] = serde_json::json!(2);
+        let max_factor = m["heads"]["binary"]["upscale"]["max_factor"].clone();
         m["heads"]["binary"]["upscale"]["max_factor"] = serde_json::json!(1000);
         let shipped = src.parent().unwrap();
         for g in m["graphs"].as_object().unwrap().values() {
@@ -501,6 +537,26 @@ mod tests {
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("upscale rule"), "{e}");
+        // a SegNet that takes plane_pad_left under a trunk without a left border (the server would
+        // not feed it)
+        m["heads"]["binary"]["upscale"]["max_factor"] = max_factor;
+        // SegNet's logits with a channel count the manifest does not fix
+        m["graphs"]["segnet"]["outputs"][0]["shape"][1] = serde_json::json!("logits_dim_1");
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("logits must be [P, 1, h, w]"), "{e}");
+        m["graphs"]["segnet"]["outputs"][0]["shape"][1] = serde_json::json!(1);
+        assert!(m["trunks"]["binary"]["left_border"].is_object());
+        m["trunks"]["binary"]
+            .as_object_mut()
+            .unwrap()
+            .remove("left_border");
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("trunk binary") && e.contains("plane_pad_left"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }
