@@ -537,8 +537,6 @@ mod tests {
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("upscale rule"), "{e}");
-        // a SegNet that takes plane_pad_left under a trunk without a left border (the server would
-        // not feed it)
         m["heads"]["binary"]["upscale"]["max_factor"] = max_factor;
         // SegNet's logits with a channel count the manifest does not fix
         m["graphs"]["segnet"]["outputs"][0]["shape"][1] = serde_json::json!("logits_dim_1");
@@ -546,6 +544,8 @@ mod tests {
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("logits must be [P, 1, h, w]"), "{e}");
         m["graphs"]["segnet"]["outputs"][0]["shape"][1] = serde_json::json!(1);
+        // a SegNet that takes plane_pad_left under a trunk without a left border (the server would
+        // not feed it)
         assert!(m["trunks"]["binary"]["left_border"].is_object());
         m["trunks"]["binary"]
             .as_object_mut()
