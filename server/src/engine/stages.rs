@@ -319,15 +319,7 @@ impl FeatRunner {
             Some(_) => Some(take("left_guide")?),
             None => None,
         };
-        per_pair(
-            c,
-            lf,
-            rf,
-            guide_c.zip(guide),
-            pairs,
-            pads(jobs),
-            (r, h, w, hh, ww),
-        )
+        per_pair(lf, rf, guide_c, guide, pairs, jobs, (c, r, h, w, hh, ww))
     }
 
     /// The device-resident run: the views uploaded from page-locked memory, every output left on
@@ -389,37 +381,24 @@ impl FeatRunner {
                 }
             }
         }
-        per_pair(
-            c,
-            lf,
-            rf,
-            guide_c.zip(guide),
-            pairs,
-            pads(jobs),
-            (r, h, w, hh, ww),
-        )
+        per_pair(lf, rf, guide_c, guide, pairs, jobs, (c, r, h, w, hh, ww))
     }
 }
 
-/// Each job's left padding, in the batch's order.
-fn pads(jobs: &[Queued<FeatJob>]) -> Vec<usize> {
-    jobs.iter().map(|q| q.job.input.pair.pad_left).collect()
-}
-
-/// FeatNet's outputs of a run over `r` pairs (features, and the guide with its channel count)
-/// split per pair, with each pair's per-pair tensors and left padding.
+/// FeatNet's outputs of a run over `r` pairs (features of `c` channels, and the guide with its
+/// channel count) split per pair, with each pair's per-pair tensors and its job's left padding.
 fn per_pair(
-    c: usize,
     lf: DynValue,
     rf: DynValue,
-    guide: Option<(usize, DynValue)>,
+    guide_c: Option<usize>,
+    guide: Option<DynValue>,
     pairs: Vec<Vec<PairInput>>,
-    pads: Vec<usize>,
-    (r, h, w, hh, ww): (usize, usize, usize, usize, usize),
+    jobs: &[Queued<FeatJob>],
+    (c, r, h, w, hh, ww): (usize, usize, usize, usize, usize, usize),
 ) -> Result<Vec<Features>, StageError> {
     let lf = Slab::split_value(lf, "left_features", r, c * h * w)?;
     let rf = Slab::split_value(rf, "right_features", r, c * h * w)?;
-    let guides: Vec<Option<(usize, Slab)>> = match guide {
+    let guides: Vec<Option<(usize, Slab)>> = match guide_c.zip(guide) {
         Some((g, v)) => Slab::split_value(v, "left_guide", r, g * hh * ww)?
             .into_iter()
             .map(|v| Some((g, v)))
@@ -431,14 +410,14 @@ fn per_pair(
         .zip(rf)
         .zip(guides)
         .zip(pairs)
-        .zip(pads)
-        .map(|((((left, right), guide), pair), pad_left)| Features {
+        .zip(jobs)
+        .map(|((((left, right), guide), pair), q)| Features {
             channels: c,
             h,
             w,
             height: hh,
             width: ww,
-            pad_left,
+            pad_left: q.job.input.pair.pad_left,
             left,
             right,
             guide,
