@@ -34,6 +34,16 @@ impl Reply {
             .unwrap_or_else(|_| panic!("not JSON: {:?}", String::from_utf8_lossy(&self.body)))
     }
 
+    /// Asserts the status, with the body in the message.
+    fn expect_status(&self, status: u16) {
+        assert_eq!(
+            self.status,
+            status,
+            "{}",
+            String::from_utf8_lossy(&self.body)
+        );
+    }
+
     fn planes(&self) -> Vec<u32> {
         let h = self.header("x-bi3d-planes");
         h.split(',').map(|p| p.parse().unwrap()).collect()
@@ -132,12 +142,7 @@ async fn budgets_over_http() {
         &format!("mode=quantized&levels=16&format=json&budget_ms={budget}"),
     )
     .await;
-    assert_eq!(
-        tight.status,
-        200,
-        "{}",
-        String::from_utf8_lossy(&tight.body)
-    );
+    tight.expect_status(200);
     let got = tight.planes();
     assert!(
         !got.is_empty() && got.len() < all.len(),
@@ -199,7 +204,7 @@ async fn budgets_over_http() {
         &format!("mode=full&format=npy&budget_ms={budget}"),
     )
     .await;
-    assert_eq!(full.status, 200, "{}", String::from_utf8_lossy(&full.body));
+    full.expect_status(200);
     let step: u32 = full.header("x-bi3d-step-px").parse().unwrap();
     assert!(step > 3 && step.is_multiple_of(3), "step {step}");
     assert_eq!(full.header("x-bi3d-range"), "0,192");
@@ -300,12 +305,7 @@ async fn a_budget_lowers_upscale_before_planes() {
     assert!(two > one * 1.5, "2x predicted {two} ms vs 1x {one} ms");
     let budget = ((one + two) / 2.0).round();
     let tight = post(&c, &server, &format!("{json}&budget_ms={budget}")).await;
-    assert_eq!(
-        tight.status,
-        200,
-        "{}",
-        String::from_utf8_lossy(&tight.body)
-    );
+    tight.expect_status(200);
     let s = tight.json();
     assert_eq!(
         s["upscale"], 1,
@@ -352,7 +352,7 @@ async fn a_budget_lowers_upscale_before_planes() {
         &format!("mode=binary&disparity=9&upscale=2&budget_ms={budget}"),
     )
     .await;
-    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    r.expect_status(422);
     let e = r.json();
     assert_eq!(e["error"]["code"], "budget_too_small");
     let msg = e["error"]["message"].as_str().unwrap();
