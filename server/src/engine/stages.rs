@@ -787,17 +787,21 @@ impl SegRunner {
         let shift = Tensor::from_array(([p], pack.plane_shift.clone()))
             .map_err(ort_error)?
             .into_dyn();
-        let pad = Tensor::from_array(([p], pack.plane_pad_left.clone()))
-            .map_err(ort_error)?
-            .into_dyn();
+        // only for a SegNet that takes it
+        let pad = if self.pad_input[graph] {
+            let t = Tensor::from_array(([p], pack.plane_pad_left.clone())).map_err(ort_error)?;
+            Some(t.into_dyn())
+        } else {
+            None
+        };
         let mut inputs: Vec<(&str, &DynValue)> = vec![
             ("left_features", &lf),
             ("right_features", &rf),
             ("plane_request", &request),
             ("plane_shift", &shift),
         ];
-        if self.pad_input[graph] {
-            inputs.push(("plane_pad_left", &pad));
+        if let Some(pad) = &pad {
+            inputs.push(("plane_pad_left", pad));
         }
         for (name, v) in &pair {
             inputs.push((name, v));
