@@ -17,6 +17,7 @@ use tower_http::trace::TraceLayer;
 
 use crate::config::Config;
 use crate::error::ServiceError;
+use crate::net::Conn;
 use crate::service::{Admit, Call, Output, Service, Transport, Work};
 
 /// Generated service and client stubs (messages live in `bi3d_api::proto`).
@@ -251,69 +252,17 @@ pub async fn serve(
 fn limited_incoming(
     listener: TcpListener,
     max: usize,
-) -> impl futures::Stream<Item = std::io::Result<LimitedConn>> {
+) -> impl futures::Stream<Item = std::io::Result<Conn>> {
     let slots = Arc::new(tokio::sync::Semaphore::new(max));
     futures::stream::unfold((listener, slots), |(listener, slots)| async move {
-        let (stream, permit) = crate::net::accept(&listener, &slots, "gRPC").await?;
-        let conn = LimitedConn {
-            stream,
-            _permit: permit,
-        };
+        let conn = crate::net::accept(&listener, &slots, "gRPC").await?;
         Some((Ok(conn), (listener, slots)))
     })
 }
 
-/// An accepted connection holding its place among `--max-connections` until it closes.
-struct LimitedConn {
-    stream: tokio::net::TcpStream,
-    _permit: tokio::sync::OwnedSemaphorePermit,
-}
-
-impl tonic::transport::server::Connected for LimitedConn {
+impl tonic::transport::server::Connected for Conn {
     type ConnectInfo = tonic::transport::server::TcpConnectInfo;
     fn connect_info(&self) -> Self::ConnectInfo {
-        self.stream.connect_info()
-    }
-}
-
-impl tokio::io::AsyncRead for LimitedConn {
-    fn poll_read(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &mut tokio::io::ReadBuf<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.stream).poll_read(cx, buf)
-    }
-}
-
-impl tokio::io::AsyncWrite for LimitedConn {
-    fn poll_write(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &[u8],
-    ) -> std::task::Poll<std::io::Result<usize>> {
-        std::pin::Pin::new(&mut self.stream).poll_write(cx, buf)
-    }
-    fn poll_flush(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.stream).poll_flush(cx)
-    }
-    fn poll_shutdown(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.stream).poll_shutdown(cx)
-    }
-    fn poll_write_vectored(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        bufs: &[std::io::IoSlice<'_>],
-    ) -> std::task::Poll<std::io::Result<usize>> {
-        std::pin::Pin::new(&mut self.stream).poll_write_vectored(cx, bufs)
-    }
-    fn is_write_vectored(&self) -> bool {
-        self.stream.is_write_vectored()
+        self.stream().connect_info()
     }
 }

@@ -61,7 +61,7 @@ pub async fn serve(
         .keep_alive_interval(Duration::from_secs(30))
         .keep_alive_timeout(Duration::from_secs(20));
     loop {
-        let (stream, slot) = tokio::select! {
+        let conn = tokio::select! {
             c = crate::net::accept(&listener, &slots, "HTTP") => match c {
                 Some(c) => c,
                 None => break,
@@ -69,13 +69,13 @@ pub async fn serve(
             _ = stop.cancelled() => break,
         };
         let service = TowerToHyperService::new(router.clone());
+        // the connection (and its place among max_connections) is dropped when hyper is done with it
         let conn = builder
-            .serve_connection_with_upgrades(TokioIo::new(stream), service)
+            .serve_connection_with_upgrades(TokioIo::new(conn), service)
             .into_owned();
         let conn = graceful.watch(conn);
         tokio::spawn(async move {
             let _ = conn.await;
-            drop(slot);
         });
     }
     drop(listener);
