@@ -268,6 +268,57 @@ async fn stalled_uploads_and_non_reading_streams_lock_nobody_out() {
     drop(quiet);
 }
 
+#[test]
+fn an_upload_far_over_the_body_limit_still_reads_its_413() {
+    // a simple client sends the whole request before it reads the answer; the server answers 413
+    // at its limit and, closing, reads the rest of the upload instead of resetting the connection:
+    // the client's writes succeed (most clients give up at a failed write and never read the
+    // answer, as reqwest does) and the 413 is there to read. 13 MB past a 3 MB limit.
+    let server = Server::start(&["--max-body-bytes", "3000000"]);
+    let addr = host(&server);
+    let mut body =
+        b"--b\r\nContent-Disposition: form-data; name=\"left\"; filename=\"l.png\"\r\n\r\n"
+            .to_vec();
+    body.extend(std::iter::repeat_n(0u8, 16_000_000));
+    body.extend(
+        b"\r\n--b\r\nContent-Disposition: form-data; name=\"right\"; filename=\"r.png\"\r\n\r\n",
+    );
+    body.extend(png_gray(64, 48));
+    body.extend(b"\r\n--b--\r\n");
+    let head = format!(
+        "POST /depth?mode=binary&disparity=9 HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    for attempt in 0..3 {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        s.set_write_timeout(Some(Duration::from_secs(20))).unwrap();
+        // a reset shows as a failed write here
+        let sent = s
+            .write_all(head.as_bytes())
+            .and_then(|_| s.write_all(&body));
+        let mut answer = Vec::new();
+        let mut buf = [0u8; 4096];
+        let read = loop {
+            match s.read(&mut buf) {
+                Ok(0) => break Ok(()),
+                Ok(n) => {
+                    answer.extend_from_slice(&buf[..n]);
+                    if answer.windows(14).any(|w| w == b"body_too_large") {
+                        break Ok(());
+                    }
+                }
+                Err(e) => break Err(e),
+            }
+        };
+        let text = String::from_utf8_lossy(&answer);
+        assert!(
+            sent.is_ok() && text.starts_with("HTTP/1.1 413") && text.contains("body_too_large"),
+            "attempt {attempt}: {text:?} (write: {sent:?}, read: {read:?})"
+        );
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_stream_that_never_configures_times_out_and_is_counted() {
     let server = Server::start(&["--stream-config-timeout-s", "1"]);

@@ -612,18 +612,11 @@ async fn bad_input_gets_a_4xx_with_the_reason_and_the_server_keeps_serving() {
         ),
     ];
     for (what, q, f, status, code) in cases {
-        let rep = match try_post(&server, &q, f).await {
-            Ok(rep) => rep,
-            // The server answers 413 and closes once the limit is reached; a client still sending
-            // the rest may see the close before it reads the answer (the server drains the bodies
-            // it rejects for other reasons, but cannot drain past its limit). The failure is
-            // still counted, and the server keeps serving, as checked below.
-            Err(e) if code == "body_too_large" && e.is_request() => {
-                println!("{what}: the connection closed while sending ({e})");
-                continue;
-            }
-            Err(e) => panic!("{what}: {e}"),
-        };
+        // over the body limit the server answers 413 at the limit and, closing the connection,
+        // reads the rest of the upload, so the client finishes sending and reads the answer
+        let rep = try_post(&server, &q, f)
+            .await
+            .unwrap_or_else(|e| panic!("{what}: {e}"));
         assert_eq!(
             rep.status,
             status,

@@ -36,8 +36,10 @@ pub async fn accept(listener: &TcpListener, slots: &Arc<Semaphore>, what: &str) 
 
 /// How long a closing connection keeps reading what the client still sends (see [`Conn`]).
 const LINGER: Duration = Duration::from_secs(2);
-/// The most a closing connection reads from a client that keeps sending before it gives up.
-const LINGER_MAX_BYTES: usize = 1 << 20;
+/// The most a closing connection reads from a client that keeps sending before it gives up: as much
+/// as the default `--max-body-bytes`, so the rest of an upload refused at its limit is read and its
+/// 413 reaches the client (the read loop yields to other tasks through tokio's cooperative budget).
+const LINGER_MAX_BYTES: usize = 64 << 20;
 
 /// An accepted connection, holding its place among `--max-connections` until it is dropped.
 ///
