@@ -1,5 +1,5 @@
-//! Accepting connections under a per-listener limit (`--max-connections`), for the HTTP and gRPC
-//! listeners alike.
+//! Accepting connections under a per-listener limit (`--max-connections`) and closing them
+//! lingering, for the HTTP and gRPC listeners alike.
 
 use std::future::Future as _;
 use std::pin::Pin;
