@@ -297,20 +297,10 @@ fn an_upload_far_over_the_body_limit_still_reads_its_413() {
         let sent = s
             .write_all(head.as_bytes())
             .and_then(|_| s.write_all(&body));
+        // the server closes after the 413 (the upload was not read to its end); what came before
+        // an error is kept in `answer`
         let mut answer = Vec::new();
-        let mut buf = [0u8; 4096];
-        let read = loop {
-            match s.read(&mut buf) {
-                Ok(0) => break Ok(()),
-                Ok(n) => {
-                    answer.extend_from_slice(&buf[..n]);
-                    if answer.windows(14).any(|w| w == b"body_too_large") {
-                        break Ok(());
-                    }
-                }
-                Err(e) => break Err(e),
-            }
-        };
+        let read = s.read_to_end(&mut answer);
         let text = String::from_utf8_lossy(&answer);
         assert!(
             sent.is_ok() && text.starts_with("HTTP/1.1 413") && text.contains("body_too_large"),
