@@ -390,6 +390,17 @@ def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
     return model.eval()
 
 
+def serving_additions(manifest: dict[str, Any]) -> dict[str, Any]:
+    """What a bundle adds to its network's weights when it serves, as `BundleSpec` takes them: the binary
+    head's guided filter and upscale rule, SegNet's left-border margin (None where the bundle has none)."""
+    binary = manifest.get("heads", {}).get("binary", {})
+    return {
+        "guided_filter": binary.get("guided_filter"),
+        "upscale": binary.get("upscale"),
+        "left_border": next((t["left_border"]["margin"] for t in manifest.get("trunks", {}).values() if "left_border" in t), None),
+    }
+
+
 def upgrade_bundle(
     src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep",
     upscale: dict[str, Any] | None | str = "keep", left_border: int | None | str = "keep",
@@ -404,12 +415,13 @@ def upgrade_bundle(
     old = read_manifest(src)
     model = joint_from_bundle(src)
     prov = old.get("provenance", {})
+    kept = serving_additions(old)
     if guided_filter == "keep":
-        guided_filter = old.get("heads", {}).get("binary", {}).get("guided_filter")
+        guided_filter = kept["guided_filter"]
     if upscale == "keep":
-        upscale = old.get("heads", {}).get("binary", {}).get("upscale")
+        upscale = kept["upscale"]
     if left_border == "keep":
-        left_border = next((t["left_border"]["margin"] for t in old.get("trunks", {}).values() if "left_border" in t), None)
+        left_border = kept["left_border"]
     spec = BundleSpec.from_joint(
         model, old["name"], prov.get("weights", "unknown"), prov.get("licence", "unknown"), old.get("description", ""),
         guided_filter, upscale, left_border,
