@@ -210,7 +210,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
               "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
               "continuous_samples", "full_range_every", "binary_only_steps", "uniform_planes", "init_from", "warmup_steps", "stop_at",
-              "low_contrast", "ema_decay", "camera", "boundary_weight", "boundary_radius"):
+              "low_contrast", "ema_decay", "camera", "boundary_weight", "boundary_radius", "served_like"):
         v = getattr(a, k, None)
         if v is not None:
             setattr(r, k, v)
@@ -358,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--boundary-weight", type=float,
                    help="extra binary-BCE weight on pixels near a change of the plane's label (w = 1 + this; default 0: off)")
     s.add_argument("--boundary-radius", type=int, help="half-width in px of that band (default 8)")
+    s.add_argument("--served-like", metavar="BUNDLE",
+                   help="train the binary head through this bundle's guided filter and select on its served pipeline "
+                        "(its left border, guided filter and upscale rule; EPE from the monotone AUC)")
     s.add_argument("--ema-decay", type=float,
                    help="moving average of the weights (e.g. 0.995), validated beside them; the better becomes best.pt (default 0: off)")
     s.add_argument("--max-hours", type=float)

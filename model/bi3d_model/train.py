@@ -13,6 +13,7 @@ import copy
 import json
 import math
 import os
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from .bi3d import Bi3DJoint
 from .config import ModelConfig, get_config
+from .refine import GuidedFilter
 from .serving import plane_sweep_canvas
 from .synth import SceneGenerator
 
@@ -97,6 +99,13 @@ class Recipe:
     # End the run at this step although the learning-rate schedule spans `steps` (0: at `steps`); how a
     # run that was stopped by hand, or by max_hours, is reproduced.
     stop_at: int = 0
+    # Train and select as a bundle serves (a bundle directory; "": off). Its serving additions (the binary
+    # head's guided filter, SegNet's left border, the upscale rule) are read from its manifest: the binary
+    # BCE is taken on the guided-filtered confidence (what the binary head answers), and each validation
+    # exports the weights with those additions and scores the exported graphs through the served pipeline
+    # (ONNX Runtime: left border and guided filter in the binary accuracy, full mode's monotone AUC as the
+    # EPE), so the checkpoint is picked on what a request gets rather than on the training graph.
+    served_like: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -209,6 +218,11 @@ def normalize(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray((img.transpose(2, 0, 1) - 0.5) / 0.5, np.float32)
 
 
+def denormalize(x: torch.Tensor) -> torch.Tensor:
+    """`normalize`'s inverse on a batch: [B,3,H,W] in [-1,1] -> colour in [0,1] (the guided filter's guide)."""
+    return x * 0.5 + 0.5
+
+
 def sample_plane_shifts(
     disparity: torch.Tensor, k: int, max_shift: int, stride: int, gen: torch.Generator, near_fraction: float = 0.75
 ) -> torch.Tensor:
@@ -258,7 +272,10 @@ def binary_loss(
     bf16: bool = False,
     boundary_weight: float = 0.0,
     boundary_radius: int = 8,
+    guided: tuple[GuidedFilter, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """BCE of the refined and (half-weighted) the unrefined "closer" logits. With `guided` (the filter
+    and the left images in [0, 1], [B,3,H,W]) the refined term is taken on the filtered confidence."""
     cfg = model.cfg
     b, k = shifts.shape
     half = feats.shape[0] // 2
@@ -280,10 +297,17 @@ def binary_loss(
     if boundary_weight > 0:
         band = boundary_band(target, boundary_radius)
         weight = 1.0 + boundary_weight * band.float()
-    l_ref = weighted_bce(refined, target, weight)
+    if guided is None:
+        l_ref = weighted_bce(refined, target, weight)
+        closer = refined >= 0
+    else:
+        gf, image = guided
+        conf = gf(torch.sigmoid(refined), image.index_select(0, req)).clamp(1e-4, 1 - 1e-4)
+        l_ref = weighted_bce(torch.logit(conf), target, weight)
+        closer = conf >= 0.5
     l_raw = weighted_bce(up, target, weight)
     with torch.no_grad():
-        right = (refined >= 0).float() == target
+        right = closer.float() == target
         stats = {"bin_bce": l_ref.item(), "bin_acc": right.float().mean().item()}
         if band is not None and band.any():
             stats["band_acc"] = right[band].float().mean().item()
@@ -371,6 +395,7 @@ def train_step(
     r: Recipe,
     step: int,
     gen: torch.Generator,
+    guided_filter: GuidedFilter | None = None,
 ) -> dict[str, float]:
     cfg = model.cfg
     left, right, disp = batch["left"], batch["right"], batch["disparity"]
@@ -382,7 +407,8 @@ def train_step(
     feats = feats.float()
     guide = guide.float()
     shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen, 1.0 - r.uniform_planes)
-    loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk, r.boundary_weight, r.boundary_radius)
+    guided = None if guided_filter is None else (guided_filter, denormalize(left))
+    loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk, r.boundary_weight, r.boundary_radius, guided)
     if r.continuous_samples > 0 and step >= r.binary_only_steps:
         c = min(r.continuous_samples, b)
         s = cfg.feature_stride
@@ -421,44 +447,90 @@ def _plane_accuracy(conf: torch.Tensor, gt: torch.Tensor, plane: float, margin: 
 
 
 @torch.no_grad()
-def validate(model: Bi3DJoint, scenes: list[dict[str, np.ndarray]], dev: list[dict[str, np.ndarray]] | None = None) -> dict[str, float]:
+def validate(
+    model: Bi3DJoint,
+    scenes: list[dict[str, np.ndarray]],
+    dev: list[dict[str, np.ndarray]] | None = None,
+    served: dict[str, Any] | None = None,
+) -> dict[str, float]:
     """Held-out synthetic scenes: binary accuracy at the planes nearest the 25/50/75th percentile of each
     scene's disparity (all pixels, and "decidable" pixels more than 1 px from the plane), full-range EPE.
-    `dev` pairs (real, with ground truth) are reported for monitoring only; they never pick a checkpoint."""
+    `dev` pairs (real, with ground truth) are reported for monitoring only; they never pick a checkpoint.
+
+    Without `served` the training graphs answer (binary: SegRefine's confidence; EPE: the continuous
+    head, RegNet and DispRefine). With `served` (`export.serving_additions` of a bundle) the weights are
+    exported with those additions and the exported graphs answer through the served pipeline, as
+    `make eval-default` runs them: the binary head with its left border and guided filter, and full
+    mode's EPE from the monotone AUC; at the scenes' own size, as the default `upscale=1` serves them."""
     model.eval()
     cfg = model.cfg
     s = cfg.feature_stride
-    binary = model.binary_model()
-    cont = model.continuous_model()
 
-    def planes_of(gt: torch.Tensor) -> list[int]:
-        v = gt[torch.isfinite(gt)].double().numpy()
+    def planes_of(gt: np.ndarray) -> list[int]:
+        v = gt[np.isfinite(gt)].astype(np.float64)
         return sorted({min(int(math.floor(float(np.percentile(v, q)) / s + 0.5)) * s, cfg.max_disparity) for q in (25, 50, 75)})
 
-    def run(items, with_epe: bool) -> dict[str, float]:
+    def run(items, confidences, full) -> dict[str, float]:
         acc, dec, epes = [], [], []
         for sc in items:
-            left = torch.from_numpy(normalize(sc["left"]))[None]
-            right = torch.from_numpy(normalize(sc["right"]))[None]
             gt = torch.from_numpy(sc["disparity"])
-            planes = planes_of(gt)
-            _, conf = binary(left, right, planes)
+            planes = planes_of(sc["disparity"])
+            conf = confidences(sc, planes)
             for i, p in enumerate(planes):
-                acc.append(_plane_accuracy(conf[0, i], gt, p))
-                dec.append(_plane_accuracy(conf[0, i], gt, p, 1.0))
-            if with_epe:
-                _, disp = cont(left, right, 0, cfg.max_disparity)
+                acc.append(_plane_accuracy(conf[i], gt, p))
+                dec.append(_plane_accuracy(conf[i], gt, p, 1.0))
+            if full is not None:
                 ok = torch.isfinite(gt)
-                epes.append((disp[0, 0] - gt)[ok].abs().mean().item())
+                epes.append((full(sc) - gt)[ok].abs().mean().item())
         out = {"binary_acc": float(np.nanmean(acc)), "binary_acc_decidable": float(np.nanmean(dec))}
-        if with_epe:
+        if full is not None:
             out["epe"] = float(np.mean(epes))
         return out
 
-    v = {f"val_{k}": x for k, x in run(scenes, True).items()}
-    if dev:
-        v.update({f"dev_{k}": x for k, x in run(dev, False).items()})
-    return v
+    def scored(confidences, full) -> dict[str, float]:
+        v = {f"val_{k}": x for k, x in run(scenes, confidences, full).items()}
+        if dev:
+            v.update({f"dev_{k}": x for k, x in run(dev, confidences, None).items()})
+        return v
+
+    if served is None:
+        binary, cont = model.binary_model(), model.continuous_model()
+
+        def tensors(sc):
+            return torch.from_numpy(normalize(sc["left"]))[None], torch.from_numpy(normalize(sc["right"]))[None]
+
+        def confidences(sc, planes):
+            return binary(*tensors(sc), planes)[1][0]
+
+        def full(sc):
+            return cont(*tensors(sc), 0, cfg.max_disparity)[1][0, 0]
+
+        return scored(confidences, full)
+
+    from .export import BundleSpec, export_bundle
+    from .pipeline import Bundle
+
+    with tempfile.TemporaryDirectory(prefix="bi3d-validate-") as tmp:
+        spec = BundleSpec.from_joint(model, "validation", "the training run's weights", "n/a", "", served["guided_filter"],
+                                     served["upscale"], served["left_border"])
+        export_bundle(spec, tmp)
+        bundle = Bundle(tmp, threads=torch.get_num_threads())
+
+        def prepared(sc):
+            # dev pairs come padded to the model's multiple (`dev_pairs`); the served pipeline pads them itself
+            top, left = sc.get("pad", (0, 0))
+            return bundle.prepare(sc["left"][top:, left:], sc["right"][top:, left:]), top, left
+
+        def confidences(sc, planes):
+            p, top, left = prepared(sc)
+            conf = bundle.binary_confidence(p, planes)
+            return torch.from_numpy(np.pad(conf, [(0, 0), (top, 0), (left, 0)], constant_values=0.5))
+
+        def full(sc):
+            p, top, left = prepared(sc)
+            return torch.from_numpy(np.pad(bundle.full(p).disparity, [(top, 0), (left, 0)]))
+
+        return scored(confidences, full)
 
 
 def dev_pairs(max_side: int = 1024) -> list[dict[str, np.ndarray]]:
@@ -484,7 +556,8 @@ def dev_pairs(max_side: int = 1024) -> list[dict[str, np.ndarray]]:
             return np.pad(a, widths, constant_values=value)
 
         # images padded with mid-grey (0 after normalisation), ground truth with NaN
-        out.append({"left": pad(left, 0.5), "right": pad(right, 0.5), "disparity": pad(gt, np.nan), "name": d.name})
+        out.append({"left": pad(left, 0.5), "right": pad(right, 0.5), "disparity": pad(gt, np.nan), "name": d.name,
+                    "pad": (hp - h, wp - w)})
     return out
 
 
@@ -616,8 +689,10 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         history = ck.get("history", [])
         stages = ck.get("stages", [])
         before = {**Recipe().to_dict(), **ck.get("recipe", {})}  # fields newer than the checkpoint: defaults
-        if [before["validation_size"], before["validation_scenes"]] != [list(recipe.validation_size), recipe.validation_scenes]:
-            # a different held-out set: its scores do not compare with the old best, so selection restarts
+        if [before["validation_size"], before["validation_scenes"], before["served_like"]] != [
+            list(recipe.validation_size), recipe.validation_scenes, recipe.served_like
+        ]:
+            # a different held-out set or scoring: its scores do not compare with the old best, so selection restarts
             best = {}
         if before != recipe.to_dict():
             # a new stage (e.g. fine-tuning under other data settings): record where it started
@@ -639,6 +714,14 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         prefetch_factor=4 if recipe.workers > 0 else None,
     )
     val = validation_scenes(recipe, cfg)
+    served, guided_filter = None, None
+    if recipe.served_like:
+        from .export import serving_additions
+        from .manifest import read_manifest
+
+        served = serving_additions(read_manifest(recipe.served_like))
+        if served["guided_filter"]:
+            guided_filter = GuidedFilter.from_spec(served["guided_filter"])
     dev = dev_pairs() if recipe.monitor_dev else None
     gen = torch.Generator().manual_seed(recipe.seed * 7919 + step)
     started = time.time()
@@ -651,7 +734,7 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
             break
         for g in opt.param_groups:
             g["lr"] = lr_at(step, recipe)
-        stats = train_step(model, opt, batch, recipe, step, gen)
+        stats = train_step(model, opt, batch, recipe, step, gen, guided_filter)
         if average is not None:
             average.update(model)
         step += 1
@@ -667,14 +750,14 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         if step % recipe.checkpoint_every == 0:
             save_checkpoint(last, model, opt, step, recipe, best, history, stages, average)
         if step % recipe.validate_every == 0 or step == recipe.steps or step == recipe.stop_at:
-            v = validate(model, val, dev)
+            v = validate(model, val, dev, served)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
             # Score: binary accuracy first (the floor), EPE as the tie-breaker.
             score = v["val_binary_acc_decidable"] - 0.002 * v["val_epe"]
             weights, chosen = None, "raw"
             if average is not None:
-                va = validate(average.model(model), val, dev)
+                va = validate(average.model(model), val, dev, served)
                 v.update({f"avg_{k}": x for k, x in va.items()})
                 avg_score = va["val_binary_acc_decidable"] - 0.002 * va["val_epe"]
                 v["avg_score"] = avg_score

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -185,3 +187,80 @@ def test_boundary_weighted_training_steps_run_and_report_the_band():
     batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ("left", "right", "disparity")}
     stats = train_step(model, opt, batch, r, 0, torch.Generator().manual_seed(0))
     assert np.isfinite(stats["loss"]) and 0.0 <= stats["band_acc"] <= 1.0, stats
+
+
+def test_served_validation_scores_what_the_exported_bundle_answers(tmp_path):
+    """`validate(served=...)` exports the weights with a bundle's serving additions and scores the served
+    pipeline: its EPE is full mode's (the monotone AUC), its accuracy the bordered, filtered binary head's."""
+    from bi3d_model.export import BundleSpec, export_bundle, serving_additions
+    from bi3d_model.manifest import read_manifest
+    from bi3d_model.pipeline import Bundle
+    from bi3d_model.refine import GuidedFilter
+    from bi3d_model.synth import SceneGenerator
+    from bi3d_model.train import VALIDATION_SEED, validate
+
+    torch.manual_seed(3)
+    model = Bi3DJoint(TINY).eval()
+    ref = tmp_path / "ref"
+    export_bundle(BundleSpec.from_joint(model, "ref", "random", "n/a", "", GuidedFilter(4, 1e-3, 2).spec(), None, 8), ref)
+    served = serving_additions(read_manifest(ref))
+    assert served["guided_filter"]["radius"] == 4 and served["left_border"] == 8 and served["upscale"] is None
+    scenes = [SceneGenerator(96, 192, 192.0).sample(VALIDATION_SEED + i) for i in range(2)]
+    v = validate(model, scenes, None, served)
+    bundle = Bundle(ref)
+    epe = np.mean([
+        np.abs(bundle.full(bundle.prepare(s["left"], s["right"])).disparity - s["disparity"])[np.isfinite(s["disparity"])].mean()
+        for s in scenes
+    ])
+    assert abs(v["val_epe"] - epe) < 1e-5, (v["val_epe"], epe)
+    # the training graphs (RegNet/DispRefine for EPE, no border or filter) answer differently
+    plain = validate(model, scenes)
+    assert abs(plain["val_epe"] - v["val_epe"]) > 1e-3
+    assert 0.0 <= v["val_binary_acc"] <= 1.0 and 0.0 <= v["val_binary_acc_decidable"] <= 1.0
+
+
+def test_training_through_the_guided_filter_lowers_the_filtered_loss():
+    from bi3d_model.refine import GuidedFilter
+
+    torch.manual_seed(0)
+    model = Bi3DJoint(TINY)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    r = Recipe(config="tiny", batch=2, crop_height=96, crop_width=192, planes_per_sample=4, continuous_samples=0,
+               binary_only_steps=0)
+    data = iter(SyntheticStereo(96, 192, 192.0, seed=5))
+    samples = [next(data) for _ in range(2)]
+    batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ("left", "right", "disparity")}
+    gen = torch.Generator()
+    gf = GuidedFilter(4, 1e-3, 2)
+    losses = []
+    for step in range(30):
+        gen.manual_seed(0)
+        losses.append(train_step(model, opt, batch, r, step, gen, gf)["bin_bce"])
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:3]), losses
+    # the same weights, batch and planes: the filter changes what the refined term is taken on
+    after = {}
+    for name, f in (("plain", None), ("filtered", gf)):
+        m = copy.deepcopy(model)
+        gen.manual_seed(0)
+        after[name] = train_step(m, torch.optim.Adam(m.parameters(), lr=0.0), batch, r, 0, gen, f)["bin_bce"]
+    assert abs(after["plain"] - after["filtered"]) > 1e-3, after
+
+
+def test_a_run_served_like_a_bundle_selects_on_its_pipeline_and_a_change_restarts_selection(tmp_path):
+    from bi3d_model.export import BundleSpec, export_bundle
+    from bi3d_model.refine import GuidedFilter
+    from bi3d_model.train import train
+
+    torch.manual_seed(3)
+    ref = tmp_path / "ref"
+    export_bundle(BundleSpec.from_joint(Bi3DJoint(TINY).eval(), "ref", "random", "n/a", "", GuidedFilter(4, 1e-3, 2).spec(),
+                                        None, 8), ref)
+    r = Recipe(config="tiny", steps=2, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
+               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0,
+               monitor_dev=False, served_like=str(ref))
+    first = train(r, tmp_path / "run", progress=False)
+    assert first["best"]["step"] == 2 and np.isfinite(first["history"][0]["val_epe"])
+    r.steps, r.served_like = 4, ""
+    out = train(r, tmp_path / "run", resume=True, progress=False)
+    assert out["stages"][-1]["from_step"] == 2 and out["stages"][-1]["recipe"]["served_like"] == ""
+    assert out["best"]["step"] == 4  # the step-2 score measured another pipeline, so it does not compete
