@@ -29,6 +29,12 @@ from .segnet import SegNet2D
 IMAGE_GUIDE_CHANNELS = 3
 
 
+def denormalize(x: torch.Tensor) -> torch.Tensor:
+    """The input's normalisation (mean = std = 0.5) undone: [B,3,H,W] in [-1,1] -> colour in [0,1], the
+    guided filter's guide."""
+    return x * 0.5 + 0.5
+
+
 class FeatNetGraph(nn.Module):
     """With `image_guide` the left guide also carries the left image's colour in [0, 1]
     (IMAGE_GUIDE_CHANNELS after FeatNetHR's), for the binary head's guided filter."""
@@ -48,7 +54,7 @@ class FeatNetGraph(nn.Module):
             return lf, rf
         guide = self.featnethr(left)
         if self.image_guide:
-            guide = torch.cat([guide, left * 0.5 + 0.5], 1)  # the input's normalisation (mean = std = 0.5) undone
+            guide = torch.cat([guide, denormalize(left)], 1)
         return lf, rf, guide
 
 

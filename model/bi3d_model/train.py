@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from .bi3d import Bi3DJoint
 from .config import ModelConfig, get_config
 from .refine import GuidedFilter
-from .serving import plane_sweep_canvas
+from .serving import denormalize, plane_sweep_canvas
 from .synth import SceneGenerator
 
 VALIDATION_SEED = 1_000_000_000  # held-out synthetic scenes use seeds from here on; training never does
@@ -216,11 +216,6 @@ def camera_artifacts(rng: np.random.Generator, left: np.ndarray, right: np.ndarr
 def normalize(img: np.ndarray) -> np.ndarray:
     """RGB [H,W,3] in [0,1] -> [3,H,W] in [-1,1] (mean 0.5, std 0.5, as the manifest says)."""
     return np.ascontiguousarray((img.transpose(2, 0, 1) - 0.5) / 0.5, np.float32)
-
-
-def denormalize(x: torch.Tensor) -> torch.Tensor:
-    """`normalize`'s inverse on a batch: [B,3,H,W] in [-1,1] -> colour in [0,1] (the guided filter's guide)."""
-    return x * 0.5 + 0.5
 
 
 def sample_plane_shifts(
