@@ -210,7 +210,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     for k in ("config", "regularization", "steps", "batch", "lr", "seed", "threads", "workers", "validate_every",
               "validation_scenes", "patience", "checkpoint_every", "max_hours", "planes_per_sample",
               "continuous_samples", "full_range_every", "binary_only_steps", "uniform_planes", "init_from", "warmup_steps", "stop_at",
-              "low_contrast", "ema_decay", "camera", "boundary_weight", "boundary_radius", "served_like"):
+              "low_contrast", "ema_decay", "camera", "boundary_weight", "boundary_radius", "served_like",
+              "validation_offset", "epe_weight"):
         v = getattr(a, k, None)
         if v is not None:
             setattr(r, k, v)
@@ -351,6 +352,10 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--validation-size", help="HxW of the held-out synthetic scenes that pick the checkpoint")
     s.add_argument("--validate-every", type=int)
     s.add_argument("--validation-scenes", type=int)
+    s.add_argument("--validation-offset", type=int,
+                   help="the selection scenes take held-out seeds from this offset on (default 0: those eval-default renders)")
+    s.add_argument("--epe-weight", type=float,
+                   help="checkpoint score = decidable binary accuracy - this x EPE px (default 0.002; 0.0002: binary first)")
     s.add_argument("--patience", type=int)
     s.add_argument("--checkpoint-every", type=int)
     s.add_argument("--camera", type=float,

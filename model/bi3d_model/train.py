@@ -62,6 +62,12 @@ class Recipe:
     workers: int = 1
     validate_every: int = 200
     validation_scenes: int = 24
+    # The held-out scenes that pick the checkpoint take seeds VALIDATION_SEED + offset + 0.. (0: the seeds
+    # `make eval-default` renders at 384x640, so a run selected there is scored on related scenes).
+    validation_offset: int = 0
+    # Checkpoint score: decidable binary accuracy - epe_weight * full-mode EPE (px). 0.002 weighs 1 px of
+    # EPE as 0.2 points of binary; a small weight (e.g. 0.0002) makes binary the choice and EPE a tie-break.
+    epe_weight: float = 0.002
     patience: int = 8  # validations without improvement before stopping
     checkpoint_every: int = 100
     max_hours: float = 0.0  # stop after this wall time (0: no limit)
@@ -560,7 +566,7 @@ def validation_scenes(r: Recipe, cfg: ModelConfig) -> list[dict[str, np.ndarray]
     """Held-out synthetic scenes (seeds never used for training), at the recipe's size except for tiny tests."""
     size = tuple(r.validation_size) if r.config != "tiny" else (r.crop_height, r.crop_width)
     gen = SceneGenerator(*size, cfg.max_disparity)
-    return [gen.sample(VALIDATION_SEED + i) for i in range(r.validation_scenes)]
+    return [gen.sample(VALIDATION_SEED + r.validation_offset + i) for i in range(r.validation_scenes)]
 
 
 class WeightAverage:
@@ -684,9 +690,8 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         history = ck.get("history", [])
         stages = ck.get("stages", [])
         before = {**Recipe().to_dict(), **ck.get("recipe", {})}  # fields newer than the checkpoint: defaults
-        if [before["validation_size"], before["validation_scenes"], before["served_like"]] != [
-            list(recipe.validation_size), recipe.validation_scenes, recipe.served_like
-        ]:
+        selection = ("validation_size", "validation_scenes", "validation_offset", "served_like", "epe_weight")
+        if [before[k] for k in selection] != [recipe.to_dict()[k] for k in selection]:
             # a different held-out set or scoring: its scores do not compare with the old best, so selection restarts
             best = {}
         if before != recipe.to_dict():
@@ -748,13 +753,12 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
             v = validate(model, val, dev, served)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
-            # Score: binary accuracy first (the floor), EPE as the tie-breaker.
-            score = v["val_binary_acc_decidable"] - 0.002 * v["val_epe"]
+            score = v["val_binary_acc_decidable"] - recipe.epe_weight * v["val_epe"]
             weights, chosen = None, "raw"
             if average is not None:
                 va = validate(average.model(model), val, dev, served)
                 v.update({f"avg_{k}": x for k, x in va.items()})
-                avg_score = va["val_binary_acc_decidable"] - 0.002 * va["val_epe"]
+                avg_score = va["val_binary_acc_decidable"] - recipe.epe_weight * va["val_epe"]
                 v["avg_score"] = avg_score
                 if avg_score > score:
                     score, weights, chosen = avg_score, average.state, "average"

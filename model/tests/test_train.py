@@ -82,6 +82,29 @@ def test_resume_under_a_new_validation_set_restarts_selection(tmp_path):
     assert out["best"]["step"] == 4  # the step-2 score was on another held-out set, so it does not compete
 
 
+def test_the_selection_scenes_move_with_their_offset_and_the_score_weighs_epe_as_asked(tmp_path):
+    from bi3d_model.train import train, validation_scenes
+
+    r = Recipe(config="tiny", steps=2, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
+               checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0,
+               monitor_dev=False, epe_weight=0.0)
+    moved = Recipe(**{**r.__dict__, "validation_offset": 1})
+    base, shifted = validation_scenes(r, TINY), validation_scenes(moved, TINY)
+    assert np.array_equal(base[1]["left"], shifted[0]["left"])  # the same seeds, one further on
+    assert not np.array_equal(base[0]["left"], shifted[0]["left"])
+    first = train(r, tmp_path, progress=False)
+    h = first["history"][0]
+    assert h["score"] == h["val_binary_acc_decidable"]  # epe_weight 0: binary accuracy alone
+    r.steps, r.epe_weight = 4, 0.5
+    out = train(r, tmp_path, resume=True, progress=False)
+    h = out["history"][-1]
+    assert abs(h["score"] - (h["val_binary_acc_decidable"] - 0.5 * h["val_epe"])) < 1e-12
+    assert out["best"]["step"] == 4  # another score: selection restarts
+    r.steps, r.validation_offset = 6, 1
+    out = train(r, tmp_path, resume=True, progress=False)
+    assert out["best"]["step"] == 6 and out["stages"][-1]["recipe"]["validation_offset"] == 1
+
+
 def test_bf16_autocast_only_where_the_cpu_does_bf16():
     from bi3d_model.__main__ import cpu_has_bf16
 
