@@ -224,6 +224,10 @@ eval-default: model-env
 	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout --json runs/eval-synth.json --write-metrics --metrics-key synthetic_heldout
 	$(PY) -m bi3d_model synth --held-out --count 16 --height 384 --width 640 --downscale 2 --out runs/synth-heldout-small
 	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-heldout-small --json runs/eval-synth-small.json --write-metrics --metrics-key synthetic_heldout_small
+	# 16 more held-out scenes whose seeds no selection or tuning set has used (the ones above share theirs
+	# with the 288x480 selection scenes of stages 2-6)
+	$(PY) -m bi3d_model synth --held-out --offset 3000 --count 16 --height 384 --width 640 --out runs/synth-fresh
+	$(PY) -m bi3d_model eval --bundle $(MODEL) --pairs runs/synth-fresh --json runs/eval-synth-fresh.json --write-metrics --metrics-key synthetic_independent
 
 fmt:
 	$(CARGO) fmt --all
