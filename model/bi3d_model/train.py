@@ -690,13 +690,14 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
         history = ck.get("history", [])
         stages = ck.get("stages", [])
         before = {**Recipe().to_dict(), **ck.get("recipe", {})}  # fields newer than the checkpoint: defaults
+        now = recipe.to_dict()
         selection = ("validation_size", "validation_scenes", "validation_offset", "served_like", "epe_weight")
-        if [before[k] for k in selection] != [recipe.to_dict()[k] for k in selection]:
+        if [before[k] for k in selection] != [now[k] for k in selection]:
             # a different held-out set or scoring: its scores do not compare with the old best, so selection restarts
             best = {}
-        if before != recipe.to_dict():
+        if before != now:
             # a new stage (e.g. fine-tuning under other data settings): record where it started
-            stages.append({"from_step": step, "recipe": recipe.to_dict()})
+            stages.append({"from_step": step, "recipe": now})
     elif recipe.init_from:
         model.load_state_dict(init_state(model, recipe.init_from))
         stages.append({"from_step": 0, "init_from": str(recipe.init_from), "recipe": recipe.to_dict()})
@@ -729,6 +730,10 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     ema: dict[str, float] = {}
     stale = 0 if not best else int(best.get("stale", 0))
     t_last = time.time()
+
+    def score_of(v: dict[str, float]) -> float:
+        return v["val_binary_acc_decidable"] - recipe.epe_weight * v["val_epe"]
+
     for batch in loader:
         if step >= recipe.steps or (recipe.stop_at and step >= recipe.stop_at):
             break
@@ -753,12 +758,12 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
             v = validate(model, val, dev, served)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
-            score = v["val_binary_acc_decidable"] - recipe.epe_weight * v["val_epe"]
+            score = score_of(v)
             weights, chosen = None, "raw"
             if average is not None:
                 va = validate(average.model(model), val, dev, served)
                 v.update({f"avg_{k}": x for k, x in va.items()})
-                avg_score = va["val_binary_acc_decidable"] - recipe.epe_weight * va["val_epe"]
+                avg_score = score_of(va)
                 v["avg_score"] = avg_score
                 if avg_score > score:
                     score, weights, chosen = avg_score, average.state, "average"

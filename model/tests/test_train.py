@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import torch
@@ -88,7 +89,7 @@ def test_the_selection_scenes_move_with_their_offset_and_the_score_weighs_epe_as
     r = Recipe(config="tiny", steps=2, batch=2, crop_height=96, crop_width=192, validate_every=2, validation_scenes=2,
                checkpoint_every=2, workers=0, continuous_planes=(5, 7), full_range_every=0, binary_only_steps=0,
                monitor_dev=False, epe_weight=0.0)
-    moved = Recipe(**{**r.__dict__, "validation_offset": 1})
+    moved = dataclasses.replace(r, validation_offset=1)
     base, shifted = validation_scenes(r, TINY), validation_scenes(moved, TINY)
     assert np.array_equal(base[1]["left"], shifted[0]["left"])  # the same seeds, one further on
     assert not np.array_equal(base[0]["left"], shifted[0]["left"])
