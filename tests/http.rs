@@ -417,6 +417,87 @@ async fn modes_agree_with_each_other() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Pixels where the disparity jumps by more than `jump` px across a 4 px span (rows or columns),
+/// the span that a depth edge smoothed over a plane step or two still shows in.
+fn depth_edges(d: &[f32], w: usize, h: usize, jump: f32) -> Vec<bool> {
+    const K: usize = 2;
+    let at = |y: usize, x: usize| {
+        let v = d[y * w + x];
+        if v.is_finite() {
+            v
+        } else {
+            0.0
+        }
+    };
+    let mut e = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let gx = x >= K && x + K < w && (at(y, x + K) - at(y, x - K)).abs() > jump;
+            let gy = y >= K && y + K < h && (at(y + K, x) - at(y - K, x)).abs() > jump;
+            e[y * w + x] = gx || gy;
+        }
+    }
+    e
+}
+
+/// The share of `of`'s pixels with a pixel of `near` within `tol` px (a square window).
+fn within(of: &[bool], near: &[bool], w: usize, h: usize, tol: usize) -> f64 {
+    let hit = |y: usize, x: usize| {
+        (y.saturating_sub(tol)..(y + tol + 1).min(h))
+            .any(|yy| (x.saturating_sub(tol)..(x + tol + 1).min(w)).any(|xx| near[yy * w + xx]))
+    };
+    let (mut n, mut ok) = (0usize, 0usize);
+    for y in 0..h {
+        for x in 0..w {
+            if of[y * w + x] {
+                n += 1;
+                ok += hit(y, x) as usize;
+            }
+        }
+    }
+    ok as f64 / n.max(1) as f64
+}
+
+/// Issue 12's picture test: full mode's depth on the flyingthings dev pair (the pair whose
+/// `format=color` picture was noise before the monotone AUC) has its objects' outlines where the
+/// ground truth has them, and few edges elsewhere. The shipped model: 79 % of the ground truth's
+/// edge pixels have a full-mode edge within 3 px, and 39 % of the full-mode edge pixels a ground-truth
+/// edge (StereoSGBM over 0–192, holes filled: 77 % and 46 %); a noise picture has edges everywhere
+/// (the second share falls), a blurred or flat one none (the first falls).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_depth_shows_the_objects_outlines() {
+    const PAIR: &str = "flyingthings3d_TRAIN_A_0000_0006";
+    let server = Server::start(&[]);
+    let (l, r) = dev_pair(PAIR);
+    let rep = post(&server, "mode=full&format=npy", form(&l, &r)).await;
+    assert_eq!(rep.status, 200);
+    let (full, h, w) = read_npy(&rep.body);
+    let (gt, gh, gw) = dev_gt(PAIR);
+    assert_eq!((h, w), (gh, gw));
+    let truth = depth_edges(&gt, w, h, 3.0);
+    let found = depth_edges(&full, w, h, 1.5);
+    let recall = within(&truth, &found, w, h, 3);
+    let precision = within(&found, &truth, w, h, 3);
+    println!(
+        "outline pixels: ground truth {recall:.3} found, full mode's {precision:.3} on an outline"
+    );
+    assert!(
+        recall > 0.65,
+        "only {recall:.3} of the ground truth's outline pixels have a full-mode edge within 3 px"
+    );
+    assert!(
+        precision > 0.3,
+        "only {precision:.3} of full mode's edge pixels lie within 3 px of a ground-truth outline"
+    );
+    // the colour picture is the same depth through the ramp: an RGB picture of the pair's size
+    let rep = post(&server, "mode=full&format=color", form(&l, &r)).await;
+    assert_eq!(rep.status, 200);
+    assert_eq!(
+        png_dims(&rep.body),
+        (w as u32, h as u32, image::ColorType::Rgb8)
+    );
+}
+
 fn fraction(it: impl Iterator<Item = bool>) -> f64 {
     let (mut n, mut ok) = (0usize, 0usize);
     for b in it {
