@@ -446,16 +446,7 @@ fn within(of: &[bool], near: &[bool], w: usize, h: usize, tol: usize) -> f64 {
         (y.saturating_sub(tol)..(y + tol + 1).min(h))
             .any(|yy| (x.saturating_sub(tol)..(x + tol + 1).min(w)).any(|xx| near[yy * w + xx]))
     };
-    let (mut n, mut ok) = (0usize, 0usize);
-    for y in 0..h {
-        for x in 0..w {
-            if of[y * w + x] {
-                n += 1;
-                ok += hit(y, x) as usize;
-            }
-        }
-    }
-    ok as f64 / n.max(1) as f64
+    fraction((0..w * h).filter(|&i| of[i]).map(|i| hit(i / w, i % w)))
 }
 
 /// Issue 12's picture test: full mode's depth on the flyingthings dev pair (the pair whose
