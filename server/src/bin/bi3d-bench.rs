@@ -156,19 +156,19 @@ fn main() -> anyhow::Result<()> {
                 output: Output::Encoded,
                 admit: Admit::Refuse,
             };
+            let work = Ok(Work::Depth(request.clone()));
+            let (l, r) = bytes;
             let ans = rt
-                .block_on(service.call(
-                    call,
-                    request.mode().as_str(),
-                    Ok(|_: &(Vec<u8>, Vec<u8>)| Ok(Work::Depth(request.clone()))),
-                    std::future::ready(Ok(bytes)),
-                    move |(l, r): (Vec<u8>, Vec<u8>)| {
-                        Ok((
-                            decode_encoded(&l, "left", limit)?,
-                            decode_encoded(&r, "right", limit)?,
-                        ))
-                    },
-                ))
+                .block_on(
+                    service
+                        .begin(call, request.mode().as_str())
+                        .run(work, move || {
+                            Ok((
+                                decode_encoded(&l, "left", limit)?,
+                                decode_encoded(&r, "right", limit)?,
+                            ))
+                        }),
+                )
                 .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
             let wall = t.elapsed();
             let tm = &ans.summary.timings;

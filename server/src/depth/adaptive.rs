@@ -17,6 +17,9 @@ pub struct AdaptivePlan {
     pub step_px: u32,
     pub fence_px: u32,
     pub extended: bool,
+    /// The configured near range's start, px: a pixel closer than the fence and farther than this
+    /// is crossing the fence (the same for the normal and the extended range).
+    pub near_min_px: u32,
 }
 
 /// What one frame saw at the fence.
@@ -69,10 +72,15 @@ impl Adaptive {
                 step_px: step,
                 fence_px: rules.snap(p.fence_px)?,
                 extended,
+                near_min_px: 0,
             })
         };
-        let normal = plan(p.near_min_px, false)?;
-        let wide = plan(p.fence_px, true)?;
+        let mut normal = plan(p.near_min_px, false)?;
+        normal.near_min_px = normal.d_min_px;
+        let wide = AdaptivePlan {
+            near_min_px: normal.d_min_px,
+            ..plan(p.fence_px, true)?
+        };
         if normal.fence_px >= normal.d_min_px {
             return Err(bad(format!(
                 "the fence snaps to {} px, inside the near range from {} px",
@@ -127,32 +135,32 @@ impl Adaptive {
         }
         false
     }
+}
 
-    /// Pixels closer than the fence but farther than the configured near range, from one frame's fence
-    /// confidence, selective labels and disparity (all `[H·W]`).
-    pub fn report(
-        &self,
-        width: usize,
-        height: usize,
-        fence_conf: &[f32],
-        labels: &[u8],
-        disparity: &[f32],
-    ) -> FenceReport {
-        let near_min = self.normal.d_min_px as f32;
-        let crossing: Vec<bool> = fence_conf
-            .iter()
-            .zip(labels)
-            .zip(disparity)
-            .map(|((&c, &l), &d)| {
-                c >= 0.5 && (l == LABEL_FARTHER || (l == LABEL_IN_RANGE && d < near_min))
-            })
-            .collect();
-        let n = crossing.len().max(1) as f64;
-        FenceReport {
-            crossing_fraction: crossing.iter().filter(|&&c| c).count() as f64 / n,
-            crossing_area_px: largest_component(&crossing, width, height),
-            fence_fraction_closer: fence_conf.iter().filter(|&&c| c >= 0.5).count() as f64 / n,
-        }
+/// What a frame saw at its plan's fence: pixels closer than the fence but farther than the configured
+/// near range, from the frame's fence confidence, selective labels and disparity (all `[H·W]`).
+pub fn fence_report(
+    plan: &AdaptivePlan,
+    width: usize,
+    height: usize,
+    fence_conf: &[f32],
+    labels: &[u8],
+    disparity: &[f32],
+) -> FenceReport {
+    let near_min = plan.near_min_px as f32;
+    let crossing: Vec<bool> = fence_conf
+        .iter()
+        .zip(labels)
+        .zip(disparity)
+        .map(|((&c, &l), &d)| {
+            c >= 0.5 && (l == LABEL_FARTHER || (l == LABEL_IN_RANGE && d < near_min))
+        })
+        .collect();
+    let n = crossing.len().max(1) as f64;
+    FenceReport {
+        crossing_fraction: crossing.iter().filter(|&&c| c).count() as f64 / n,
+        crossing_area_px: largest_component(&crossing, width, height),
+        fence_fraction_closer: fence_conf.iter().filter(|&&c| c >= 0.5).count() as f64 / n,
     }
 }
 
@@ -228,7 +236,8 @@ mod tests {
                 d_max_px: 60,
                 step_px: 3,
                 fence_px: 12,
-                extended: false
+                extended: false,
+                near_min_px: 30,
             }
         );
         let hit = FenceReport {
@@ -246,7 +255,8 @@ mod tests {
                 d_max_px: 60,
                 step_px: 6,
                 fence_px: 12,
-                extended: true
+                extended: true,
+                near_min_px: 30,
             }
         );
         assert!(wide.d_max_px.abs_diff(wide.d_min_px) / wide.step_px < 11);
@@ -291,7 +301,7 @@ mod tests {
             40.0,
             f32::NAN,
         ];
-        let r = a.report(3, 3, &conf, &labels, &disp);
+        let r = fence_report(&a.plan(), 3, 3, &conf, &labels, &disp);
         assert_eq!(r.crossing_area_px, 4);
         assert!((r.crossing_fraction - 5.0 / 9.0).abs() < 1e-9);
         assert!(a.observe(&r));

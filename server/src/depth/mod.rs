@@ -305,6 +305,7 @@ fn assert_send(
             step_px: 3,
             fence_px: 0,
             extended: false,
+            near_min_px: 3,
         };
         let _ = estimate_adaptive(&engine, &plan, &l, &rr, None).await;
     }

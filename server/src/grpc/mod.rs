@@ -75,19 +75,13 @@ impl Depth for DepthService {
             admit: Admit::Refuse,
         };
         let limit = service.size_limit;
-        let images = (req.left, req.right);
-        let decode = move |(l, r): (Option<pb::Image>, Option<pb::Image>)| {
-            convert::pair(l.as_ref(), r.as_ref(), limit)
-        };
+        let (left, right) = (req.left, req.right);
         let mode = work.as_ref().map_or("unknown", Work::mode_label);
         let answer = service
-            .call(
-                call,
-                mode,
-                work.map(|w| move |_: &_| Ok(w)),
-                std::future::ready(Ok(images)),
-                decode,
-            )
+            .begin(call, mode)
+            .run(work, move || {
+                convert::pair(left.as_ref(), right.as_ref(), limit)
+            })
             .await
             .map_err(|e| e.to_status())?;
         Ok(Response::new(convert::response(&answer)))

@@ -27,7 +27,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use bi3d_api::proto as pb;
-use bi3d_api::{adaptive, Calibration, DepthParams, DepthRequest};
+use bi3d_api::{adaptive, DepthParams};
 use futures::stream::{FuturesOrdered, StreamExt};
 use futures::Stream;
 use prost::Message;
@@ -41,27 +41,17 @@ use super::convert;
 use super::StreamLimits;
 use tracing::Instrument;
 
-use crate::depth::adaptive::{Adaptive, FenceReport};
-use crate::depth::DepthMap;
+use crate::depth::adaptive::FenceReport;
 use crate::error::ServiceError;
-use crate::service::{Admit, Call, Output, Service, StreamSlot, Transport, Work};
+use crate::service::{Admit, Call, Output, Service, StreamFrames, StreamSlot, Transport, Work};
 
 pub type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::StreamResponse, Status>> + Send>>;
 
-/// What every frame of a stream runs.
-enum Frames {
-    Fixed(Arc<DepthRequest>),
-    Adaptive(Box<Adaptive>),
-}
-
 struct Plan {
-    frames: Frames,
+    frames: StreamFrames,
     output: Output,
-    calibration: Option<Calibration>,
     inflight: usize,
     latest: bool,
-    /// Adaptive streams: every frame's budget, ms.
-    frame_budget_ms: Option<f64>,
 }
 
 fn invalid(e: impl std::fmt::Display) -> Status {
@@ -105,18 +95,18 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         Some(a) => {
             let policy =
                 adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
-            Frames::Adaptive(Box::new(service.adaptive(policy).map_err(invalid)?))
+            service
+                .adaptive_frames(policy, calibration, frame_budget_ms)
+                .map_err(invalid)?
         }
-        None => Frames::Fixed(
-            convert::params(&params)
-                .map(|p| DepthParams {
-                    budget_ms: p.budget_ms.or(frame_budget_ms),
-                    ..p
-                })
-                .map_err(ServiceError::from)
-                .and_then(|p| service.validate(&p))
-                .map_err(invalid)?,
-        ),
+        None => convert::params(&params)
+            .map(|p| DepthParams {
+                budget_ms: p.budget_ms.or(frame_budget_ms),
+                ..p
+            })
+            .map_err(ServiceError::from)
+            .and_then(|p| service.fixed_frames(&p))
+            .map_err(invalid)?,
     };
     Ok(Plan {
         frames,
@@ -125,10 +115,8 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         } else {
             Output::Arrays
         },
-        calibration,
         inflight,
         latest,
-        frame_budget_ms,
     })
 }
 
@@ -178,17 +166,7 @@ fn frame_error(e: &ServiceError) -> (String, String) {
 fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut Running) {
     let service = service.clone();
     let (sequence, timestamp_ns) = (frame.sequence, frame.timestamp_ns);
-    let (work, controller) = match &plan.frames {
-        Frames::Fixed(r) => (Work::Depth(r.clone()), None),
-        Frames::Adaptive(a) => (
-            Work::Adaptive {
-                plan: a.plan(),
-                calibration: plan.calibration,
-                budget_ms: plan.frame_budget_ms,
-            },
-            Some((**a).clone()),
-        ),
-    };
+    let work = plan.frames.next();
     let call = Call {
         transport: Transport::Grpc,
         output: plan.output,
@@ -197,7 +175,7 @@ fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut R
     // its own task: the frame finishes (and frees its slot) even while the stream waits to send
     let task = AbortOnDropHandle::new(tokio::spawn(
         async move {
-            process(&service, call, work, controller, frame)
+            process(&service, call, work, frame)
                 .await
                 .map_err(|e| frame_error(&e))
         }
@@ -215,48 +193,37 @@ fn launch(service: &Arc<Service>, plan: &Plan, frame: pb::Frame, running: &mut R
     }));
 }
 
-/// One frame through the service's pipeline; adaptive frames also report what they saw at the fence
-/// (`controller`: a snapshot of the stream's controller when the frame started).
+/// One frame through the service's pipeline, translated; adaptive frames also carry what they saw at
+/// the fence, for the stream's controller.
 async fn process(
     service: &Arc<Service>,
     call: Call,
     work: Work,
-    controller: Option<Adaptive>,
     frame: pb::Frame,
 ) -> Result<(pb::EstimateResponse, Option<FenceReport>), ServiceError> {
     let limit = service.size_limit;
-    let decode = move |f: pb::Frame| convert::pair(f.left.as_ref(), f.right.as_ref(), limit);
     let answer = service
-        .call(
-            call,
-            work.mode_label(),
-            Ok(move |_: &pb::Frame| Ok(work)),
-            std::future::ready(Ok(frame)),
-            decode,
-        )
+        .begin(call, work.mode_label())
+        .run(Ok(work), move || {
+            convert::pair(frame.left.as_ref(), frame.right.as_ref(), limit)
+        })
         .await?;
     let mut r = convert::response(&answer);
     // the plan that ran (a frame budget may have coarsened its step)
-    let plan = match &answer.ran {
-        Work::Adaptive { plan, .. } => Some(*plan),
-        Work::Depth(_) => None,
-    };
-    let (Some(p), Some(controller)) = (plan, controller) else {
+    let (Work::Adaptive { plan: p, .. }, Some(fence)) = (&answer.ran, &answer.fence) else {
         return Ok((r, None));
     };
     let (w, h) = (answer.result.width, answer.result.height);
-    let fence = answer.fence.as_deref().unwrap_or_default();
-    let report = match &answer.result.map {
-        DepthMap::Continuous { disparity, labels } => {
-            controller.report(w, h, fence, labels, disparity)
-        }
-        _ => FenceReport::default(),
-    };
+    let report = fence.report;
     if r.png.is_empty() {
         r.confidence = Some(pb::Array {
             shape: vec![h as u32, w as u32],
             dtype: pb::ElementType::Float32 as i32,
-            data: fence.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            data: fence
+                .confidence
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
         });
     }
     r.adaptive = Some(pb::AdaptiveState {
@@ -342,10 +309,8 @@ async fn run(
                 let Some(done) = done else { continue };
                 let result = match done.outcome {
                     Ok((resp, report)) => {
-                        if let (Frames::Adaptive(a), Some(r)) = (&mut plan.frames, report) {
-                            if a.observe(&r) {
-                                slot.extended();
-                            }
+                        if plan.frames.answered(report.as_ref()) {
+                            slot.extended();
                         }
                         pb::stream_response::Result::Depth(resp)
                     }

@@ -275,17 +275,6 @@ async fn depth(
         .and_then(|p| p.mode.as_deref())
         .and_then(|m| Mode::parse(m).ok())
         .map_or("unknown", |m| m.as_str());
-    // validated once the body is read: a calib part is part of the parameters
-    let service = s.clone();
-    let work = params.map(|params| {
-        move |u: &Upload| {
-            let mut params = params;
-            if let Some(file) = &u.calib {
-                params.calibration_file = Some(bi3d_api::calib::parse(file)?);
-            }
-            service.validate(&params).map(Work::Depth)
-        }
-    });
     let (mut mp, rejection) = match multipart {
         Ok(m) => (Some(m), None),
         Err(e) => (None, Some(e)),
@@ -295,18 +284,29 @@ async fn depth(
         output: Output::Encoded,
         admit: Admit::Refuse,
     };
+    let pending = s.begin(call, mode);
     let (limit, size, timeout) = (s.max_body_bytes, s.size_limit, options.body_timeout);
-    let read = async {
-        tokio::time::timeout(timeout, read_upload(mp.as_mut(), rejection, limit))
+    // the parameters are checked before the body is read, and validated once it is there (a calib
+    // part is part of them)
+    let body = match params {
+        Err(e) => Err(e),
+        Ok(params) => tokio::time::timeout(timeout, read_upload(mp.as_mut(), rejection, limit))
             .await
-            .map_err(|_| ServiceError::BodyTimeout(timeout))?
+            .map_err(|_| ServiceError::BodyTimeout(timeout))
+            .and_then(|upload| Ok((params, upload?))),
     };
-    match s
-        .call(call, mode, work, read, move |u: Upload| {
-            decode_upload(&u, size)
-        })
-        .await
-    {
+    let answer = match body {
+        Err(e) => Err(pending.refuse(e)),
+        Ok((params, upload)) => {
+            let work = with_calibration_file(params, &upload)
+                .and_then(|p| s.validate(&p))
+                .map(Work::Depth);
+            pending
+                .run(work, move || decode_upload(&upload, size))
+                .await
+        }
+    };
+    match answer {
         Ok(answer) => respond(&s, answer),
         Err(e) => {
             // a body that timed out is not waited for again
@@ -316,6 +316,17 @@ async fn depth(
             e.into_response()
         }
     }
+}
+
+/// The parameters with the upload's `calib` part read into them (a calibration file).
+fn with_calibration_file(
+    mut params: DepthParams,
+    upload: &Upload,
+) -> Result<DepthParams, ServiceError> {
+    if let Some(file) = &upload.calib {
+        params.calibration_file = Some(bi3d_api::calib::parse(file)?);
+    }
+    Ok(params)
 }
 
 fn decode_upload(upload: &Upload, size: SizeLimit) -> Result<(RgbImage, RgbImage), ServiceError> {

@@ -1,0 +1,159 @@
+//! Warm-up before readiness: every head at each warm-up size with every stage at its largest batch
+//! (the first client pays no first-run cost and ONNX Runtime's arena reaches its working size), then
+//! the first points of the latency budget's cost model.
+
+use std::time::{Duration, Instant};
+
+use bi3d_api::DepthParams;
+
+use super::{Output, Pair, Service, Work};
+use crate::codec::decode::RgbImage;
+use crate::engine::BatchConfig;
+
+impl Service {
+    /// Runs every head at each warm-up size before the server reports ready, with every stage at its
+    /// largest batch: the first client does not pay for ONNX Runtime's (or TensorRT's) first-run cost,
+    /// and ONNX Runtime's memory arena reaches its working size before ready, so the server's memory
+    /// stays flat under load afterwards (the arena grows in doublings, so a first large batch in the
+    /// middle of serving would show as a step of hundreds of MB). Outside admission and the request
+    /// metrics. With `upscale` (`--warmup-upscale`), a size `upscale=auto` would upsample is warmed
+    /// up at that factor too (binary head only).
+    pub async fn warm_up(
+        &self,
+        sizes: &[(u32, u32)],
+        upscale: bool,
+        batching: &BatchConfig,
+    ) -> anyhow::Result<()> {
+        let sizes = self.warm_up_sizes(sizes, upscale);
+        for &((h, w), upscaled) in &sizes {
+            let img = RgbImage {
+                width: w,
+                height: h,
+                pixels: vec![0.5; (w * h * 3) as usize],
+            };
+            let mut queries = Vec::new();
+            if let Some(rules) = self.capabilities.binary {
+                // FeatNet's largest batch of pairs, carrying together SegNet's largest batch of planes
+                let pairs = batching.featnet_max_batch;
+                let planes = batching.segnet_max_batch.div_ceil(pairs) as u32;
+                let levels = (planes + 1).clamp(2, rules.max_levels());
+                queries.extend((0..pairs).map(|_| DepthParams {
+                    mode: Some("quantized".into()),
+                    levels: Some(levels),
+                    ..Default::default()
+                }));
+            }
+            if let Some(rules) = self.capabilities.continuous.filter(|_| !upscaled) {
+                // the smallest legal range: exercises SegNet logits and the continuous head at this size
+                queries.extend((0..batching.regnet_max_batch).map(|_| DepthParams {
+                    mode: Some("selective".into()),
+                    min: Some(0.0),
+                    max: Some(rules.range_multiple as f64),
+                    ..Default::default()
+                }));
+            }
+            let run = |q: DepthParams| {
+                let img = img.clone();
+                async move {
+                    let work = Work::Depth(self.validate(&q)?);
+                    let pair = Pair {
+                        left: img.clone(),
+                        right: img,
+                        decode: Duration::ZERO,
+                    };
+                    self.execute(&work, pair, Output::Arrays, None, Instant::now())
+                        .await
+                        .map_err(|e| anyhow::anyhow!("warm-up {h}x{w} {q:?}: {e}"))?;
+                    anyhow::Ok(())
+                }
+            };
+            let t = Instant::now();
+            let n = queries.len();
+            for r in futures::future::join_all(queries.into_iter().map(run)).await {
+                r?;
+            }
+            tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
+        }
+        self.calibrate(&sizes).await
+    }
+
+    /// The warm-up sizes, then (marked true) the size `upscale=auto` runs each at, where the bundle's
+    /// rule upsamples it and the upsampled pair fits the input limits: a pair upsampled S
+    /// times has the same network inputs as a request at that factor, so the first such request pays
+    /// no first-run cost and the latency budget knows its cost.
+    fn warm_up_sizes(&self, sizes: &[(u32, u32)], upscale: bool) -> Vec<((u32, u32), bool)> {
+        let mut out: Vec<((u32, u32), bool)> = sizes.iter().map(|&s| (s, false)).collect();
+        let rule = self.capabilities.upscale;
+        let Some(rule) = rule.filter(|_| upscale && self.capabilities.binary.is_some()) else {
+            return out;
+        };
+        for &(h, w) in sizes {
+            let s = rule.auto_factor(h, w);
+            let up = (h * s, w * s);
+            if s > 1
+                && self.size_limit.check("--warmup", up.1, up.0).is_ok()
+                && !out.iter().any(|(size, _)| *size == up)
+            {
+                out.push((up, true));
+            }
+        }
+        out
+    }
+
+    /// Seeds the latency budget's cost model: after the warm-up's one-off costs are forgotten, each
+    /// head runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run
+    /// costs); at an upsampled size (marked true), the binary head only.
+    async fn calibrate(&self, sizes: &[((u32, u32), bool)]) -> anyhow::Result<()> {
+        self.cost.forget();
+        let mut queries = Vec::new();
+        if let Some(rules) = self.capabilities.binary {
+            queries.push(DepthParams {
+                mode: Some("binary".into()),
+                disparity: Some(rules.max_disparity as f64 / 2.0),
+                ..Default::default()
+            });
+            queries.push(DepthParams {
+                mode: Some("quantized".into()),
+                levels: Some(5.min(rules.max_levels())),
+                ..Default::default()
+            });
+        }
+        let binary = queries.len();
+        if let Some(rules) = self.capabilities.continuous {
+            for span in [rules.range_multiple, 8 * rules.plane_step] {
+                queries.push(DepthParams {
+                    mode: Some("selective".into()),
+                    min: Some(0.0),
+                    max: Some(span.min(rules.max_disparity) as f64),
+                    ..Default::default()
+                });
+            }
+        }
+        for &((h, w), upscaled) in sizes {
+            let t = Instant::now();
+            let img = RgbImage {
+                width: w,
+                height: h,
+                pixels: vec![0.5; (w * h * 3) as usize],
+            };
+            let queries = if upscaled {
+                &queries[..binary]
+            } else {
+                &queries[..]
+            };
+            for q in queries {
+                let work = Work::Depth(self.validate(q)?);
+                let pair = Pair {
+                    left: img.clone(),
+                    right: img.clone(),
+                    decode: Duration::ZERO,
+                };
+                self.execute(&work, pair, Output::Arrays, None, Instant::now())
+                    .await
+                    .map_err(|e| anyhow::anyhow!("calibrating {h}x{w} {q:?}: {e}"))?;
+            }
+            tracing::info!(size = %format!("{h}x{w}"), ms = t.elapsed().as_millis() as u64, "measured the cost model's first points");
+        }
+        Ok(())
+    }
+}
