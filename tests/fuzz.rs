@@ -212,8 +212,25 @@ fn fuzz_query_parsing_and_validation() {
             reference_pixels: 290_000,
             max_factor: 3,
         }),
+        aggregation: Some(bi3d_api::aggregate::Aggregation {
+            params: bi3d_api::aggregate::SgmParams {
+                p1: 0.125,
+                p2: 32.0,
+                paths: 4,
+                tau: 16.0,
+                scale: 32,
+                max_cost: 9.0,
+                uniqueness: 0,
+                lr_max_diff: 0.0,
+                fill: bi3d_api::aggregate::Fill::Auc,
+            },
+            default_quantized: false,
+            default_continuous: true,
+        }),
     };
     let seeds: Vec<Vec<u8>> = [
+        "mode=full&head=sgm",
+        "mode=quantized&levels=8&head=sgm",
         "mode=binary&disparity=30",
         "mode=binary&depth_m=10&focal_px=720&baseline_m=0.5",
         "mode=quantized&levels=8&format=color",

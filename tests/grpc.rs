@@ -115,6 +115,13 @@ async fn unary_estimate_matches_http_for_every_mode() {
         ),
         ("mode=full", params(pb::Mode::Full)),
         (
+            "mode=full&head=regnet",
+            pb::DepthParams {
+                head: Some("regnet".into()),
+                ..params(pb::Mode::Full)
+            },
+        ),
+        (
             "mode=binary&disparity=6&upscale=auto",
             pb::DepthParams {
                 disparity: Some(6.0),
@@ -333,6 +340,42 @@ async fn a_stream_of_50_frames_answers_50_times_in_order() {
     let text = metrics(&server).await;
     assert_eq!(metric(&text, "bi3d_grpc_open_streams", &[]), 0.0);
     assert!(metric(&text, "bi3d_grpc_stream_frames_sum", &[]) >= 50.0);
+}
+
+/// The aggregated head (full depth's default) through a stream: every frame's disparity is the HTTP
+/// answer's, and the response names the head.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_depth_frames_match_http() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let (lp, rp) = dev_pair(TSUKUBA);
+    let http = depth_npy(&server, "mode=full", &lp, &rp).await;
+    let msgs = vec![
+        config(params(pb::Mode::Full), 2, pb::OverflowPolicy::Block),
+        frame(1, &l, &r),
+        frame(2, &l, &r),
+    ];
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0;
+    while let Some(m) = out.message().await.unwrap() {
+        let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+            panic!("frame {} failed", m.sequence)
+        };
+        assert_eq!(d.head, "sgm");
+        let diff = max_abs_diff(&read_f32(d.disparity.as_ref().unwrap()), &http);
+        assert!(
+            diff <= 1e-5,
+            "frame {}: stream and HTTP differ by {diff}",
+            m.sequence
+        );
+        n += 1;
+    }
+    assert_eq!(n, 2);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -180,10 +180,22 @@ async fn outputs_match_the_python_reference() {
             &["--mode", "quantized", "--levels", "16", "--cdf", "paper"],
         ),
         (
-            "mode=selective&min=4&max=20",
-            &["--mode", "selective", "--min", "4", "--max", "20"],
+            "mode=selective&min=4&max=20&head=regnet",
+            &[
+                "--mode",
+                "selective",
+                "--min",
+                "4",
+                "--max",
+                "20",
+                "--head",
+                "regnet",
+            ],
         ),
-        ("mode=full", &["--mode", "full"]),
+        (
+            "mode=full&head=regnet",
+            &["--mode", "full", "--head", "regnet"],
+        ),
         ("mode=full&cdf=paper", &["--mode", "full", "--cdf", "paper"]),
         (
             "mode=selective&min=4&max=20&cdf=paper",
@@ -449,43 +461,124 @@ fn within(of: &[bool], near: &[bool], w: usize, h: usize, tol: usize) -> f64 {
     fraction((0..w * h).filter(|&i| of[i]).map(|i| hit(i / w, i % w)))
 }
 
+/// EPE and D1 (%) of a disparity map against ground truth (NaN: none) in [0, max], as the
+/// evaluation computes them: a missing prediction counts as an error of `max`.
+fn epe_d1(pred: &[f32], gt: &[f32], max: f32) -> (f64, f64) {
+    let (mut n, mut epe, mut d1) = (0usize, 0f64, 0usize);
+    for (&p, &g) in pred.iter().zip(gt) {
+        if !(g.is_finite() && (0.0..=max).contains(&g)) {
+            continue;
+        }
+        n += 1;
+        let e = if p.is_finite() { (p - g).abs() } else { max };
+        epe += e as f64;
+        d1 += usize::from(e > 3.0 && e > 0.05 * g);
+    }
+    (epe / n as f64, 100.0 * d1 as f64 / n as f64)
+}
+
+/// Issue 35: full depth from the aggregated head (semi-global aggregation over the binary head's plane
+/// confidences, the bundle's default) against the learned head on the three dev pairs. Measured: mean
+/// EPE 2.6 against 3.75 px, D1 6.3 against 14.8 % (README model card); a broken aggregation (no
+/// smoothing, a wrong bin, an off-by-one in the sub-bin offset) lands at or above the learned head.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_aggregated_head_beats_the_learned_head_on_the_dev_pairs() {
+    let server = Server::start(&[]);
+    let pairs = [TSUKUBA, VENUS, "flyingthings3d_TRAIN_A_0000_0006"];
+    let mut mean = [(0.0, 0.0); 2];
+    for pair in pairs {
+        let (l, r) = dev_pair(pair);
+        let (gt, _, _) = dev_gt(pair);
+        for (i, q) in ["mode=full", "mode=full&head=regnet"].iter().enumerate() {
+            let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;
+            assert_eq!(rep.status, 200, "{q}");
+            // the bundle's default for full depth is the aggregated head
+            assert_eq!(header(&rep, "x-bi3d-head"), ["sgm", "regnet"][i], "{q}");
+            let (d, _, _) = read_npy(&rep.body);
+            let (epe, d1) = epe_d1(&d, &gt, 192.0);
+            println!("{pair} {q}: EPE {epe:.2} px, D1 {d1:.1} %");
+            mean[i].0 += epe / pairs.len() as f64;
+            mean[i].1 += d1 / pairs.len() as f64;
+        }
+    }
+    let [(sgm_epe, sgm_d1), (learned_epe, learned_d1)] = mean;
+    println!("mean: aggregated EPE {sgm_epe:.2} D1 {sgm_d1:.1}; learned EPE {learned_epe:.2} D1 {learned_d1:.1}");
+    assert!(
+        sgm_epe < learned_epe - 0.5,
+        "EPE {sgm_epe} vs {learned_epe}"
+    );
+    assert!(sgm_d1 < 0.6 * learned_d1, "D1 {sgm_d1} vs {learned_d1}");
+    // selective from the same head: in-range pixels inside the range, the rest labelled
+    let (l, r) = dev_pair(VENUS);
+    let rep = post(
+        &server,
+        "mode=selective&min=6&max=18&format=npy",
+        form(&l, &r),
+    )
+    .await;
+    assert_eq!(header(&rep, "x-bi3d-head"), "sgm");
+    let (d, _, _) = read_npy(&rep.body);
+    assert!(d
+        .iter()
+        .filter(|v| v.is_finite())
+        .all(|&v| (6.0..=18.0).contains(&v)));
+    assert!(d.iter().any(|v| v.is_finite()) && d.iter().any(|v| v.is_nan()));
+}
+
 /// Issue 12's picture test: full mode's depth on the flyingthings dev pair (the pair whose
 /// `format=color` picture was noise before the monotone AUC) has its objects' outlines where the
-/// ground truth has them, and few edges elsewhere. The shipped model: 79 % of the ground truth's
-/// edge pixels have a full-mode edge within 3 px, and 39 % of the full-mode edge pixels a ground-truth
-/// edge (StereoSGBM over 0–192, holes filled: 77 % and 46 %); a noise picture has edges everywhere
-/// (the second share falls), a blurred or flat one none (the first falls).
+/// ground truth has them, and few edges elsewhere, for both heads. Recall: the share of the ground
+/// truth's edge pixels with a full-mode edge within 3 px; precision: the share of full-mode edge
+/// pixels with a ground-truth edge within 3 px. A noise picture has edges everywhere (precision
+/// falls), a blurred or flat one none (recall falls). Measured: the learned head 0.79 / 0.39, the
+/// aggregated head (the default) 0.48 / 0.70 — it loses the thin structures the network is unsure of
+/// (the plane's wings, a chair's legs) and keeps clean outlines; F1 0.52 and 0.57; StereoSGBM over
+/// 0–192, holes filled, 0.77 / 0.46 (F1 0.58).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn full_depth_shows_the_objects_outlines() {
     const PAIR: &str = "flyingthings3d_TRAIN_A_0000_0006";
     let server = Server::start(&[]);
     let (l, r) = dev_pair(PAIR);
-    let rep = post(&server, "mode=full&format=npy", form(&l, &r)).await;
-    assert_eq!(rep.status, 200);
-    let (full, h, w) = read_npy(&rep.body);
     let (gt, gh, gw) = dev_gt(PAIR);
-    assert_eq!((h, w), (gh, gw));
-    let truth = depth_edges(&gt, w, h, 3.0);
-    let found = depth_edges(&full, w, h, 1.5);
-    let recall = within(&truth, &found, w, h, 3);
-    let precision = within(&found, &truth, w, h, 3);
-    println!(
-        "outline pixels: ground truth {recall:.3} found, full mode's {precision:.3} on an outline"
-    );
+    let mut f1 = Vec::new();
+    // (query, recall bar, precision bar)
+    for (q, min_recall, min_precision) in [
+        ("mode=full&head=regnet", 0.65, 0.3),
+        ("mode=full", 0.4, 0.55),
+    ] {
+        let rep = post(&server, &format!("{q}&format=npy"), form(&l, &r)).await;
+        assert_eq!(rep.status, 200);
+        let (full, h, w) = read_npy(&rep.body);
+        assert_eq!((h, w), (gh, gw));
+        let truth = depth_edges(&gt, w, h, 3.0);
+        let found = depth_edges(&full, w, h, 1.5);
+        let recall = within(&truth, &found, w, h, 3);
+        let precision = within(&found, &truth, w, h, 3);
+        println!(
+            "{q}: outline pixels: ground truth {recall:.3} found, full mode's {precision:.3} on an outline"
+        );
+        assert!(
+            recall > min_recall,
+            "{q}: only {recall:.3} of the ground truth's outline pixels have a full-mode edge within 3 px"
+        );
+        assert!(
+            precision > min_precision,
+            "{q}: only {precision:.3} of full mode's edge pixels lie within 3 px of a ground-truth outline"
+        );
+        f1.push(2.0 * recall * precision / (recall + precision));
+    }
     assert!(
-        recall > 0.65,
-        "only {recall:.3} of the ground truth's outline pixels have a full-mode edge within 3 px"
-    );
-    assert!(
-        precision > 0.3,
-        "only {precision:.3} of full mode's edge pixels lie within 3 px of a ground-truth outline"
+        f1[1] > f1[0],
+        "the aggregated head's outlines (F1 {}) trail the learned head's ({})",
+        f1[1],
+        f1[0]
     );
     // the colour picture is the same depth through the ramp: an RGB picture of the pair's size
     let rep = post(&server, "mode=full&format=color", form(&l, &r)).await;
     assert_eq!(rep.status, 200);
     assert_eq!(
         png_dims(&rep.body),
-        (w as u32, h as u32, image::ColorType::Rgb8)
+        (gw as u32, gh as u32, image::ColorType::Rgb8)
     );
 }
 

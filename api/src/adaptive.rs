@@ -168,6 +168,7 @@ mod tests {
         coarser_steps: true,
         paper_cdf: true,
         upscale: None,
+        aggregation: None,
     };
 
     fn cfg() -> pb::AdaptiveConfig {

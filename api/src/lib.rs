@@ -6,6 +6,7 @@
 //! [`PlaneRules`] built from the bundle's manifest; nothing here hard-codes a network fact.
 
 pub mod adaptive;
+pub mod aggregate;
 pub mod budget;
 pub mod calib;
 pub mod error;

@@ -3,6 +3,7 @@
 
 use std::fmt;
 
+use crate::aggregate::{Aggregation, DepthHead};
 use crate::planes::fmt_num;
 use crate::planes::PlaneRange;
 use crate::upscale::{Upscale, UpscaleRule};
@@ -268,6 +269,8 @@ pub struct Capabilities {
     pub paper_cdf: bool,
     /// The binary head's rule for `upscale=auto` (and the largest factor `upscale=` accepts).
     pub upscale: Option<UpscaleRule>,
+    /// The aggregated head (`head=sgm`), where the bundle has one.
+    pub aggregation: Option<Aggregation>,
 }
 
 impl Capabilities {
@@ -300,6 +303,8 @@ pub struct DepthRequest {
     pub plan: PlanePlan,
     /// How the quantized, selective and full heads read the plane confidences (`cdf=`).
     pub cdf: Cdf,
+    /// Which head reads them (`head=`; binary: `Argmax`, unused).
+    pub head: DepthHead,
     pub format: OutputFormat,
     /// What `format` holds for this mode (from [`ENCODINGS`]).
     pub encoding: Encoding,
@@ -399,6 +404,8 @@ pub struct DepthParams {
     pub upscale: Option<String>,
     /// gRPC: raw answers carry the point cloud too.
     pub point_cloud: bool,
+    /// quantized: `argmax` or `sgm`; selective, full: `sgm` or `regnet` (default: the bundle's)
+    pub head: Option<String>,
 }
 
 /// Every query parameter [`DepthParams::from_pairs`] accepts.
@@ -423,6 +430,7 @@ pub const PARAMETERS: &[&str] = &[
     "cdf",
     "budget_ms",
     "upscale",
+    "head",
 ];
 
 fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
@@ -500,6 +508,7 @@ impl DepthParams {
                 "focal_px" => p.focal_px = Some(parse_f64(name, v)?),
                 "cdf" => p.cdf = Some(v.to_string()),
                 "upscale" => p.upscale = Some(v.to_string()),
+                "head" => p.head = Some(v.to_string()),
                 "budget_ms" => {
                     p.budget_ms =
                         Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
@@ -574,177 +583,18 @@ impl DepthParams {
         })
     }
 
-    /// Checks everything against the model's capabilities and resolves the plane plan.
+    /// Checks everything against the model's capabilities and resolves the plane plan, in steps: the
+    /// mode and its format, the calibration and what needs it, the parameters the mode takes, its
+    /// planes, then the options every mode shares.
     pub fn validate(&self, caps: &Capabilities) -> Result<DepthRequest, RequestError> {
-        let mode = Mode::parse(self.mode.as_deref().ok_or(RequestError::MissingParameter(
-            "mode",
-            "use mode=binary, quantized, selective or full",
-        ))?)?;
-        let Some(rules) = caps.rules(mode) else {
-            return Err(RequestError::ModeNotSupported(
-                mode.to_string(),
-                join(caps.modes().iter().map(|m| m.as_str())),
-            ));
-        };
-        let format = match &self.format {
-            None => OutputFormat::Png,
-            Some(f) => OutputFormat::parse(f)?,
-        };
-        let Some(encoding) = mode.encoding(format) else {
-            return Err(RequestError::FormatNotForMode {
-                format: format.to_string(),
-                mode: mode.to_string(),
-                allowed: join(mode.formats().iter().map(|f| f.as_str())),
-            });
-        };
+        let (mode, rules) = self.mode(caps)?;
+        let (format, encoding) = self.format(mode)?;
         let cal = self.calibration()?;
-        if self.point_cloud && cal.is_none() {
-            return Err(RequestError::Calibration(
-                "point_cloud is in metres and needs the calibration (focal_px and baseline_m, or a file)".into(),
-            ));
-        }
-        if encoding.metric() && cal.is_none() {
-            return Err(RequestError::Calibration(format!(
-                "format={format} is in metres and needs the calibration: add focal_px and baseline_m (and cx, cy, doffs if not the defaults), or send a calib file"
-            )));
-        }
-        // each mode takes only its own plane parameters
-        let present = [
-            ("disparity", self.disparity.is_some()),
-            ("depth_m", self.depth_m.is_some()),
-            ("levels", self.levels.is_some()),
-            ("planes", self.planes.is_some()),
-            ("depths_m", self.depths_m.is_some()),
-            ("min", self.min.is_some()),
-            ("max", self.max.is_some()),
-            ("min_depth_m", self.min_depth_m.is_some()),
-            ("max_depth_m", self.max_depth_m.is_some()),
-            ("cdf", self.cdf.is_some()),
-            ("upscale", self.upscale.is_some()),
-        ];
+        self.check_calibration_needs(cal, format, encoding)?;
         // a point cloud may be cut at a depth (selective: its range does that)
         let cloud = format == OutputFormat::Ply && mode != Mode::Selective;
-        let allowed: &[&str] = match (mode, cloud) {
-            (Mode::Binary, false) => &["disparity", "depth_m", "upscale"],
-            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m", "upscale"],
-            (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf", "upscale"],
-            (Mode::Quantized, true) => &[
-                "levels",
-                "planes",
-                "depths_m",
-                "cdf",
-                "max_depth_m",
-                "upscale",
-            ],
-            (Mode::Selective, _) => &["min", "max", "min_depth_m", "max_depth_m", "cdf"],
-            (Mode::Full, false) => &["cdf"],
-            (Mode::Full, true) => &["cdf", "max_depth_m"],
-        };
-        if let Some((name, _)) = present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
-            return Err(RequestError::BadParameter {
-                name: name.to_string(),
-                expected: "absent for this mode",
-                value: format!("(mode={mode})"),
-            });
-        }
-        let plan = match mode {
-            Mode::Binary => {
-                let d = match (self.disparity, self.depth_m) {
-                    (Some(_), Some(_)) => return Err(RequestError::Conflict("disparity", "depth_m")),
-                    (Some(d), None) => d,
-                    (None, Some(z)) => metres_to_px(Self::need_calibration(cal, "depth_m")?, "depth_m", z, rules)?,
-                    (None, None) => {
-                        return Err(RequestError::MissingParameter(
-                            "disparity",
-                            "binary needs the plane: disparity=D (px) or depth_m=Z with focal_px and baseline_m",
-                        ))
-                    }
-                };
-                PlanePlan::Binary {
-                    plane_px: rules.snap(d)?,
-                }
-            }
-            Mode::Quantized => {
-                let planes =
-                    match (self.levels, &self.planes, &self.depths_m) {
-                        (Some(n), None, None) => rules.uniform_levels(n)?,
-                        (None, Some(p), None) => rules.explicit_planes(p)?,
-                        (None, None, Some(z)) => {
-                            let c = Self::need_calibration(cal, "depths_m")?;
-                            let mut d = z
-                                .iter()
-                                .map(|&z| metres_to_px(c, "depths_m", z, rules))
-                                .collect::<Result<Vec<_>, _>>()?;
-                            d.sort_by(|a, b| a.total_cmp(b));
-                            rules.explicit_planes(&d)?
-                        }
-                        (None, None, None) => return Err(RequestError::MissingParameter(
-                            "levels",
-                            "quantized needs levels=N, planes=d1,d2,... (px) or depths_m=z1,z2,...",
-                        )),
-                        (Some(_), Some(_), _) => {
-                            return Err(RequestError::Conflict("levels", "planes"))
-                        }
-                        (Some(_), _, Some(_)) => {
-                            return Err(RequestError::Conflict("levels", "depths_m"))
-                        }
-                        (_, Some(_), Some(_)) => {
-                            return Err(RequestError::Conflict("planes", "depths_m"))
-                        }
-                    };
-                PlanePlan::Quantized { planes_px: planes }
-            }
-            Mode::Selective => {
-                let px = self.min.is_some() || self.max.is_some();
-                let m = self.min_depth_m.is_some() || self.max_depth_m.is_some();
-                if px && m {
-                    return Err(RequestError::Conflict("min/max", "min_depth_m/max_depth_m"));
-                }
-                let (lo, hi) = if m {
-                    let c = Self::need_calibration(cal, "min_depth_m/max_depth_m")?;
-                    let near = self.min_depth_m.ok_or(RequestError::MissingParameter(
-                        "min_depth_m",
-                        "selective in metres needs min_depth_m and max_depth_m",
-                    ))?;
-                    let far = self.max_depth_m.ok_or(RequestError::MissingParameter(
-                        "max_depth_m",
-                        "selective in metres needs min_depth_m and max_depth_m",
-                    ))?;
-                    if near.partial_cmp(&far) != Some(std::cmp::Ordering::Less) {
-                        return Err(RequestError::Planes(format!(
-                            "min_depth_m must be smaller than max_depth_m, got {} and {}",
-                            fmt_num(near),
-                            fmt_num(far)
-                        )));
-                    }
-                    (
-                        metres_to_px(c, "max_depth_m", far, rules)?,
-                        metres_to_px(c, "min_depth_m", near, rules)?,
-                    )
-                } else {
-                    let lo = self.min.ok_or(RequestError::MissingParameter(
-                        "min",
-                        "selective needs min=A and max=B (px)",
-                    ))?;
-                    let hi = self.max.ok_or(RequestError::MissingParameter(
-                        "max",
-                        "selective needs min=A and max=B (px)",
-                    ))?;
-                    (lo, hi)
-                };
-                let (d_min, d_max) = rules.selective_range(lo, hi)?;
-                PlanePlan::Selective(PlaneRange {
-                    d_min_px: d_min,
-                    d_max_px: d_max,
-                    step_px: rules.plane_step,
-                })
-            }
-            Mode::Full => PlanePlan::Full(PlaneRange {
-                d_min_px: 0,
-                d_max_px: rules.max_disparity,
-                step_px: rules.plane_step,
-            }),
-        };
+        self.check_mode_parameters(mode, cloud)?;
+        let plan = self.plane_plan(mode, rules, cal)?;
         if self.timeout_ms == Some(0) {
             return Err(RequestError::BadParameter {
                 name: "timeout_ms".into(),
@@ -752,17 +602,7 @@ impl DepthParams {
                 value: "0".into(),
             });
         }
-        let cloud_max_depth_m = match (cloud, self.max_depth_m) {
-            (true, Some(z)) if z.is_finite() && z > 0.0 => Some(z),
-            (true, Some(z)) => {
-                return Err(RequestError::BadParameter {
-                    name: "max_depth_m".into(),
-                    expected: "a positive number of metres",
-                    value: fmt_num(z),
-                })
-            }
-            _ => None,
-        };
+        let cloud_max_depth_m = self.cloud_max_depth(cloud)?;
         let budget_ms = self
             .budget_ms
             .map(|b| crate::budget::check_budget("budget_ms", b))
@@ -778,6 +618,7 @@ impl DepthParams {
                 value: "paper".into(),
             });
         }
+        let head = self.head(mode, caps, cdf)?;
         let upscale = match &self.upscale {
             None => Upscale::Off,
             Some(u) => Upscale::parse(u)?,
@@ -787,6 +628,7 @@ impl DepthParams {
         Ok(DepthRequest {
             plan,
             cdf,
+            head,
             format,
             encoding,
             calibration: cal,
@@ -796,6 +638,283 @@ impl DepthParams {
             point_cloud: self.point_cloud,
             upscale,
         })
+    }
+
+    /// The mode, and the plane rules of the head it runs on.
+    fn mode<'c>(&self, caps: &'c Capabilities) -> Result<(Mode, &'c PlaneRules), RequestError> {
+        let mode = Mode::parse(self.mode.as_deref().ok_or(RequestError::MissingParameter(
+            "mode",
+            "use mode=binary, quantized, selective or full",
+        ))?)?;
+        match caps.rules(mode) {
+            Some(rules) => Ok((mode, rules)),
+            None => Err(RequestError::ModeNotSupported(
+                mode.to_string(),
+                join(caps.modes().iter().map(|m| m.as_str())),
+            )),
+        }
+    }
+
+    /// The format (default png) and what it holds for the mode.
+    fn format(&self, mode: Mode) -> Result<(OutputFormat, Encoding), RequestError> {
+        let format = match &self.format {
+            None => OutputFormat::Png,
+            Some(f) => OutputFormat::parse(f)?,
+        };
+        match mode.encoding(format) {
+            Some(encoding) => Ok((format, encoding)),
+            None => Err(RequestError::FormatNotForMode {
+                format: format.to_string(),
+                mode: mode.to_string(),
+                allowed: join(mode.formats().iter().map(|f| f.as_str())),
+            }),
+        }
+    }
+
+    /// Outputs in metres and point clouds need the calibration.
+    fn check_calibration_needs(
+        &self,
+        cal: Option<Calibration>,
+        format: OutputFormat,
+        encoding: Encoding,
+    ) -> Result<(), RequestError> {
+        if self.point_cloud && cal.is_none() {
+            return Err(RequestError::Calibration(
+                "point_cloud is in metres and needs the calibration (focal_px and baseline_m, or a file)".into(),
+            ));
+        }
+        if encoding.metric() && cal.is_none() {
+            return Err(RequestError::Calibration(format!(
+                "format={format} is in metres and needs the calibration: add focal_px and baseline_m (and cx, cy, doffs if not the defaults), or send a calib file"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Each mode takes only its own plane parameters (`cloud`: a point cloud, which may be cut at a
+    /// depth).
+    fn check_mode_parameters(&self, mode: Mode, cloud: bool) -> Result<(), RequestError> {
+        let present = [
+            ("disparity", self.disparity.is_some()),
+            ("depth_m", self.depth_m.is_some()),
+            ("levels", self.levels.is_some()),
+            ("planes", self.planes.is_some()),
+            ("depths_m", self.depths_m.is_some()),
+            ("min", self.min.is_some()),
+            ("max", self.max.is_some()),
+            ("min_depth_m", self.min_depth_m.is_some()),
+            ("max_depth_m", self.max_depth_m.is_some()),
+            ("cdf", self.cdf.is_some()),
+            ("upscale", self.upscale.is_some()),
+            ("head", self.head.is_some()),
+        ];
+        let allowed: &[&str] = match (mode, cloud) {
+            (Mode::Binary, false) => &["disparity", "depth_m", "upscale"],
+            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m", "upscale"],
+            (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf", "upscale", "head"],
+            (Mode::Quantized, true) => &[
+                "levels",
+                "planes",
+                "depths_m",
+                "cdf",
+                "max_depth_m",
+                "upscale",
+                "head",
+            ],
+            (Mode::Selective, _) => &["min", "max", "min_depth_m", "max_depth_m", "cdf", "head"],
+            (Mode::Full, false) => &["cdf", "head"],
+            (Mode::Full, true) => &["cdf", "max_depth_m", "head"],
+        };
+        match present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
+            Some((name, _)) => Err(RequestError::BadParameter {
+                name: name.to_string(),
+                expected: "absent for this mode",
+                value: format!("(mode={mode})"),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// The planes the mode tests.
+    fn plane_plan(
+        &self,
+        mode: Mode,
+        rules: &PlaneRules,
+        cal: Option<Calibration>,
+    ) -> Result<PlanePlan, RequestError> {
+        Ok(match mode {
+            Mode::Binary => PlanePlan::Binary {
+                plane_px: rules.snap(self.binary_plane(rules, cal)?)?,
+            },
+            Mode::Quantized => PlanePlan::Quantized {
+                planes_px: self.quantized_planes(rules, cal)?,
+            },
+            Mode::Selective => {
+                let (lo, hi) = self.selective_bounds(rules, cal)?;
+                let (d_min, d_max) = rules.selective_range(lo, hi)?;
+                PlanePlan::Selective(PlaneRange {
+                    d_min_px: d_min,
+                    d_max_px: d_max,
+                    step_px: rules.plane_step,
+                })
+            }
+            Mode::Full => PlanePlan::Full(PlaneRange {
+                d_min_px: 0,
+                d_max_px: rules.max_disparity,
+                step_px: rules.plane_step,
+            }),
+        })
+    }
+
+    /// Binary: the plane, px (given in px or metres).
+    fn binary_plane(
+        &self,
+        rules: &PlaneRules,
+        cal: Option<Calibration>,
+    ) -> Result<f64, RequestError> {
+        match (self.disparity, self.depth_m) {
+            (Some(_), Some(_)) => Err(RequestError::Conflict("disparity", "depth_m")),
+            (Some(d), None) => Ok(d),
+            (None, Some(z)) => metres_to_px(Self::need_calibration(cal, "depth_m")?, "depth_m", z, rules),
+            (None, None) => Err(RequestError::MissingParameter(
+                "disparity",
+                "binary needs the plane: disparity=D (px) or depth_m=Z with focal_px and baseline_m",
+            )),
+        }
+    }
+
+    /// Quantized: uniform levels, explicit planes in px, or depths in metres (any order).
+    fn quantized_planes(
+        &self,
+        rules: &PlaneRules,
+        cal: Option<Calibration>,
+    ) -> Result<Vec<u32>, RequestError> {
+        match (self.levels, &self.planes, &self.depths_m) {
+            (Some(n), None, None) => rules.uniform_levels(n),
+            (None, Some(p), None) => rules.explicit_planes(p),
+            (None, None, Some(z)) => {
+                let c = Self::need_calibration(cal, "depths_m")?;
+                let mut d = z
+                    .iter()
+                    .map(|&z| metres_to_px(c, "depths_m", z, rules))
+                    .collect::<Result<Vec<_>, _>>()?;
+                d.sort_by(|a, b| a.total_cmp(b));
+                rules.explicit_planes(&d)
+            }
+            (None, None, None) => Err(RequestError::MissingParameter(
+                "levels",
+                "quantized needs levels=N, planes=d1,d2,... (px) or depths_m=z1,z2,...",
+            )),
+            (Some(_), Some(_), _) => Err(RequestError::Conflict("levels", "planes")),
+            (Some(_), _, Some(_)) => Err(RequestError::Conflict("levels", "depths_m")),
+            (_, Some(_), Some(_)) => Err(RequestError::Conflict("planes", "depths_m")),
+        }
+    }
+
+    /// Selective: the range's bounds in px (given in px, or in metres: the far depth is the small
+    /// disparity).
+    fn selective_bounds(
+        &self,
+        rules: &PlaneRules,
+        cal: Option<Calibration>,
+    ) -> Result<(f64, f64), RequestError> {
+        let px = self.min.is_some() || self.max.is_some();
+        let m = self.min_depth_m.is_some() || self.max_depth_m.is_some();
+        if px && m {
+            return Err(RequestError::Conflict("min/max", "min_depth_m/max_depth_m"));
+        }
+        if !m {
+            let lo = self.min.ok_or(RequestError::MissingParameter(
+                "min",
+                "selective needs min=A and max=B (px)",
+            ))?;
+            let hi = self.max.ok_or(RequestError::MissingParameter(
+                "max",
+                "selective needs min=A and max=B (px)",
+            ))?;
+            return Ok((lo, hi));
+        }
+        let c = Self::need_calibration(cal, "min_depth_m/max_depth_m")?;
+        let near = self.min_depth_m.ok_or(RequestError::MissingParameter(
+            "min_depth_m",
+            "selective in metres needs min_depth_m and max_depth_m",
+        ))?;
+        let far = self.max_depth_m.ok_or(RequestError::MissingParameter(
+            "max_depth_m",
+            "selective in metres needs min_depth_m and max_depth_m",
+        ))?;
+        if near.partial_cmp(&far) != Some(std::cmp::Ordering::Less) {
+            return Err(RequestError::Planes(format!(
+                "min_depth_m must be smaller than max_depth_m, got {} and {}",
+                fmt_num(near),
+                fmt_num(far)
+            )));
+        }
+        Ok((
+            metres_to_px(c, "max_depth_m", far, rules)?,
+            metres_to_px(c, "min_depth_m", near, rules)?,
+        ))
+    }
+
+    /// `format=ply` outside selective: the depth beyond which points are left out.
+    fn cloud_max_depth(&self, cloud: bool) -> Result<Option<f64>, RequestError> {
+        match (cloud, self.max_depth_m) {
+            (true, Some(z)) if z.is_finite() && z > 0.0 => Ok(Some(z)),
+            (true, Some(z)) => Err(RequestError::BadParameter {
+                name: "max_depth_m".into(),
+                expected: "a positive number of metres",
+                value: fmt_num(z),
+            }),
+            _ => Ok(None),
+        }
+    }
+
+    /// The head that reads the mode's confidences: the one asked (`head=`), or the bundle's default.
+    fn head(&self, mode: Mode, caps: &Capabilities, cdf: Cdf) -> Result<DepthHead, RequestError> {
+        let agg = caps.aggregation.as_ref();
+        let (allowed, default): (&[DepthHead], DepthHead) = match mode {
+            Mode::Binary => return Ok(DepthHead::Argmax),
+            Mode::Quantized => (
+                &[DepthHead::Argmax, DepthHead::Sgm],
+                if agg.is_some_and(|a| a.default_quantized) {
+                    DepthHead::Sgm
+                } else {
+                    DepthHead::Argmax
+                },
+            ),
+            Mode::Selective | Mode::Full => (
+                &[DepthHead::Sgm, DepthHead::Regnet],
+                if agg.is_some_and(|a| a.default_continuous) && cdf == Cdf::Monotone {
+                    DepthHead::Sgm
+                } else {
+                    DepthHead::Regnet
+                },
+            ),
+        };
+        let Some(asked) = &self.head else {
+            return Ok(default);
+        };
+        let bad = |expected: &'static str| RequestError::BadParameter {
+            name: "head".into(),
+            expected,
+            value: asked.clone(),
+        };
+        let head = DepthHead::parse(asked).ok_or_else(|| bad("argmax, sgm or regnet"))?;
+        if !allowed.contains(&head) {
+            return Err(bad(match mode {
+                Mode::Quantized => "argmax or sgm for quantized",
+                _ => "sgm or regnet for selective and full",
+            }));
+        }
+        if head == DepthHead::Sgm && agg.is_none() {
+            return Err(bad(
+                "not sgm for this model (its bundle has no aggregated head)",
+            ));
+        }
+        if head == DepthHead::Sgm && cdf == Cdf::Paper {
+            return Err(RequestError::Conflict("head=sgm", "cdf=paper"));
+        }
+        Ok(head)
     }
 }
 
@@ -837,6 +956,7 @@ mod tests {
             reference_pixels: 290_000,
             max_factor: 3,
         }),
+        aggregation: None,
     };
 
     fn parse(q: &str) -> Result<DepthRequest, RequestError> {
@@ -1047,6 +1167,74 @@ mod tests {
             .validate(&caps)
             .unwrap_err();
         assert!(e.to_string().contains("no upscale rule"), "{e}");
+    }
+
+    #[test]
+    fn the_head_is_the_bundles_default_or_the_one_asked() {
+        use crate::aggregate::{Fill, SgmParams};
+        let agg = Aggregation {
+            params: SgmParams {
+                p1: 0.5,
+                p2: 4.0,
+                paths: 8,
+                tau: 0.0,
+                scale: 32,
+                max_cost: 9.0,
+                uniqueness: 0,
+                lr_max_diff: 0.0,
+                fill: Fill::Auc,
+            },
+            default_quantized: false,
+            default_continuous: true,
+        };
+        let caps = Capabilities {
+            aggregation: Some(agg),
+            ..CAPS
+        };
+        let p = |q: &str, caps: &Capabilities| {
+            let pairs: Vec<(&str, &str)> =
+                q.split('&').filter_map(|kv| kv.split_once('=')).collect();
+            DepthParams::from_pairs(pairs).unwrap().validate(caps)
+        };
+        assert_eq!(p("mode=full", &caps).unwrap().head, DepthHead::Sgm);
+        assert_eq!(
+            p("mode=full&head=regnet", &caps).unwrap().head,
+            DepthHead::Regnet
+        );
+        assert_eq!(
+            p("mode=selective&min=3&max=30", &caps).unwrap().head,
+            DepthHead::Sgm
+        );
+        // the paper's reading is the learned head's
+        assert_eq!(
+            p("mode=full&cdf=paper", &caps).unwrap().head,
+            DepthHead::Regnet
+        );
+        assert_eq!(
+            p("mode=full&cdf=paper&head=sgm", &caps).unwrap_err().code(),
+            "conflicting_parameters"
+        );
+        assert_eq!(
+            p("mode=quantized&levels=4", &caps).unwrap().head,
+            DepthHead::Argmax
+        );
+        assert_eq!(
+            p("mode=quantized&levels=4&head=sgm", &caps).unwrap().head,
+            DepthHead::Sgm
+        );
+        for q in [
+            "mode=quantized&levels=4&head=regnet",
+            "mode=full&head=argmax",
+            "mode=full&head=x",
+        ] {
+            assert_eq!(p(q, &caps).unwrap_err().code(), "bad_parameter", "{q}");
+        }
+        let e = p("mode=binary&disparity=9&head=sgm", &caps).unwrap_err();
+        assert!(e.to_string().contains("absent for this mode"), "{e}");
+        // without an aggregated head: the learned one, and sgm refused with the reason
+        assert_eq!(p("mode=full", &CAPS).unwrap().head, DepthHead::Regnet);
+        let e = p("mode=full&head=sgm", &CAPS).unwrap_err();
+        assert!(e.to_string().contains("no aggregated head"), "{e}");
     }
 
     #[test]

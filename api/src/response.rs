@@ -66,6 +66,9 @@ pub struct DepthSummary {
     /// quantized, selective, full: how the plane confidences were read, "monotone" or "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cdf: Option<String>,
+    /// quantized, selective, full: the head that read them: "argmax", "sgm" or "regnet".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head: Option<String>,
     /// With a calibration: depth statistics in metres over the pixels with a depth.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth: Option<DepthStats>,
@@ -198,6 +201,9 @@ pub struct ModelSummary {
     pub binary: Option<HeadSummary>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub continuous: Option<HeadSummary>,
+    /// The aggregated head (`head=sgm`): its parameters and the modes that read it by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aggregated: Option<crate::aggregate::Aggregation>,
     pub execution_provider: String,
     /// Arithmetic precision in effect: "f32" or "bf16".
     pub inference_precision: String,

@@ -95,6 +95,19 @@ def cmd_upgrade(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_aggregated(a: argparse.Namespace) -> int:
+    from .export import set_aggregated
+
+    params = None if a.params == "none" else json.loads(Path(a.params).read_text() if Path(a.params).exists() else a.params)
+    try:
+        m = set_aggregated(a.bundle, params, [d for d in a.default_modes.split(",") if d], a.chosen or "")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"bundle": a.bundle, "aggregated": m["heads"].get("aggregated")}, indent=2))
+    return 0
+
+
 def cmd_convert(a: argparse.Namespace) -> int:
     from .config import get_config
     from .convert import ConversionError, convert
@@ -134,6 +147,7 @@ def cmd_infer(a: argparse.Namespace) -> int:
         kw["min"], kw["max"] = a.min, a.max
     if a.mode != "binary":
         kw["cdf"] = a.cdf
+        kw["head"] = a.head
     if a.upscale != "1":
         kw["upscale"] = a.upscale if a.upscale == "auto" else int(a.upscale)
     try:
@@ -227,6 +241,24 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plane_cache(a: argparse.Namespace) -> int:
+    from .tune import plane_cache
+
+    names = plane_cache(a.bundle, a.pairs, a.out, a.threads)
+    print(json.dumps({"out": a.out, "scenes": len(names)}))
+    return 0
+
+
+def cmd_tune_sgm(a: argparse.Namespace) -> int:
+    from .tune import tune_sgm
+
+    result = tune_sgm(a.aggregate_bin, a.scenes, a.rounds)
+    if a.json:
+        Path(a.json).write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result["best"]))
+    return 0
+
+
 def cmd_eval(a: argparse.Namespace) -> int:
     from .evaluate import evaluate_command
 
@@ -290,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--left-border", metavar="PX|none", help="SegNet's left-border margin (default: as the bundle has it)")
     s.set_defaults(func=cmd_upgrade)
 
+    s = sub.add_parser("aggregated", help="give a bundle the aggregated head (head=sgm) with these parameters, or none")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--params", required=True, help="a JSON object (or a file with one) of SgmParams, or none")
+    s.add_argument("--default-modes", default="selective,full", help="modes that read it by default (quantized; selective,full)")
+    s.add_argument("--chosen", help="how the parameters were chosen (kept in the manifest)")
+    s.set_defaults(func=cmd_aggregated)
+
     s = sub.add_parser("convert", help="convert NVlabs/Bi3D checkpoints into a bundle")
     s.add_argument("--binary")
     s.add_argument("--continuous")
@@ -309,12 +348,28 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--cdf", choices=["monotone", "paper"], default="monotone", help="quantized, selective, full: monotone confidence curve (default) or the paper's raw one")
     s.add_argument("--min", type=float)
     s.add_argument("--max", type=float)
+    s.add_argument("--head", choices=["argmax", "sgm", "regnet"], default=None,
+                   help="quantized: argmax or sgm; selective, full: sgm or regnet (default: the bundle's)")
     s.add_argument("--out", required=True)
     s.add_argument("--labels", help="also write the labels (.npy uint8): quantized level / selective 0,1,2")
     s.add_argument("--upscale", default="1", choices=["auto", "1", "2", "3", "4", "5", "6", "7", "8"],
                    help="binary, quantized: run on the pair upsampled this many times (auto: the bundle's rule; default 1)")
     s.add_argument("--threads", type=int, default=None)
     s.set_defaults(func=cmd_infer)
+
+    s = sub.add_parser("plane-cache", help="save the binary head's monotone confidences at every plane (bi3d-aggregate's input)")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--pairs", nargs="+", required=True, help="folders of pairs (left.png, right.png, disp.npy)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--threads", type=int, default=None)
+    s.set_defaults(func=cmd_plane_cache)
+
+    s = sub.add_parser("tune-sgm", help="choose the aggregated head's parameters on cached generated scenes")
+    s.add_argument("--scenes", required=True, help="a plane-cache folder of generated scenes (never the dev pairs)")
+    s.add_argument("--aggregate-bin", default="target/release/bi3d-aggregate")
+    s.add_argument("--rounds", type=int, default=2)
+    s.add_argument("--json")
+    s.set_defaults(func=cmd_tune_sgm)
 
     s = sub.add_parser("synth", help="write generated pairs in the dev-pair layout")
     s.add_argument("--out", required=True)

@@ -85,7 +85,10 @@ def _timed(f: Callable[[], Any], repeat: int = 1) -> tuple[Any, float]:
     return out, best * 1e3
 
 
-def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, cdf: str = "monotone") -> dict[str, Any]:
+def evaluate_pair_bundle(
+    bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, cdf: str = "monotone", head: str = "regnet"
+) -> dict[str, Any]:
+    """The learned heads (`head`: selective and full's; quantized reads the CDF bins' argmax)."""
     rules = bundle.rules("binary")
     md = bundle.max_disparity
     p = bundle.prepare(left, right)
@@ -102,15 +105,35 @@ def evaluate_pair_bundle(bundle, left: np.ndarray, right: np.ndarray, gt: np.nda
         r, ms = _timed(lambda: bundle.quantized(p, levels=levels, cdf=cdf))
         res["miou"][str(levels)] = miou(r.labels, gt, used)
         res["runtime_ms"][f"quantized{levels}"] = ms
-    full, ms = _timed(lambda: bundle.full(p, cdf))
+    full, ms = _timed(lambda: bundle.full(p, cdf, head))
     res["runtime_ms"]["full"] = ms
     res.update(disparity_metrics(full.disparity, gt, md))
     v = gt[np.isfinite(gt)]
     lo, hi = float(np.percentile(v, 10)), float(np.percentile(v, 90))
     if hi > lo:
-        sel, ms = _timed(lambda: bundle.selective(p, lo, max(hi, lo + 1), cdf))
+        sel, ms = _timed(lambda: bundle.selective(p, lo, max(hi, lo + 1), cdf, head))
         res["runtime_ms"]["selective"] = ms
         res["selective_range"] = [sel.planes[0], sel.planes[-1]]
+    return res
+
+
+def evaluate_pair_aggregated(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, base: dict[str, Any]) -> dict[str, Any]:
+    """The aggregated head (`head=sgm`) on the same pair: full-mode figures from semi-global aggregation
+    over the binary head's confidences at every plane, quantized mIoU from the aggregated bins; binary
+    accuracy is the binary head's (`base`'s, an `evaluate_pair_bundle` result)."""
+    p = bundle.prepare(left, right)
+    res: dict[str, Any] = {"runtime_ms": {}, "binary_acc": base["binary_acc"], "binary_planes": base["binary_planes"]}
+    full, ms = _timed(lambda: bundle.full(p, head="sgm"))
+    res["runtime_ms"]["full"] = ms
+    res["head_ms"] = full.timings_ms.get("head", float("nan"))
+    res.update(disparity_metrics(full.disparity, gt, bundle.max_disparity))
+    rules = bundle.rules("binary")
+    res["miou"] = {}
+    for levels in (4, 8, 16):
+        used = rules.uniform_levels(levels)
+        r, ms = _timed(lambda: bundle.quantized(p, levels=levels, head="sgm"))
+        res["miou"][str(levels)] = miou(r.labels, gt, used)
+        res["runtime_ms"][f"quantized{levels}"] = ms
     return res
 
 
@@ -226,7 +249,7 @@ def summarize(per_pair: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 def format_table(results: dict[str, Any]) -> str:
     lines = []
-    header = f"{'pair':40s} {'method':6s} {'EPE':>6s} {'bad1':>6s} {'bad3':>6s} {'D1':>6s} {'acc25':>6s} {'acc50':>6s} {'acc75':>6s} {'mIoU4':>6s} {'mIoU8':>6s} {'mIoU16':>6s} {'full ms':>8s}"
+    header = f"{'pair':40s} {'method':6s} {'EPE':>6s} {'bad1':>6s} {'bad2':>6s} {'bad3':>6s} {'D1':>6s} {'acc25':>6s} {'acc50':>6s} {'acc75':>6s} {'mIoU4':>6s} {'mIoU8':>6s} {'mIoU16':>6s} {'full ms':>8s}"
     lines.append(header)
     lines.append("-" * len(header))
 
@@ -234,11 +257,12 @@ def format_table(results: dict[str, Any]) -> str:
         a = r["binary_acc"]
         m = r["miou"]
         rt = r.get("runtime_ms", {}).get("full", float("nan"))
-        return (f"{name[:40]:40s} {method:6s} {r['epe']:6.2f} {r['bad1']:6.1f} {r['bad3']:6.1f} {r['d1']:6.1f} "
+        return (f"{name[:40]:40s} {method:6s} {r['epe']:6.2f} {r['bad1']:6.1f} {r['bad2']:6.1f} {r['bad3']:6.1f} {r['d1']:6.1f} "
                 f"{a['p25'] * 100:6.1f} {a['p50'] * 100:6.1f} {a['p75'] * 100:6.1f} {m['4'] * 100:6.1f} "
                 f"{m['8'] * 100:6.1f} {m['16'] * 100:6.1f} {rt:8.0f}")
 
-    methods = [("bi3d", "bi3d"), ("bi3d_upscale", "up"), ("bi3d_paper", "paper"), ("sgbm", "sgbm"), ("sgbm_tuned", "sgbm*")]
+    methods = [("bi3d_sgm", "sgm"), ("bi3d", "bi3d"), ("bi3d_upscale", "up"), ("bi3d_paper", "paper"), ("sgbm", "sgbm"),
+               ("sgbm_tuned", "sgbm*")]
     for name in results["bi3d"]["pairs"]:
         for key, label in methods:
             if key in results:
@@ -252,6 +276,9 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append("up: binary planes with upscale=auto (the median plane's factor: "
                      + ", ".join(f"{f}x on {factors.count(f)} pairs" for f in sorted(set(factors)))
                      + "); the other figures are bi3d's")
+    if "bi3d_sgm" in results:
+        lines.append("sgm: the aggregated head (head=sgm: semi-global aggregation over the binary head's confidences at every "
+                     "plane; quantized mIoU from the aggregated bins, binary accuracy the binary head's); bi3d: the learned head")
     if "bi3d_paper" in results:
         lines.append("paper: the same weights read the paper's way (cdf=paper: raw confidences, AUC + DispRefine), as served before")
     if "sgbm" in results:
@@ -269,6 +296,7 @@ def evaluate(
     bundle = Bundle(bundle_dir, threads=threads)
     rules = bundle.rules("binary")
     per_bi3d: dict[str, Any] = {}
+    per_sgm: dict[str, Any] = {}
     per_paper: dict[str, Any] = {}
     per_up: dict[str, Any] = {}
     per_sgbm: dict[str, Any] = {}
@@ -279,7 +307,9 @@ def evaluate(
             right = load_image(pair / "right.png")
             gt = np.load(pair / "disp.npy").astype(np.float32)
             name = pair.name
-            per_bi3d[name] = evaluate_pair_bundle(bundle, left, right, gt)
+            per_bi3d[name] = evaluate_pair_bundle(bundle, left, right, gt, head="regnet")
+            if bundle.aggregation is not None:
+                per_sgm[name] = evaluate_pair_aggregated(bundle, left, right, gt, per_bi3d[name])
             if bundle.upscale_rule is not None:
                 per_up[name] = evaluate_pair_upscaled(bundle, left, right, gt, per_bi3d[name])
             if paper:
@@ -297,6 +327,8 @@ def evaluate(
         "bundle": bundle.manifest["name"],
         "bi3d": {"pairs": per_bi3d, "mean": summarize(per_bi3d)},
     }
+    if per_sgm:
+        out["bi3d_sgm"] = {"pairs": per_sgm, "mean": summarize(per_sgm), "params": bundle.aggregation.spec()}
     if per_up:
         out["bi3d_upscale"] = {"pairs": per_up, "mean": summarize(per_up), "rule": bundle.upscale_rule.spec()}
     if paper:
@@ -319,12 +351,16 @@ def evaluate_command(a) -> int:
         m = read_manifest(a.bundle)
         key = a.metrics_key or Path(a.pairs[0]).name
         entry: dict[str, Any] = {"pairs": a.pairs, "bi3d": results["bi3d"]["mean"]}
-        for method in ("bi3d_upscale", "bi3d_paper", "sgbm", "sgbm_tuned"):
+        for method in ("bi3d_sgm", "bi3d_upscale", "bi3d_paper", "sgbm", "sgbm_tuned"):
             if method in results:
                 entry[method] = results[method]["mean"]
         entry["per_pair"] = {
             k: {x: v[x] for x in ("epe", "bad3", "d1", "binary_acc", "miou")} for k, v in results["bi3d"]["pairs"].items()
         }
+        if "bi3d_sgm" in results:
+            entry["per_pair_sgm"] = {
+                k: {x: v[x] for x in ("epe", "bad1", "bad2", "bad3", "d1", "miou")} for k, v in results["bi3d_sgm"]["pairs"].items()
+            }
         m.setdefault("metrics", {})[key] = entry
         write_manifest(a.bundle, m)
     return 0

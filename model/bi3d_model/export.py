@@ -434,5 +434,31 @@ def upgrade_bundle(
         + (f", SegNet left border {left_border} px" if left_border is not None else "")
     )
     m["metrics"] = old.get("metrics", {})
+    if "aggregated" in old.get("heads", {}):
+        m["heads"]["aggregated"] = old["heads"]["aggregated"]
     write_manifest(out, m)
+    return m
+
+
+def set_aggregated(bundle_dir: str | os.PathLike, params: dict[str, Any] | None, default_modes: list[str],
+                   chosen: str = "") -> dict[str, Any]:
+    """Gives a bundle the aggregated head (`heads.aggregated`: semi-global aggregation over the binary
+    head's confidences, `head=sgm`) with `params` (an `aggregate.SgmParams` spec), read by default in
+    `default_modes` (quantized; selective with full); None removes it. Only the manifest changes."""
+    from .aggregate import SgmParams
+
+    m = read_manifest(bundle_dir)
+    if params is None:
+        m["heads"].pop("aggregated", None)
+    else:
+        if "binary" not in m["heads"]:
+            raise ValueError("the aggregated head reads the binary head's confidences: this bundle has none")
+        sp = SgmParams.from_manifest(params)
+        sp.check()
+        bad = [d for d in default_modes if d not in ("quantized", "selective", "full")]
+        if bad or (("selective" in default_modes) != ("full" in default_modes)):
+            raise ValueError(f"default modes are quantized, and selective with full; got {default_modes}")
+        m["heads"]["aggregated"] = {**sp.spec(), "default_modes": list(default_modes),
+                                    **({"chosen": chosen} if chosen else {})}
+    write_manifest(bundle_dir, m)
     return m

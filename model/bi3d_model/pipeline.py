@@ -26,6 +26,7 @@ import onnxruntime as ort
 from PIL import Image
 
 from .manifest import read_manifest
+from .aggregate import SgmParams, sgm
 from .planes import PlaneRules, bin_midpoints
 from .upscale import UpscaleRule, box_down, choose_factor, upsample
 
@@ -63,6 +64,9 @@ class Prepared:
     width: int
     pad_top: int
     pad_left: int
+    # the left view at the input's size, [H,W,3] in [0, 1] (the aggregated head's colour edges; for a
+    # pair prepared upsampled, the view before upsampling)
+    source: np.ndarray | None = None
 
     def crop(self, a: np.ndarray) -> np.ndarray:
         return a[..., self.pad_top : self.pad_top + self.height, self.pad_left : self.pad_left + self.width]
@@ -132,7 +136,7 @@ class Bundle:
             out[:, :, top:, lft:] = x
             return out
 
-        return Prepared(norm(left), norm(right), h, w, top, lft)
+        return Prepared(norm(left), norm(right), h, w, top, lft, source=left)
 
     # -- stages -------------------------------------------------------------------------------------------
     def features(self, trunk: str, p: Prepared) -> dict[str, np.ndarray]:
@@ -238,24 +242,62 @@ class Bundle:
             return rules.uniform_levels(levels)
         raise ValueError("quantized needs levels or planes")
 
+    @property
+    def aggregation(self) -> SgmParams | None:
+        """The aggregated head's parameters (`heads.aggregated`), where the bundle has one."""
+        spec = self.manifest["heads"].get("aggregated")
+        return SgmParams.from_manifest(spec) if spec else None
+
+    def default_head(self, mode: str) -> str:
+        """The head a mode reads its confidences with unless asked (the server's rule)."""
+        spec = self.manifest["heads"].get("aggregated") or {}
+        if mode == "quantized":
+            return "sgm" if "quantized" in spec.get("default_modes", []) else "argmax"
+        return "sgm" if mode in spec.get("default_modes", []) else "regnet"
+
+    def _aggregated(self, p: Prepared, conf: np.ndarray, planes: list[int]):
+        """The aggregated head over confidences [N,H,W] at the input's size (made monotone here)."""
+        params = self.aggregation
+        if params is None:
+            raise ValueError(f"bundle {self.manifest['name']!r} has no aggregated head (head=sgm)")
+        if p.source is None:
+            raise ValueError("the aggregated head needs the left view: prepare the pair with Bundle.prepare")
+        return sgm(np.minimum.accumulate(conf.astype(np.float32), axis=0), planes, self.max_disparity, p.source, params)
+
     def quantized(
-        self, p: Prepared, levels: int | None = None, planes: list[float] | None = None, cdf: str = "monotone", scale: int = 1
+        self,
+        p: Prepared,
+        levels: int | None = None,
+        planes: list[float] | None = None,
+        cdf: str = "monotone",
+        scale: int = 1,
+        head: str = "argmax",
     ) -> Result:
         rules = self.rules("binary")
         used = self.quantized_planes(levels, planes)
         t: dict[str, float] = {}
         conf = self.binary_confidence(p, used, t, scale)
-        labels, disp = quantize(conf, used, rules.max_disparity, cdf)
+        if head == "sgm":
+            t0 = time.perf_counter()
+            labels = self._aggregated(p, conf, used).bins.astype(np.uint8)
+            t["head"] = (time.perf_counter() - t0) * 1e3
+            disp = np.asarray(bin_midpoints(used, rules.max_disparity), np.float32)[labels]
+        else:
+            labels, disp = quantize(conf, used, rules.max_disparity, cdf)
         return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t, upscale=scale)
 
-    def selective(self, p: Prepared, lo: float, hi: float, cdf: str = "monotone") -> Result:
+    def selective(self, p: Prepared, lo: float, hi: float, cdf: str = "monotone", head: str = "regnet") -> Result:
         d_min, d_max = self.rules("continuous").selective_range(lo, hi)
-        return self._continuous_result("selective", p, d_min, d_max, cdf)
+        return self._continuous_result("selective", p, d_min, d_max, cdf, head)
 
-    def full(self, p: Prepared, cdf: str = "monotone") -> Result:
-        return self._continuous_result("full", p, 0, self.max_disparity, cdf)
+    def full(self, p: Prepared, cdf: str = "monotone", head: str = "regnet") -> Result:
+        return self._continuous_result("full", p, 0, self.max_disparity, cdf, head)
 
-    def _continuous_result(self, mode: str, p: Prepared, d_min: int, d_max: int, cdf: str = "monotone") -> Result:
+    def _continuous_result(
+        self, mode: str, p: Prepared, d_min: int, d_max: int, cdf: str = "monotone", head: str = "regnet"
+    ) -> Result:
+        if head == "sgm":
+            return self._aggregated_result(mode, p, d_min, d_max)
         t: dict[str, float] = {}
         disp, cmin, cmax = self.continuous(p, d_min, d_max, t, cdf=cdf)
         labels = range_labels(cmin, cmax)
@@ -265,6 +307,25 @@ class Bundle:
         else:
             labels = np.full_like(labels, LABEL_IN_RANGE)
         planes = self.rules("continuous").range_planes(d_min, d_max)
+        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
+
+    def _aggregated_result(self, mode: str, p: Prepared, d_min: int, d_max: int) -> Result:
+        """Selective or full from the aggregated head: the binary head at every plane of the range, made
+        monotone; selective labels from where that curve crosses 0.5, in-range disparity clamped to it."""
+        planes = self.rules("continuous").range_planes(d_min, d_max)
+        t: dict[str, float] = {}
+        conf = self.binary_confidence(p, planes, t)
+        t0 = time.perf_counter()
+        mono = np.minimum.accumulate(conf.astype(np.float32), axis=0)
+        agg = self._aggregated(p, mono, planes)
+        t["head"] = (time.perf_counter() - t0) * 1e3
+        out = agg.disparity.astype(np.float32).copy()
+        if mode == "selective":
+            labels = range_labels(mono[-1], mono[0])
+            out = np.clip(out, np.float32(d_min), np.float32(d_max)).astype(np.float32)
+            out[labels != LABEL_IN_RANGE] = np.nan
+        else:
+            labels = np.full(out.shape, LABEL_IN_RANGE, np.uint8)
         return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
 
     @property
@@ -281,10 +342,13 @@ class Bundle:
         if left.shape != right.shape:
             raise ValueError(f"left {left.shape[:2]} and right {right.shape[:2]} differ in size")
         s = self.upscale_factor(left.shape[0], left.shape[1], planes, requested)
-        return self.prepare(upsample(left, s), upsample(right, s)), s
+        p = self.prepare(upsample(left, s), upsample(right, s))
+        p.source = left
+        return p, s
 
     def infer(self, mode: str, left: np.ndarray, right: np.ndarray, **kw: Any) -> Result:
-        """`upscale` (binary, quantized): "auto", or a whole factor (default 1: the input's size)."""
+        """`upscale` (binary, quantized): "auto", or a whole factor (default 1: the input's size). `head`
+        (quantized: argmax or sgm; selective, full: sgm or regnet): default the bundle's."""
         if mode not in self.modes:
             raise ValueError(f"bundle {self.manifest['name']!r} does not support mode {mode!r} ({self.modes})")
         upscale = kw.get("upscale", 1)
@@ -292,18 +356,21 @@ class Bundle:
             plane = self.rules("binary").snap(float(kw["disparity"]))
             p, s = self.prepare_scaled(left, right, [plane], upscale)
             return self.binary(p, plane, s)
+        head = kw.get("head") or self.default_head(mode)
         if mode == "quantized":
             used = self.quantized_planes(kw.get("levels"), kw.get("planes"))
             p, s = self.prepare_scaled(left, right, used, upscale)
-            return self.quantized(p, planes=used, cdf=kw.get("cdf") or "monotone", scale=s)
+            return self.quantized(p, planes=used, cdf=kw.get("cdf") or "monotone", scale=s, head=head)
         if upscale not in (1, "1"):
             raise ValueError(f"upscale applies to binary and quantized; {mode} runs at the input's size")
         p = self.prepare(left, right)
         cdf = kw.get("cdf") or "monotone"
+        if cdf == "paper" and not kw.get("head"):
+            head = "regnet"  # the paper's reading is the learned head's (the server's rule)
         if mode == "selective":
-            return self.selective(p, float(kw["min"]), float(kw["max"]), cdf)
+            return self.selective(p, float(kw["min"]), float(kw["max"]), cdf, head)
         if mode == "full":
-            return self.full(p, cdf)
+            return self.full(p, cdf, head)
         raise ValueError(f"unknown mode {mode!r}")
 
 

@@ -30,7 +30,24 @@ use std::time::{Duration, Instant};
 
 use bi3d_api::response::CostEntry;
 
-use crate::engine::Head;
+/// What a cost line is measured for: the trunk that runs the planes and the head that reads them
+/// (the aggregated head runs the binary trunk's planes, then its aggregation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum CostHead {
+    Binary,
+    Continuous,
+    Aggregated,
+}
+
+impl CostHead {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CostHead::Binary => "binary",
+            CostHead::Continuous => "continuous",
+            CostHead::Aggregated => "aggregated",
+        }
+    }
+}
 
 /// Weight of a new measurement in a plane count's smoothed time.
 const ALPHA: f64 = 0.25;
@@ -46,15 +63,15 @@ const MARGIN_STEP: f64 = 0.02;
 struct Key {
     height: u32,
     width: u32,
-    continuous: bool,
+    head: CostHead,
 }
 
 impl Key {
-    fn new(padded: (u32, u32), head: Head) -> Key {
+    fn new(padded: (u32, u32), head: CostHead) -> Key {
         Key {
             height: padded.0,
             width: padded.1,
-            continuous: head == Head::Continuous,
+            head,
         }
     }
 
@@ -142,7 +159,7 @@ impl Inner {
         let nearest = self
             .entries
             .iter()
-            .filter(|(k, _)| k.continuous == key.continuous && **k != key)
+            .filter(|(k, _)| k.head == key.head && **k != key)
             .filter_map(|(k, e)| e.line().map(|l| (k, l)))
             .min_by(|a, b| {
                 let d = |k: &Key| (k.pixels() / key.pixels()).ln().abs();
@@ -177,7 +194,7 @@ impl Inner {
 pub struct Predictor<'a> {
     inner: &'a Inner,
     padded: (u32, u32),
-    head: Head,
+    head: CostHead,
     /// Predicted wait for the work ahead, ms.
     pub queued_ms: f64,
     /// What a prediction is multiplied by to be met nine times in ten.
@@ -260,7 +277,7 @@ impl CostModel {
     pub fn reserve<T, E>(
         self: &Arc<Self>,
         padded: (u32, u32),
-        head: Head,
+        head: CostHead,
         choose: impl FnOnce(&Predictor<'_>) -> Result<(T, Option<f64>), E>,
     ) -> Result<(T, Reservation), E> {
         let mut g = self.lock();
@@ -300,7 +317,7 @@ impl CostModel {
         &self,
         r: &Reservation,
         padded: (u32, u32),
-        head: Head,
+        head: CostHead,
         planes: usize,
         run: Duration,
     ) {
@@ -346,7 +363,7 @@ impl CostModel {
     }
 
     /// Predicted own work, ms, outside any plan (what an unbudgeted request queues).
-    pub fn work_ms(&self, padded: (u32, u32), head: Head, planes: usize) -> Option<f64> {
+    pub fn work_ms(&self, padded: (u32, u32), head: CostHead, planes: usize) -> Option<f64> {
         self.lock().work_ms(Key::new(padded, head), planes)
     }
 
@@ -367,7 +384,7 @@ impl CostModel {
                 let (fixed, slope) = g.line(*k).unwrap_or((0.0, 0.0));
                 CostEntry {
                     padded: [k.height, k.width],
-                    head: if k.continuous { "continuous" } else { "binary" }.into(),
+                    head: k.head.as_str().into(),
                     fixed_ms: round3(fixed),
                     per_plane_ms: round3(slope),
                     measured: e
@@ -397,37 +414,37 @@ mod tests {
     /// One request alone on the server: planned, then finished in `run` ms.
     fn alone(m: &Arc<CostModel>, padded: (u32, u32), planes: usize, run: f64) {
         let ((), r) = m
-            .reserve::<_, ()>(padded, Head::Binary, |p| Ok(((), p.work_ms(planes))))
+            .reserve::<_, ()>(padded, CostHead::Binary, |p| Ok(((), p.work_ms(planes))))
             .unwrap();
-        m.observe(&r, padded, Head::Binary, planes, ms(run));
+        m.observe(&r, padded, CostHead::Binary, planes, ms(run));
     }
 
     #[test]
     fn learns_a_line_per_size_and_borrows_for_new_sizes() {
         let m = Arc::new(CostModel::default());
         let kitti = (384, 1248);
-        assert_eq!(m.work_ms(kitti, Head::Binary, 1), None);
+        assert_eq!(m.work_ms(kitti, CostHead::Binary, 1), None);
         // 20 ms fixed + 30 ms a plane
         for _ in 0..3 {
             alone(&m, kitti, 1, 50.0);
             alone(&m, kitti, 4, 140.0);
         }
-        let w = m.work_ms(kitti, Head::Binary, 7).unwrap();
+        let w = m.work_ms(kitti, CostHead::Binary, 7).unwrap();
         assert!((w - 230.0).abs() < 1e-6, "{w}");
         // the continuous head has its own model
-        assert_eq!(m.work_ms(kitti, Head::Continuous, 7), None);
+        assert_eq!(m.work_ms(kitti, CostHead::Continuous, 7), None);
         // a size with a quarter of the pixels, never seen: the line scaled
-        let w = m.work_ms((192, 624), Head::Binary, 7).unwrap();
+        let w = m.work_ms((192, 624), CostHead::Binary, 7).unwrap();
         assert!((w - 57.5).abs() < 1e-6, "{w}");
         // the same size seen once at 2 planes (30 ms): the slope borrowed (7.5 ms), the rest fixed
         alone(&m, (192, 624), 2, 30.0);
-        let w = m.work_ms((192, 624), Head::Binary, 6).unwrap();
+        let w = m.work_ms((192, 624), CostHead::Binary, 6).unwrap();
         assert!((w - 60.0).abs() < 1e-6, "{w}");
         // new measurements move the smoothed times
         for _ in 0..40 {
             alone(&m, kitti, 4, 200.0);
         }
-        assert!(m.work_ms(kitti, Head::Binary, 4).unwrap() > 190.0);
+        assert!(m.work_ms(kitti, CostHead::Binary, 4).unwrap() > 190.0);
         let s = m.snapshot();
         assert_eq!(s.len(), 2);
         assert_eq!(s[1].padded, [384, 1248]);
@@ -442,31 +459,33 @@ mod tests {
             alone(&m, (96, 96), 3, 30.0);
         }
         let (_, r1) = m
-            .reserve::<_, ()>((96, 96), Head::Binary, |p| {
+            .reserve::<_, ()>((96, 96), CostHead::Binary, |p| {
                 assert_eq!(p.queued_ms, 0.0);
                 Ok(((), Some(500.0)))
             })
             .unwrap();
         let (ahead, r2) = m
-            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(100.0))))
+            .reserve::<_, ()>((96, 96), CostHead::Binary, |p| {
+                Ok((p.queued_ms, Some(100.0)))
+            })
             .unwrap();
         assert!(ahead > 490.0 && ahead <= 500.0, "{ahead}");
         assert_eq!(r2.ahead_ms, ahead);
         // neither ran alone: the line stays as it was; r2 waited 250 ms for 500 ms ahead
-        m.observe(&r1, (96, 96), Head::Binary, 1, ms(900.0));
-        m.observe(&r2, (96, 96), Head::Binary, 3, ms(350.0));
-        assert!((m.work_ms((96, 96), Head::Binary, 1).unwrap() - 10.0).abs() < 1e-9);
+        m.observe(&r1, (96, 96), CostHead::Binary, 1, ms(900.0));
+        m.observe(&r2, (96, 96), CostHead::Binary, 3, ms(350.0));
+        assert!((m.work_ms((96, 96), CostHead::Binary, 1).unwrap() - 10.0).abs() < 1e-9);
         let f = m.queue_factor();
         assert!((f - 0.9).abs() < 1e-3, "{f}");
         drop(r1);
         drop(r2);
         // nothing in flight: nothing ahead
         let (ahead, _r) = m
-            .reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(1.0))))
+            .reserve::<_, ()>((96, 96), CostHead::Binary, |p| Ok((p.queued_ms, Some(1.0))))
             .unwrap();
         assert_eq!(ahead, 0.0);
         // a refusal queues nothing
-        let e = m.reserve::<(), _>((96, 96), Head::Binary, |_| Err("too small"));
+        let e = m.reserve::<(), _>((96, 96), CostHead::Binary, |_| Err("too small"));
         assert!(e.is_err());
     }
 
@@ -474,8 +493,10 @@ mod tests {
     fn work_ahead_is_bounded_by_the_work_in_flight() {
         let m = Arc::new(CostModel::default());
         let reserve = |work: f64| {
-            m.reserve::<_, ()>((96, 96), Head::Binary, |p| Ok((p.queued_ms, Some(work))))
-                .unwrap()
+            m.reserve::<_, ()>((96, 96), CostHead::Binary, |p| {
+                Ok((p.queued_ms, Some(work)))
+            })
+            .unwrap()
         };
         // two clients back to back, each answer finishing faster than the clock drains its work
         // (batching): what is ahead never exceeds the other client's request
@@ -510,11 +531,11 @@ mod tests {
                 epoch: 0,
             };
             let taken = 0.8 + 0.9 * ((i * 37) % 100) as f64 / 99.0;
-            m.observe(&r, (96, 96), Head::Binary, 1, ms(100.0 * taken));
+            m.observe(&r, (96, 96), CostHead::Binary, 1, ms(100.0 * taken));
         }
         let margin = m.margin();
         assert!((margin - 1.61).abs() < 0.05, "{margin}");
         // it teaches nothing else: the request was not alone
-        assert_eq!(m.work_ms((96, 96), Head::Binary, 1), None);
+        assert_eq!(m.work_ms((96, 96), CostHead::Binary, 1), None);
     }
 }

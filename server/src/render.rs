@@ -379,6 +379,7 @@ pub fn summarize(
         disparity,
         upscale: (!result.mode.uses_continuous_head()).then_some(result.upscale),
         cdf: None,
+        head: None,
         depth: rig
             .filter(|_| result.mode != Mode::Binary)
             .and_then(|rig| depth_stats(&depth_map(result, rig), total)),

@@ -128,6 +128,7 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
         max_depth_m: p.max_depth_m,
         cdf: p.cdf,
         upscale: p.upscale,
+        head: p.head,
         calibration: match (p.focal_px, p.baseline_m) {
             (Some(f), Some(b)) => Some(pb::Calibration {
                 focal_px: f,

@@ -4,12 +4,14 @@
 //! requests by the engine -> the mode head (threshold, CDF bins, or RegNet/AUC/DispRefine) -> crop.
 
 pub mod adaptive;
+pub mod aggregate;
 pub mod heads;
 pub mod input;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use bi3d_api::aggregate::DepthHead;
 use bi3d_api::planes::bin_midpoints;
 use bi3d_api::request::Cdf;
 use bi3d_api::{DepthRequest, Mode, PlanePlan, PlaneRange};
@@ -147,9 +149,11 @@ pub async fn estimate(
         .iter()
         .map(|&d| (d * upscale / stride) as i64)
         .collect();
-    let head = match request.plan {
-        PlanePlan::Binary { .. } | PlanePlan::Quantized { .. } => Head::Binary,
-        PlanePlan::Selective(_) | PlanePlan::Full(_) => Head::Continuous,
+    // the aggregated head reads the binary head's confidences at every plane of the range
+    let head = match (&request.plan, request.head) {
+        (PlanePlan::Binary { .. } | PlanePlan::Quantized { .. }, _) => Head::Binary,
+        (_, DepthHead::Sgm) => Head::Binary,
+        (PlanePlan::Selective(_) | PlanePlan::Full(_), _) => Head::Continuous,
     };
     let left_image = pair.left.clone();
 
@@ -177,9 +181,50 @@ pub async fn estimate(
                 .flat_map(|i| at_input(&conf[i * hw..(i + 1) * hw]))
                 .collect();
             let mids = bin_midpoints(planes_px, rules.max_disparity);
-            let (levels, disparity) = heads::quantize(&cropped, n, &mids, request.cdf);
+            let (levels, disparity) = if request.head == DepthHead::Sgm {
+                let agg = aggregated(engine, cropped, planes_px, &mids, left).await?;
+                let levels: Vec<u8> = agg.bins.iter().map(|&b| b as u8).collect();
+                let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
+                (levels, disparity)
+            } else {
+                heads::quantize(&cropped, n, &mids, request.cdf)
+            };
             timings.head = t.elapsed();
             (DepthMap::Quantized { levels, disparity }, None)
+        }
+        PlanePlan::Selective(r) | PlanePlan::Full(r) if request.head == DepthHead::Sgm => {
+            let t = Instant::now();
+            let conf = plane_out.host()?;
+            let cropped: Vec<f32> = (0..n)
+                .flat_map(|i| crop.apply(&conf[i * hw..(i + 1) * hw]))
+                .collect();
+            let mids = bin_midpoints(&planes, rules.max_disparity);
+            let px = height * width;
+            let full = matches!(request.plan, PlanePlan::Full(_));
+            let monotone = heads::running_min(&cropped, n, px);
+            // selective: labelled by where the curve crosses 0.5 over the range, as the learned head
+            let labels = if full {
+                vec![heads::LABEL_IN_RANGE; px]
+            } else {
+                heads::range_labels(&monotone[(n - 1) * px..], &monotone[..px])
+            };
+            let agg = aggregated(engine, monotone, &planes, &mids, left).await?;
+            let (lo, hi) = (r.d_min_px as f32, r.d_max_px as f32);
+            let disparity = agg
+                .disparity
+                .iter()
+                .zip(&labels)
+                .map(|(&d, &l)| match l {
+                    heads::LABEL_IN_RANGE if full => d,
+                    heads::LABEL_IN_RANGE => d.clamp(lo, hi),
+                    _ => f32::NAN,
+                })
+                .collect();
+            timings.head = t.elapsed();
+            (
+                DepthMap::Continuous { disparity, labels },
+                Some([r.d_min_px, r.d_max_px]),
+            )
         }
         PlanePlan::Selective(r) | PlanePlan::Full(r) => {
             let range = RangeLogits {
@@ -212,6 +257,33 @@ pub async fn estimate(
         timings,
         upscale,
     })
+}
+
+/// The aggregated head over confidences `[N][H·W]` at the image's size, on the blocking pool (the
+/// aggregation runs its rows on its own threads). Quantized confidences arrive raw and are made
+/// monotone here; made monotone twice they stay as they are.
+async fn aggregated(
+    engine: &Engine,
+    conf: Vec<f32>,
+    planes: &[u32],
+    mids: &[f32],
+    left: &RgbImage,
+) -> Result<aggregate::Aggregated, StageError> {
+    let Some(agg) = engine.bundle.capabilities().aggregation else {
+        return Err(StageError::Runtime(
+            "the bundle has no aggregated head".into(),
+        ));
+    };
+    let params = agg.params;
+    let table = aggregate::cost_table(&params);
+    let (planes, mids, image) = (planes.to_vec(), mids.to_vec(), left.clone());
+    tokio::task::spawn_blocking(move || {
+        let px = (image.width * image.height) as usize;
+        let conf = heads::running_min(&conf, planes.len(), px);
+        aggregate::aggregate(&conf, &planes, &mids, &image, &params, &table)
+    })
+    .await
+    .map_err(|e| StageError::Runtime(format!("the aggregation failed: {e}")))
 }
 
 /// An adaptive frame: selective depth over `plan`'s range plus the binary fence plane.

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use bi3d_api::aggregate::{Aggregation, SgmParams};
 use bi3d_api::request::Capabilities;
 use bi3d_api::upscale::UpscaleRule;
 use bi3d_api::PlaneRules;
@@ -176,6 +177,20 @@ pub struct Heads {
     pub binary: Option<HeadSpec>,
     #[serde(default)]
     pub continuous: Option<HeadSpec>,
+    /// Semi-global aggregation over the binary head's plane confidences (`head=sgm`).
+    #[serde(default)]
+    pub aggregated: Option<AggregatedSpec>,
+}
+
+/// The aggregated head: its parameters (chosen on generated scenes, see the model card) and the modes
+/// that read it unless a request asks for another head. It reads the binary head's confidences.
+#[derive(Debug, Clone, Deserialize)]
+pub struct AggregatedSpec {
+    #[serde(flatten)]
+    pub params: SgmParams,
+    /// "quantized", and "selective" with "full".
+    #[serde(default)]
+    pub default_modes: Vec<String>,
 }
 
 /// A loaded, validated bundle.
@@ -433,6 +448,32 @@ impl Bundle {
                 ));
             }
         }
+        if let Some(a) = &m.heads.aggregated {
+            if m.heads.binary.is_none() {
+                return Err(bad(d, "the aggregated head reads the binary head's confidences: the manifest has no binary head"));
+            }
+            a.params
+                .check()
+                .map_err(|e| bad(d, format!("heads.aggregated: {e}")))?;
+            let modes = &a.default_modes;
+            if let Some(m) = modes
+                .iter()
+                .find(|m| !["quantized", "selective", "full"].contains(&m.as_str()))
+            {
+                return Err(bad(
+                    d,
+                    format!(
+                        "heads.aggregated.default_modes: {m:?} is not quantized, selective or full"
+                    ),
+                ));
+            }
+            if modes.iter().any(|m| m == "selective") != modes.iter().any(|m| m == "full") {
+                return Err(bad(
+                    d,
+                    "heads.aggregated.default_modes: selective and full come together",
+                ));
+            }
+        }
         if m.heads
             .continuous
             .as_ref()
@@ -455,6 +496,11 @@ impl Bundle {
             coarser_steps: continuous.is_some_and(|h| m.graphs[&h.graph].has_input("d_step")),
             paper_cdf: continuous.is_some_and(|h| h.paper_graph.is_some()),
             upscale: m.heads.binary.as_ref().and_then(|h| h.upscale),
+            aggregation: m.heads.aggregated.as_ref().map(|a| Aggregation {
+                params: a.params,
+                default_quantized: a.default_modes.iter().any(|m| m == "quantized"),
+                default_continuous: a.default_modes.iter().any(|m| m == "full"),
+            }),
         }
     }
 

@@ -54,6 +54,7 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         timeout_ms: (p.timeout_ms > 0).then_some(p.timeout_ms),
         cdf: p.cdf.clone(),
         upscale: p.upscale.clone(),
+        head: p.head.clone(),
         budget_ms: p.budget_ms,
         point_cloud: p.point_cloud,
         ..Default::default()
@@ -248,6 +249,7 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
             upscale_asked: b.upscale_asked.unwrap_or(0),
         }),
         upscale: summary.upscale.unwrap_or(0),
+        head: summary.head.clone().unwrap_or_default(),
         ..Default::default()
     };
     if let Some(bytes) = png {

@@ -396,6 +396,9 @@ fn respond(s: &Service, answer: Answer) -> Response {
     if let Some(cdf) = &summary.cdf {
         put("x-bi3d-cdf", cdf.clone());
     }
+    if let Some(head) = &summary.head {
+        put("x-bi3d-head", head.clone());
+    }
     if let Some(u) = summary.upscale {
         put("x-bi3d-upscale", u.to_string());
     }

@@ -178,9 +178,12 @@ impl Service {
         output: Output,
         decode: Duration,
     ) -> Result<Rendering, ServiceError> {
-        let cdf = match work {
-            Work::Depth(r) => (r.mode() != Mode::Binary).then(|| r.cdf.as_str().to_string()),
-            Work::Adaptive { .. } => None,
+        let (cdf, head) = match work {
+            Work::Depth(r) if r.mode() != Mode::Binary => (
+                Some(r.cdf.as_str().to_string()),
+                Some(r.head.as_str().to_string()),
+            ),
+            _ => (None, None),
         };
         // the calibration as read (and checked against the image) before the planes ran
         let calibration = rig.as_ref().map(|r| r.cal);
@@ -202,6 +205,7 @@ impl Service {
             let mut summary =
                 render::summarize(&result, &model, calibration, rig.as_ref(), timings);
             summary.cdf = cdf;
+            summary.head = head;
             let colours =
                 matches!(encoding, Some(Encoding::FenceOverlay | Encoding::Ply)) || want_cloud;
             let rgb8 = if colours { left.to_rgb8() } else { Vec::new() };
@@ -231,7 +235,7 @@ impl Service {
         self.cost.observe(
             &planned.reservation,
             planned.padded,
-            work.head(),
+            work.cost_head(),
             work.plane_count(),
             run,
         );

@@ -46,7 +46,7 @@ impl Service {
         upscale: u32,
         arrived: Instant,
     ) -> Result<Planned, ServiceError> {
-        let head = work.head();
+        let head = work.cost_head();
         let padded_at = |s: u32| self.engine.bundle.padded_size(height * s, width * s);
         let padded = padded_at(upscale);
         let Some(budget_ms) = work.budget_ms() else {

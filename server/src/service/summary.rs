@@ -46,6 +46,7 @@ pub(super) fn model_summary(
         min_input: [m.input.pad.min_height, m.input.pad.min_width],
         binary: head(&m.heads.binary, true),
         continuous: head(&m.heads.continuous, false),
+        aggregated: capabilities.aggregation,
         execution_provider: engine.provider.as_str().to_string(),
         inference_precision: engine.precision.as_str().to_string(),
         stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),

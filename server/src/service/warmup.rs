@@ -101,7 +101,7 @@ impl Service {
     }
 
     /// Seeds the latency budget's cost model: after the warm-up's one-off costs are forgotten, each
-    /// head runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run
+    /// head (the aggregated one too) runs alone at two plane counts at each warm-up size (the batched warm-up paid the first-run
     /// costs); at an upsampled size (marked true), the binary head only.
     async fn calibrate(&self, sizes: &[((u32, u32), bool)]) -> anyhow::Result<()> {
         self.cost.forget();
@@ -120,13 +120,21 @@ impl Service {
         }
         let binary = queries.len();
         if let Some(rules) = self.capabilities.continuous {
-            for span in [rules.range_multiple, 8 * rules.plane_step] {
-                queries.push(DepthParams {
-                    mode: Some("selective".into()),
-                    min: Some(0.0),
-                    max: Some(span.min(rules.max_disparity) as f64),
-                    ..Default::default()
-                });
+            // each continuous head the bundle has: the learned one, and the aggregated one
+            let heads = match self.capabilities.aggregation {
+                Some(_) => &["regnet", "sgm"][..],
+                None => &["regnet"][..],
+            };
+            for head in heads {
+                for span in [rules.range_multiple, 8 * rules.plane_step] {
+                    queries.push(DepthParams {
+                        mode: Some("selective".into()),
+                        min: Some(0.0),
+                        max: Some(span.min(rules.max_disparity) as f64),
+                        head: Some(head.to_string()),
+                        ..Default::default()
+                    });
+                }
             }
         }
         for &((h, w), upscaled) in sizes {

@@ -7,6 +7,9 @@ use std::sync::Arc;
 use bi3d_api::request::Capabilities;
 use bi3d_api::{Calibration, DepthRequest, PlaneRange};
 
+use bi3d_api::aggregate::DepthHead;
+
+use crate::budget::CostHead;
 use crate::depth::adaptive::AdaptivePlan;
 use crate::engine::Head;
 
@@ -41,11 +44,22 @@ impl Work {
         }
     }
 
-    /// The head whose trunk runs the planes (the cost model's head).
+    /// The head whose trunk runs the planes (the aggregated head reads the binary trunk's).
     pub(super) fn head(&self) -> Head {
         match self {
-            Work::Depth(r) if !r.mode().uses_continuous_head() => Head::Binary,
+            Work::Depth(r) if !r.mode().uses_continuous_head() || r.head == DepthHead::Sgm => {
+                Head::Binary
+            }
             _ => Head::Continuous,
+        }
+    }
+
+    /// What the latency budget's cost model measures this work as.
+    pub(super) fn cost_head(&self) -> CostHead {
+        match self {
+            Work::Depth(r) if r.head == DepthHead::Sgm => CostHead::Aggregated,
+            _ if self.head() == Head::Binary => CostHead::Binary,
+            _ => CostHead::Continuous,
         }
     }
 
