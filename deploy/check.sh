@@ -202,7 +202,8 @@ check_shellcheck() {
         echo "shellcheck not on PATH"
         return "$SKIP"
     fi
-    local scripts=(deploy/check.sh deploy/docker/cargo-stubs.sh deploy/gpu-check.sh tests/ui/setup.sh .ci/run)
+    local scripts=(deploy/check.sh deploy/docker/cargo-stubs.sh deploy/gpu-check.sh deploy/gpu-pieces.sh model/gpu-burst.sh
+        tests/ui/setup.sh .ci/run)
     "$SHELLCHECK" "${scripts[@]}"
     echo "shellcheck: ${scripts[*]} clean"
 }

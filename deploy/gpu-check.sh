@@ -3,6 +3,8 @@
 #
 #   deploy/gpu-check.sh --ort-lib /path/to/onnxruntime_gpu/capi/libonnxruntime.so.1.31.1 [--out DIR]
 #   deploy/gpu-check.sh --dry-run          # every step on the CPU provider (CI runs this)
+#   deploy/gpu-check.sh --ort-lib LIB --bin-dir DIR [--model BUNDLE]   # prebuilt binaries, no cargo
+#                                          # (a machine without Rust: deploy/gpu-pieces.sh brings them)
 #
 # Steps: (1) the machine: GPU, driver, compute capability, the CUDA/cuDNN/TensorRT libraries on
 # the loader path and the TensorRT packages apt offers; (2) the release binaries; (3) parity of
@@ -31,14 +33,16 @@
 #     (or the nvidia/cuda:13.2.1-cudnn-runtime image); for TensorRT also libnvinfer.so.10,
 #     libnvinfer_plugin.so.10 and libnvonnxparser.so.10 (apt libnvinfer10 etc., or the tensorrt-cu13
 #     wheels);
-#   - Rust (cargo) to build the release binaries, Python 3 with numpy for the parity (the model
-#     package's model/.venv has it), curl.
+#   - Rust (cargo) to build the release binaries, or --bin-dir with bi3d-server, bi3d-bench and
+#     bi3d-load built elsewhere; Python 3 with numpy for the parity (the model package's model/.venv
+#     has it); curl, or python3 in its place.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 DRY=0
 ORT_GPU=""
 OUT=runs/gpu-check
+BIN_DIR=""
 CPU_LIB="${CPU_ORT_LIB:-$PWD/.cache/onnxruntime/libonnxruntime.so.1.31.1}"
 PY="${PYTHON:-}"
 while [[ $# -gt 0 ]]; do
@@ -46,7 +50,9 @@ while [[ $# -gt 0 ]]; do
         --dry-run) DRY=1 ;;
         --ort-lib) ORT_GPU="$2"; shift ;;
         --out) OUT="$2"; shift ;;
-        -h | --help) sed -n '2,40p' "$0"; exit 0 ;;
+        --bin-dir) BIN_DIR="$2"; shift ;;
+        --model) export BI3D_MODEL="$2"; shift ;;
+        -h | --help) sed -n '2,38p' "$0"; exit 0 ;;
         *) echo "gpu-check: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -103,8 +109,23 @@ fi
 
 # ---------------------------------------------------------------------------------------------
 say "== 2. the release binaries"
-cargo build --release -p bi3d-server --bins 2>&1 | tail -1 | tee -a "$LOG"
-BIN=target/release
+if [[ -n "$BIN_DIR" ]]; then
+    BIN=$BIN_DIR
+    for b in bi3d-server bi3d-bench bi3d-load; do
+        [[ -x "$BIN/$b" ]] || { say "gpu-check: --bin-dir $BIN has no executable $b"; exit 2; }
+    done
+    say "prebuilt binaries from $BIN (not built here)"
+else
+    cargo build --release -p bi3d-server --bins 2>&1 | tail -1 | tee -a "$LOG"
+    BIN=target/release
+fi
+if [[ -n "${BI3D_MODEL:-}" ]]; then say "model bundle: $BI3D_MODEL"; fi
+# http_ok URL: whether a GET answers 2xx (curl, or python3 where the machine has no curl)
+if command -v curl >/dev/null; then
+    http_ok() { curl -sf "$1" >/dev/null; }
+else
+    http_ok() { "$PY" -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=5)' "http://$1" 2>/dev/null; }
+fi
 
 PAIRS=(tests/data/middlebury2001_tsukuba tests/data/middlebury2001_venus tests/data/flyingthings3d_TRAIN_A_0000_0006)
 BENCH_PAIR=tests/data/flyingthings3d_TRAIN_A_0000_0006
@@ -130,7 +151,7 @@ start_server() {
         --execution-provider "$ep" --warmup "$WARMUP" --log warn "$@" >>"$OUT/server-$ep-$port.log" 2>&1 &
     PIDS+=($!)
     local pid=$! t=0
-    until curl -sf "127.0.0.1:$port/readyz" >/dev/null; do
+    until http_ok "127.0.0.1:$port/readyz"; do
         kill -0 "$pid" 2>/dev/null || { say "gpu-check: the $ep server exited; see $OUT/server-$ep-$port.log"; tail -5 "$OUT/server-$ep-$port.log" | tee -a "$LOG"; exit 1; }
         t=$((t + 1)); [[ $t -lt 3600 ]] || { say "gpu-check: the $ep server was not ready in 30 minutes"; exit 1; }
         sleep 0.5

@@ -1,4 +1,4 @@
-"""`python -m bi3d_model <command>`: summary, export, convert, infer, synth, train, eval."""
+"""`python -m bi3d_model <command>`: summary, export, convert, infer, synth, train, eval, burst, burst-return."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from .machine import cpu_has_bf16
 
 
 def _planes(text: str) -> list[float]:
@@ -202,21 +204,6 @@ def cmd_synth(a: argparse.Namespace) -> int:
     return 0
 
 
-def cpu_has_bf16(cpuinfo: str | None = None) -> bool:
-    """Whether the CPU does bf16 arithmetic in hardware (AMX or AVX512-BF16), from /proc/cpuinfo."""
-    if cpuinfo is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                cpuinfo = f.read()
-        except OSError:
-            return False
-    flags = set()
-    for line in cpuinfo.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-    return bool(flags & {"amx_bf16", "avx512_bf16"})
-
-
 def cmd_train(a: argparse.Namespace) -> int:
     from .train import Recipe, train
 
@@ -246,6 +233,55 @@ def cmd_plane_cache(a: argparse.Namespace) -> int:
 
     names = plane_cache(a.bundle, a.pairs, a.out, a.threads)
     print(json.dumps({"out": a.out, "scenes": len(names)}))
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a size is HxW, got {text!r}") from None
+    return h, w
+
+
+def cmd_burst(a: argparse.Namespace) -> int:
+    import time
+
+    from .machine import burst_problems, burst_warnings
+
+    started = time.monotonic()
+    problems = burst_problems(a.device, from_bundle=bool(a.from_bundle))
+    if problems:
+        print("burst: this machine lacks what the burst needs:\n  " + "\n  ".join(problems), file=sys.stderr)
+        return 3
+    for w in burst_warnings():
+        print(f"burst: warning: {w} is missing: the scenes differ from those made where it is installed", file=sys.stderr)
+    from .burst import BurstOptions, run_burst
+
+    o = BurstOptions(
+        out=Path(a.out), budget_s=a.budget_min * 60, device=a.device, checkpoint=a.checkpoint, from_bundle=a.from_bundle or "",
+        batch=a.batch, planes=a.planes, crop=a.crop, scene_scales=tuple(float(x) for x in a.scene_scales.split(",")),
+        workers=a.workers, lr=a.lr, lr_final=a.lr_final, ema_decay=a.ema_decay, checkpoint_every_s=a.checkpoint_every_s,
+        log_every_s=a.log_every_s, validation_scenes=a.validation_scenes, validation_size=a.validation_size,
+        monitor_dev=not a.no_dev, dev_root=a.dev_pairs or "", max_steps=a.max_steps, started=started,
+        piece_bytes=int(a.piece_mib * 2**20),
+    )
+    try:
+        record = run_burst(o)
+    except ValueError as e:
+        print(f"burst: {e}", file=sys.stderr)
+        return 2
+    return 0 if record.get("steps") else 1
+
+
+def cmd_burst_return(a: argparse.Namespace) -> int:
+    from .burst_return import burst_return
+
+    try:
+        burst_return(a)
+    except FileNotFoundError as e:
+        print(f"burst-return: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -430,6 +466,50 @@ def main(argv: list[str] | None = None) -> int:
                    help="autocast of FeatNet/SegNet: bf16 where the CPU has bf16 arithmetic (AMX, AVX512-BF16),"
                         " else f32 (auto; emulated bf16 is ~20x slower)")
     s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("burst", help="train on a GPU against a wall-clock budget, leaving files that come back (model/gpu-burst.sh)")
+    s.add_argument("--out", required=True, help="an empty folder: weights.pt, state pieces + manifest, burst.log, validation.json")
+    s.add_argument("--budget-min", type=float, default=8.0, help="wall-clock minutes for everything, writing included (default 8)")
+    s.add_argument("--device", default="cuda", choices=["cuda", "cpu"], help="cpu: the dry run")
+    s.add_argument("--checkpoint", default=str(Path(__file__).resolve().parents[1] / "checkpoints" / "bi3d-small-synth.pt"),
+                   help="the training state to resume (default: model/checkpoints/bi3d-small-synth.pt)")
+    s.add_argument("--from-bundle", help="start from this bundle's weights instead (checkpoint-from-bundle; fresh optimizer)")
+    s.add_argument("--batch", type=int, default=0, help="pairs per step (default: chosen by timing on the GPU)")
+    s.add_argument("--planes", type=int, default=0, help="planes per pair (default: chosen by timing on the GPU)")
+    s.add_argument("--crop", type=_size, default=(288, 480), help="training crop HxW, multiples of 96 (default 288x480)")
+    s.add_argument("--scene-scales", default="1,1.5,2", help="canvas scales (x crop) the pairs are cut from (default 1,1.5,2)")
+    s.add_argument("--workers", type=int, default=0, help="scene workers (default: one per CPU but one)")
+    s.add_argument("--lr", type=float, default=2.5e-4, help="peak learning rate (default 2.5e-4, stage 5's)")
+    s.add_argument("--lr-final", type=float, default=2.5e-5)
+    s.add_argument("--ema-decay", type=float, default=0.995, help="moving average of the weights per step")
+    s.add_argument("--checkpoint-every-s", type=float, default=60.0)
+    s.add_argument("--log-every-s", type=float, default=10.0)
+    s.add_argument("--validation-scenes", type=int, default=24, help="the burst's own held-out scenes (seeds +7000..)")
+    s.add_argument("--validation-size", type=_size, default=(384, 576), help="HxW, multiples of 96 (default 384x576)")
+    s.add_argument("--no-dev", action="store_true", help="do not monitor the dev pairs")
+    s.add_argument("--dev-pairs", help="folder of dev pairs to monitor (default: tests/data)")
+    s.add_argument("--max-steps", type=int, default=0, help="stop after this many steps too (0: the budget alone)")
+    s.add_argument("--piece-mib", type=float, default=15.0, help="largest piece of the training state (default 15 MiB)")
+    s.set_defaults(func=cmd_burst)
+
+    s = sub.add_parser("burst-return", help="verify, export and score what a GPU burst brought back; ship it only if it wins")
+    repo = Path(__file__).resolve().parents[2]
+    s.add_argument("--from", dest="came_back", required=True, help="the burst's folder as it came back from the GPU machine")
+    s.add_argument("--run", help="where to keep it (default runs/burst/<now>-step<N>)")
+    s.add_argument("--baseline", default=str(repo / "models" / "bi3d-small-synth"), help="the shipped bundle to beat")
+    s.add_argument("--guided-filter", default="", metavar="R,EPS,S", help="default: the baseline's (make passes GUIDED_FILTER)")
+    s.add_argument("--upscale", default="", metavar="PIXELS,MAX", help="default: the baseline's (make passes UPSCALE)")
+    s.add_argument("--left-border", default="", metavar="PX", help="default: the baseline's (make passes LEFT_BORDER)")
+    s.add_argument("--selection-scenes", type=int, default=96, help="the model card's rule: 96 (fewer only for a dry run)")
+    s.add_argument("--selection-size", default="384x640", help="the model card's rule: 384x640")
+    s.add_argument("--dev-pairs", default=str(repo / "tests" / "data"), help="monitored only ('' for none)")
+    s.add_argument("--processes", type=int, default=2, help="processes rendering the selection scenes")
+    s.add_argument("--threads", type=int, default=None, help="ONNX Runtime threads")
+    s.add_argument("--bundle-out", default=str(repo / "models" / "bi3d-small-synth"), help="what a winning bundle replaces")
+    s.add_argument("--checkpoint-out", default=str(repo / "model" / "checkpoints" / "bi3d-small-synth.pt"),
+                   help="what a winning training state replaces")
+    s.add_argument("--no-ship", action="store_true", help="score and decide, replace nothing")
+    s.set_defaults(func=cmd_burst_return)
 
     s = sub.add_parser("eval", help="evaluate a bundle (and StereoSGBM) on folders of pairs")
     s.add_argument("--bundle", required=True)

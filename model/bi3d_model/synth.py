@@ -43,7 +43,8 @@ _SKIMAGE_TEXTURES = (
     "rocket.jpg",
     "text.png",
     "microaneurysms.png",
-    "motorcycle_left.png",
+    # not motorcycle_left.png: it is a frame of the Middlebury 2014 stereo benchmark, and no real stereo
+    # frame but the dev pairs may reach training or selection (the data rule, README model card)
 )
 
 

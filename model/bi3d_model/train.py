@@ -15,9 +15,9 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -119,6 +119,18 @@ class Recipe:
             if isinstance(v, tuple):
                 d[k] = list(v)
         return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Recipe":
+        """A checkpoint's recipe (`to_dict`); fields it predates keep their defaults, lists become tuples."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known})
+
+
+def selection_score(v: dict[str, float], epe_weight: float) -> float:
+    """How a checkpoint is picked on held-out synthetic scenes: decidable binary accuracy - epe_weight x
+    full-range EPE (px), of `validate`'s figures (the dev pairs' never enter it)."""
+    return v["val_binary_acc_decidable"] - epe_weight * v["val_epe"]
 
 
 class SyntheticStereo(IterableDataset):
@@ -246,8 +258,14 @@ def sample_plane_shifts(
     return out
 
 
-def trunk_autocast(enabled: bool):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+def trunk_autocast(enabled: bool, device: torch.device | str = "cpu"):
+    """bf16 autocast of the networks on the device they run on (the CPU here, CUDA in a GPU burst)."""
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def model_device(model: nn.Module) -> torch.device:
+    """Where the model's weights live: the step and the validation put their tensors there."""
+    return next(model.parameters()).device
 
 
 def boundary_band(target: torch.Tensor, radius: int) -> torch.Tensor:
@@ -278,18 +296,19 @@ def binary_loss(
     """BCE of the refined and (half-weighted) the unrefined "closer" logits. With `guided` (the filter
     and the left images in [0, 1], [B,3,H,W]) the refined term is taken on the filtered confidence."""
     cfg = model.cfg
+    dev = feats.device
     b, k = shifts.shape
     half = feats.shape[0] // 2
-    req = torch.arange(b).repeat_interleave(k)
-    sh = shifts.reshape(-1)
+    req = torch.arange(b, device=dev).repeat_interleave(k)
+    sh = shifts.reshape(-1).to(dev)
     w = feats.shape[3]
-    with trunk_autocast(bf16):
+    with trunk_autocast(bf16, dev):
         canvas = plane_sweep_canvas(feats[:half], feats[half:], req, sh, cfg.max_shift)
         logits = model.segnet(canvas)[..., :w]
     logits = logits.float()
     size = disparity.shape[1:]
     up = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
-    with trunk_autocast(bf16):
+    with trunk_autocast(bf16, dev):
         refined = model.segrefine(torch.cat([up, guide.index_select(0, req)], 1))
     refined = refined.float()
     planes = (sh * cfg.feature_stride).float().reshape(-1, 1, 1, 1)
@@ -335,11 +354,12 @@ def continuous_forward(
     """The continuous head in training mode for one uniform range: -> (prob [B,L,H,W], disparity [B,1,H,W])."""
     cfg = model.cfg
     s = cfg.feature_stride
+    dev = fl.device
     b = fl.shape[0]
-    req = torch.arange(b).repeat_interleave(n)
-    shifts = (torch.arange(n) + d_min // s).repeat(b)
+    req = torch.arange(b, device=dev).repeat_interleave(n)
+    shifts = (torch.arange(n, device=dev) + d_min // s).repeat(b)
     w = fl.shape[3]
-    with trunk_autocast(bf16):
+    with trunk_autocast(bf16, dev):
         logits = model.segnet(plane_sweep_canvas(fl, fr, req, shifts, cfg.max_shift))[..., :w]
     vol = scale_grad(logits.float(), trunk_grad).reshape(b, 1, n, fl.shape[2], w)
     if model.regularization == "3d":
@@ -348,7 +368,7 @@ def continuous_forward(
     logit_levels = up[:, 0, 1:-1]
     prob = torch.sigmoid(logit_levels)
     levels = prob.shape[1]
-    with trunk_autocast(bf16):
+    with trunk_autocast(bf16, dev):
         # DispRefine's residual add stays float32: bf16 conv output + float32 input promotes
         disp_norm = model.disprefine(torch.cat([prob.mean(1, keepdim=True), left], 1))
     disp = disp_norm.float() * levels + (d_min - 0.5)
@@ -368,7 +388,7 @@ def continuous_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     logit_levels, disp = continuous_forward(model, fl, fr, left, d_min, n, bf16, trunk_grad)
     levels = logit_levels.shape[1]
-    level_disp = (torch.arange(levels, dtype=torch.float32) + d_min).reshape(1, -1, 1, 1)
+    level_disp = (torch.arange(levels, dtype=torch.float32, device=disparity.device) + d_min).reshape(1, -1, 1, 1)
     target = (disparity.unsqueeze(1) > level_disp).float()
     bce = F.binary_cross_entropy_with_logits(logit_levels, target)
     d_max = d_min + levels - 1
@@ -398,16 +418,21 @@ def train_step(
     gen: torch.Generator,
     guided_filter: GuidedFilter | None = None,
 ) -> dict[str, float]:
+    """One optimizer step of the paper's losses on a batch of pairs, on the device the model is on (the
+    batch comes from the loader on the CPU; the planes are drawn there from the CPU copy of the ground
+    truth, so the draw is the same on every device). `make train-default` and the GPU burst both run it."""
     cfg = model.cfg
-    left, right, disp = batch["left"], batch["right"], batch["disparity"]
+    dev = model_device(model)
+    disp_cpu = batch["disparity"]
+    left, right, disp = (batch[k].to(dev, non_blocking=True) for k in ("left", "right", "disparity"))
     b = left.shape[0]
     model.train()
-    with trunk_autocast(r.bf16_trunk):
+    with trunk_autocast(r.bf16_trunk, dev):
         feats = model.featnet(torch.cat([left, right], 0))
         guide = model.featnethr(left)
     feats = feats.float()
     guide = guide.float()
-    shifts = sample_plane_shifts(disp, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen, 1.0 - r.uniform_planes)
+    shifts = sample_plane_shifts(disp_cpu, r.planes_per_sample, cfg.max_shift, cfg.feature_stride, gen, 1.0 - r.uniform_planes)
     guided = None if guided_filter is None else (guided_filter, denormalize(left))
     loss, stats = binary_loss(model, feats, guide, disp, shifts, r.bf16_trunk, r.boundary_weight, r.boundary_radius, guided)
     if r.continuous_samples > 0 and step >= r.binary_only_steps:
@@ -423,7 +448,7 @@ def train_step(
             else:
                 n = int(torch.randint(lo, hi + 1, (1,), generator=gen))
             # centre the range on the disparities present in these samples
-            med = float(disp[:c].median()) / s
+            med = float(disp_cpu[:c].median()) / s
             start = round(med - n / 2 + float(torch.empty(1).uniform_(-n / 3, n / 3, generator=gen)))
             start = min(max(start, 0), cfg.max_shift - (n - 1))
             d_min = start * s
@@ -447,31 +472,29 @@ def _plane_accuracy(conf: torch.Tensor, gt: torch.Tensor, plane: float, margin: 
     return ((conf >= 0.5) == (gt > plane))[m].float().mean().item()
 
 
-@torch.no_grad()
-def validate(
-    model: Bi3DJoint,
-    scenes: list[dict[str, np.ndarray]],
-    dev: list[dict[str, np.ndarray]] | None = None,
-    served: dict[str, Any] | None = None,
-) -> dict[str, float]:
-    """Held-out synthetic scenes: binary accuracy at the planes nearest the 25/50/75th percentile of each
-    scene's disparity (all pixels, and "decidable" pixels more than 1 px from the plane), full-range EPE.
-    `dev` pairs (real, with ground truth) are reported for monitoring only; they never pick a checkpoint.
+Confidences = Callable[[dict[str, np.ndarray], list[int]], torch.Tensor]
+FullDepth = Callable[[dict[str, np.ndarray]], torch.Tensor]
 
-    Without `served` the training graphs answer (binary: SegRefine's confidence; EPE: the continuous
-    head, RegNet and DispRefine). With `served` (`export.serving_additions` of a bundle) the weights are
-    exported with those additions and the exported graphs answer through the served pipeline, as
-    `make eval-default` runs them: the binary head with its left border and guided filter, and full
-    mode's EPE from the monotone AUC; at the scenes' own size, as the default `upscale=1` serves them."""
-    model.eval()
-    cfg = model.cfg
-    s = cfg.feature_stride
+
+def score_scenes(
+    scenes: list[dict[str, np.ndarray]],
+    dev: list[dict[str, np.ndarray]] | None,
+    stride: int,
+    max_disparity: int,
+    confidences: Confidences,
+    full: FullDepth,
+) -> dict[str, float]:
+    """The selection figures, whoever answers: binary accuracy at the planes nearest the 25/50/75th
+    percentile of each scene's disparity (all pixels, and "decidable" pixels more than 1 px from the
+    plane) and the full-range EPE on the held-out `scenes` (`val_*`); binary accuracy on the `dev` pairs
+    (`dev_*`), which are monitored and never pick a checkpoint."""
 
     def planes_of(gt: np.ndarray) -> list[int]:
         v = gt[np.isfinite(gt)].astype(np.float64)
-        return sorted({min(int(math.floor(float(np.percentile(v, q)) / s + 0.5)) * s, cfg.max_disparity) for q in (25, 50, 75)})
+        return sorted({min(int(math.floor(float(np.percentile(v, q)) / stride + 0.5)) * stride, max_disparity)
+                       for q in (25, 50, 75)})
 
-    def run(items, confidences, full) -> dict[str, float]:
+    def run(items, with_epe: bool) -> dict[str, float]:
         acc, dec, epes = [], [], []
         for sc in items:
             gt = torch.from_numpy(sc["disparity"])
@@ -480,65 +503,98 @@ def validate(
             for i, p in enumerate(planes):
                 acc.append(_plane_accuracy(conf[i], gt, p))
                 dec.append(_plane_accuracy(conf[i], gt, p, 1.0))
-            if full is not None:
+            if with_epe:
                 ok = torch.isfinite(gt)
                 epes.append((full(sc) - gt)[ok].abs().mean().item())
         out = {"binary_acc": float(np.nanmean(acc)), "binary_acc_decidable": float(np.nanmean(dec))}
-        if full is not None:
+        if with_epe:
             out["epe"] = float(np.mean(epes))
         return out
 
-    def scored(confidences, full) -> dict[str, float]:
-        v = {f"val_{k}": x for k, x in run(scenes, confidences, full).items()}
-        if dev:
-            v.update({f"dev_{k}": x for k, x in run(dev, confidences, None).items()})
-        return v
+    v = {f"val_{k}": x for k, x in run(scenes, True).items()}
+    if dev:
+        v.update({f"dev_{k}": x for k, x in run(dev, False).items()})
+    return v
 
-    if served is None:
-        binary, cont = model.binary_model(), model.continuous_model()
 
-        def tensors(sc):
-            return torch.from_numpy(normalize(sc["left"]))[None], torch.from_numpy(normalize(sc["right"]))[None]
+@torch.no_grad()
+def validate(
+    model: Bi3DJoint,
+    scenes: list[dict[str, np.ndarray]],
+    dev: list[dict[str, np.ndarray]] | None = None,
+    served: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """Held-out synthetic scenes scored by `score_scenes`; `dev` pairs (real, with ground truth) are
+    reported for monitoring only; they never pick a checkpoint.
 
-        def confidences(sc, planes):
-            return binary(*tensors(sc), planes)[1][0]
+    Without `served` the training graphs answer (binary: SegRefine's confidence; EPE: the continuous
+    head, RegNet and DispRefine), on the device the model is on. With `served` (`export.serving_additions`
+    of a bundle) the weights are exported with those additions and the exported graphs answer through
+    the served pipeline (`validate_bundle`)."""
+    model.eval()
+    cfg = model.cfg
+    if served is not None:
+        from .export import BundleSpec, export_bundle
 
-        def full(sc):
-            return cont(*tensors(sc), 0, cfg.max_disparity)[1][0, 0]
+        with tempfile.TemporaryDirectory(prefix="bi3d-validate-") as tmp:
+            spec = BundleSpec.from_joint(model, "validation", "the training run's weights", "n/a", "", served["guided_filter"],
+                                         served["upscale"], served["left_border"])
+            export_bundle(spec, tmp)
+            return validate_bundle(tmp, scenes, dev, threads=torch.get_num_threads())
 
-        return scored(confidences, full)
+    dev_ = model_device(model)
+    binary, cont = model.binary_model(), model.continuous_model()
 
-    from .export import BundleSpec, export_bundle
+    def tensors(sc):
+        return (torch.from_numpy(normalize(sc["left"]))[None].to(dev_), torch.from_numpy(normalize(sc["right"]))[None].to(dev_))
+
+    def confidences(sc, planes):
+        return binary(*tensors(sc), planes)[1][0].float().cpu()
+
+    def full(sc):
+        return cont(*tensors(sc), 0, cfg.max_disparity)[1][0, 0].float().cpu()
+
+    return score_scenes(scenes, dev, cfg.feature_stride, cfg.max_disparity, confidences, full)
+
+
+def validate_bundle(
+    bundle_dir: str | os.PathLike,
+    scenes: list[dict[str, np.ndarray]],
+    dev: list[dict[str, np.ndarray]] | None = None,
+    threads: int | None = None,
+) -> dict[str, float]:
+    """`score_scenes` of an exported bundle through the served pipeline, as `make eval-default` runs it:
+    the binary head with its left border and guided filter, full mode's EPE from the monotone AUC, at
+    the scenes' own size (the default `upscale=1`). The figures a shipped bundle is chosen by."""
     from .pipeline import Bundle
 
-    with tempfile.TemporaryDirectory(prefix="bi3d-validate-") as tmp:
-        spec = BundleSpec.from_joint(model, "validation", "the training run's weights", "n/a", "", served["guided_filter"],
-                                     served["upscale"], served["left_border"])
-        export_bundle(spec, tmp)
-        bundle = Bundle(tmp, threads=torch.get_num_threads())
+    bundle = Bundle(bundle_dir, threads=threads)
 
-        def prepared(sc):
-            # dev pairs come padded to the model's multiple (`dev_pairs`); the served pipeline pads them itself
-            top, left = sc.get("pad", (0, 0))
-            return bundle.prepare(sc["left"][top:, left:], sc["right"][top:, left:]), top, left
+    def prepared(sc):
+        # dev pairs come padded to the model's multiple (`dev_pairs`); the served pipeline pads them itself
+        top, left = sc.get("pad", (0, 0))
+        return bundle.prepare(sc["left"][top:, left:], sc["right"][top:, left:]), top, left
 
-        def confidences(sc, planes):
-            p, top, left = prepared(sc)
-            conf = bundle.binary_confidence(p, planes)
-            return torch.from_numpy(np.pad(conf, [(0, 0), (top, 0), (left, 0)], constant_values=0.5))
+    def confidences(sc, planes):
+        p, top, left = prepared(sc)
+        conf = bundle.binary_confidence(p, planes)
+        return torch.from_numpy(np.pad(conf, [(0, 0), (top, 0), (left, 0)], constant_values=0.5))
 
-        def full(sc):
-            p, top, left = prepared(sc)
-            return torch.from_numpy(np.pad(bundle.full(p).disparity, [(top, 0), (left, 0)]))
+    def full(sc):
+        p, top, left = prepared(sc)
+        return torch.from_numpy(np.pad(bundle.full(p).disparity, [(top, 0), (left, 0)]))
 
-        return scored(confidences, full)
+    return score_scenes(scenes, dev, bundle.stride, bundle.max_disparity, confidences, full)
 
 
-def dev_pairs(max_side: int = 1024) -> list[dict[str, np.ndarray]]:
+DEV_PAIRS = Path(__file__).resolve().parents[2] / "tests" / "data"
+
+
+def dev_pairs(max_side: int = 1024, root: str | os.PathLike = DEV_PAIRS) -> list[dict[str, np.ndarray]]:
     """The real dev pairs (tests/data of the repository) padded to the model's multiple, for monitoring."""
     from .pipeline import load_image
 
-    root = Path(__file__).resolve().parents[2] / "tests" / "data"
+    root = Path(root)
     out = []
     if not root.exists():
         return out
@@ -731,9 +787,6 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
     stale = 0 if not best else int(best.get("stale", 0))
     t_last = time.time()
 
-    def score_of(v: dict[str, float]) -> float:
-        return v["val_binary_acc_decidable"] - recipe.epe_weight * v["val_epe"]
-
     for batch in loader:
         if step >= recipe.steps or (recipe.stop_at and step >= recipe.stop_at):
             break
@@ -758,12 +811,12 @@ def train(recipe: Recipe, out_dir: str | os.PathLike, resume: bool = False, prog
             v = validate(model, val, dev, served)
             v.update({"step": step, "lr": lr_at(step, recipe), "hours": (time.time() - started) / 3600,
                       **{f"train_{k}": val_ for k, val_ in ema.items()}})
-            score = score_of(v)
+            score = selection_score(v, recipe.epe_weight)
             weights, chosen = None, "raw"
             if average is not None:
                 va = validate(average.model(model), val, dev, served)
                 v.update({f"avg_{k}": x for k, x in va.items()})
-                avg_score = score_of(va)
+                avg_score = selection_score(va, recipe.epe_weight)
                 v["avg_score"] = avg_score
                 if avg_score > score:
                     score, weights, chosen = avg_score, average.state, "average"

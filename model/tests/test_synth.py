@@ -73,3 +73,14 @@ def test_low_contrast_surfaces_flatten_texture_and_keep_geometry():
         vis = _interior(occlusion_mask(b["disparity"], b["disparity_right"]))
         assert np.median(np.abs(warped - b["left"]).mean(-1)[vis]) < 0.01
     assert lower >= 7, lower
+
+
+def test_textures_hold_no_real_stereo_frame_and_are_all_installed():
+    from bi3d_model.machine import missing_textures
+    from bi3d_model.synth import _SKIMAGE_TEXTURES
+
+    # the data rule: no real stereo frame but the dev pairs reaches training or selection
+    # (scikit-image ships Middlebury 2014's motorcycle pair: motorcycle_left/right.png, motorcycle_disp.npz)
+    assert not [n for n in _SKIMAGE_TEXTURES if "motorcycle" in n or "stereo" in n]
+    # a missing image would silently shrink the pool and change every scene
+    assert missing_textures() == []

@@ -236,7 +236,8 @@ def test_served_validation_scores_what_the_exported_bundle_answers(tmp_path):
         np.abs(bundle.full(bundle.prepare(s["left"], s["right"])).disparity - s["disparity"])[np.isfinite(s["disparity"])].mean()
         for s in scenes
     ])
-    assert abs(v["val_epe"] - epe) < 1e-5, (v["val_epe"], epe)
+    # the same float32 errors, averaged in another order: equal to float32 rounding (relative 1e-6)
+    assert abs(v["val_epe"] - epe) < 1e-6 * max(1.0, epe), (v["val_epe"], epe)
     # the training graphs (RegNet/DispRefine for EPE, no border or filter) answer differently
     plain = validate(model, scenes)
     assert abs(plain["val_epe"] - v["val_epe"]) > 1e-3
