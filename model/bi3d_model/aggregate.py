@@ -11,9 +11,8 @@ same answer bit for bit on the same confidences:
 
 - bins: the plane set's quantization bins [0, d_1], [d_1, d_2], ..., [d_N, max] (as quantized depth's);
   mass p_k = s_k - s_{k+1} with s = [1, C_1, ..., C_N, 0] in float32;
-- cost_k = min(floor(-ln(p_k) * scale + 0.5), max_cost) in integer units (`scale` per nat), with p_k
-  read to its exponent and leading 8 mantissa bits (a table, `cost_table`; the logarithm in float64), and the
-  largest cost for a mass at or below exp(-max_cost - 1);
+- cost_k = min(floor(-ln(p_k) * scale + 0.5), max_cost) in integer units (`scale` per nat), ln p_k from
+  its float32 exponent and a polynomial of its mantissa (LOG2_POLY), the largest cost for a mass of 0;
 - P1 and P2 in the same units; P2 on a step between two pixels whose colours differ by g (the largest
   channel difference, 0..255) is max(P1, floor(P2 / (1 + g / tau) + 0.5)) (tau 0: P2 throughout);
 - along each path r: L_r(x, k) = cost(x, k) + min(L_r(x-r, k), L_r(x-r, k±1) + P1, min L_r(x-r) + P2(x))
@@ -82,33 +81,28 @@ class SgmParams:
         return replace(self, **kw)
 
 
-DROPPED_BITS = 15  # the cost table reads a mass's exponent and leading 8 mantissa bits (23 - 15)
-
-
-def cost_table(params: SgmParams) -> tuple[int, np.ndarray]:
-    """(the first key, cost units by key): key = float32 bits >> DROPPED_BITS of a mass, from the
-    smallest mass that is not the largest cost up to 1; the logarithm is the C library's (math.log)."""
-    cmax = params.units(params.max_cost)
-    tiny = np.float32(math.exp(-params.max_cost - 1.0))
-    base = int(tiny.view(np.uint32)) >> DROPPED_BITS
-    top = int(np.float32(1.0).view(np.uint32)) >> DROPPED_BITS
-    keys = np.arange(base, top + 1, dtype=np.uint32) << DROPPED_BITS
-    masses = keys.view(np.float32).astype(np.float64)
-    units = [min(max(math.floor(-math.log(m) * params.scale + 0.5), 0), cmax) for m in masses.tolist()]
-    return base, np.asarray(units, np.int32)
+# log2(1 + f) on [0, 1) as f·(A1 + f·(A2 + f·(A3 + f·A4))): a least-squares fit within 2e-4 (0.004 cost
+# units at 32 a nat); the server evaluates the same polynomial in the same float32 order.
+LOG2_POLY = (1.4385482, -0.6780912, 0.3236499, -0.08429681)
 
 
 def bin_costs(conf: np.ndarray, params: SgmParams) -> np.ndarray:
-    """Monotone confidences [N,H,W] -> integer costs [H,W,N+1] of the N+1 bins."""
+    """Monotone confidences [N,H,W] -> integer costs [H,W,N+1] of the N+1 bins: min(floor(−ln m · scale
+    + 0.5), max cost) with ln m from the mass's exponent and LOG2_POLY of its mantissa, in float32;
+    zero and negative masses cost the most."""
     n, h, w = conf.shape
     s = np.concatenate([np.ones((1, h, w), np.float32), conf.astype(np.float32), np.zeros((1, h, w), np.float32)])
     mass = np.ascontiguousarray(s[:-1] - s[1:])  # float32, as the server takes them
     cmax = params.units(params.max_cost)
-    base, units = cost_table(params)
-    key = (mass.view(np.uint32) >> DROPPED_BITS).astype(np.int64) - base
-    cost = np.where(key >= 0, units[np.clip(key, 0, len(units) - 1)], cmax)
-    cost = np.where(key >= len(units), 0, cost)
-    cost = np.where(mass > 0, cost, cmax)
+    bits = mass.view(np.uint32)
+    e = ((bits >> np.uint32(23)) & np.uint32(0xFF)).astype(np.int32) - 127
+    f = ((bits & np.uint32(0x7FFFFF)) | np.uint32(0x3F800000)).view(np.float32) - np.float32(1.0)
+    a1, a2, a3, a4 = (np.float32(a) for a in LOG2_POLY)
+    log2 = e.astype(np.float32) + f * (a1 + f * (a2 + f * (a3 + f * a4)))
+    units = np.float32(-math.log(2.0) * params.scale)
+    c = np.floor(log2 * units + np.float32(0.5))
+    c = np.clip(c, np.float32(0.0), np.float32(cmax)).astype(np.int32)
+    cost = np.where(bits.view(np.int32) > 0, c, cmax)
     return cost.astype(np.int32).transpose(1, 2, 0).copy()
 
 

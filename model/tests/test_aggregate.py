@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from bi3d_model.aggregate import SgmParams, auc, bin_costs, cost_table, sgm
+from bi3d_model.aggregate import SgmParams, auc, bin_costs, sgm
 from bi3d_model.evaluate import disparity_metrics
 from bi3d_model.export import set_aggregated
 from bi3d_model.pipeline import Bundle
@@ -27,9 +27,8 @@ def curve(disp: np.ndarray, width: float) -> np.ndarray:
 
 def test_costs_are_minus_log_mass_in_units():
     p = SgmParams()
-    base, units = cost_table(p)
     cmax = p.units(p.max_cost)
-    assert cmax == 288 and units.max() <= cmax and units[-1] == 0
+    assert cmax == 288
     conf = np.array([1.0, 0.5, 0.5, 0.0], np.float32).reshape(4, 1, 1)
     c = bin_costs(conf, p)[0, 0]
     # bins: [1-1, 1-.5, .5-.5, .5-0, 0-0] = [0, .5, 0, .5, 0]
@@ -41,6 +40,9 @@ def test_costs_are_minus_log_mass_in_units():
     # the first bin of a curve that falls from 1 to 1 - m
     got = bin_costs(np.stack([np.ones_like(m) - m, np.zeros_like(m)])[:, None, :], p)[0, :, 0]
     assert np.abs(got - exact).max() <= 1
+    # a mass of nothing, or of less than the largest cost's worth, costs the most
+    tiny = bin_costs(np.array([1.0, 1.0 - 1e-6, 0.0], np.float32).reshape(3, 1, 1), p)[0, 0]
+    assert tiny[0] == cmax and tiny[1] == cmax
 
 
 def test_aggregation_fills_a_textureless_wall_that_the_curve_gets_wrong():

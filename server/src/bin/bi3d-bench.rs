@@ -120,22 +120,31 @@ fn main() -> anyhow::Result<()> {
         ));
     }
     if service.capabilities.continuous.is_some() {
-        modes.push((
-            "selective 18-60".into(),
-            DepthParams {
-                mode: Some("selective".into()),
-                min: Some(18.0),
-                max: Some(60.0),
-                format: Some("png".into()),
-                ..Default::default()
-            },
-        ));
-        if a.full {
+        // each continuous head the bundle has: the aggregated one's head time is its aggregation
+        let heads: &[&str] = match service.capabilities.aggregation {
+            Some(_) => &["sgm", "regnet"],
+            None => &["regnet"],
+        };
+        for head in heads {
             modes.push((
-                "full 0-192".into(),
+                format!("selective 18-60 ({head})"),
+                DepthParams {
+                    mode: Some("selective".into()),
+                    min: Some(18.0),
+                    max: Some(60.0),
+                    format: Some("png".into()),
+                    head: Some(head.to_string()),
+                    ..Default::default()
+                },
+            ));
+        }
+        for head in heads.iter().filter(|_| a.full) {
+            modes.push((
+                format!("full 0-192 ({head})"),
                 DepthParams {
                     mode: Some("full".into()),
                     format: Some("png".into()),
+                    head: Some(head.to_string()),
                     ..Default::default()
                 },
             ));

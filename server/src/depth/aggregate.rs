@@ -7,12 +7,13 @@
 //! one-bin change and P2 (lowered across colour edges) for a jump; the winner bin of the summed costs
 //! and a parabola through its neighbours give the disparity. The arithmetic is integer (16-bit, so a
 //! SIMD register holds 16 bins) and matches the reference `bi3d_model.aggregate` bit for bit on the
-//! same confidences; the cost's logarithm is read from a table over the mass's exponent and leading 8
-//! mantissa bits, defined the same way on both sides.
+//! same confidences; the cost's logarithm is the mass's exponent plus a polynomial of its mantissa in
+//! float32, evaluated the same way on both sides.
 //!
-//! Work: a cost pass (rows in parallel), two sweeps in parallel (top-down: left-to-right, down and
-//! the two down diagonals; bottom-up: the mirrors), each summing its paths per pixel, and a winner
-//! pass over the sum (rows in parallel). Each sweep reads the cost volume once and writes one sum.
+//! Work: a cost pass (rows in parallel, the table lookups eight at a time with AVX2), two sweeps in
+//! parallel (top-down: left-to-right, down and the two down diagonals; bottom-up: the mirrors), each
+//! summing its paths per pixel, and a winner pass over the sum (rows in parallel). Each sweep reads the
+//! cost volume once and writes one sum; the volumes are pooled between requests.
 
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -20,8 +21,6 @@ use bi3d_api::aggregate::{Fill, SgmParams};
 
 use crate::codec::decode::RgbImage;
 
-/// Low mantissa bits the cost table ignores (23 - 8: a small table, read from L1).
-const DROPPED_BITS: u32 = 15;
 const SENTINEL: i16 = i16::MAX;
 
 /// The aggregated head's answer at the image's size.
@@ -35,14 +34,16 @@ pub struct Aggregated {
     pub invalid: Vec<bool>,
 }
 
-/// Cost units by the mass's leading bits, and the penalties in units: built once per parameter set.
+/// log2(1 + f) on [0, 1) as f·(A1 + f·(A2 + f·(A3 + f·A4))) (least squares, within 2e-4: 0.004 cost
+/// units at 32 units a nat). The reference evaluates the same polynomial in the same order.
+const LOG2_POLY: [f32; 4] = [1.438_548_2, -0.678_091_2, 0.323_649_9, -0.084_296_81];
+
+/// The cost rule and the penalties in units: built once per parameter set.
 #[derive(Debug, Clone)]
 pub struct CostTable {
-    /// `bits >> DROPPED_BITS` of the smallest mass that is not the largest cost.
-    base: i32,
-    /// `[largest cost, units by key from base up to 1.0, 0]`: index 0 for masses at or below the
-    /// start (and for zero and negative ones), the last for anything above 1.
-    units: Vec<i16>,
+    /// −ln 2 · scale: cost units per unit of log2 of the mass.
+    units_per_log2: f32,
+    max_cost: i16,
     p1: i16,
     /// P2 by colour difference 0..255.
     p2: [i16; 256],
@@ -51,17 +52,6 @@ pub struct CostTable {
 impl CostTable {
     pub fn new(params: &SgmParams) -> CostTable {
         let max_cost = params.units(params.max_cost) as i16;
-        let scale = params.scale as f64;
-        let tiny = (-params.max_cost - 1.0).exp() as f32;
-        let base = tiny.to_bits() >> DROPPED_BITS;
-        let top = 1.0f32.to_bits() >> DROPPED_BITS;
-        let mut units = vec![max_cost];
-        units.extend((base..=top).map(|key| {
-            let m = f32::from_bits(key << DROPPED_BITS) as f64;
-            let c = (-m.ln() * scale + 0.5).floor();
-            c.clamp(0.0, max_cost as f64) as i16
-        }));
-        units.push(0);
         let (p1, p2) = (params.units(params.p1), params.units(params.p2));
         let mut table = [p2 as i16; 256];
         if params.tau > 0.0 {
@@ -71,23 +61,27 @@ impl CostTable {
             }
         }
         CostTable {
-            base: base as i32,
-            units,
+            units_per_log2: (-std::f64::consts::LN_2 * params.scale as f64) as f32,
+            max_cost,
             p1: p1 as i16,
             p2: table,
         }
     }
 
-    /// The cost of a bin of mass `m` (masses at or below the table's start cost the most), without a
-    /// branch.
+    /// The cost of a bin of mass `m`: min(floor(−ln m · scale + 0.5), max cost), ln from the exponent
+    /// and [`LOG2_POLY`] of the mantissa (float32); zero and negative masses cost the most.
     #[inline(always)]
     fn cost(&self, m: f32) -> i16 {
-        let bits = m.to_bits() as i32;
-        let last = self.units.len() as i32 - 1;
-        // zero and negative masses (sign bit set or all bits clear) take index 0
-        let i = ((bits >> DROPPED_BITS) - self.base + 1).clamp(0, last);
-        let i = if bits > 0 { i } else { 0 };
-        self.units[i as usize]
+        let bits = m.to_bits();
+        if (bits as i32) <= 0 {
+            return self.max_cost;
+        }
+        let e = ((bits >> 23) & 0xff) as i32 - 127;
+        let f = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000) - 1.0;
+        let [a1, a2, a3, a4] = LOG2_POLY;
+        let log2 = e as f32 + f * (a1 + f * (a2 + f * (a3 + f * a4)));
+        let c = (log2 * self.units_per_log2 + 0.5).floor();
+        c.clamp(0.0, self.max_cost as f32) as i16
     }
 }
 
@@ -168,7 +162,77 @@ impl RowState {
     }
 }
 
-/// Row `y`'s bin costs `[W·K]` from the monotone confidences `[N][H·W]` (plane rows read in order).
+/// Pixels a block of the cost row holds: their costs (`BLOCK·K` values) stay in L2 while each plane's
+/// confidences are read along the row.
+const BLOCK: usize = 1024;
+
+/// Costs of one bin for `above.len()` pixels (masses `above - below`) into `out`.
+#[inline(always)]
+fn bin_costs(table: &CostTable, above: &[f32], below: &[f32], out: &mut [i32]) {
+    for ((o, &a), &b) in out.iter_mut().zip(above).zip(below) {
+        *o = table.cost(a - b) as i32;
+    }
+}
+
+/// [`bin_costs`] eight pixels at a time with AVX2; the same float32 operations in the same order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn bin_costs_avx2(table: &CostTable, above: &[f32], below: &[f32], out: &mut [i32]) {
+    use std::arch::x86_64::*;
+    let n = above.len().min(below.len()).min(out.len());
+    let lanes = n / 8 * 8;
+    let [a1, a2, a3, a4] = LOG2_POLY.map(|a| _mm256_set1_ps(a));
+    let zero = _mm256_setzero_si256();
+    let one = _mm256_set1_ps(1.0);
+    let half = _mm256_set1_ps(0.5);
+    let k = _mm256_set1_ps(table.units_per_log2);
+    let cmax = _mm256_set1_epi32(table.max_cost as i32);
+    let mantissa = _mm256_set1_epi32(0x007f_ffff);
+    let exponent_one = _mm256_set1_epi32(0x3f80_0000);
+    let byte = _mm256_set1_epi32(0xff);
+    let bias = _mm256_set1_epi32(127);
+    for j in (0..lanes).step_by(8) {
+        // SAFETY: j + 8 <= n, within all three slices.
+        unsafe {
+            let m = _mm256_sub_ps(
+                _mm256_loadu_ps(above.as_ptr().add(j)),
+                _mm256_loadu_ps(below.as_ptr().add(j)),
+            );
+            let bits = _mm256_castps_si256(m);
+            let positive = _mm256_cmpgt_epi32(bits, zero);
+            let e = _mm256_sub_epi32(_mm256_and_si256(_mm256_srli_epi32::<23>(bits), byte), bias);
+            let f = _mm256_sub_ps(
+                _mm256_castsi256_ps(_mm256_or_si256(
+                    _mm256_and_si256(bits, mantissa),
+                    exponent_one,
+                )),
+                one,
+            );
+            let p = _mm256_add_ps(a3, _mm256_mul_ps(f, a4));
+            let p = _mm256_add_ps(a2, _mm256_mul_ps(f, p));
+            let p = _mm256_add_ps(a1, _mm256_mul_ps(f, p));
+            let log2 = _mm256_add_ps(_mm256_cvtepi32_ps(e), _mm256_mul_ps(f, p));
+            let c = _mm256_floor_ps(_mm256_add_ps(_mm256_mul_ps(log2, k), half));
+            let c = _mm256_max_ps(c, _mm256_setzero_ps());
+            let c = _mm256_min_epi32(_mm256_cvttps_epi32(c), cmax);
+            // zero and negative masses cost the most
+            let c = _mm256_blendv_epi8(cmax, c, positive);
+            _mm256_storeu_si256(out.as_mut_ptr().add(j) as *mut __m256i, c);
+        }
+    }
+    bin_costs(
+        table,
+        &above[lanes..n],
+        &below[lanes..n],
+        &mut out[lanes..n],
+    );
+}
+
+/// Planes a pass over a row reads together: few enough streams for the hardware prefetcher.
+const GROUP: usize = 8;
+
+/// Row `y`'s bin costs `[W·K]` from the monotone confidences `[N][H·W]`: a few planes at a time, a
+/// block of pixels at a time, each plane's row read in order and its costs written into the bins.
 #[inline(always)]
 fn cost_row(
     conf: &[f32],
@@ -180,36 +244,66 @@ fn cost_row(
     let pixels = height * width;
     let n = k - 1;
     let row = |b: usize| &conf[b * pixels + y * width..b * pixels + (y + 1) * width];
-    for b in 0..k {
-        let cells = out[b..].iter_mut().step_by(k);
-        match (b, b == n) {
-            (0, true) => cells.for_each(|c| *c = table.cost(1.0)),
-            (0, false) => {
-                for (c, &below) in cells.zip(row(0)) {
-                    *c = table.cost(1.0 - below);
+    let ones = [1.0f32; BLOCK];
+    let zeros = [0.0f32; BLOCK];
+    let mut costs = [0i32; BLOCK];
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    for g in (0..k).step_by(GROUP) {
+        for x0 in (0..width).step_by(BLOCK) {
+            let len = BLOCK.min(width - x0);
+            let block = &mut out[x0 * k..(x0 + len) * k];
+            for b in g..(g + GROUP).min(k) {
+                let above = if b == 0 {
+                    &ones[..len]
+                } else {
+                    &row(b - 1)[x0..x0 + len]
+                };
+                let below = if b < n {
+                    &row(b)[x0..x0 + len]
+                } else {
+                    &zeros[..len]
+                };
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU has AVX2 (checked above).
+                    unsafe { bin_costs_avx2(table, above, below, &mut costs[..len]) };
+                } else {
+                    bin_costs(table, above, below, &mut costs[..len]);
                 }
-            }
-            (_, true) => {
-                for (c, &above) in cells.zip(row(b - 1)) {
-                    *c = table.cost(above);
-                }
-            }
-            _ => {
-                for ((c, &above), &below) in cells.zip(row(b - 1)).zip(row(b)) {
-                    *c = table.cost(above - below);
+                #[cfg(not(target_arch = "x86_64"))]
+                bin_costs(table, above, below, &mut costs[..len]);
+                for (j, &c) in costs[..len].iter().enumerate() {
+                    block[j * k + b] = c as i16;
                 }
             }
         }
     }
 }
 
+/// The cost volume `[H·W·K]`, rows in parallel (both sweeps read it).
+fn cost_volume(conf: &[f32], dims: (usize, usize, usize), table: &CostTable) -> Vec<i16> {
+    let (height, width, k) = dims;
+    let mut cost = volume(height * width * k);
+    let rows_per = height.div_ceil(threads()).max(1);
+    std::thread::scope(|s| {
+        for (i, part) in cost.chunks_mut(rows_per * width * k).enumerate() {
+            s.spawn(move || {
+                for (r, row) in part.chunks_mut(width * k).enumerate() {
+                    cost_row(conf, i * rows_per + r, dims, table, row);
+                }
+            });
+        }
+    });
+    cost
+}
+
 /// A sweep over the rows in one vertical direction (`down`: top to bottom), writing the sum of its
 /// paths into `sum` ([H·W·K]): the horizontal path in the direction rows are scanned (left to right
 /// going down, right to left going up), the vertical path, and with `diagonals` the two diagonals.
-/// Each row's costs are computed as the sweep reaches it.
 #[inline(always)]
 fn sweep(
-    conf: &[f32],
+    cost: &[i16],
     image: &[f32],
     dims: (usize, usize, usize),
     table: &CostTable,
@@ -224,11 +318,10 @@ fn sweep(
     let mut prev: Vec<RowState> = dirs.iter().map(|_| RowState::new(width, kp)).collect();
     let mut next: Vec<RowState> = dirs.iter().map(|_| RowState::new(width, kp)).collect();
     let mut horiz = [RowState::new(0, kp), RowState::new(0, kp)];
-    let mut cost = vec![0i16; width * k];
     for r in 0..height {
         let y = if down { r } else { height - 1 - r };
         let py = if down { y.wrapping_sub(1) } else { y + 1 };
-        cost_row(conf, y, dims, table, &mut cost);
+        let cost = &cost[y * width * k..(y + 1) * width * k];
         let sums = &mut sum[y * width * k..(y + 1) * width * k];
         let mut h_min = 0i16;
         horiz[0].l[1..kp - 1].fill(0);
@@ -273,7 +366,7 @@ fn sweep(
 /// A sweep, dispatched to AVX2 where the CPU has it (the loops over the bins vectorise 16 bins a
 /// register there).
 fn sweep_fast(
-    conf: &[f32],
+    cost: &[i16],
     image: &[f32],
     dims: (usize, usize, usize),
     table: &CostTable,
@@ -285,7 +378,7 @@ fn sweep_fast(
     {
         #[target_feature(enable = "avx2")]
         unsafe fn avx2(
-            conf: &[f32],
+            cost: &[i16],
             image: &[f32],
             dims: (usize, usize, usize),
             table: &CostTable,
@@ -293,14 +386,14 @@ fn sweep_fast(
             diagonals: bool,
             sum: &mut [i16],
         ) {
-            sweep(conf, image, dims, table, down, diagonals, sum)
+            sweep(cost, image, dims, table, down, diagonals, sum)
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { avx2(conf, image, dims, table, down, diagonals, sum) };
+            return unsafe { avx2(cost, image, dims, table, down, diagonals, sum) };
         }
     }
-    sweep(conf, image, dims, table, down, diagonals, sum)
+    sweep(cost, image, dims, table, down, diagonals, sum)
 }
 
 /// Aggregated-cost volumes kept between requests: a fresh volume of tens of MB costs more in page
@@ -394,14 +487,16 @@ pub fn aggregate(
     assert_eq!(mids.len(), k, "one midpoint per bin");
     let dims = (height, width, k);
     let diagonals = params.paths == 8;
+    let cost = cost_volume(conf, dims, table);
     let mut down = volume(pixels * k);
     let mut up = volume(pixels * k);
     std::thread::scope(|s| {
-        let image = &image.pixels[..];
+        let (image, cost) = (&image.pixels[..], &cost[..]);
         let d = &mut down;
-        s.spawn(move || sweep_fast(conf, image, dims, table, true, diagonals, d));
-        sweep_fast(conf, image, dims, table, false, diagonals, &mut up);
+        s.spawn(move || sweep_fast(cost, image, dims, table, true, diagonals, d));
+        sweep_fast(cost, image, dims, table, false, diagonals, &mut up);
     });
+    give_back(cost);
     let mut bins = vec![0u16; pixels];
     let mut disparity = vec![0f32; pixels];
     let mut invalid = vec![false; pixels];
@@ -568,12 +663,36 @@ mod tests {
         assert_eq!(t.cost(-0.1), 288);
         // -ln(0.5) * 32 = 22.18
         assert_eq!(t.cost(0.5), 22);
-        // the table's 8 leading mantissa bits: within a unit of the exact cost everywhere
+        // the polynomial's logarithm: within a unit of the exact cost everywhere
         for i in 1..1000 {
             let m = i as f32 / 1000.0;
             let exact = (-(m as f64).ln() * 32.0 + 0.5).floor() as i16;
             assert!((t.cost(m) - exact).abs() <= 1, "{m}");
         }
+        // tiny and subnormal masses cost the most
+        assert_eq!(t.cost(1e-30), 288);
+        assert_eq!(t.cost(f32::from_bits(1)), 288);
+    }
+
+    #[test]
+    fn the_simd_costs_are_the_scalar_ones() {
+        let t = CostTable::new(&params());
+        let above: Vec<f32> = (0..1000)
+            .map(|i| 1.0 - (i as f32 / 997.0).powi(3))
+            .collect();
+        let below: Vec<f32> = (0..1000)
+            .map(|i| 1.0 - ((i + 3) as f32 / 997.0).powi(2))
+            .collect();
+        let mut scalar = vec![0; 1000];
+        bin_costs(&t, &above, &below, &mut scalar);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let mut simd = vec![0; 1000];
+            // SAFETY: the CPU has AVX2 (checked).
+            unsafe { bin_costs_avx2(&t, &above, &below, &mut simd) };
+            assert_eq!(simd, scalar);
+        }
+        assert!(scalar.contains(&288) && scalar.iter().any(|&c| c < 100));
     }
 
     #[test]
@@ -626,5 +745,55 @@ mod tests {
         let mut d = vec![5.0, 9.0, 2.0, 7.0];
         fill_background(&mut d, &[false, true, false, true], 4);
         assert_eq!(d, vec![5.0, 2.0, 2.0, 2.0]);
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn phases_at_kitti_size() {
+        let (h, w, n) = (375usize, 1242usize, 65usize);
+        let k = n + 1;
+        let p = h * w;
+        let mut conf = vec![0f32; n * p];
+        for i in 0..n {
+            for j in 0..p {
+                conf[i * p + j] = 1.0 / (1.0 + (((i * 3) as f32 - (j % 97) as f32) / 2.0).exp());
+            }
+        }
+        let params = SgmParams {
+            p1: 0.125,
+            p2: 32.0,
+            paths: 4,
+            tau: 16.0,
+            scale: 32,
+            max_cost: 9.0,
+            uniqueness: 0,
+            lr_max_diff: 0.0,
+            fill: Fill::Auc,
+        };
+        let table = CostTable::new(&params);
+        let mut row = vec![0i16; w * k];
+        let t = std::time::Instant::now();
+        for y in 0..h {
+            cost_row(&conf, y, (h, w, k), &table, &mut row);
+        }
+        eprintln!("cost rows, one thread: {:?}", t.elapsed());
+        let t = std::time::Instant::now();
+        let cost = cost_volume(&conf, (h, w, k), &table);
+        eprintln!("cost volume, all threads: {:?}", t.elapsed());
+        let image = vec![0.5f32; p * 3];
+        let mut sum = vec![0i16; p * k];
+        for diag in [false, true] {
+            let t = std::time::Instant::now();
+            sweep_fast(&cost, &image, (h, w, k), &table, true, diag, &mut sum);
+            eprintln!(
+                "one sweep (diagonals {diag}), one thread: {:?}",
+                t.elapsed()
+            );
+        }
     }
 }
