@@ -378,6 +378,69 @@ async fn full_depth_frames_match_http() {
     assert_eq!(n, 2);
 }
 
+/// σ over gRPC: a raw float32 field of the response (and of stream frames) equal to HTTP's
+/// `format=uncertainty`, in metres with a calibration, and a bound's density.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uncertainty_comes_as_raw_arrays() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let (l, r) = png(TSUKUBA);
+    let (lp, rp) = dev_pair(TSUKUBA);
+    let form = upload_form(&lp, &rp);
+    let http = reqwest::Client::new()
+        .post(format!(
+            "{}/depth?mode=full&format=uncertainty",
+            server.http
+        ))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let http = read_npy(&http).0;
+    let p = pb::DepthParams {
+        keep: Some(0.7),
+        calibration: Some(pb::Calibration {
+            focal_px: 615.0,
+            baseline_m: 0.16,
+            ..Default::default()
+        }),
+        ..params(pb::Mode::Full)
+    };
+    let resp = c
+        .estimate(pb::EstimateRequest {
+            left: image(&l),
+            right: image(&r),
+            params: Some(p.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let sigma = read_f32(resp.uncertainty.as_ref().unwrap());
+    assert!(max_abs_diff(&sigma, &http) <= 1e-5);
+    assert!((resp.density - 0.7).abs() < 1e-3, "{}", resp.density);
+    let disparity = read_f32(resp.disparity.as_ref().unwrap());
+    let kept = disparity.iter().filter(|d| d.is_finite()).count() as f64 / disparity.len() as f64;
+    assert!((kept - 0.7).abs() < 1e-3, "{kept}");
+    let metres = read_f32(resp.uncertainty_m.as_ref().unwrap());
+    let finite = metres.iter().filter(|m| m.is_finite()).count();
+    assert!(finite > 0 && metres.iter().all(|m| m.is_nan() || *m > 0.0));
+    // a stream frame carries the same field
+    let msgs = vec![config(p, 1, pb::OverflowPolicy::Block), frame(1, &l, &r)];
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let m = out.message().await.unwrap().unwrap();
+    let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+        panic!("the frame failed")
+    };
+    assert!(max_abs_diff(&read_f32(d.uncertainty.as_ref().unwrap()), &http) <= 1e-5);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
     let server = Server::start(&[]);

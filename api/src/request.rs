@@ -95,12 +95,21 @@ pub enum Encoding {
     Pfm,
     /// Binary little-endian PLY point cloud (x y z metres in the left camera's frame, r g b).
     Ply,
+    /// float32 H×W `.npy`: each pixel's disparity uncertainty σ, px (NaN where it has no disparity).
+    SigmaNpy,
+    /// 16-bit PNG σ·256 px (the KITTI disparity convention), 0 where the pixel has no disparity.
+    Sigma16,
+    /// float32 H×W `.npy`: the depth's σ in metres, σ_Z = Z²·σ_d / (f·B) (NaN where none).
+    SigmaMetresNpy,
 }
 
 impl Encoding {
     /// Whether the encoding needs the rig's calibration (metres and geometry).
     pub fn metric(&self) -> bool {
-        matches!(self, Encoding::DepthNpy | Encoding::Depth16 | Encoding::Ply)
+        matches!(
+            self,
+            Encoding::DepthNpy | Encoding::Depth16 | Encoding::Ply | Encoding::SigmaMetresNpy
+        )
     }
 }
 
@@ -125,6 +134,21 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Quantized, OutputFormat::Depth16, Encoding::Depth16),
     (Mode::Quantized, OutputFormat::Pfm, Encoding::Pfm),
     (Mode::Quantized, OutputFormat::Ply, Encoding::Ply),
+    (
+        Mode::Quantized,
+        OutputFormat::Uncertainty,
+        Encoding::SigmaNpy,
+    ),
+    (
+        Mode::Quantized,
+        OutputFormat::Uncertainty16,
+        Encoding::Sigma16,
+    ),
+    (
+        Mode::Quantized,
+        OutputFormat::UncertaintyM,
+        Encoding::SigmaMetresNpy,
+    ),
     (Mode::Selective, OutputFormat::Png, Encoding::Disparity16),
     (Mode::Selective, OutputFormat::Labels, Encoding::Labels),
     (
@@ -138,6 +162,21 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Selective, OutputFormat::Depth16, Encoding::Depth16),
     (Mode::Selective, OutputFormat::Pfm, Encoding::Pfm),
     (Mode::Selective, OutputFormat::Ply, Encoding::Ply),
+    (
+        Mode::Selective,
+        OutputFormat::Uncertainty,
+        Encoding::SigmaNpy,
+    ),
+    (
+        Mode::Selective,
+        OutputFormat::Uncertainty16,
+        Encoding::Sigma16,
+    ),
+    (
+        Mode::Selective,
+        OutputFormat::UncertaintyM,
+        Encoding::SigmaMetresNpy,
+    ),
     (Mode::Full, OutputFormat::Png, Encoding::Disparity16),
     (Mode::Full, OutputFormat::Color, Encoding::DisparityColors),
     (Mode::Full, OutputFormat::Npy, Encoding::Npy),
@@ -146,6 +185,13 @@ pub const ENCODINGS: &[(Mode, OutputFormat, Encoding)] = &[
     (Mode::Full, OutputFormat::Depth16, Encoding::Depth16),
     (Mode::Full, OutputFormat::Pfm, Encoding::Pfm),
     (Mode::Full, OutputFormat::Ply, Encoding::Ply),
+    (Mode::Full, OutputFormat::Uncertainty, Encoding::SigmaNpy),
+    (Mode::Full, OutputFormat::Uncertainty16, Encoding::Sigma16),
+    (
+        Mode::Full,
+        OutputFormat::UncertaintyM,
+        Encoding::SigmaMetresNpy,
+    ),
 ];
 
 impl fmt::Display for Mode {
@@ -179,10 +225,16 @@ pub enum OutputFormat {
     Pfm,
     /// Binary PLY point cloud in metres with colours (needs calibration).
     Ply,
+    /// float32 `.npy` of each pixel's disparity uncertainty σ, px.
+    Uncertainty,
+    /// 16-bit PNG of σ·256 px.
+    Uncertainty16,
+    /// float32 `.npy` of the depth's σ, metres (needs calibration).
+    UncertaintyM,
 }
 
 impl OutputFormat {
-    pub const ALL: [OutputFormat; 10] = [
+    pub const ALL: [OutputFormat; 13] = [
         OutputFormat::Png,
         OutputFormat::Confidence,
         OutputFormat::Color,
@@ -193,6 +245,9 @@ impl OutputFormat {
         OutputFormat::Depth16,
         OutputFormat::Pfm,
         OutputFormat::Ply,
+        OutputFormat::Uncertainty,
+        OutputFormat::Uncertainty16,
+        OutputFormat::UncertaintyM,
     ];
 
     pub fn as_str(&self) -> &'static str {
@@ -207,6 +262,9 @@ impl OutputFormat {
             OutputFormat::Depth16 => "depth16",
             OutputFormat::Pfm => "pfm",
             OutputFormat::Ply => "ply",
+            OutputFormat::Uncertainty => "uncertainty",
+            OutputFormat::Uncertainty16 => "uncertainty16",
+            OutputFormat::UncertaintyM => "uncertainty_m",
         }
     }
 
@@ -239,8 +297,12 @@ impl OutputFormat {
             | OutputFormat::Confidence
             | OutputFormat::Color
             | OutputFormat::Labels
-            | OutputFormat::Depth16 => "image/png",
-            OutputFormat::Npy | OutputFormat::Depth => "application/x-npy",
+            | OutputFormat::Depth16
+            | OutputFormat::Uncertainty16 => "image/png",
+            OutputFormat::Npy
+            | OutputFormat::Depth
+            | OutputFormat::Uncertainty
+            | OutputFormat::UncertaintyM => "application/x-npy",
             OutputFormat::Json => "application/json",
             OutputFormat::Pfm => "image/x-portable-floatmap",
             OutputFormat::Ply => "application/x-ply",
@@ -305,6 +367,10 @@ pub struct DepthRequest {
     pub cdf: Cdf,
     /// Which head reads them (`head=`; binary: `Argmax`, unused).
     pub head: DepthHead,
+    /// quantized, selective, full: the bound that marks uncertain pixels invalid.
+    pub uncertainty_bound: Option<UncertaintyBound>,
+    /// binary: the confidence below which a pixel is undecided (a third label).
+    pub min_confidence: Option<f64>,
     pub format: OutputFormat,
     /// What `format` holds for this mode (from [`ENCODINGS`]).
     pub encoding: Encoding,
@@ -326,6 +392,17 @@ impl DepthRequest {
     pub fn mode(&self) -> Mode {
         self.plan.mode()
     }
+}
+
+/// Which pixels a request keeps by their uncertainty (the rest are invalid in every format).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UncertaintyBound {
+    /// σ of the disparity at most this many px.
+    MaxPx(f64),
+    /// σ of the depth at most this many metres (the request has a calibration).
+    MaxMetres(f64),
+    /// The most certain fraction (0, 1] of the pixels with a disparity.
+    Keep(f64),
 }
 
 /// How the heads read the confidences of "closer than d_i" over the planes (quantized bins, selective
@@ -406,6 +483,14 @@ pub struct DepthParams {
     pub point_cloud: bool,
     /// quantized: `argmax` or `sgm`; selective, full: `sgm` or `regnet` (default: the bundle's)
     pub head: Option<String>,
+    /// quantized, selective, full: pixels whose σ is over this many px become invalid ...
+    pub max_uncertainty_px: Option<f64>,
+    /// ... or whose depth's σ is over this many metres (needs calibration) ...
+    pub max_uncertainty_m: Option<f64>,
+    /// ... or all but this fraction of the pixels with a disparity, the most certain kept.
+    pub keep: Option<f64>,
+    /// binary: pixels whose confidence in their side is below this (0.5..1) are undecided.
+    pub min_confidence: Option<f64>,
 }
 
 /// Every query parameter [`DepthParams::from_pairs`] accepts.
@@ -431,6 +516,10 @@ pub const PARAMETERS: &[&str] = &[
     "budget_ms",
     "upscale",
     "head",
+    "max_uncertainty_px",
+    "max_uncertainty_m",
+    "keep",
+    "min_confidence",
 ];
 
 fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
@@ -509,6 +598,10 @@ impl DepthParams {
                 "cdf" => p.cdf = Some(v.to_string()),
                 "upscale" => p.upscale = Some(v.to_string()),
                 "head" => p.head = Some(v.to_string()),
+                "max_uncertainty_px" => p.max_uncertainty_px = Some(parse_f64(name, v)?),
+                "max_uncertainty_m" => p.max_uncertainty_m = Some(parse_f64(name, v)?),
+                "keep" => p.keep = Some(parse_f64(name, v)?),
+                "min_confidence" => p.min_confidence = Some(parse_f64(name, v)?),
                 "budget_ms" => {
                     p.budget_ms =
                         Some(v.trim().parse().map_err(|_| RequestError::BadParameter {
@@ -619,6 +712,17 @@ impl DepthParams {
             });
         }
         let head = self.head(mode, caps, cdf)?;
+        let uncertainty_bound = self.uncertainty_bound(cal)?;
+        let min_confidence = match self.min_confidence {
+            Some(c) if !(c > 0.5 && c <= 1.0) => {
+                return Err(RequestError::BadParameter {
+                    name: "min_confidence".into(),
+                    expected: "a confidence above 0.5 and at most 1",
+                    value: fmt_num(c),
+                })
+            }
+            c => c,
+        };
         let upscale = match &self.upscale {
             None => Upscale::Off,
             Some(u) => Upscale::parse(u)?,
@@ -629,6 +733,8 @@ impl DepthParams {
             plan,
             cdf,
             head,
+            uncertainty_bound,
+            min_confidence,
             format,
             encoding,
             calibration: cal,
@@ -707,10 +813,20 @@ impl DepthParams {
             ("cdf", self.cdf.is_some()),
             ("upscale", self.upscale.is_some()),
             ("head", self.head.is_some()),
+            ("max_uncertainty_px", self.max_uncertainty_px.is_some()),
+            ("max_uncertainty_m", self.max_uncertainty_m.is_some()),
+            ("keep", self.keep.is_some()),
+            ("min_confidence", self.min_confidence.is_some()),
         ];
         let allowed: &[&str] = match (mode, cloud) {
-            (Mode::Binary, false) => &["disparity", "depth_m", "upscale"],
-            (Mode::Binary, true) => &["disparity", "depth_m", "max_depth_m", "upscale"],
+            (Mode::Binary, false) => &["disparity", "depth_m", "upscale", "min_confidence"],
+            (Mode::Binary, true) => &[
+                "disparity",
+                "depth_m",
+                "max_depth_m",
+                "upscale",
+                "min_confidence",
+            ],
             (Mode::Quantized, false) => &["levels", "planes", "depths_m", "cdf", "upscale", "head"],
             (Mode::Quantized, true) => &[
                 "levels",
@@ -724,6 +840,12 @@ impl DepthParams {
             (Mode::Selective, _) => &["min", "max", "min_depth_m", "max_depth_m", "cdf", "head"],
             (Mode::Full, false) => &["cdf", "head"],
             (Mode::Full, true) => &["cdf", "max_depth_m", "head"],
+        };
+        // every mode with a disparity takes an uncertainty bound
+        let bounds = ["max_uncertainty_px", "max_uncertainty_m", "keep"];
+        let allowed: Vec<&str> = match mode {
+            Mode::Binary => allowed.to_vec(),
+            _ => allowed.iter().chain(&bounds).copied().collect(),
         };
         match present.iter().find(|(n, p)| *p && !allowed.contains(n)) {
             Some((name, _)) => Err(RequestError::BadParameter {
@@ -867,6 +989,40 @@ impl DepthParams {
             }),
             _ => Ok(None),
         }
+    }
+
+    /// At most one uncertainty bound, in range (metres need the calibration).
+    fn uncertainty_bound(
+        &self,
+        cal: Option<Calibration>,
+    ) -> Result<Option<UncertaintyBound>, RequestError> {
+        let given = [
+            ("max_uncertainty_px", self.max_uncertainty_px),
+            ("max_uncertainty_m", self.max_uncertainty_m),
+            ("keep", self.keep),
+        ];
+        let mut set = given.iter().filter(|(_, v)| v.is_some());
+        let Some(&(name, Some(v))) = set.next() else {
+            return Ok(None);
+        };
+        if let Some((other, _)) = set.next() {
+            return Err(RequestError::Conflict(name, other));
+        }
+        let bad = |expected: &'static str| RequestError::BadParameter {
+            name: name.into(),
+            expected,
+            value: fmt_num(v),
+        };
+        Ok(Some(match name {
+            "keep" if v > 0.0 && v <= 1.0 => UncertaintyBound::Keep(v),
+            "keep" => return Err(bad("a fraction above 0 and at most 1")),
+            _ if v <= 0.0 => return Err(bad("a positive bound")),
+            "max_uncertainty_px" => UncertaintyBound::MaxPx(v),
+            _ => {
+                Self::need_calibration(cal, "max_uncertainty_m")?;
+                UncertaintyBound::MaxMetres(v)
+            }
+        }))
     }
 
     /// The head that reads the mode's confidences: the one asked (`head=`), or the bundle's default.

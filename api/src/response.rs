@@ -38,6 +38,24 @@ pub struct DisparityStats {
     pub valid_fraction: f64,
 }
 
+/// The distribution of σ over the pixels with a disparity (before a bound), px (and metres with a
+/// calibration), and what the request's bound kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintySummary {
+    pub p10_px: f64,
+    pub p50_px: f64,
+    pub p90_px: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p50_m: Option<f64>,
+    /// The bound in force, px (`keep=`: the σ of the last pixel kept; metres: per pixel, absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bound_px: Option<f64>,
+    /// Of the pixels that had a disparity, the share the bound kept (1 without a bound).
+    pub density: f64,
+    /// Whether the bundle's scale calibrates σ (1σ ≈ 68 % on its generated scenes).
+    pub calibrated: bool,
+}
+
 /// `format=json`: everything about a result except its pixels.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DepthSummary {
@@ -69,6 +87,12 @@ pub struct DepthSummary {
     /// quantized, selective, full: the head that read them: "argmax", "sgm" or "regnet".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    /// quantized, selective, full: the pixels' disparity uncertainty and what a bound kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<UncertaintySummary>,
+    /// binary with `min_confidence`: the share of pixels left undecided.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub undecided_fraction: Option<f64>,
     /// With a calibration: depth statistics in metres over the pixels with a depth.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth: Option<DepthStats>,

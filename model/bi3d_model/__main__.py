@@ -150,6 +150,9 @@ def cmd_infer(a: argparse.Namespace) -> int:
     if a.mode != "binary":
         kw["cdf"] = a.cdf
         kw["head"] = a.head
+        kw.update(max_uncertainty_px=a.max_uncertainty_px, max_uncertainty_m=a.max_uncertainty_m, keep=a.keep)
+        if a.focal_px is not None:
+            kw["calibration"] = (a.focal_px, a.baseline_m, a.doffs)
     if a.upscale != "1":
         kw["upscale"] = a.upscale if a.upscale == "auto" else int(a.upscale)
     try:
@@ -161,6 +164,8 @@ def cmd_infer(a: argparse.Namespace) -> int:
     np.save(a.out, np.ascontiguousarray(out, dtype=np.float32))
     if a.labels:
         np.save(a.labels, r.labels)
+    if a.uncertainty:
+        np.save(a.uncertainty, np.ascontiguousarray(r.uncertainty, dtype=np.float32))
     print(json.dumps({"mode": r.mode, "planes": r.planes, "upscale": r.upscale, "shape": list(out.shape),
                       "timings_ms": {k: round(v, 2) for k, v in r.timings_ms.items()}}))
     return 0
@@ -295,6 +300,18 @@ def cmd_tune_sgm(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fit_uncertainty(a: argparse.Namespace) -> int:
+    from .tune import fit_uncertainty, set_uncertainty_scales
+
+    scales = fit_uncertainty(a.bundle, a.pairs, a.limit)
+    note = (f"uncertainty_scale per head fitted on {', '.join(a.pairs)} (generated scenes; {a.limit or 'all'} of them): "
+            "68.27 % of |error| / σ")
+    if a.write:
+        set_uncertainty_scales(a.bundle, scales, note)
+    print(json.dumps({"scales": scales, "written": a.write}))
+    return 0
+
+
 def cmd_eval(a: argparse.Namespace) -> int:
     from .evaluate import evaluate_command
 
@@ -386,6 +403,13 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--max", type=float)
     s.add_argument("--head", choices=["argmax", "sgm", "regnet"], default=None,
                    help="quantized: argmax or sgm; selective, full: sgm or regnet (default: the bundle's)")
+    s.add_argument("--uncertainty", help="also write σ, px (.npy float32; quantized, selective, full)")
+    s.add_argument("--max-uncertainty-px", type=float)
+    s.add_argument("--max-uncertainty-m", type=float, help="needs --focal-px and --baseline-m")
+    s.add_argument("--keep", type=float, help="keep the most certain fraction of the pixels with a disparity")
+    s.add_argument("--focal-px", type=float)
+    s.add_argument("--baseline-m", type=float)
+    s.add_argument("--doffs", type=float, default=0.0)
     s.add_argument("--out", required=True)
     s.add_argument("--labels", help="also write the labels (.npy uint8): quantized level / selective 0,1,2")
     s.add_argument("--upscale", default="1", choices=["auto", "1", "2", "3", "4", "5", "6", "7", "8"],
@@ -406,6 +430,13 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--rounds", type=int, default=2)
     s.add_argument("--json")
     s.set_defaults(func=cmd_tune_sgm)
+
+    s = sub.add_parser("fit-uncertainty", help="fit each head's uncertainty scale on generated scenes (never the dev pairs)")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--pairs", nargs="+", required=True)
+    s.add_argument("--limit", type=int)
+    s.add_argument("--write", action="store_true", help="store the scales in the bundle's manifest")
+    s.set_defaults(func=cmd_fit_uncertainty)
 
     s = sub.add_parser("synth", help="write generated pairs in the dev-pair layout")
     s.add_argument("--out", required=True)

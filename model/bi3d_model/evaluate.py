@@ -108,6 +108,8 @@ def evaluate_pair_bundle(
     full, ms = _timed(lambda: bundle.full(p, cdf, head))
     res["runtime_ms"]["full"] = ms
     res.update(disparity_metrics(full.disparity, gt, md))
+    if full.uncertainty is not None:
+        res["uncertainty"] = uncertainty_figures(full, gt, md)
     v = gt[np.isfinite(gt)]
     lo, hi = float(np.percentile(v, 10)), float(np.percentile(v, 90))
     if hi > lo:
@@ -115,6 +117,16 @@ def evaluate_pair_bundle(
         res["runtime_ms"]["selective"] = ms
         res["selective_range"] = [sel.planes[0], sel.planes[-1]]
     return res
+
+
+def uncertainty_figures(result, gt: np.ndarray, max_disparity: float) -> dict[str, Any]:
+    """Whether a full-mode answer's σ is worth believing (`uncertainty.figures`) on pixels with ground
+    truth in [0, max]."""
+    from .uncertainty import figures
+
+    ok = np.isfinite(gt) & (gt >= 0) & (gt <= max_disparity)
+    err = np.abs(result.disparity - gt)[ok]
+    return figures(err, result.uncertainty[ok], gt[ok])
 
 
 def evaluate_pair_aggregated(bundle, left: np.ndarray, right: np.ndarray, gt: np.ndarray, base: dict[str, Any]) -> dict[str, Any]:
@@ -127,6 +139,7 @@ def evaluate_pair_aggregated(bundle, left: np.ndarray, right: np.ndarray, gt: np
     res["runtime_ms"]["full"] = ms
     res["head_ms"] = full.timings_ms.get("head", float("nan"))
     res.update(disparity_metrics(full.disparity, gt, bundle.max_disparity))
+    res["uncertainty"] = uncertainty_figures(full, gt, bundle.max_disparity)
     rules = bundle.rules("binary")
     res["miou"] = {}
     for levels in (4, 8, 16):
@@ -242,6 +255,15 @@ def summarize(per_pair: dict[str, dict[str, Any]]) -> dict[str, Any]:
     out["binary_acc"] = {q: mean(lambda r, q=q: r["binary_acc"][q]) for q in ("p25", "p50", "p75")}
     out["binary_acc_p50_min"] = min(r["binary_acc"]["p50"] for r in per_pair.values()) if per_pair else float("nan")
     out["miou"] = {lv: mean(lambda r, lv=lv: r["miou"][lv]) for lv in ("4", "8", "16")}
+    if all("uncertainty" in r and r["uncertainty"] for r in per_pair.values()) and per_pair:
+        u0 = next(iter(per_pair.values()))["uncertainty"]
+        out["uncertainty"] = {
+            "coverage": {k: mean(lambda r, k=k: r["uncertainty"]["coverage"][k]) for k in u0["coverage"]},
+            "density": {f: {m: mean(lambda r, f=f, m=m: r["uncertainty"]["density"][f][m]) for m in ("epe", "d1")}
+                        for f in u0["density"]},
+            "ause": mean(lambda r: r["uncertainty"]["ause"]),
+            "aurg": mean(lambda r: r["uncertainty"]["aurg"]),
+        }
     modes = sorted({m for r in per_pair.values() for m in r.get("runtime_ms", {})})
     out["runtime_ms"] = {m: mean(lambda r, m=m: r["runtime_ms"].get(m)) for m in modes}
     return out
@@ -283,6 +305,20 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append("paper: the same weights read the paper's way (cdf=paper: raw confidences, AUC + DispRefine), as served before")
     if "sgbm" in results:
         lines.append("sgbm: StereoSGBM over the same 0..max_disparity range; sgbm*: range tuned per pair (meta.json)")
+    for key, label in (("bi3d_sgm", "sgm"), ("bi3d", "bi3d")):
+        if key not in results:
+            continue
+        lines.append(f"uncertainty ({label}: full mode's σ)        cover 1σ/2σ/3σ   EPE@50/75/90/100 %    D1@50/75/90/100 %   AUSE  AURG")
+        rows = list(results[key]["pairs"].items()) + [("MEAN", results[key]["mean"])]
+        for name, r in rows:
+            u = r.get("uncertainty")
+            if not u:
+                continue
+            c, d = u["coverage"], u["density"]
+            lines.append(f"  {name[:40]:40s} {c['1'] * 100:5.1f} {c['2'] * 100:5.1f} {c['3'] * 100:5.1f}  "
+                         + " ".join(f"{d[f]['epe']:5.2f}" for f in ("0.5", "0.75", "0.9", "1.0")) + "  "
+                         + " ".join(f"{d[f]['d1']:5.1f}" for f in ("0.5", "0.75", "0.9", "1.0"))
+                         + f"  {u['ause']:5.2f} {u['aurg']:5.2f}")
     rt = results["bi3d"]["mean"]["runtime_ms"]
     lines.append("bi3d runtime per mode (ms, mean over pairs): " + ", ".join(f"{k} {v:.0f}" for k, v in rt.items()))
     return "\n".join(lines)
@@ -359,7 +395,8 @@ def evaluate_command(a) -> int:
         }
         if "bi3d_sgm" in results:
             entry["per_pair_sgm"] = {
-                k: {x: v[x] for x in ("epe", "bad1", "bad2", "bad3", "d1", "miou")} for k, v in results["bi3d_sgm"]["pairs"].items()
+                k: {x: v[x] for x in ("epe", "bad1", "bad2", "bad3", "d1", "miou", "uncertainty") if x in v}
+                for k, v in results["bi3d_sgm"]["pairs"].items()
             }
         m.setdefault("metrics", {})[key] = entry
         write_manifest(a.bundle, m)

@@ -27,6 +27,7 @@ from PIL import Image
 
 from .manifest import read_manifest
 from .aggregate import SgmParams, sgm
+from .uncertainty import apply_bound, learned_sigma, sigma
 from .planes import PlaneRules, bin_midpoints
 from .upscale import UpscaleRule, box_down, choose_factor, upsample
 
@@ -81,6 +82,7 @@ class Result:
     labels: np.ndarray | None = None  # quantized: level index; selective: 0 farther, 1 in range, 2 closer
     timings_ms: dict[str, float] = field(default_factory=dict)
     upscale: int = 1  # binary, quantized: the factor the pair ran at
+    uncertainty: np.ndarray | None = None  # quantized, selective, full: σ [H,W] px (NaN: no disparity)
 
 
 class Bundle:
@@ -195,10 +197,11 @@ class Bundle:
         timings: dict[str, float] | None = None,
         step: int | None = None,
         cdf: str = "monotone",
+        logits_out: list | None = None,
     ):
         """-> (disparity [H,W], confidence_min [H,W], confidence_max [H,W]); planes every `step` px
         (default: the head's plane step). cdf="paper" runs the head's paper graph (raw confidences,
-        DispRefine) where the bundle has one."""
+        DispRefine) where the bundle has one. `logits_out` receives SegNet's logits [N,h,w]."""
         t = timings if timings is not None else {}
         head = self.manifest["heads"]["continuous"]
         t0 = time.perf_counter()
@@ -225,6 +228,8 @@ class Bundle:
         t["featnet"] = (t1 - t0) * 1e3
         t["planes"] = (t2 - t1) * 1e3
         t["head"] = (t3 - t2) * 1e3
+        if logits_out is not None:
+            logits_out.append(logits[:, 0])
         return p.crop(disp[0, 0]), p.crop(cmin[0, 0]), p.crop(cmax[0, 0])
 
     # -- modes --------------------------------------------------------------------------------------------
@@ -247,6 +252,10 @@ class Bundle:
         """The aggregated head's parameters (`heads.aggregated`), where the bundle has one."""
         spec = self.manifest["heads"].get("aggregated")
         return SgmParams.from_manifest(spec) if spec else None
+
+    def uncertainty_scale(self, head: str) -> float:
+        """σ's scale for answers of `head` ("binary", "continuous", "aggregated"; 1 where the bundle has none)."""
+        return float(self.manifest["heads"].get(head, {}).get("uncertainty_scale", 1.0))
 
     def default_head(self, mode: str) -> str:
         """The head a mode reads its confidences with unless asked (the server's rule)."""
@@ -284,7 +293,10 @@ class Bundle:
             disp = np.asarray(bin_midpoints(used, rules.max_disparity), np.float32)[labels]
         else:
             labels, disp = quantize(conf, used, rules.max_disparity, cdf)
-        return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t, upscale=scale)
+        mono = np.minimum.accumulate(conf.astype(np.float32), axis=0)
+        sig = sigma(mono, used, rules.max_disparity, self.uncertainty_scale("aggregated" if head == "sgm" else "binary"))
+        return Result("quantized", used, disparity=disp, confidence=conf, labels=labels, timings_ms=t, upscale=scale,
+                      uncertainty=sig)
 
     def selective(self, p: Prepared, lo: float, hi: float, cdf: str = "monotone", head: str = "regnet") -> Result:
         d_min, d_max = self.rules("continuous").selective_range(lo, hi)
@@ -299,7 +311,8 @@ class Bundle:
         if head == "sgm":
             return self._aggregated_result(mode, p, d_min, d_max)
         t: dict[str, float] = {}
-        disp, cmin, cmax = self.continuous(p, d_min, d_max, t, cdf=cdf)
+        logits: list = []
+        disp, cmin, cmax = self.continuous(p, d_min, d_max, t, cdf=cdf, logits_out=logits)
         labels = range_labels(cmin, cmax)
         out = disp.astype(np.float32).copy()
         if mode == "selective":
@@ -307,7 +320,10 @@ class Bundle:
         else:
             labels = np.full_like(labels, LABEL_IN_RANGE)
         planes = self.rules("continuous").range_planes(d_min, d_max)
-        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
+        sig = learned_sigma(logits[0], planes, self.max_disparity, self.stride, p.crop,
+                            self.uncertainty_scale("continuous"))
+        sig = np.where(np.isfinite(out), sig, np.nan).astype(np.float32)
+        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t, uncertainty=sig)
 
     def _aggregated_result(self, mode: str, p: Prepared, d_min: int, d_max: int) -> Result:
         """Selective or full from the aggregated head: the binary head at every plane of the range, made
@@ -326,7 +342,9 @@ class Bundle:
             out[labels != LABEL_IN_RANGE] = np.nan
         else:
             labels = np.full(out.shape, LABEL_IN_RANGE, np.uint8)
-        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t)
+        sig = sigma(mono, planes, self.max_disparity, self.uncertainty_scale("aggregated"))
+        sig = np.where(np.isfinite(out), sig, np.nan).astype(np.float32)
+        return Result(mode, planes, disparity=out, labels=labels, timings_ms=t, uncertainty=sig)
 
     @property
     def upscale_rule(self) -> UpscaleRule | None:
@@ -347,6 +365,19 @@ class Bundle:
         return p, s
 
     def infer(self, mode: str, left: np.ndarray, right: np.ndarray, **kw: Any) -> Result:
+        """As `_infer`, then the request's uncertainty bound (`max_uncertainty_px`, `max_uncertainty_m`
+        with `calibration` (f, B, doffs), or `keep`): pixels over it lose their disparity (NaN) and, in
+        quantized mode, their level (255)."""
+        r = self._infer(mode, left, right, **kw)
+        bounds = [k for k in ("max_uncertainty_px", "max_uncertainty_m", "keep") if kw.get(k) is not None]
+        if bounds and r.uncertainty is not None:
+            over, _, _ = apply_bound(bounds[0], float(kw[bounds[0]]), r.uncertainty, r.disparity, kw.get("calibration"))
+            r.disparity = np.where(over, np.nan, r.disparity).astype(np.float32)
+            if mode == "quantized":
+                r.labels = np.where(over, 255, r.labels).astype(np.uint8)
+        return r
+
+    def _infer(self, mode: str, left: np.ndarray, right: np.ndarray, **kw: Any) -> Result:
         """`upscale` (binary, quantized): "auto", or a whole factor (default 1: the input's size). `head`
         (quantized: argmax or sgm; selective, full: sgm or regnet): default the bundle's."""
         if mode not in self.modes:

@@ -99,3 +99,61 @@ def tune_sgm(binary: str, scenes: str, rounds: int = 2, log=print) -> dict:
                     best, best_params = res, dict(res["params"])
             log(json.dumps({"round": r, "parameter": name, "best": best}))
     return {"best": best, "history": history}
+
+
+# σ's scale per head, fitted on generated scenes: the quantile of |error| / σ (σ at scale 1) at 68.27 %,
+# so a calibrated Gaussian's share of pixels lands within 1σ. Quantized bins are fitted at 8 levels.
+SCALE_HEADS = {"aggregated": ("full", "sgm"), "continuous": ("full", "regnet"), "binary": ("quantized", "argmax")}
+
+
+def fit_uncertainty(bundle_dir: str, pairs: list[str], limit: int | None = None, log=print) -> dict:
+    """Fits each head's `uncertainty_scale` on the pairs (generated scenes only) -> {head: scale, ...}."""
+    import copy
+    import shutil
+    import tempfile
+
+    from .evaluate import list_pairs
+    from .manifest import read_manifest, write_manifest
+    from .pipeline import Bundle, load_image
+    from .uncertainty import fit_scale
+
+    # σ at scale 1: a copy of the bundle without scales
+    tmp = Path(tempfile.mkdtemp(prefix="bi3d-fit-"))
+    try:
+        shutil.copytree(bundle_dir, tmp / "b")
+        m = read_manifest(tmp / "b")
+        for h in m["heads"].values():
+            h.pop("uncertainty_scale", None)
+        write_manifest(tmp / "b", m)
+        b = Bundle(tmp / "b")
+        pairs_list = [p for f in pairs for p in list_pairs(f)][:limit]
+        errs: dict[str, list] = {k: [] for k in SCALE_HEADS}
+        sigs: dict[str, list] = {k: [] for k in SCALE_HEADS}
+        for pair in pairs_list:
+            left, right = load_image(pair / "left.png"), load_image(pair / "right.png")
+            gt = np.load(pair / "disp.npy").astype(np.float32)
+            ok = np.isfinite(gt)
+            for name, (mode, head) in SCALE_HEADS.items():
+                if head == "sgm" and b.aggregation is None:
+                    continue
+                kw = {"levels": 8} if mode == "quantized" else {}
+                r = b.infer(mode, left, right, head=head, **kw)
+                errs[name].append(np.abs(r.disparity - gt)[ok])
+                sigs[name].append(r.uncertainty[ok])
+            log(json.dumps({"scene": pair.name}))
+        scales = {k: fit_scale(np.concatenate(errs[k]), np.concatenate(sigs[k])) for k in SCALE_HEADS if errs[k]}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return scales
+
+
+def set_uncertainty_scales(bundle_dir: str, scales: dict[str, float], note: str) -> dict:
+    from .manifest import read_manifest, write_manifest
+
+    m = read_manifest(bundle_dir)
+    for head, s in scales.items():
+        if head in m["heads"]:
+            m["heads"][head]["uncertainty_scale"] = round(float(s), 4)
+    m.setdefault("provenance", {})["uncertainty"] = note
+    write_manifest(bundle_dir, m)
+    return m

@@ -7,7 +7,8 @@ use bi3d_api::response::{
 use bi3d_api::{Calibration, DepthSummary, Encoding, Mode};
 
 use crate::codec::encode;
-use crate::depth::heads::{LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE};
+use crate::depth::heads::{LABEL_CLOSER, LABEL_FARTHER, LABEL_IN_RANGE, LEVEL_INVALID};
+use crate::depth::uncertainty::sigma_metres;
 use crate::depth::{DepthMap, DepthResult};
 
 #[derive(Debug)]
@@ -150,6 +151,19 @@ pub fn render(
             encode::png_gray16(w, h, encode::depth_mm(&depth_map(result, &m.rig))),
             PNG,
         ),
+        (
+            Encoding::SigmaMetresNpy,
+            DepthMap::Quantized { .. } | DepthMap::Continuous { .. },
+            Some(m),
+        ) => {
+            let (sigma, disparity) = (sigma_of(result)?, disparity.expect("checked"));
+            let metres: Vec<f32> = sigma
+                .iter()
+                .zip(disparity)
+                .map(|(&s, &d)| sigma_metres(s, d, &m.rig.cal).unwrap_or(f32::NAN))
+                .collect();
+            (encode::npy_f32(&[h, w], &metres), "application/x-npy")
+        }
         (Encoding::Pfm, _, _) if disparity.is_some() => (
             encode::pfm(w, h, disparity.expect("checked")),
             "image/x-portable-floatmap",
@@ -201,13 +215,25 @@ fn render_image(
             };
             (encode::npy_f32(&[h, w], values), "application/x-npy")
         }
+        (Encoding::SigmaNpy, _) => (
+            encode::npy_f32(&[h, w], sigma_of(result)?),
+            "application/x-npy",
+        ),
+        (Encoding::Sigma16, _) => (
+            encode::png_gray16(w, h, encode::kitti_disparity(sigma_of(result)?)),
+            PNG,
+        ),
         (Encoding::Mask, DepthMap::Binary { confidence }) => (
             encode::png_gray8(
                 w,
                 h,
                 confidence
                     .iter()
-                    .map(|&c| if c >= 0.5 { 255 } else { 0 })
+                    .map(|&c| match side(c, result.min_confidence) {
+                        Some(true) => 255,
+                        Some(false) => 0,
+                        None => UNDECIDED,
+                    })
                     .collect(),
             ),
             PNG,
@@ -225,10 +251,14 @@ fn render_image(
         ),
         (Encoding::FenceOverlay, DepthMap::Binary { confidence }) => {
             let closer: Vec<bool> = confidence.iter().map(|&c| c >= 0.5).collect();
-            (
-                encode::png_rgb8(w, h, encode::fence_overlay(left_rgb8, &closer)),
-                PNG,
-            )
+            let mut rgb = encode::fence_overlay(left_rgb8, &closer);
+            // undecided pixels in grey
+            for (px, &c) in rgb.chunks_exact_mut(3).zip(confidence) {
+                if side(c, result.min_confidence).is_none() {
+                    px.copy_from_slice(&[128, 128, 128]);
+                }
+            }
+            (encode::png_rgb8(w, h, rgb), PNG)
         }
         (Encoding::Levels, DepthMap::Quantized { levels, .. }) => {
             (encode::png_gray8(w, h, levels.clone()), PNG)
@@ -236,7 +266,13 @@ fn render_image(
         (Encoding::LevelColors, DepthMap::Quantized { levels, .. }) => {
             let top = result.planes.len().max(1) as f32;
             let v: Vec<f32> = levels.iter().map(|&l| l as f32).collect();
-            (encode::png_rgb8(w, h, encode::colorize(&v, 0.0, top)), PNG)
+            let mut rgb = encode::colorize(&v, 0.0, top);
+            for (px, &l) in rgb.chunks_exact_mut(3).zip(levels) {
+                if l == LEVEL_INVALID {
+                    px.copy_from_slice(&NO_DEPTH);
+                }
+            }
+            (encode::png_rgb8(w, h, rgb), PNG)
         }
         (Encoding::Disparity16, DepthMap::Continuous { disparity, .. }) => (
             encode::png_gray16(w, h, encode::kitti_disparity(disparity)),
@@ -256,10 +292,12 @@ fn render_image(
             };
             *color_range = Some([lo, hi]);
             let mut rgb = encode::colorize(disparity, lo, hi);
-            for (px, &l) in rgb.chunks_exact_mut(3).zip(labels) {
+            for ((px, &l), &d) in rgb.chunks_exact_mut(3).zip(labels).zip(disparity) {
                 match l {
                     LABEL_CLOSER => px.copy_from_slice(&[255, 255, 255]),
                     LABEL_FARTHER => px.copy_from_slice(&[0, 0, 0]),
+                    // in range, its disparity taken by an uncertainty bound
+                    _ if !d.is_finite() => px.copy_from_slice(&NO_DEPTH),
                     _ => {}
                 }
             }
@@ -271,6 +309,28 @@ fn render_image(
 }
 
 const PNG: &str = "image/png";
+/// The 8-bit mask's value of an undecided pixel (binary `min_confidence`).
+const UNDECIDED: u8 = 128;
+/// Colour pictures: a pixel an uncertainty bound left without a depth.
+const NO_DEPTH: [u8; 3] = [128, 128, 128];
+
+/// A binary pixel's side, closer (true) or farther, or None when its confidence in either is below
+/// `min_confidence`.
+pub fn side(c: f32, min_confidence: Option<f32>) -> Option<bool> {
+    match min_confidence {
+        Some(m) if c.max(1.0 - c) < m => None,
+        _ => Some(c >= 0.5),
+    }
+}
+
+/// The σ map of a result that has one (validation lets only those ask for it).
+fn sigma_of(result: &DepthResult) -> Result<&[f32], String> {
+    result
+        .uncertainty
+        .as_ref()
+        .map(|u| &u.sigma_px[..])
+        .ok_or_else(|| format!("this {} answer has no uncertainty", result.mode))
+}
 
 fn robust_range(d: &[f32]) -> [f32; 2] {
     let mut v: Vec<f32> = d.iter().copied().filter(|x| x.is_finite()).collect();
@@ -312,7 +372,7 @@ pub fn summarize(
         DepthMap::Quantized { levels, .. } => {
             let n = result.planes.len();
             let mut counts = vec![0usize; n + 1];
-            for &l in levels {
+            for &l in levels.iter().filter(|&&l| l != LEVEL_INVALID) {
                 counts[l as usize] += 1;
             }
             level_fractions = Some(counts.iter().map(|&c| fraction(c, total)).collect());
@@ -380,6 +440,20 @@ pub fn summarize(
         upscale: (!result.mode.uses_continuous_head()).then_some(result.upscale),
         cdf: None,
         head: None,
+        uncertainty: result
+            .uncertainty
+            .as_ref()
+            .and_then(|u| uncertainty_summary(u, result, rig)),
+        undecided_fraction: match (&result.map, result.min_confidence) {
+            (DepthMap::Binary { confidence }, Some(m)) => Some(fraction(
+                confidence
+                    .iter()
+                    .filter(|&&c| side(c, Some(m)).is_none())
+                    .count(),
+                total,
+            )),
+            _ => None,
+        },
         depth: rig
             .filter(|_| result.mode != Mode::Binary)
             .and_then(|rig| depth_stats(&depth_map(result, rig), total)),
@@ -387,6 +461,50 @@ pub fn summarize(
         budget: None,
         timings,
     }
+}
+
+/// σ's quantiles over the pixels that have one, and what the bound kept.
+fn uncertainty_summary(
+    u: &crate::depth::Uncertainty,
+    result: &DepthResult,
+    rig: Option<&Rig>,
+) -> Option<bi3d_api::response::UncertaintySummary> {
+    let mut v: Vec<f32> = u
+        .sigma_px
+        .iter()
+        .copied()
+        .filter(|s| s.is_finite())
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64;
+    let p50_m = match (&result.map, rig) {
+        (
+            DepthMap::Quantized { disparity, .. } | DepthMap::Continuous { disparity, .. },
+            Some(r),
+        ) => {
+            let mut m: Vec<f32> = u
+                .sigma_px
+                .iter()
+                .zip(disparity)
+                .filter_map(|(&s, &d)| sigma_metres(s, d, &r.cal))
+                .collect();
+            m.sort_by(f32::total_cmp);
+            m.get(m.len() / 2).map(|&x| x as f64)
+        }
+        _ => None,
+    };
+    Some(bi3d_api::response::UncertaintySummary {
+        p10_px: at(0.1),
+        p50_px: at(0.5),
+        p90_px: at(0.9),
+        p50_m,
+        bound_px: u.kept.and_then(|k| k.bound_px).map(|b| b as f64),
+        density: u.kept.map_or(1.0, |k| k.density),
+        calibrated: u.calibrated,
+    })
 }
 
 fn depth_stats(depth: &[f32], total: usize) -> Option<DepthStats> {
@@ -433,7 +551,44 @@ mod tests {
             map,
             timings: Timings::default(),
             upscale: 1,
+            uncertainty: (mode != Mode::Binary).then(|| crate::depth::Uncertainty {
+                sigma_px: vec![0.5, f32::NAN, 1.0, 2.0, 0.7, 0.3, f32::NAN, 4.0],
+                calibrated: true,
+                kept: None,
+            }),
+            min_confidence: None,
         }
+    }
+
+    #[test]
+    fn uncertainty_renders_in_px_and_metres_and_binary_marks_undecided_pixels() {
+        let r = result(Mode::Full);
+        let rig = Rig {
+            cal: Calibration::new(500.0, 0.1).unwrap(),
+            cx: 1.5,
+            cy: 0.5,
+        };
+        let s = summarize(&r, "m", Some(rig.cal), Some(&rig), StageTimings::default());
+        let u = s.uncertainty.clone().unwrap();
+        // six pixels have a σ: 0.3 0.5 0.7 1 2 4, the quantiles at the nearest rank
+        assert_eq!((u.p10_px, u.p50_px, u.p90_px), (0.5, 1.0, 4.0));
+        assert_eq!(u.density, 1.0);
+        // σ_Z = σ_d·f·B/d² (f·B = 50): the upper median is 0.5 px at d = 20 (and 2 px at d = 40)
+        assert!(
+            (u.p50_m.unwrap() - 0.5 * 50.0 / 400.0).abs() < 1e-6,
+            "{:?}",
+            u.p50_m
+        );
+        let sixteen = render(&r, Encoding::Sigma16, &[], 192, &s, None).unwrap();
+        assert_eq!(sixteen.content_type, "image/png");
+        let mut b = result(Mode::Binary);
+        b.min_confidence = Some(0.7);
+        let s = summarize(&b, "m", None, None, StageTimings::default());
+        // 0.5, 0.4 and 0.6 are undecided at 0.7
+        assert_eq!(s.undecided_fraction, Some(3.0 / 8.0));
+        let mask = render(&b, Encoding::Mask, &[], 192, &s, None).unwrap();
+        let img = image::load_from_memory(&mask.body).unwrap().to_luma8();
+        assert_eq!(img.as_raw(), &vec![0, 255, 128, 0, 255, 128, 128, 255]);
     }
 
     #[test]

@@ -23,12 +23,13 @@
     binary: { png: 'mask PNG', confidence: 'confidence PNG', color: 'overlay PNG', npy: 'P(closer) NPY',
       ply: 'closer points PLY' },
     quantized: { png: 'levels PNG', npy: 'disparity NPY' },
+    uncertainty: 'σ NPY (px)', uncertainty16: 'σ PNG (px·256)', uncertainty_m: 'σ NPY (m)',
     selective: { png: 'KITTI disparity PNG', labels: 'labels PNG' },
     full: { png: 'KITTI disparity PNG' },
     any: { color: 'colour PNG', npy: 'disparity NPY', json: 'JSON', pfm: 'disparity PFM',
       depth: 'depth NPY (m)', depth16: 'depth PNG (mm)', ply: 'point cloud PLY' },
   };
-  const label = (m, f) => (LABELS[m] && LABELS[m][f]) || LABELS.any[f] || f;
+  const label = (m, f) => (LABELS[m] && LABELS[m][f]) || LABELS.any[f] || LABELS[f] || f;
   const formatsOf = (m) => (state.model && state.model.formats && state.model.formats[m]) || [];
   const RAMP = () => ((state.model && state.model.color_ramp) || []).map((s) => [s.at, s.rgb]);
   function ramp(t) {
@@ -224,10 +225,27 @@
     return planes;
   }
 
+  /// The σ bound of the slider in px, or null at its right end (no bound).
+  function sigmaBound() {
+    const s = $('max-sigma');
+    return +s.value >= +s.max ? null : +s.value;
+  }
+  function showSigmaBound() {
+    const b = sigmaBound();
+    $('max-sigma-value').textContent = b === null ? 'off (every pixel)' : `${b.toFixed(1)} px`;
+  }
+  /// What the picture shows: the depth, or each pixel's σ (px, or metres with a calibration).
+  function view() {
+    const v = $('view').value;
+    return mode() === 'binary' || (v === 'uncertainty_m' && !calibration()) ? 'depth' : v;
+  }
+
   function showControls() {
     const m = mode();
     for (const name of ['binary', 'quantized', 'selective', 'full']) $(`controls-${name}`).hidden = name !== m;
     $('controls-cdf').hidden = m === 'binary';
+    $('controls-uncertainty').hidden = m === 'binary';
+    $('view').querySelector('option[value=uncertainty_m]').disabled = !calibration();
     // the model's rule for small pairs (binary and quantized), and the factors it accepts
     const rule = state.model && state.model.binary && state.model.binary.upscale;
     $('controls-upscale').hidden = !rule || !(m === 'binary' || m === 'quantized');
@@ -264,6 +282,8 @@
       p.set('focal_px', String(cal.f));
       p.set('baseline_m', String(cal.b));
     }
+    const bound = sigmaBound();
+    if (m !== 'binary' && bound !== null) p.set('max_uncertainty_px', String(bound));
     // an empty or unreadable budget is none; the server checks the range and says why
     const budget = $('budget').value.trim();
     if (budget !== '') p.set('budget_ms', budget);
@@ -299,7 +319,8 @@
     const controller = new AbortController();
     state.controller = controller;
     const seq = ++state.seq;
-    const q = query('color');
+    const shows = view();
+    const q = query(shows === 'depth' ? 'color' : shows);
     const t0 = performance.now();
     $('result').classList.add('stale');
     setStatus(`request #${seq}: ${q.get('mode')}…`);
@@ -324,11 +345,14 @@
       return;
     }
     let blob;
+    let sigmaRange = null;
     try {
       blob = await r.blob();
+      if (shows !== 'depth') [blob, sigmaRange] = await sigmaPicture(blob);
     } catch (e) {
       if (e.name === 'AbortError') return;
-      throw e;
+      if (seq === state.seq) showError(`The uncertainty could not be shown: ${e.message}`);
+      return;
     }
     if (seq !== state.seq) return;
     const roundTrip = performance.now() - t0;
@@ -343,10 +367,12 @@
     img.dataset.seq = String(seq);
     img.dataset.mode = h('mode') || '';
     img.dataset.planes = h('planes') || '';
+    img.dataset.view = shows;
     delete img.dataset.error;
     showCost(h, planes, roundTrip);
-    showLegend(h, planes);
     showCaption(h, planes);
+    if (sigmaRange) showSigmaLegend(shows, sigmaRange);
+    else showLegend(h, planes);
     showDownloads();
     setStatus(`answered request #${seq}`);
     history(seq, q, `${planes.length} plane${planes.length === 1 ? '' : 's'}, server ${h('total-ms')} ms, round trip ${roundTrip.toFixed(0)} ms`, false);
@@ -368,6 +394,12 @@
     $('cost-queue').textContent = ms('queue');
     $('cost-total').textContent = ms('total');
     $('cost-roundtrip').textContent = `${roundTrip.toFixed(1)} ms`;
+    // σ's median and the share of the pixels with a disparity the bound kept
+    const density = h('density');
+    $('cost-density-row').hidden = density === null;
+    if (density !== null) {
+      $('cost-density').textContent = `${h('uncertainty-p50-px')} px · ${(100 * Number(density)).toFixed(1)} % kept`;
+    }
     // what a latency budget did: its planes (and factor) against what was asked, predicted vs taken
     const budget = h('budget-ms');
     $('cost-budget-row').hidden = budget === null;
@@ -394,6 +426,49 @@
     if (h('cdf')) text += `; confidences read ${h('cdf')}`;
     if (Number(h('upscale')) > 1) text += `; the pair ran upsampled ${h('upscale')}×`;
     $('result-caption').textContent = text;
+  }
+
+  /// A float32 `.npy` of σ (px or metres) as a picture through the colour ramp (0 to the 95th
+  /// percentile; pixels without a σ grey): [PNG blob, [lo, hi]].
+  async function sigmaPicture(blob) {
+    const buf = await blob.arrayBuffer();
+    const bytes = new Uint8Array(buf);
+    const headerLen = new DataView(buf).getUint16(8, true);
+    const header = new TextDecoder().decode(bytes.slice(10, 10 + headerLen));
+    const shape = /'shape': \((\d+), (\d+)\)/.exec(header);
+    if (!shape || !header.includes("'<f4'")) throw new Error('the answer is not a float32 .npy');
+    const [h, w] = [Number(shape[1]), Number(shape[2])];
+    const v = new Float32Array(buf.slice(10 + headerLen, 10 + headerLen + 4 * w * h));
+    const finite = Array.from(v).filter(Number.isFinite).sort((a, b) => a - b);
+    const hi = finite.length ? Math.max(finite[Math.floor(0.95 * (finite.length - 1))], 1e-6) : 1;
+    const c = el('canvas', { width: String(w), height: String(h) });
+    const g = c.getContext('2d');
+    const img = g.createImageData(w, h);
+    for (let i = 0; i < w * h; i += 1) {
+      const col = Number.isFinite(v[i]) ? ramp(v[i] / hi) : [128, 128, 128];
+      img.data.set([col[0], col[1], col[2], 255], i * 4);
+    }
+    g.putImageData(img, 0, 0);
+    const png = await new Promise((done) => c.toBlob(done, 'image/png'));
+    return [png, [0, hi]];
+  }
+
+  function showSigmaLegend(shows, [lo, hi]) {
+    const box = $('legend');
+    box.replaceChildren();
+    box.dataset.mode = mode();
+    const unit = shows === 'uncertainty_m' ? 'm' : 'px';
+    const c = el('canvas', { width: '256', height: '1' });
+    const g = c.getContext('2d');
+    const img = g.createImageData(256, 1);
+    for (let i = 0; i < 256; i += 1) img.data.set([...ramp(i / 255), 255], i * 4);
+    g.putImageData(img, 0, 0);
+    const fmt = (x) => (unit === 'm' ? `${x.toFixed(3)} m` : `${x.toFixed(2)} px`);
+    box.append(el('div', { class: 'title', text: `uncertainty σ (${unit}): 68 % of pixels are within 1σ of the truth` }),
+      c, el('div', { class: 'scale' }, el('span', { text: fmt(lo) }), el('span', { text: fmt((lo + hi) / 2) }),
+        el('span', { text: `${fmt(hi)} and above` })),
+      swatch([128, 128, 128], 'no disparity (outside the range)'));
+    $('result-caption').textContent = `${mode()}: each pixel's uncertainty σ`;
   }
 
   function colourBar(lo, hi, cal) {
@@ -554,10 +629,12 @@
     $('sel-min').addEventListener('input', (e) => { showRange(e.target); schedule(); });
     $('sel-max').addEventListener('input', (e) => { showRange(e.target); schedule(); });
     $('cdf').addEventListener('change', () => run());
+    $('view').addEventListener('change', () => run());
+    $('max-sigma').addEventListener('input', () => { showSigmaBound(); schedule(); });
     $('upscale').addEventListener('change', () => run());
     $('budget').addEventListener('change', () => run());
     for (const id of ['focal', 'baseline']) {
-      $(id).addEventListener('change', () => { configureFence(); showRange(); showLevels(); schedule(0); });
+      $(id).addEventListener('change', () => { configureFence(); showRange(); showLevels(); showControls(); schedule(0); });
     }
     $('sample').addEventListener('change', (e) => pickSample(e.target.value));
     $('left-file').addEventListener('change', () => pickFile('left'));
@@ -580,6 +657,7 @@
     configureFence(3 * m.binary.plane_step_px);
     configureRange();
     configureLevels();
+    showSigmaBound();
     showControls();
 
     try {

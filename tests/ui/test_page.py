@@ -285,6 +285,37 @@ def test_quantized_selective_and_full_show_pictures_and_legends(browser, server,
     shot(browser, "06-full")
 
 
+def test_the_uncertainty_view_and_its_bound(browser, server, network):
+    n = seq(browser)
+    choose_mode(browser, "selective")
+    n = wait_answer(browser, n, mode="selective")
+    # each pixel's σ through the colour ramp, with its scale
+    by_id(browser, "view").send_keys("uncertainty σ (px)")
+    n = wait_answer(browser, n, mode="selective", view="uncertainty")
+    url, _, headers = network.last_depth_response()
+    assert "format=uncertainty" in url, url
+    assert "uncertainty σ (px)" in text(browser, "legend") and "px and above" in text(browser, "legend")
+    assert picture(browser)["width"] == 384
+    shot(browser, "05b-uncertainty")
+    # the bound hides the uncertain pixels and the page says how many it kept
+    press(browser, "max-sigma", Keys.HOME, 1)
+    press(browser, "max-sigma", Keys.ARROW_RIGHT, 4)
+    assert text(browser, "max-sigma-value") == "0.5 px"
+    by_id(browser, "view").send_keys("depth (default)")
+    n = wait_answer(browser, n, mode="selective", view="depth")
+    url, _, headers = network.last_depth_response()
+    assert "max_uncertainty_px=0.5" in url, url
+    kept = float(headers["x-bi3d-density"])
+    assert 0 < kept < 1
+    assert f"{100 * kept:.1f} % kept" in text(browser, "cost-density")
+    shot(browser, "05c-uncertainty-bound")
+    press(browser, "max-sigma", Keys.END, 1)
+    assert text(browser, "max-sigma-value").startswith("off")
+    n = wait_answer(browser, n, mode="selective")
+    url, _, _ = network.last_depth_response()
+    assert "max_uncertainty_px" not in url, url
+
+
 def test_a_calibration_puts_the_fence_in_metres_and_downloads_work(browser, server, network,
                                                                     downloads):
     n = seq(browser)

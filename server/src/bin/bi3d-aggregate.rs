@@ -8,7 +8,8 @@
 //! Each scene folder holds `conf.npy` (float32 `[N,H,W]`, the binary head's monotone confidences at
 //! the planes of `planes.json`), `left.npy` (float32 `[H,W,3]` in [0, 1]) and `gt.npy` (float32
 //! `[H,W]`, NaN where unknown). `--grid` is a JSON list of parameter sets (`SgmParams`); each prints
-//! its mean EPE, bad-1/2/3 and D1 over the scenes, as one JSON line. `--out DIR` writes each scene's
+//! its mean EPE, bad-1/2/3 and D1 over the scenes and the median time of the aggregation and of σ
+//! (`depth::uncertainty`) per scene, as one JSON line. `--out DIR` writes each scene's
 //! disparity (`<scene>.npy`) for the first set.
 
 use std::path::{Path, PathBuf};
@@ -18,6 +19,7 @@ use anyhow::{bail, Context};
 use bi3d_api::aggregate::SgmParams;
 use bi3d_server::codec::decode::RgbImage;
 use bi3d_server::depth::aggregate::{aggregate, CostTable};
+use bi3d_server::depth::uncertainty;
 use clap::Parser;
 
 #[derive(Parser)]
@@ -163,11 +165,17 @@ fn main() -> anyhow::Result<()> {
         params.check().map_err(anyhow::Error::msg)?;
         let table = CostTable::new(params);
         let mut total = Score::default();
-        let mut ms = Vec::new();
+        let (mut ms, mut sigma_ms) = (Vec::new(), Vec::new());
         for s in &scenes {
             let t = Instant::now();
             let r = aggregate(&s.conf, &planes, &mids, &s.image, params, &table);
             ms.push(t.elapsed().as_secs_f64() * 1e3);
+            // the uncertainty every answer carries, from the same confidences
+            let t = Instant::now();
+            let px = (s.image.width * s.image.height) as usize;
+            let sigma = uncertainty::sigma(&s.conf, &planes, a.max_disparity, px, 1.0);
+            sigma_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box(sigma);
             let sc = score(&r.disparity, &s.gt, a.max_disparity as f32);
             total.epe += sc.epe;
             total.d1 += sc.d1;
@@ -181,6 +189,7 @@ fn main() -> anyhow::Result<()> {
         }
         let n = scenes.len().max(1) as f64;
         ms.sort_by(f64::total_cmp);
+        sigma_ms.sort_by(f64::total_cmp);
         println!(
             "{}",
             serde_json::json!({
@@ -192,6 +201,7 @@ fn main() -> anyhow::Result<()> {
                 "bad3": total.bad[2] / n,
                 "d1": total.d1 / n,
                 "median_ms": ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN),
+                "sigma_median_ms": sigma_ms.get(sigma_ms.len() / 2).copied().unwrap_or(f64::NAN),
             })
         );
     }

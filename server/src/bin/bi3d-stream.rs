@@ -129,6 +129,10 @@ fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
         cdf: p.cdf,
         upscale: p.upscale,
         head: p.head,
+        max_uncertainty_px: p.max_uncertainty_px,
+        max_uncertainty_m: p.max_uncertainty_m,
+        keep: p.keep,
+        min_confidence: p.min_confidence,
         calibration: match (p.focal_px, p.baseline_m) {
             (Some(f), Some(b)) => Some(pb::Calibration {
                 focal_px: f,

@@ -6,6 +6,8 @@
 pub const LABEL_FARTHER: u8 = 0;
 pub const LABEL_IN_RANGE: u8 = 1;
 pub const LABEL_CLOSER: u8 = 2;
+/// Quantized: a level an uncertainty bound made invalid.
+pub const LEVEL_INVALID: u8 = 255;
 
 use bi3d_api::request::Cdf;
 

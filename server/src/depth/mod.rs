@@ -7,6 +7,7 @@ pub mod adaptive;
 pub mod aggregate;
 pub mod heads;
 pub mod input;
+pub mod uncertainty;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -59,6 +60,21 @@ pub struct DepthResult {
     pub timings: Timings,
     /// binary, quantized: the factor the pair ran upsampled by (1: the input's size).
     pub upscale: u32,
+    /// quantized, selective, full: each pixel's σ and what the request's bound kept.
+    pub uncertainty: Option<Uncertainty>,
+    /// binary: `min_confidence`, below which a pixel is undecided.
+    pub min_confidence: Option<f32>,
+}
+
+/// Each pixel's disparity uncertainty and what a request's bound kept (see [`uncertainty`]).
+#[derive(Debug, Clone)]
+pub struct Uncertainty {
+    /// σ, px, `[H·W]`: NaN where the pixel has no disparity (outside a selective range, or over the
+    /// bound: its σ is kept, its disparity is not).
+    pub sigma_px: Vec<f32>,
+    /// Whether the bundle's scale calibrates σ.
+    pub calibrated: bool,
+    pub kept: Option<uncertainty::Kept>,
 }
 
 /// Normalised, padded network inputs of a pair and where the image sits inside them.
@@ -167,39 +183,46 @@ pub async fn estimate(
     };
     let n = planes.len();
     let hw = crop.padded_height * crop.padded_width;
-    let (map, range) = match &request.plan {
+    let px = height * width;
+    let max = rules.max_disparity;
+    let t = Instant::now();
+    let (map, range, uncertainty) = match &request.plan {
         PlanePlan::Binary { .. } => {
-            let t = Instant::now();
             let confidence = at_input(&plane_out.host()?[..hw]);
             timings.head = t.elapsed();
-            (DepthMap::Binary { confidence }, None)
+            (DepthMap::Binary { confidence }, None, None)
         }
         PlanePlan::Quantized { planes_px } => {
-            let t = Instant::now();
             let conf = plane_out.host()?;
             let cropped: Vec<f32> = (0..n)
                 .flat_map(|i| at_input(&conf[i * hw..(i + 1) * hw]))
                 .collect();
-            let mids = bin_midpoints(planes_px, rules.max_disparity);
-            let (levels, disparity) = if request.head == DepthHead::Sgm {
-                let agg = aggregated(engine, cropped, planes_px, &mids, left).await?;
+            let mids = bin_midpoints(planes_px, max);
+            let monotone = heads::running_min(&cropped, n, px);
+            let (mut levels, mut disparity, head) = if request.head == DepthHead::Sgm {
+                let agg = aggregated(engine, monotone.clone(), planes_px, &mids, left).await?;
                 let levels: Vec<u8> = agg.bins.iter().map(|&b| b as u8).collect();
                 let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
-                (levels, disparity)
+                (levels, disparity, "aggregated")
             } else {
-                heads::quantize(&cropped, n, &mids, request.cdf)
+                let (l, d) = heads::quantize(&cropped, n, &mids, request.cdf);
+                (l, d, "binary")
             };
+            let (scale, calibrated) = bundle.uncertainty_scale(head);
+            let sigma = uncertainty::sigma(&monotone, planes_px, max, px, scale);
+            let (u, over) = bounded(request, sigma, &mut disparity, calibrated);
+            for (l, _) in levels.iter_mut().zip(over).filter(|(_, o)| *o) {
+                *l = heads::LEVEL_INVALID;
+            }
             timings.head = t.elapsed();
-            (DepthMap::Quantized { levels, disparity }, None)
+            (DepthMap::Quantized { levels, disparity }, None, Some(u))
         }
         PlanePlan::Selective(r) | PlanePlan::Full(r) if request.head == DepthHead::Sgm => {
-            let t = Instant::now();
             let conf = plane_out.host()?;
             let cropped: Vec<f32> = (0..n)
                 .flat_map(|i| crop.apply(&conf[i * hw..(i + 1) * hw]))
                 .collect();
-            let mids = bin_midpoints(&planes, rules.max_disparity);
-            let px = height * width;
+            let mids = bin_midpoints(&planes, max);
             let full = matches!(request.plan, PlanePlan::Full(_));
             let monotone = heads::running_min(&cropped, n, px);
             // selective: labelled by where the curve crosses 0.5 over the range, as the learned head
@@ -208,9 +231,11 @@ pub async fn estimate(
             } else {
                 heads::range_labels(&monotone[(n - 1) * px..], &monotone[..px])
             };
+            let (scale, calibrated) = bundle.uncertainty_scale("aggregated");
+            let sigma = uncertainty::sigma(&monotone, &planes, max, px, scale);
             let agg = aggregated(engine, monotone, &planes, &mids, left).await?;
             let (lo, hi) = (r.d_min_px as f32, r.d_max_px as f32);
-            let disparity = agg
+            let mut disparity: Vec<f32> = agg
                 .disparity
                 .iter()
                 .zip(&labels)
@@ -220,13 +245,18 @@ pub async fn estimate(
                     _ => f32::NAN,
                 })
                 .collect();
+            let (u, _) = bounded(request, sigma, &mut disparity, calibrated);
             timings.head = t.elapsed();
             (
                 DepthMap::Continuous { disparity, labels },
                 Some([r.d_min_px, r.d_max_px]),
+                Some(u),
             )
         }
         PlanePlan::Selective(r) | PlanePlan::Full(r) => {
+            // σ from the logits RegNet reads (at feature resolution), where they can be read on the
+            // host (a GPU's device-resident logits cannot: no σ there)
+            let logits = plane_out.to_host_vec().ok();
             let range = RangeLogits {
                 logits: plane_out,
                 planes: n,
@@ -240,10 +270,18 @@ pub async fn estimate(
             timings.head = t_head.wall;
             timings.queue += t_head.queue;
             let full = matches!(request.plan, PlanePlan::Full(_));
-            let (disparity, labels) = continuous_map(&crop, out, full);
+            let (mut disparity, labels) = continuous_map(&crop, out, full);
+            let t_sigma = Instant::now();
+            let u = logits.map(|l| {
+                let (scale, calibrated) = bundle.uncertainty_scale("continuous");
+                let sigma = learned_sigma(&l, &planes, max, stride as usize, &crop, scale);
+                bounded(request, sigma, &mut disparity, calibrated).0
+            });
+            timings.head += t_sigma.elapsed();
             (
                 DepthMap::Continuous { disparity, labels },
                 Some([r.d_min_px, r.d_max_px]),
+                u,
             )
         }
     };
@@ -256,7 +294,70 @@ pub async fn estimate(
         map,
         timings,
         upscale,
+        uncertainty,
+        min_confidence: request.min_confidence.map(|c| c as f32),
     })
+}
+
+/// σ of the learned head: its logits `[N][h·w]` at feature resolution (the padded input over the
+/// stride), through the sigmoid and made monotone, then each feature pixel's σ over the input pixels
+/// it covers, cropped to the image.
+fn learned_sigma(
+    logits: &[f32],
+    planes: &[u32],
+    max: u32,
+    stride: usize,
+    crop: &Crop,
+    scale: f32,
+) -> Vec<f32> {
+    let (fh, fw) = (crop.padded_height / stride, crop.padded_width / stride);
+    let n = planes.len();
+    let conf: Vec<f32> = logits.iter().map(|&z| 1.0 / (1.0 + (-z).exp())).collect();
+    let low = uncertainty::sigma(
+        &heads::running_min(&conf, n, fh * fw),
+        planes,
+        max,
+        fh * fw,
+        scale,
+    );
+    let padded: Vec<f32> = (0..crop.padded_height * crop.padded_width)
+        .map(|i| {
+            let (y, x) = (i / crop.padded_width, i % crop.padded_width);
+            low[(y / stride).min(fh - 1) * fw + (x / stride).min(fw - 1)]
+        })
+        .collect();
+    crop.apply(&padded)
+}
+
+/// The result's σ (NaN where a pixel has no disparity) and the request's bound on it: the pixels over
+/// the bound lose their disparity (NaN), and are returned marked.
+fn bounded(
+    request: &DepthRequest,
+    mut sigma: Vec<f32>,
+    disparity: &mut [f32],
+    calibrated: bool,
+) -> (Uncertainty, Vec<bool>) {
+    for (s, d) in sigma.iter_mut().zip(disparity.iter()) {
+        if !d.is_finite() {
+            *s = f32::NAN;
+        }
+    }
+    let (over, kept) = match request.uncertainty_bound {
+        Some(b) => {
+            let (over, kept) =
+                uncertainty::apply(b, &sigma, disparity, request.calibration.as_ref());
+            (over, Some(kept))
+        }
+        None => (vec![false; sigma.len()], None),
+    };
+    (
+        Uncertainty {
+            sigma_px: sigma,
+            calibrated,
+            kept,
+        },
+        over,
+    )
 }
 
 /// The aggregated head over confidences `[N][H·W]` at the image's size, on the blocking pool (the
@@ -356,6 +457,8 @@ pub async fn estimate_adaptive(
                 queue: t_feat.queue + t_planes.queue + t_head.queue,
             },
             upscale: 1,
+            uncertainty: None,
+            min_confidence: None,
         },
         fence_confidence: crop.apply(fence.host()?),
     })

@@ -147,6 +147,10 @@ pub struct HeadSpec {
     /// The binary head's rule for upscaling small pairs (`upscale=auto`).
     #[serde(default)]
     pub upscale: Option<UpscaleRule>,
+    /// σ's scale for what this head answers (quantized bins, the learned continuous head): fitted on
+    /// generated scenes so that 68 % of the pixels are within 1σ (absent: 1, uncalibrated).
+    #[serde(default)]
+    pub uncertainty_scale: Option<f32>,
 }
 
 /// The binary head's guided filter on the left image (in its graph; the server reports it and runs
@@ -191,6 +195,9 @@ pub struct AggregatedSpec {
     /// "quantized", and "selective" with "full".
     #[serde(default)]
     pub default_modes: Vec<String>,
+    /// σ's scale for the aggregated head's answers (see [`HeadSpec::uncertainty_scale`]).
+    #[serde(default)]
+    pub uncertainty_scale: Option<f32>,
 }
 
 /// A loaded, validated bundle.
@@ -448,6 +455,24 @@ impl Bundle {
                 ));
             }
         }
+        let scales = [
+            m.heads.binary.as_ref().and_then(|h| h.uncertainty_scale),
+            m.heads
+                .continuous
+                .as_ref()
+                .and_then(|h| h.uncertainty_scale),
+            m.heads
+                .aggregated
+                .as_ref()
+                .and_then(|h| h.uncertainty_scale),
+        ];
+        if scales
+            .iter()
+            .flatten()
+            .any(|s| !(s.is_finite() && *s > 0.0))
+        {
+            return Err(bad(d, "an uncertainty_scale must be a positive number"));
+        }
         if let Some(a) = &m.heads.aggregated {
             if m.heads.binary.is_none() {
                 return Err(bad(d, "the aggregated head reads the binary head's confidences: the manifest has no binary head"));
@@ -485,6 +510,18 @@ impl Bundle {
             ));
         }
         Ok(())
+    }
+
+    /// σ's scale for answers of `head` ("binary", "continuous" or "aggregated"), and whether the
+    /// bundle calibrated it.
+    pub fn uncertainty_scale(&self, head: &str) -> (f32, bool) {
+        let h = &self.manifest.heads;
+        let s = match head {
+            "binary" => h.binary.as_ref().and_then(|h| h.uncertainty_scale),
+            "continuous" => h.continuous.as_ref().and_then(|h| h.uncertainty_scale),
+            _ => h.aggregated.as_ref().and_then(|h| h.uncertainty_scale),
+        };
+        (s.unwrap_or(1.0), s.is_some())
     }
 
     pub fn capabilities(&self) -> Capabilities {

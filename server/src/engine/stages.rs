@@ -476,6 +476,27 @@ impl Planes {
         self.device.extend(other.device);
     }
 
+    /// A copy of the values in host memory, read from rows left on the device where the provider's
+    /// memory is the host's (ONNX Runtime's CPU and OpenVINO providers); an error where it is not.
+    pub fn to_host_vec(&self) -> Result<Vec<f32>, StageError> {
+        if self.device.is_empty() {
+            return Ok(self.host.clone());
+        }
+        if !self.host.is_empty() {
+            return Err(StageError::Runtime(
+                "planes are partly on the host and partly on the device".into(),
+            ));
+        }
+        let mut out = Vec::new();
+        for r in &self.device {
+            let (shape, values) = r.value.try_extract_tensor::<f32>().map_err(ort_error)?;
+            let rows = shape.first().copied().unwrap_or(0).max(1) as usize;
+            let per = values.len() / rows;
+            out.extend_from_slice(&values[r.start * per..(r.start + r.n) * per]);
+        }
+        Ok(out)
+    }
+
     /// The planes as rows of values `[1, h, w]` each, host ones uploaded as one value.
     fn rows(&self, h: usize, w: usize) -> Result<Vec<Rows>, StageError> {
         let mut out = self.device.clone();

@@ -7,6 +7,7 @@ use bi3d_api::{Calibration, DepthParams, Mode, RequestError};
 use crate::codec::decode::{
     decode_encoded, decode_raw, same_size, DecodeError, RawFormat, RgbImage, SizeLimit,
 };
+use crate::depth::uncertainty::sigma_metres;
 use crate::depth::DepthMap;
 use crate::error::ServiceError;
 use crate::service::Answer;
@@ -55,6 +56,10 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         cdf: p.cdf.clone(),
         upscale: p.upscale.clone(),
         head: p.head.clone(),
+        max_uncertainty_px: p.max_uncertainty_px,
+        max_uncertainty_m: p.max_uncertainty_m,
+        keep: p.keep,
+        min_confidence: p.min_confidence,
         budget_ms: p.budget_ms,
         point_cloud: p.point_cloud,
         ..Default::default()
@@ -274,6 +279,23 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
             r.depth_m = Some(f32_array(h, w, &crate::render::depth_map(result, rig)));
         }
     }
+    if let Some(u) = &result.uncertainty {
+        r.uncertainty = Some(f32_array(h, w, &u.sigma_px));
+        r.density = u.kept.map_or(1.0, |k| k.density);
+        if let (
+            Some(rig),
+            DepthMap::Quantized { disparity, .. } | DepthMap::Continuous { disparity, .. },
+        ) = (&answer.rig, &result.map)
+        {
+            let metres: Vec<f32> = u
+                .sigma_px
+                .iter()
+                .zip(disparity)
+                .map(|(&s, &d)| sigma_metres(s, d, &rig.cal).unwrap_or(f32::NAN))
+                .collect();
+            r.uncertainty_m = Some(f32_array(h, w, &metres));
+        }
+    }
     if let Some((points, colors)) = &answer.cloud {
         let flat: Vec<f32> = points.iter().flatten().copied().collect();
         r.points = Some(pb::Array {
@@ -289,10 +311,15 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
     match &result.map {
         DepthMap::Binary { confidence } => {
             r.confidence = Some(f32_array(h, w, confidence));
+            // 1 closer, 0 farther, 2 undecided (min_confidence)
+            let side = |c| match crate::render::side(c, result.min_confidence) {
+                Some(closer) => closer as u8,
+                None => 2,
+            };
             r.labels = Some(u8_array(
                 h,
                 w,
-                confidence.iter().map(|&c| (c >= 0.5) as u8).collect(),
+                confidence.iter().map(|&c| side(c)).collect(),
             ));
         }
         DepthMap::Quantized { levels, disparity } => {

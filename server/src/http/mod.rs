@@ -399,6 +399,17 @@ fn respond(s: &Service, answer: Answer) -> Response {
     if let Some(head) = &summary.head {
         put("x-bi3d-head", head.clone());
     }
+    if let Some(u) = &summary.uncertainty {
+        put("x-bi3d-uncertainty-p50-px", format!("{:.3}", u.p50_px));
+        put("x-bi3d-density", format!("{:.4}", u.density));
+        if let Some(b) = u.bound_px {
+            // exactly the bound applied (a σ in float32, printed to round-trip)
+            put("x-bi3d-uncertainty-bound-px", (b as f32).to_string());
+        }
+    }
+    if let Some(f) = summary.undecided_fraction {
+        put("x-bi3d-undecided-fraction", format!("{f:.4}"));
+    }
     if let Some(u) = summary.upscale {
         put("x-bi3d-upscale", u.to_string());
     }
