@@ -776,3 +776,101 @@ async fn each_listener_holds_at_most_max_connections() {
         );
     }
 }
+
+fn jpeg_rgb(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([
+            ((x * 7 + y * 3) % 251) as u8,
+            ((x * 13) ^ y) as u8,
+            ((y * 11) % 253) as u8,
+        ])
+    });
+    let mut v = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Jpeg)
+        .unwrap();
+    v
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn truncated_images_are_corrupt_on_both_transports() {
+    let server = Server::start(&[]);
+    let jpeg = jpeg_rgb(320, 240);
+    let png = png_gray(320, 240);
+    // a complete JPEG is answered: the strict decoder takes what encoders write
+    let (status, body, _) = post(
+        &server,
+        "mode=binary&disparity=9&format=json",
+        form(jpeg.clone(), jpeg.clone()),
+    )
+    .await;
+    assert_eq!(status, 200, "{body}");
+    let mut c = client(&server).await;
+    let cut_jpeg = jpeg[..700].to_vec();
+    let cut_png = png[..png.len() - 12].to_vec();
+    for (name, cut) in [("JPEG", cut_jpeg), ("PNG", cut_png)] {
+        // the truncated view on the right, so the left one is complete
+        let (status, body, _) = post(
+            &server,
+            "mode=binary&disparity=9",
+            form(
+                if name == "JPEG" {
+                    jpeg.clone()
+                } else {
+                    png.clone()
+                },
+                cut.clone(),
+            ),
+        )
+        .await;
+        assert_eq!(
+            (status, code(&body)),
+            (400, "corrupt_image"),
+            "{name}: {body}"
+        );
+        let msg = body["error"]["message"].as_str().unwrap();
+        assert!(
+            msg.starts_with("right:") && msg.contains("ends"),
+            "{name}: {msg}"
+        );
+        let e = c
+            .estimate(pb::EstimateRequest {
+                left: image(cut.clone()),
+                right: image(cut),
+                params: Some(pb::DepthParams {
+                    mode: pb::Mode::Binary as i32,
+                    disparity: Some(9.0),
+                    ..Default::default()
+                }),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{name}: {e:?}");
+        assert!(e.message().starts_with("corrupt_image"), "{name}: {e:?}");
+        println!("{name} cut short: 400 corrupt_image over HTTP, INVALID_ARGUMENT over gRPC");
+    }
+    // a raw image must be exactly its declared size: trailing bytes are refused too
+    let raw = |extra: usize| {
+        Some(pb::Image {
+            data: Some(pb::image::Data::Raw(pb::RawImage {
+                width: 64,
+                height: 48,
+                format: pb::PixelFormat::Gray8 as i32,
+                row_stride: 0,
+                data: vec![90; 64 * 48 + extra],
+            })),
+        })
+    };
+    let estimate = |extra: usize| pb::EstimateRequest {
+        left: raw(0),
+        right: raw(extra),
+        params: Some(pb::DepthParams {
+            mode: pb::Mode::Binary as i32,
+            disparity: Some(9.0),
+            ..Default::default()
+        }),
+    };
+    assert!(c.estimate(estimate(0)).await.is_ok());
+    let e = c.estimate(estimate(1)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("exactly 3072"), "{e:?}");
+}

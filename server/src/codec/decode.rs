@@ -211,6 +211,10 @@ pub fn decode_encoded(
         detail: e.to_string(),
     })?;
     limit.check(field, width, height)?;
+    if reader.format() == Some(ImageFormat::Jpeg) {
+        return decode_jpeg(bytes, field);
+    }
+    png_structure(bytes).map_err(|detail| DecodeError::Corrupt { field, detail })?;
     let mut reader = reader;
     let mut limits = Limits::default();
     limits.max_image_width = Some(width);
@@ -225,6 +229,147 @@ pub fn decode_encoded(
     to_rgb(img, field)
 }
 
+/// A JPEG, decoded strictly: the stream must reach its end-of-image marker through well-formed
+/// segments ([`jpeg_structure`]), and zune-jpeg runs in strict mode, so data that is missing or out
+/// of place is an error. (`image` runs it leniently, as browsers do: a file cut after 700 of its
+/// 33,000 bytes decodes to grey below the cut, and a depth map of that is no answer.)
+fn decode_jpeg(bytes: &[u8], field: &'static str) -> Result<RgbImage, DecodeError> {
+    let corrupt = |detail: String| DecodeError::Corrupt { field, detail };
+    jpeg_structure(bytes).map_err(corrupt)?;
+    let options = zune_core::options::DecoderOptions::default()
+        .set_strict_mode(true)
+        .set_max_width(usize::MAX)
+        .set_max_height(usize::MAX)
+        .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(
+        zune_core::bytestream::ZCursor::new(bytes),
+        options,
+    );
+    let rgb = decoder.decode().map_err(|e| corrupt(e.to_string()))?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| corrupt("no frame header".into()))?;
+    let (width, height) = (width as u32, height as u32);
+    if rgb.len() != width as usize * height as usize * 3 {
+        return Err(corrupt(format!(
+            "{} decoded bytes for {width}x{height} RGB",
+            rgb.len()
+        )));
+    }
+    Ok(RgbImage {
+        width,
+        height,
+        pixels: rgb.iter().map(|&v| v as f32 / 255.0).collect(),
+    })
+}
+
+/// Walks a JPEG's markers from start-of-image to end-of-image: every segment's length within the
+/// data, each scan's entropy-coded bytes up to the marker after them. A stream cut anywhere (or a
+/// segment length pointing past its end) fails here, whatever a lenient decoder would make of it;
+/// bytes after the end-of-image marker are ignored (some cameras append data there).
+pub fn jpeg_structure(b: &[u8]) -> Result<(), String> {
+    let cut = |at: &str| {
+        format!(
+            "the data ends after {} bytes, {at}, before the end-of-image marker",
+            b.len()
+        )
+    };
+    if b.len() < 2 || b[..2] != [0xFF, 0xD8] {
+        return Err("no start-of-image marker".into());
+    }
+    let mut i = 2;
+    loop {
+        match b.get(i) {
+            None => return Err(cut("between segments")),
+            Some(0xFF) => {}
+            Some(_) => return Err(format!("byte {i} should start a marker")),
+        }
+        // fill bytes before a marker
+        while b.get(i) == Some(&0xFF) {
+            i += 1;
+        }
+        let Some(&marker) = b.get(i) else {
+            return Err(cut("in a marker"));
+        };
+        i += 1;
+        match marker {
+            0xD9 => return Ok(()),
+            // markers without a length
+            0x01 | 0xD0..=0xD7 => continue,
+            0x00 => return Err(format!("byte {} is a stuffed zero outside a scan", i - 1)),
+            _ => {}
+        }
+        let Some(len) = b.get(i..i + 2) else {
+            return Err(cut("in a segment length"));
+        };
+        let len = u16::from_be_bytes([len[0], len[1]]) as usize;
+        if len < 2 {
+            return Err(format!("segment {marker:#04x} has length {len}"));
+        }
+        if i + len > b.len() {
+            return Err(cut(&format!(
+                "inside segment {marker:#04x} of {len} bytes at byte {i}"
+            )));
+        }
+        i += len;
+        if marker == 0xDA {
+            // entropy-coded data: up to the next marker that is neither a stuffed 0xFF00 nor a
+            // restart marker
+            loop {
+                let Some(at) = b[i..].iter().position(|&v| v == 0xFF) else {
+                    return Err(cut("inside a scan's data"));
+                };
+                let j = i + at;
+                match b.get(j + 1) {
+                    None => return Err(cut("inside a scan's data")),
+                    Some(0x00 | 0xD0..=0xD7) => i = j + 2,
+                    Some(0xFF) => i = j + 1,
+                    Some(_) => {
+                        i = j;
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Walks a PNG's chunks from the signature to `IEND`, each within the data: a file cut anywhere
+/// fails here, even after its last pixel row (a decoder stops reading once it has the rows it
+/// needs). Bytes after `IEND` are ignored; chunk CRCs are the decoder's to check.
+pub fn png_structure(b: &[u8]) -> Result<(), String> {
+    const SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+    if b.get(..8) != Some(&SIGNATURE[..]) {
+        return Err("no PNG signature".into());
+    }
+    let mut i = 8;
+    loop {
+        let Some(head) = b.get(i..i + 8) else {
+            return Err(format!(
+                "the data ends after {} bytes, at a chunk header, before the IEND chunk",
+                b.len()
+            ));
+        };
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let kind = String::from_utf8_lossy(&head[4..8]).into_owned();
+        // the chunk's data and its CRC
+        let end = i.saturating_add(8).saturating_add(len).saturating_add(4);
+        if end > b.len() {
+            return Err(format!(
+                "the data ends after {} bytes, inside the {kind} chunk of {len} bytes at byte {i}, before the IEND chunk",
+                b.len()
+            ));
+        }
+        if &head[4..8] == b"IEND" {
+            return Ok(());
+        }
+        i = end;
+    }
+}
+
+/// A raw image: exactly `height` rows of `row_stride` bytes (the last row's padding may be left
+/// off), each holding `width` pixels of `format`. Fewer bytes or more are refused: trailing bytes
+/// mean the client's idea of the layout is not the server's.
 pub fn decode_raw(
     bytes: &[u8],
     field: &'static str,
@@ -248,11 +393,17 @@ pub fn decode_raw(
         });
     }
     let need = stride * (height as usize - 1) + row;
-    if bytes.len() < need {
+    let padded = stride * height as usize;
+    if bytes.len() != need && bytes.len() != padded {
+        let expected = if need == padded {
+            format!("{need}")
+        } else {
+            format!("{need} (or {padded} with the last row's padding)")
+        };
         return Err(DecodeError::Corrupt {
             field,
             detail: format!(
-                "{} bytes for {width}x{height} at stride {stride}; need {need}",
+                "{} bytes for {width}x{height} {format:?} at stride {stride}; exactly {expected} expected",
                 bytes.len()
             ),
         });
@@ -433,6 +584,73 @@ mod tests {
         v
     }
 
+    fn jpeg(w: u32, h: u32, quality: u8) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([
+                (x * 7 % 256) as u8,
+                (y * 5 % 256) as u8,
+                ((x ^ y) % 256) as u8,
+            ])
+        });
+        let mut v = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut v, quality)
+            .encode_image(&img)
+            .unwrap();
+        v
+    }
+
+    #[test]
+    fn a_complete_jpeg_decodes_as_the_lenient_decoder_does() {
+        let bytes = jpeg(97, 61, 90);
+        let strict = decode_encoded(&bytes, "left", SizeLimit::unpadded(1 << 20)).unwrap();
+        let lenient = image::load_from_memory(&bytes).unwrap().to_rgb8();
+        assert_eq!((strict.width, strict.height), (97, 61));
+        assert_eq!(strict.to_rgb8(), lenient.into_raw());
+        // bytes after the end-of-image marker (a camera's trailer) are not the image's
+        let mut trailer = bytes.clone();
+        trailer.extend_from_slice(b"vendor trailer");
+        assert!(decode_encoded(&trailer, "left", SizeLimit::unpadded(1 << 20)).is_ok());
+    }
+
+    #[test]
+    fn a_jpeg_or_png_cut_anywhere_is_corrupt() {
+        let limit = SizeLimit::unpadded(1 << 20);
+        let j = jpeg(160, 120, 85);
+        // every cut from inside the headers to the last byte (the header alone can no longer be
+        // read for the shortest ones: not_an_image or corrupt, never an answer)
+        for cut in (20..j.len()).step_by(7).chain([j.len() - 2, j.len() - 1]) {
+            let e = decode_encoded(&j[..cut], "left", limit).unwrap_err();
+            assert!(
+                matches!(e.code(), "corrupt_image" | "not_an_image"),
+                "JPEG cut at {cut} of {}: {e}",
+                j.len()
+            );
+        }
+        let e = decode_encoded(&j[..700], "left", limit).unwrap_err();
+        assert_eq!(e.code(), "corrupt_image");
+        assert!(
+            e.to_string().contains("before the end-of-image marker"),
+            "{e}"
+        );
+        let g = ImageBuffer::<Luma<u8>, _>::from_fn(64, 64, |x, y| Luma([(x ^ y) as u8]));
+        let p = png(g);
+        for cut in (40..p.len()).step_by(5).chain([p.len() - 12, p.len() - 1]) {
+            let e = decode_encoded(&p[..cut], "left", limit).unwrap_err();
+            assert_eq!(
+                e.code(),
+                "corrupt_image",
+                "PNG cut at {cut} of {}: {e}",
+                p.len()
+            );
+        }
+        // a flipped byte inside the JPEG's scan data: strict decoding or the structure says so, or
+        // the pixels differ (a flipped coefficient bit is not detectable), never a panic
+        let mut flipped = j.clone();
+        let mid = flipped.len() / 2;
+        flipped[mid] ^= 0xFF;
+        let _ = decode_encoded(&flipped, "left", limit);
+    }
+
     #[test]
     fn raw_strided_bgr() {
         // 2x2 BGR with 2 padding bytes per row
@@ -448,6 +666,34 @@ mod tests {
         )
         .unwrap();
         assert_eq!(img.to_rgb8(), vec![3, 2, 1, 6, 5, 4, 9, 8, 7, 12, 11, 10]);
+        // the last row's padding may be left off; nothing else may differ from the layout
+        let short = decode_raw(
+            &bytes[..14],
+            "left",
+            2,
+            2,
+            RawFormat::Bgr8,
+            8,
+            SizeLimit::unpadded(100),
+        )
+        .unwrap();
+        assert_eq!(short.to_rgb8(), img.to_rgb8());
+        for len in [13, 15, 17] {
+            let mut b = bytes.to_vec();
+            b.resize(len, 0);
+            let e = decode_raw(
+                &b,
+                "left",
+                2,
+                2,
+                RawFormat::Bgr8,
+                8,
+                SizeLimit::unpadded(100),
+            )
+            .unwrap_err();
+            assert_eq!(e.code(), "corrupt_image", "{len} bytes");
+            assert!(e.to_string().contains("exactly 14 (or 16"), "{e}");
+        }
         assert_eq!(
             decode_raw(
                 &bytes[..10],
