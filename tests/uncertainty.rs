@@ -298,6 +298,10 @@ async fn sigma_matches_the_python_reference() {
             "mode=quantized&levels=8",
             &["--mode", "quantized", "--levels", "8"][..],
         ),
+        (
+            "mode=selective&min=6&max=30",
+            &["--mode", "selective", "--min", "6", "--max", "30"][..],
+        ),
     ] {
         let ours = read_npy(
             &post(&server, &format!("{q}&format=uncertainty"), &l, &r)

@@ -200,7 +200,8 @@ pub async fn estimate(
             let mids = bin_midpoints(planes_px, max);
             let monotone = heads::running_min(&cropped, n, px);
             let (mut levels, mut disparity, head) = if request.head == DepthHead::Sgm {
-                let agg = aggregated(engine, monotone.clone(), planes_px, &mids, left).await?;
+                let (agg, _) =
+                    aggregated(engine, monotone.clone(), planes_px, &mids, left, None).await?;
                 let levels: Vec<u8> = agg.bins.iter().map(|&b| b as u8).collect();
                 let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
                 (levels, disparity, "aggregated")
@@ -232,8 +233,9 @@ pub async fn estimate(
                 heads::range_labels(&monotone[(n - 1) * px..], &monotone[..px])
             };
             let (scale, calibrated) = bundle.uncertainty_scale("aggregated");
-            let sigma = uncertainty::sigma(&monotone, &planes, max, px, scale);
-            let agg = aggregated(engine, monotone, &planes, &mids, left).await?;
+            let (agg, sigma) =
+                aggregated(engine, monotone, &planes, &mids, left, Some((max, scale))).await?;
+            let sigma = sigma.unwrap_or_default();
             let (lo, hi) = (r.d_min_px as f32, r.d_max_px as f32);
             let mut disparity: Vec<f32> = agg
                 .disparity
@@ -360,16 +362,19 @@ fn bounded(
     )
 }
 
-/// The aggregated head over confidences `[N][H·W]` at the image's size, on the blocking pool (the
-/// aggregation runs its rows on its own threads). Quantized confidences arrive raw and are made
-/// monotone here; made monotone twice they stay as they are.
+/// The aggregated head over confidences `[N][H·W]` at the image's size, and with `sigma` (the head's
+/// largest disparity and σ's scale) their σ
+/// ([`uncertainty::sigma`]), on the blocking pool (the aggregation runs its rows on its own threads).
+/// Quantized confidences arrive raw and are made monotone here; made monotone twice they stay as
+/// they are.
 async fn aggregated(
     engine: &Engine,
     conf: Vec<f32>,
     planes: &[u32],
     mids: &[f32],
     left: &RgbImage,
-) -> Result<aggregate::Aggregated, StageError> {
+    sigma: Option<(u32, f32)>,
+) -> Result<(aggregate::Aggregated, Option<Vec<f32>>), StageError> {
     let Some(agg) = engine.bundle.capabilities().aggregation else {
         return Err(StageError::Runtime(
             "the bundle has no aggregated head".into(),
@@ -381,7 +386,9 @@ async fn aggregated(
     tokio::task::spawn_blocking(move || {
         let px = (image.width * image.height) as usize;
         let conf = heads::running_min(&conf, planes.len(), px);
-        aggregate::aggregate(&conf, &planes, &mids, &image, &params, &table)
+        let agg = aggregate::aggregate(&conf, &planes, &mids, &image, &params, &table);
+        let sigma = sigma.map(|(max, s)| uncertainty::sigma(&conf, &planes, max, px, s));
+        (agg, sigma)
     })
     .await
     .map_err(|e| StageError::Runtime(format!("the aggregation failed: {e}")))
