@@ -376,6 +376,26 @@ def evaluate(
     return out
 
 
+def metrics_entry(results: dict[str, Any], pairs: list[str]) -> dict[str, Any]:
+    """What the manifest keeps of an evaluation: each method's means, and per pair the learned and the
+    aggregated head's main figures (the uncertainty's per pair only its coverage and AUSE)."""
+    entry: dict[str, Any] = {"pairs": pairs, "bi3d": results["bi3d"]["mean"]}
+    for method in ("bi3d_sgm", "bi3d_upscale", "bi3d_paper", "sgbm", "sgbm_tuned"):
+        if method in results:
+            entry[method] = results[method]["mean"]
+    entry["per_pair"] = {
+        k: {x: v[x] for x in ("epe", "bad3", "d1", "binary_acc", "miou")} for k, v in results["bi3d"]["pairs"].items()
+    }
+    if "bi3d_sgm" in results:
+        entry["per_pair_sgm"] = {
+            k: {**{x: v[x] for x in ("epe", "bad1", "bad2", "bad3", "d1", "miou") if x in v},
+                **({"uncertainty": {"coverage": v["uncertainty"]["coverage"], "ause": v["uncertainty"]["ause"]}}
+                   if v.get("uncertainty") else {})}
+            for k, v in results["bi3d_sgm"]["pairs"].items()
+        }
+    return entry
+
+
 def evaluate_command(a) -> int:
     from .manifest import read_manifest, write_manifest
 
@@ -386,18 +406,6 @@ def evaluate_command(a) -> int:
     if a.write_metrics:
         m = read_manifest(a.bundle)
         key = a.metrics_key or Path(a.pairs[0]).name
-        entry: dict[str, Any] = {"pairs": a.pairs, "bi3d": results["bi3d"]["mean"]}
-        for method in ("bi3d_sgm", "bi3d_upscale", "bi3d_paper", "sgbm", "sgbm_tuned"):
-            if method in results:
-                entry[method] = results[method]["mean"]
-        entry["per_pair"] = {
-            k: {x: v[x] for x in ("epe", "bad3", "d1", "binary_acc", "miou")} for k, v in results["bi3d"]["pairs"].items()
-        }
-        if "bi3d_sgm" in results:
-            entry["per_pair_sgm"] = {
-                k: {x: v[x] for x in ("epe", "bad1", "bad2", "bad3", "d1", "miou", "uncertainty") if x in v}
-                for k, v in results["bi3d_sgm"]["pairs"].items()
-            }
-        m.setdefault("metrics", {})[key] = entry
+        m.setdefault("metrics", {})[key] = metrics_entry(results, a.pairs)
         write_manifest(a.bundle, m)
     return 0
