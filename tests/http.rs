@@ -943,10 +943,24 @@ async fn image_variants_and_operational_endpoints() {
     );
     assert_eq!(
         names("selective"),
-        ["png", "labels", "color", "npy", "json", "depth", "depth16", "pfm", "ply"]
+        [
+            "png",
+            "labels",
+            "color",
+            "npy",
+            "json",
+            "depth",
+            "depth16",
+            "pfm",
+            "ply",
+            "uncertainty",
+            "uncertainty16",
+            "uncertainty_m"
+        ]
     );
     for f in model["formats"]["full"].as_array().unwrap() {
-        let metric = ["depth", "depth16", "ply"].contains(&f["format"].as_str().unwrap());
+        let metric =
+            ["depth", "depth16", "ply", "uncertainty_m"].contains(&f["format"].as_str().unwrap());
         assert_eq!(f["metric"], metric, "{f}");
     }
     assert_eq!(
