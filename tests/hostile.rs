@@ -874,3 +874,288 @@ async fn truncated_images_are_corrupt_on_both_transports() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     assert!(e.message().contains("exactly 3072"), "{e:?}");
 }
+
+/// `n` connections that speak HTTP/2 to `url` (a tonic channel each, whose client answers the
+/// server's keep-alive pings), the even ones after one request (a GET of `/healthz` on the HTTP
+/// port, a health check on the gRPC one), then idle.
+async fn idle_h2(url: &str, n: usize, grpc: bool) -> Vec<tonic::transport::Channel> {
+    let opened = (0..n).map(|i| {
+        let url = url.to_string();
+        async move {
+            let channel = tonic::transport::Endpoint::from_shared(url)
+                .unwrap()
+                .connect()
+                .await
+                .expect("an HTTP/2 connection");
+            if i % 2 == 0 {
+                if grpc {
+                    tonic_health::pb::health_client::HealthClient::new(channel.clone())
+                        .check(tonic_health::pb::HealthCheckRequest::default())
+                        .await
+                        .expect("a health check");
+                } else {
+                    use tower::ServiceExt;
+                    let get = http::Request::builder()
+                        .uri("/healthz")
+                        .body(tonic::body::Body::empty())
+                        .unwrap();
+                    let r = channel.clone().oneshot(get).await.expect("GET /healthz");
+                    assert_eq!(r.status(), 200);
+                }
+            }
+            channel
+        }
+    });
+    futures::future::join_all(opened).await
+}
+
+/// A fresh call on the listener: a unary estimate on gRPC, an HTTP/1.1 GET on HTTP; Ok with how long
+/// it took, or why not within `limit`.
+async fn fresh_call(server: &Server, grpc: bool, limit: Duration) -> Result<Duration, String> {
+    let t = Instant::now();
+    let call = async {
+        if grpc {
+            match unary(server).await {
+                tonic::Code::Ok => Ok(()),
+                c => Err(format!("gRPC {c:?}")),
+            }
+        } else {
+            let r = reqwest::Client::new()
+                .get(format!("{}/healthz", server.http))
+                .send()
+                .await
+                .map_err(|e| e.to_string())?;
+            match r.status().as_u16() {
+                200 => Ok(()),
+                s => Err(format!("HTTP {s}")),
+            }
+        }
+    };
+    match tokio::time::timeout(limit, call).await {
+        Ok(Ok(())) => Ok(t.elapsed()),
+        Ok(Err(e)) => Err(e),
+        Err(_) => Err(format!("no answer within {limit:?}")),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn silent_and_idle_connections_are_closed_and_free_their_places() {
+    let (handshake, header, idle) = (3, 4, 4);
+    let server = Server::start(&[
+        "--max-connections",
+        "512",
+        "--handshake-timeout-s",
+        &handshake.to_string(),
+        "--header-timeout-s",
+        &header.to_string(),
+        "--idle-timeout-s",
+        &idle.to_string(),
+        // pings every second: the idle clients answer them, which must not keep them open
+        "--grpc-keepalive-s",
+        "1",
+    ]);
+    const N: usize = 512;
+    // the gRPC listener first, so /metrics (HTTP) can watch it while it is full
+    for (name, grpc) in [("grpc", true), ("http", false)] {
+        let url = if grpc { &server.grpc } else { &server.http };
+        let addr = url.trim_start_matches("http://").to_string();
+        // 512 TCP connections that never send a byte
+        let silent: Vec<TcpStream> = (0..N).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+        if grpc {
+            // every place taken once the server has accepted them all (well before their deadline)
+            let t = Instant::now();
+            let mut open = 0.0;
+            while open < N as f64 && t.elapsed() < Duration::from_millis(1500) {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                open = metric(
+                    &metrics(&server).await,
+                    "bi3d_open_connections",
+                    &[("listener", name)],
+                );
+            }
+            assert_eq!(
+                open, N as f64,
+                "{name}: the silent connections hold every place"
+            );
+        } else {
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        let took = fresh_call(&server, grpc, Duration::from_secs(handshake + 5))
+            .await
+            .unwrap_or_else(|e| panic!("{name}: with {N} silent connections held: {e}"));
+        println!("{name}: {N} silent connections held; a fresh call answered in {took:?}");
+        let t = Instant::now();
+        for mut s in silent {
+            s.set_read_timeout(Some(Duration::from_secs(handshake + 3)))
+                .unwrap();
+            // closed: end of stream or a reset, not a read timeout (the gRPC server's HTTP/2
+            // settings come first)
+            let mut b = Vec::new();
+            match s.read_to_end(&mut b) {
+                Ok(_) => {}
+                Err(e)
+                    if e.kind() != std::io::ErrorKind::WouldBlock
+                        && e.kind() != std::io::ErrorKind::TimedOut => {}
+                other => panic!("{name}: a silent connection was not closed: {other:?}"),
+            }
+        }
+        println!(
+            "{name}: every silent connection closed ({:?} after the last check began)",
+            t.elapsed()
+        );
+        // 512 HTTP/2 connections (prior knowledge on the HTTP port), half after one request, idle
+        let held = idle_h2(url, N, grpc).await;
+        if grpc {
+            let open = metric(
+                &metrics(&server).await,
+                "bi3d_open_connections",
+                &[("listener", name)],
+            );
+            assert!(
+                open >= N as f64 - 1.0,
+                "{name}: {open} of the {N} idle HTTP/2 connections open"
+            );
+        }
+        let took = fresh_call(&server, grpc, Duration::from_secs(idle.max(header) + 5))
+            .await
+            .unwrap_or_else(|e| panic!("{name}: with {N} idle HTTP/2 connections held: {e}"));
+        println!("{name}: {N} idle HTTP/2 connections held; a fresh call answered in {took:?}");
+        tokio::time::sleep(Duration::from_secs(idle.max(header) + 2)).await;
+        let text = metrics(&server).await;
+        let open = metric(&text, "bi3d_open_connections", &[("listener", name)]);
+        assert!(
+            open <= 2.0,
+            "{name}: {open} connections still open after their deadlines"
+        );
+        let timed_out = |reason| {
+            metric(
+                &text,
+                "bi3d_connection_timeouts_total",
+                &[("listener", name), ("reason", reason)],
+            )
+        };
+        assert!(
+            timed_out("handshake") >= N as f64,
+            "{name}: {}",
+            timed_out("handshake")
+        );
+        assert!(
+            timed_out("header") >= (N / 2) as f64,
+            "{name}: {}",
+            timed_out("header")
+        );
+        assert!(
+            timed_out("idle") >= (N / 2) as f64,
+            "{name}: {}",
+            timed_out("idle")
+        );
+        drop(held);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stream_in_use_outlives_the_idle_timeout() {
+    let server = Server::start(&["--idle-timeout-s", "1", "--header-timeout-s", "1"]);
+    let (l, r) = (png_gray(64, 48), png_gray(64, 48));
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(config(1)).await.unwrap();
+    let mut c = client(&server).await;
+    let mut out = c
+        .stream_estimate(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    // a frame every 700 ms for 3.5 s: the connection is in use all along, with gaps between answers
+    for i in 0..5 {
+        tx.send(frame(i, &l, &r)).await.unwrap();
+        let a = tokio::time::timeout(Duration::from_secs(20), out.next())
+            .await
+            .unwrap()
+            .expect("an answer")
+            .unwrap_or_else(|s| panic!("frame {i}: {s:?}"));
+        assert_eq!(a.sequence, i);
+        tokio::time::sleep(Duration::from_millis(700)).await;
+    }
+    drop(tx);
+    assert!(out.next().await.is_none_or(|r| r.is_ok()));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn with_default_flags_a_connection_without_a_complete_request_is_closed_within_20_s() {
+    let server = Server::start(&[]);
+    let started = Instant::now();
+    let mut waits = Vec::new();
+    let mut channels = Vec::new();
+    for (listener, url) in [("http", server.http.clone()), ("grpc", server.grpc.clone())] {
+        let addr = url.trim_start_matches("http://").to_string();
+        for (kind, bytes) in [
+            ("silent", &b""[..]),
+            (
+                "HTTP/1.1 head cut short",
+                &b"POST /depth HTTP/1.1\r\nHost: x\r\n"[..],
+            ),
+            ("HTTP/2 preface cut short", &b"PRI * HTTP/2.0\r\n"[..]),
+        ] {
+            let mut s = TcpStream::connect(&addr).unwrap();
+            s.write_all(bytes).unwrap();
+            waits.push(std::thread::spawn(move || {
+                s.set_read_timeout(Some(Duration::from_secs(25))).unwrap();
+                let t = Instant::now();
+                let mut buf = Vec::new();
+                let r = s.read_to_end(&mut buf);
+                (
+                    listener,
+                    kind,
+                    t.elapsed(),
+                    r.map(|_| ()).map_err(|e| e.kind()),
+                )
+            }));
+        }
+        // an HTTP/2 connection that completes its handshake (and answers pings) but never asks
+        channels.push(
+            tonic::transport::Endpoint::from_shared(url.clone())
+                .unwrap()
+                .connect()
+                .await
+                .unwrap(),
+        );
+    }
+    for w in waits {
+        let (listener, kind, took, r) = tokio::task::spawn_blocking(move || w.join().unwrap())
+            .await
+            .unwrap();
+        assert!(
+            took < Duration::from_secs(20)
+                && !matches!(
+                    r,
+                    Err(std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut)
+                ),
+            "{listener}, {kind}: not closed after {took:?} ({r:?})"
+        );
+        println!("{listener}, {kind}: closed after {took:?}");
+    }
+    // the HTTP/2 connections without a request (their client answering pings): closed at the
+    // header deadline too, each freeing its place
+    tokio::time::sleep(Duration::from_secs(12).saturating_sub(started.elapsed())).await;
+    let text = metrics(&server).await;
+    for listener in ["http", "grpc"] {
+        let header = metric(
+            &text,
+            "bi3d_connection_timeouts_total",
+            &[("listener", listener), ("reason", "header")],
+        );
+        assert!(
+            header >= 2.0,
+            "{listener}: {header} closed at the header deadline"
+        );
+        let handshake = metric(
+            &text,
+            "bi3d_connection_timeouts_total",
+            &[("listener", listener), ("reason", "handshake")],
+        );
+        assert!(handshake >= 1.0, "{listener}: the silent connection");
+    }
+    let grpc_open = metric(&text, "bi3d_open_connections", &[("listener", "grpc")]);
+    assert_eq!(grpc_open, 0.0, "every gRPC connection closed");
+    drop(channels);
+}

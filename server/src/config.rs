@@ -14,11 +14,24 @@ use crate::engine::runtime::SessionConfig;
 pub use crate::engine::runtime::{CudnnConvSearch, ExecutionProvider, InferencePrecision};
 use crate::engine::BatchConfig;
 use crate::engine::Bundle;
+use crate::net::Deadlines;
 
-/// The HTTP listener's options (`--max-connections`, `--header-timeout-s`, `--body-timeout-s`).
+/// A listener's connection options (`--max-connections`, the deadlines, HTTP/2 keep-alive), the same
+/// for the HTTP and the gRPC listener.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnectionOptions {
+    pub max_connections: usize,
+    pub deadlines: Deadlines,
+    /// HTTP/2 keep-alive pings: the interval (None: off) and how long one may go unanswered.
+    pub keepalive: Option<Duration>,
+    pub keepalive_timeout: Duration,
+}
+
+/// The HTTP listener's options: its connections', and how long a request's headers and body may
+/// take (`--header-timeout-s`, `--body-timeout-s`).
 #[derive(Debug, Clone, Copy)]
 pub struct HttpOptions {
-    pub max_connections: usize,
+    pub connections: ConnectionOptions,
     pub header_timeout: Duration,
     pub body_timeout: Duration,
 }
@@ -155,9 +168,22 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_CONNECTIONS", value_parser = positive(), default_value_t = 512)]
     pub max_connections: usize,
 
-    /// Seconds a client has to send a request's headers before its connection is closed.
+    /// Seconds a new connection has to send its first bytes (an HTTP/1.1 request line or the HTTP/2
+    /// preface) before it is closed, on both listeners.
+    #[arg(long, env = "BI3D_HANDSHAKE_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 5)]
+    pub handshake_timeout_s: u64,
+
+    /// Seconds a client has to send a request's headers before its connection is closed: a new
+    /// connection's first request on both listeners, whether it speaks HTTP/1.1 or HTTP/2, and each
+    /// later request of an HTTP/1.1 connection (so an idle HTTP/1.1 connection closes after this).
     #[arg(long, env = "BI3D_HEADER_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 10)]
     pub header_timeout_s: u64,
+
+    /// Seconds a connection may stay open with no request in progress after its last answer, on both
+    /// listeners (HTTP/2 keep-alive pings do not count as requests); closing it frees its place
+    /// among --max-connections.
+    #[arg(long, env = "BI3D_IDLE_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 60)]
+    pub idle_timeout_s: u64,
 
     /// Seconds a client has to send a request's body (both images): 408 after that. Bodies are read
     /// before a compute slot is taken, so a slow upload holds a connection, not a slot. The default
@@ -253,9 +279,15 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_STREAMS", value_parser = positive(), default_value_t = 64)]
     pub max_streams: usize,
 
-    /// gRPC HTTP/2 keepalive ping interval, seconds (0: off).
+    /// HTTP/2 keep-alive ping interval, seconds (0: off), on both listeners (gRPC, and HTTP/2 on the
+    /// HTTP port): a connection whose client does not answer a ping within --keepalive-timeout-s is
+    /// closed.
     #[arg(long, env = "BI3D_GRPC_KEEPALIVE_S", default_value_t = 30)]
     pub grpc_keepalive_s: u64,
+
+    /// Seconds an HTTP/2 keep-alive ping may go unanswered before its connection is closed.
+    #[arg(long, env = "BI3D_KEEPALIVE_TIMEOUT_S", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 20)]
+    pub keepalive_timeout_s: u64,
 
     /// On SIGTERM: readiness turns false at once, in-flight work gets this long to finish.
     #[arg(long, env = "BI3D_SHUTDOWN_GRACE_S", default_value_t = 25)]
@@ -384,10 +416,25 @@ impl Config {
         Ok(())
     }
 
+    /// Either listener's connection options.
+    pub fn connection_options(&self) -> ConnectionOptions {
+        ConnectionOptions {
+            max_connections: self.max_connections,
+            deadlines: Deadlines {
+                first_bytes: Duration::from_secs(self.handshake_timeout_s),
+                first_request: Duration::from_secs(self.header_timeout_s),
+                idle: Duration::from_secs(self.idle_timeout_s),
+            },
+            keepalive: (self.grpc_keepalive_s > 0)
+                .then(|| Duration::from_secs(self.grpc_keepalive_s)),
+            keepalive_timeout: Duration::from_secs(self.keepalive_timeout_s),
+        }
+    }
+
     /// The HTTP listener's options.
     pub fn http_options(&self) -> HttpOptions {
         HttpOptions {
-            max_connections: self.max_connections,
+            connections: self.connection_options(),
             header_timeout: Duration::from_secs(self.header_timeout_s),
             body_timeout: Duration::from_secs(self.body_timeout_s),
         }

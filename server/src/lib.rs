@@ -226,7 +226,13 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
     let http = {
         let options = config.http_options();
         let router = http::router(service.clone(), options);
-        tokio::spawn(http::serve(http_listener, router, options, stop.clone()))
+        tokio::spawn(http::serve(
+            http_listener,
+            router,
+            options,
+            metrics.clone(),
+            stop.clone(),
+        ))
     };
     let grpc = grpc_listener.map(|l| {
         tokio::spawn(grpc::serve(

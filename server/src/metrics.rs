@@ -43,6 +43,8 @@ pub mod names {
     pub const BUDGET_OVERRUNS: &str = "bi3d_budget_overruns";
     pub const BUDGET_UPSCALE_LOWERED: &str = "bi3d_budget_upscale_lowered";
     pub const UPSCALED: &str = "bi3d_upscaled_requests";
+    pub const OPEN_CONNECTIONS: &str = "bi3d_open_connections";
+    pub const CONNECTION_TIMEOUTS: &str = "bi3d_connection_timeouts";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
     pub const EXPORTED: &[&str] = &[
@@ -76,6 +78,8 @@ pub mod names {
         "bi3d_budget_overruns_total",
         "bi3d_budget_upscale_lowered_total",
         "bi3d_upscaled_requests_total",
+        "bi3d_open_connections",
+        "bi3d_connection_timeouts_total",
     ];
 }
 
@@ -94,6 +98,10 @@ pub const UPSCALE_MODES: [&str; 2] = ["binary", "quantized"];
 pub const STAGES: [&str; 3] = ["featnet", "segnet", "regnet"];
 /// The parts of a request's time (`bi3d_request_stage_duration_seconds{stage}`).
 pub const REQUEST_STAGES: [&str; 5] = ["decode", "featnet", "planes", "head", "encode"];
+/// The listeners (`listener` label of the connection metrics).
+pub const LISTENERS: [&str; 2] = ["http", "grpc"];
+/// Why a connection was closed before it was useful, in the order of `net::Expiry`.
+pub const CONNECTION_TIMEOUTS: [&str; 3] = ["handshake", "header", "idle"];
 pub const FAILURE_REASONS: [&str; 8] = [
     "bad_request",
     "budget_too_small",
@@ -126,6 +134,17 @@ pub struct StageLabels {
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct DropLabels {
     pub stage: &'static str,
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ListenerLabels {
+    pub listener: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct TimeoutLabels {
+    pub listener: &'static str,
     pub reason: &'static str,
 }
 
@@ -213,6 +232,8 @@ pub struct Metrics {
     budget_overruns: Family<BudgetLabels, Counter>,
     budget_upscale_lowered: Family<BudgetLabels, Counter>,
     upscaled: Family<UpscaleLabels, Counter>,
+    open_connections: Family<ListenerLabels, Gauge>,
+    connection_timeouts: Family<TimeoutLabels, Counter>,
 }
 
 impl Default for Metrics {
@@ -256,6 +277,8 @@ impl Metrics {
             budget_overruns: Family::default(),
             budget_upscale_lowered: Family::default(),
             upscaled: Family::default(),
+            open_connections: Family::default(),
+            connection_timeouts: Family::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -417,6 +440,16 @@ impl Metrics {
             "Binary and quantized requests answered on their pair upsampled (upscale=), by factor",
             m.upscaled.clone(),
         );
+        r.register(
+            OPEN_CONNECTIONS,
+            "Open connections per listener (each holds one of --max-connections)",
+            m.open_connections.clone(),
+        );
+        r.register(
+            CONNECTION_TIMEOUTS,
+            "Connections closed before they were useful: nothing sent (handshake), no request (header), none since the last answer (idle)",
+            m.connection_timeouts.clone(),
+        );
         let m = Metrics { registry: r, ..m };
         // Series that alerts, dashboards and the autoscaler read exist from the start at 0, so rate()
         // and ratios work before the first event and an idle pod reports 0 in flight, not nothing.
@@ -443,6 +476,9 @@ impl Metrics {
         }
         for stage in REQUEST_STAGES {
             let _ = m.request_stage.get_or_create(&StageLabels { stage });
+        }
+        for listener in LISTENERS {
+            let _ = m.connections(listener);
         }
         for mode in &MODES[..5] {
             let l = BudgetLabels { mode };
@@ -581,6 +617,18 @@ impl Metrics {
     pub fn device_memory(&self, budget: u64) -> Gauge {
         self.device_budget.set(budget as i64);
         self.device_reserved.clone()
+    }
+
+    /// A listener's open-connections gauge and its timeout counters (`net::Expiry` order).
+    pub fn connections(&self, listener: &'static str) -> (Gauge, [Counter; 3]) {
+        let open = self
+            .open_connections
+            .get_or_create_owned(&ListenerLabels { listener });
+        let timeouts = CONNECTION_TIMEOUTS.map(|reason| {
+            self.connection_timeouts
+                .get_or_create_owned(&TimeoutLabels { listener, reason })
+        });
+        (open, timeouts)
     }
 
     pub fn stream_opened(&self) {

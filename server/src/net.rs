@@ -1,36 +1,344 @@
-//! Accepting connections under a per-listener limit (`--max-connections`) and closing them
-//! lingering, for the HTTP and gRPC listeners alike.
+//! Accepting connections under a per-listener limit (`--max-connections`), holding each to a
+//! deadline until it is useful, and closing them lingering, for the HTTP and gRPC listeners alike.
+//!
+//! A connection is useful while it has a request in progress (from its headers to the end of its
+//! answer). Until then it has a deadline, whatever its protocol (HTTP/1.1 or HTTP/2): its first
+//! bytes within `--handshake-timeout-s`, its first request's headers within `--header-timeout-s`, and
+//! after its last answer, its next request within `--idle-timeout-s`. A connection past its deadline
+//! is closed (its reads fail), which frees its place among `--max-connections`; keep-alive pings that
+//! an idle HTTP/2 client answers do not count as a request.
 
 use std::future::Future as _;
 use std::pin::Pin;
-use std::sync::Arc;
-use std::task::{Context, Poll};
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Waker};
+use std::time::{Duration, Instant};
 
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::gauge::Gauge;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-/// The next connection, once one of `slots` is free (the connection keeps it until dropped). An
-/// accept error (out of file descriptors and the like) is logged and retried after a short back-off
-/// instead of spinning. None when `slots` was closed.
-pub async fn accept(listener: &TcpListener, slots: &Arc<Semaphore>, what: &str) -> Option<Conn> {
-    let permit = slots.clone().acquire_owned().await.ok()?;
-    loop {
-        match listener.accept().await {
-            Ok((stream, _)) => {
-                let _ = stream.set_nodelay(true);
-                return Some(Conn {
-                    stream,
-                    _permit: permit,
-                    linger: None,
-                });
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "accepting a {what} connection failed");
-                tokio::time::sleep(Duration::from_millis(50)).await;
+use crate::metrics::Metrics;
+
+/// What a listener's connections are held to until they are useful (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Deadlines {
+    /// The first bytes (an HTTP/1.1 request line or the HTTP/2 preface) must arrive within this.
+    pub first_bytes: Duration,
+    /// The first request's headers must arrive within this of the connection's start.
+    pub first_request: Duration,
+    /// A connection without a request in progress is closed this long after its last answer.
+    pub idle: Duration,
+}
+
+/// Why a connection was closed before it was useful (the `reason` label of
+/// `bi3d_connection_timeouts_total`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Expiry {
+    /// Nothing arrived within `--handshake-timeout-s`.
+    Handshake,
+    /// No request's headers arrived within `--header-timeout-s`.
+    Header,
+    /// No new request within `--idle-timeout-s` of the last answer.
+    Idle,
+}
+
+impl Expiry {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Expiry::Handshake => "handshake",
+            Expiry::Header => "header",
+            Expiry::Idle => "idle",
+        }
+    }
+
+    fn flag(self) -> &'static str {
+        match self {
+            Expiry::Handshake => "--handshake-timeout-s",
+            Expiry::Header => "--header-timeout-s",
+            Expiry::Idle => "--idle-timeout-s",
+        }
+    }
+}
+
+/// One listener: its `--max-connections` places, the deadlines its connections are held to, and
+/// its connection metrics.
+#[derive(Clone)]
+pub struct Listener {
+    slots: Arc<Semaphore>,
+    deadlines: Deadlines,
+    open: Gauge,
+    expired: [Counter; 3],
+    what: &'static str,
+}
+
+impl Listener {
+    /// `what`: the listener's name in logs and in the `listener` label ("http", "grpc").
+    pub fn new(
+        what: &'static str,
+        max_connections: usize,
+        deadlines: Deadlines,
+        metrics: &Metrics,
+    ) -> Listener {
+        let (open, expired) = metrics.connections(what);
+        Listener {
+            slots: Arc::new(Semaphore::new(max_connections)),
+            deadlines,
+            open,
+            expired,
+            what,
+        }
+    }
+
+    /// The next connection, once one of the places is free (the connection keeps it until dropped).
+    /// An accept error (out of file descriptors and the like) is logged and retried after a short
+    /// back-off instead of spinning. None when the places were closed.
+    pub async fn accept(&self, listener: &TcpListener) -> Option<Conn> {
+        let permit = self.slots.clone().acquire_owned().await.ok()?;
+        loop {
+            match listener.accept().await {
+                Ok((stream, _)) => {
+                    let _ = stream.set_nodelay(true);
+                    self.open.inc();
+                    return Some(Conn {
+                        stream,
+                        _place: Place {
+                            _permit: permit,
+                            open: self.open.clone(),
+                        },
+                        linger: None,
+                        watch: Watch {
+                            deadlines: self.deadlines,
+                            requests: Requests::default(),
+                            accepted: Instant::now(),
+                            spoke: false,
+                            timer: Box::pin(tokio::time::sleep(self.deadlines.first_bytes)),
+                            expired: None,
+                            counters: self.expired.clone(),
+                        },
+                    });
+                }
+                Err(e) => {
+                    let what = self.what;
+                    tracing::warn!(error = %e, "accepting a {what} connection failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
             }
         }
+    }
+}
+
+/// A connection's place among `--max-connections`, and its count in the open-connections gauge.
+struct Place {
+    _permit: OwnedSemaphorePermit,
+    open: Gauge,
+}
+
+impl Drop for Place {
+    fn drop(&mut self) {
+        self.open.dec();
+    }
+}
+
+/// The requests a connection has in progress, shared by the connection and the service that runs
+/// them (each holds a [`InProgress`] from its headers to the end of its answer).
+#[derive(Clone, Default)]
+pub struct Requests(Arc<RequestsState>);
+
+#[derive(Default)]
+struct RequestsState {
+    open: AtomicUsize,
+    /// Whether any request has started on the connection.
+    started: AtomicBool,
+    /// When the last request ended (None before the first).
+    idle_since: Mutex<Option<Instant>>,
+    /// The connection's reader, woken when its last request ends so it sets its idle deadline.
+    reader: Mutex<Option<Waker>>,
+}
+
+impl Requests {
+    /// A request has started (its headers arrived); it is in progress until the guard is dropped.
+    pub fn begin(&self) -> InProgress {
+        self.0.open.fetch_add(1, Ordering::AcqRel);
+        self.0.started.store(true, Ordering::Release);
+        InProgress(self.0.clone())
+    }
+
+    fn register(&self, waker: &Waker) {
+        let mut r = self.0.reader.lock().unwrap_or_else(|p| p.into_inner());
+        match r.as_ref() {
+            Some(w) if w.will_wake(waker) => {}
+            _ => *r = Some(waker.clone()),
+        }
+    }
+}
+
+/// One request in progress on a connection (see [`Requests::begin`]).
+pub struct InProgress(Arc<RequestsState>);
+
+impl Drop for InProgress {
+    fn drop(&mut self) {
+        if self.0.open.fetch_sub(1, Ordering::AcqRel) == 1 {
+            *self.0.idle_since.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+        }
+        let reader = self
+            .0
+            .reader
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        if let Some(w) = reader {
+            w.wake();
+        }
+    }
+}
+
+/// What the gRPC server's requests learn of their connection (tonic puts it in each request's
+/// extensions): the peer, and the connection's requests in progress, for [`Track`].
+#[derive(Clone)]
+pub struct ConnInfo {
+    pub remote: Option<std::net::SocketAddr>,
+    pub requests: Requests,
+}
+
+/// A service whose requests are marked in progress on their connection ([`Requests::begin`]) from
+/// the call to the end of the answer's body: the connection's requests given here (HTTP: one
+/// `Track` per connection), else the [`ConnInfo`] in the request's extensions (gRPC).
+#[derive(Clone)]
+pub struct Track<S> {
+    inner: S,
+    requests: Option<Requests>,
+}
+
+impl<S> Track<S> {
+    pub fn new(inner: S, requests: Option<Requests>) -> Track<S> {
+        Track { inner, requests }
+    }
+
+    /// A layer that tracks each request through the [`ConnInfo`] of its extensions.
+    pub fn layer() -> tower::layer::LayerFn<fn(S) -> Track<S>> {
+        tower::layer::layer_fn(|inner| Track::new(inner, None))
+    }
+}
+
+impl<S, B, RB> tower::Service<http::Request<B>> for Track<S>
+where
+    S: tower::Service<http::Request<B>, Response = http::Response<RB>>,
+    S::Future: Send + 'static,
+{
+    type Response = http::Response<Tracked<RB>>;
+    type Error = S::Error;
+    type Future =
+        Pin<Box<dyn std::future::Future<Output = Result<Self::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        let request = self
+            .requests
+            .clone()
+            .or_else(|| {
+                req.extensions()
+                    .get::<ConnInfo>()
+                    .map(|c| c.requests.clone())
+            })
+            .map(|r| r.begin());
+        let answer = self.inner.call(req);
+        Box::pin(async move {
+            let response = answer.await?;
+            Ok(response.map(|body| Tracked {
+                body,
+                _request: request,
+            }))
+        })
+    }
+}
+
+/// An answer's body, its request in progress until the body is done with.
+pub struct Tracked<B> {
+    body: B,
+    _request: Option<InProgress>,
+}
+
+impl<B: http_body::Body + Unpin> http_body::Body for Tracked<B> {
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<B::Data>, B::Error>>> {
+        Pin::new(&mut self.body).poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
+    }
+}
+
+/// A connection's deadline until it is useful (see the module doc), checked whenever its reader
+/// waits for bytes.
+struct Watch {
+    deadlines: Deadlines,
+    requests: Requests,
+    accepted: Instant,
+    /// Whether any byte has arrived.
+    spoke: bool,
+    timer: Pin<Box<tokio::time::Sleep>>,
+    expired: Option<Expiry>,
+    counters: [Counter; 3],
+}
+
+impl Watch {
+    /// The deadline now, and what it is for; None while a request is in progress.
+    fn deadline(&self) -> Option<(Instant, Expiry)> {
+        let s = &self.requests.0;
+        if s.open.load(Ordering::Acquire) > 0 {
+            return None;
+        }
+        let d = &self.deadlines;
+        if !self.spoke {
+            return Some((self.accepted + d.first_bytes, Expiry::Handshake));
+        }
+        if !s.started.load(Ordering::Acquire) {
+            return Some((self.accepted + d.first_request, Expiry::Header));
+        }
+        let since = s.idle_since.lock().unwrap_or_else(|p| p.into_inner());
+        Some((since.unwrap_or(self.accepted) + d.idle, Expiry::Idle))
+    }
+
+    /// Ready with the expiry once the connection's deadline has passed; registers for the wake-ups
+    /// that move the deadline (a request ending, the timer).
+    fn poll_expired(&mut self, cx: &mut Context<'_>) -> Poll<Expiry> {
+        if let Some(e) = self.expired {
+            return Poll::Ready(e);
+        }
+        // registered before the deadline is read, so a request that ends in between wakes us
+        self.requests.register(cx.waker());
+        let Some((at, why)) = self.deadline() else {
+            return Poll::Pending;
+        };
+        let at = tokio::time::Instant::from_std(at);
+        if self.timer.deadline() != at {
+            self.timer.as_mut().reset(at);
+        }
+        std::task::ready!(self.timer.as_mut().poll(cx));
+        self.expired = Some(why);
+        self.counters[why as usize].inc();
+        tracing::debug!(
+            reason = why.as_str(),
+            "closing a connection that was not used in time"
+        );
+        Poll::Ready(why)
     }
 }
 
@@ -50,25 +358,50 @@ const LINGER_MAX_BYTES: usize = 64 << 20;
 /// stream's final status on shutdown would reach the client as "connection reset".
 pub struct Conn {
     stream: TcpStream,
-    _permit: OwnedSemaphorePermit,
+    _place: Place,
     /// Set once the write half is shut: when the lingering ends, and the bytes read while lingering.
     linger: Option<(Pin<Box<tokio::time::Sleep>>, usize)>,
+    watch: Watch,
 }
 
 impl Conn {
     pub fn stream(&self) -> &TcpStream {
         &self.stream
     }
+
+    /// The connection's requests in progress: the service that runs them marks each
+    /// ([`Requests::begin`]), and the connection has no deadline while one is.
+    pub fn requests(&self) -> Requests {
+        self.watch.requests.clone()
+    }
 }
 
 impl AsyncRead for Conn {
+    /// The client's bytes; once the connection is past its deadline (and only while it waits for
+    /// bytes), an error that ends it.
     fn poll_read(
-        mut self: Pin<&mut Self>,
+        self: Pin<&mut Self>,
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.stream).poll_read(cx, buf)
+        let this = self.get_mut();
+        if let Some(why) = this.watch.expired {
+            return Poll::Ready(Err(expired(why)));
+        }
+        let before = buf.filled().len();
+        if let Poll::Ready(r) = Pin::new(&mut this.stream).poll_read(cx, buf) {
+            this.watch.spoke |= buf.filled().len() > before;
+            return Poll::Ready(r);
+        }
+        this.watch.poll_expired(cx).map(|why| Err(expired(why)))
     }
+}
+
+fn expired(why: Expiry) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::TimedOut,
+        format!("the connection was not used within {}", why.flag()),
+    )
 }
 
 impl AsyncWrite for Conn {
@@ -126,15 +459,93 @@ mod tests {
     use super::*;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-    /// A connection as the listeners accept it, and its client.
-    async fn pair() -> (Conn, TcpStream) {
+    const PATIENT: Deadlines = Deadlines {
+        first_bytes: Duration::from_secs(60),
+        first_request: Duration::from_secs(60),
+        idle: Duration::from_secs(60),
+    };
+
+    /// A connection as the listeners accept it (held to `deadlines`), and its client.
+    async fn pair_with(deadlines: Deadlines) -> (Conn, TcpStream) {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let client = TcpStream::connect(listener.local_addr().unwrap())
             .await
             .unwrap();
-        let slots = Arc::new(Semaphore::new(1));
-        let conn = accept(&listener, &slots, "test").await.unwrap();
+        let l = Listener::new("test", 1, deadlines, &Metrics::new());
+        let conn = l.accept(&listener).await.unwrap();
         (conn, client)
+    }
+
+    async fn pair() -> (Conn, TcpStream) {
+        pair_with(PATIENT).await
+    }
+
+    /// Reads until the connection fails or the client closes; how long it took and whether it
+    /// failed with the expiry.
+    async fn read_until_closed(conn: &mut Conn) -> (Duration, bool) {
+        let t = Instant::now();
+        let mut buf = [0u8; 64];
+        loop {
+            match conn.read(&mut buf).await {
+                Ok(0) => return (t.elapsed(), false),
+                Ok(_) => {}
+                Err(e) => return (t.elapsed(), e.kind() == std::io::ErrorKind::TimedOut),
+            }
+        }
+    }
+
+    #[tokio::test]
+    async fn a_silent_connection_is_closed_at_its_handshake_deadline() {
+        let (mut conn, _client) = pair_with(Deadlines {
+            first_bytes: Duration::from_millis(200),
+            ..PATIENT
+        })
+        .await;
+        let (took, expired) = read_until_closed(&mut conn).await;
+        assert!(expired && took < Duration::from_secs(2), "{took:?}");
+    }
+
+    #[tokio::test]
+    async fn a_connection_without_a_request_is_closed_at_its_header_deadline() {
+        let (mut conn, mut client) = pair_with(Deadlines {
+            first_bytes: Duration::from_millis(100),
+            first_request: Duration::from_millis(400),
+            ..PATIENT
+        })
+        .await;
+        // it speaks in time (an HTTP/2 preface, say) but never starts a request
+        client.write_all(b"PRI * HTTP/2.0").await.unwrap();
+        let (took, expired) = read_until_closed(&mut conn).await;
+        assert!(expired, "{took:?}");
+        assert!(took >= Duration::from_millis(300), "{took:?}");
+    }
+
+    #[tokio::test]
+    async fn a_request_in_progress_holds_off_the_deadline_and_its_end_starts_the_idle_one() {
+        let idle = Duration::from_millis(300);
+        let (mut conn, mut client) = pair_with(Deadlines {
+            first_bytes: Duration::from_millis(100),
+            first_request: Duration::from_millis(100),
+            idle,
+        })
+        .await;
+        client.write_all(b"x").await.unwrap();
+        let requests = conn.requests();
+        let request = requests.begin();
+        let mut buf = [0u8; 1];
+        assert_eq!(conn.read(&mut buf).await.unwrap(), 1);
+        // far past every deadline, the request still holds the connection open
+        assert!(
+            tokio::time::timeout(Duration::from_millis(600), conn.read(&mut buf))
+                .await
+                .is_err(),
+            "a connection with a request in progress was closed"
+        );
+        let ended = Instant::now();
+        drop(request);
+        let (_, expired) = read_until_closed(&mut conn).await;
+        let took = ended.elapsed();
+        assert!(expired && took >= idle && took < idle * 4, "{took:?}");
     }
 
     #[tokio::test]

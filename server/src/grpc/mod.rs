@@ -17,7 +17,7 @@ use tower_http::trace::TraceLayer;
 
 use crate::config::Config;
 use crate::error::ServiceError;
-use crate::net::Conn;
+use crate::net::{self, Conn};
 use crate::service::{Admit, Call, Output, Service, Transport, Work};
 
 /// Generated service and client stubs (messages live in `bi3d_api::proto`).
@@ -214,9 +214,12 @@ pub async fn serve(
         })
     };
 
-    let keepalive =
-        (config.grpc_keepalive_s > 0).then(|| Duration::from_secs(config.grpc_keepalive_s));
-    let incoming = limited_incoming(listener, config.max_connections);
+    let c = config.connection_options();
+    let doors = net::Listener::new("grpc", c.max_connections, c.deadlines, &service.metrics);
+    let incoming = futures::stream::unfold((listener, doors), |(listener, doors)| async move {
+        let conn = doors.accept(&listener).await?;
+        Some((Ok::<_, std::io::Error>(conn), (listener, doors)))
+    });
     let r = tonic::transport::Server::builder()
         // every call has an id (the client's x-request-id, or a new UUID) in its span and in the
         // response metadata
@@ -228,8 +231,10 @@ pub async fn serve(
                 .on_failure(()),
         )
         .layer(PropagateRequestIdLayer::x_request_id())
-        .http2_keepalive_interval(keepalive)
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        // a call is its connection's request in progress until its answer ends (`net`)
+        .layer(net::Track::layer())
+        .http2_keepalive_interval(c.keepalive)
+        .http2_keepalive_timeout(Some(c.keepalive_timeout))
         .http2_adaptive_window(Some(true))
         .add_service(health)
         .add_service(reflection_v1)
@@ -241,22 +246,13 @@ pub async fn serve(
     r.map_err(|e| anyhow::anyhow!("gRPC server: {e}"))
 }
 
-/// The gRPC listener's connections, at most `max` open at once (`--max-connections`, as for HTTP): the
-/// listener waits for one to close before accepting another.
-fn limited_incoming(
-    listener: TcpListener,
-    max: usize,
-) -> impl futures::Stream<Item = std::io::Result<Conn>> {
-    let slots = Arc::new(tokio::sync::Semaphore::new(max));
-    futures::stream::unfold((listener, slots), |(listener, slots)| async move {
-        let conn = crate::net::accept(&listener, &slots, "gRPC").await?;
-        Some((Ok(conn), (listener, slots)))
-    })
-}
-
 impl tonic::transport::server::Connected for Conn {
-    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+    type ConnectInfo = net::ConnInfo;
     fn connect_info(&self) -> Self::ConnectInfo {
-        self.stream().connect_info()
+        net::ConnInfo {
+            remote: self.stream().peer_addr().ok(),
+            requests: self.requests(),
+        }
     }
 }
+

@@ -22,13 +22,14 @@ use tower_http::trace::TraceLayer;
 use crate::codec::decode::{decode_encoded, same_size, RgbImage, SizeLimit};
 use crate::config::HttpOptions;
 use crate::error::{error_response, ServiceError};
+use crate::metrics::Metrics;
+use crate::net;
 use crate::service::{Admit, Answer, Call, Output, Service, Transport, Work};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
-use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 
 /// Request heads (request line and headers) larger than this get hyper's 431/414; a query up to it
@@ -39,16 +40,19 @@ const MAX_QUERY_BYTES: usize = 16 << 10;
 
 /// Serves `router` on `listener` until `stop` fires, then lets open connections finish what they
 /// are doing (the caller bounds that by the shutdown grace). At most `max_connections` are open at
-/// once (the listener waits for one to close before accepting more), request heads must arrive
-/// within `header_timeout`, and bodies within the body timeout (checked by the handler).
+/// once (the listener waits for one to close before accepting more), each held to its deadlines
+/// until it is useful (`net`), whether it speaks HTTP/1.1 or HTTP/2; an HTTP/1.1 request's head
+/// must arrive within `header_timeout`, and bodies within the body timeout (checked by the handler).
 pub async fn serve(
     listener: TcpListener,
     router: Router,
     options: HttpOptions,
+    metrics: Arc<Metrics>,
     stop: CancellationToken,
 ) -> anyhow::Result<()> {
     let graceful = GracefulShutdown::new();
-    let slots = Arc::new(Semaphore::new(options.max_connections));
+    let c = options.connections;
+    let doors = net::Listener::new("http", c.max_connections, c.deadlines, &metrics);
     let mut builder = auto::Builder::new(TokioExecutor::new());
     builder
         .http1()
@@ -58,17 +62,18 @@ pub async fn serve(
     builder
         .http2()
         .timer(TokioTimer::new())
-        .keep_alive_interval(Duration::from_secs(30))
-        .keep_alive_timeout(Duration::from_secs(20));
+        .keep_alive_interval(c.keepalive)
+        .keep_alive_timeout(c.keepalive_timeout);
     loop {
         let conn = tokio::select! {
-            c = crate::net::accept(&listener, &slots, "HTTP") => match c {
+            c = doors.accept(&listener) => match c {
                 Some(c) => c,
                 None => break,
             },
             _ = stop.cancelled() => break,
         };
-        let service = TowerToHyperService::new(router.clone());
+        let requests = conn.requests();
+        let service = TowerToHyperService::new(net::Track::new(router.clone(), Some(requests)));
         // the connection (and its place among max_connections) is dropped when hyper is done with it
         let conn = builder
             .serve_connection_with_upgrades(TokioIo::new(conn), service)
