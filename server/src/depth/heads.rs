@@ -11,6 +11,8 @@ pub const LEVEL_INVALID: u8 = 255;
 
 use bi3d_api::request::Cdf;
 
+use super::input::Crop;
+
 /// Quantized depth (paper eqs. 5-6): confidences `[N, P]` of "closer than d_i" for N ascending planes
 /// over P pixels -> per pixel the argmax bin of the CDF F = 1 - S with S_0 = 1 (d = 0) and
 /// S_{N+1} = 0 (d = max), and that bin's midpoint disparity. With `Cdf::Monotone` S is first made
@@ -62,6 +64,29 @@ pub fn running_min(conf: &[f32], planes: usize, px: usize) -> Vec<f32> {
         let prev = &prev[(k - 1) * px..];
         for (c, p) in cur[..px].iter_mut().zip(prev) {
             *c = c.min(*p);
+        }
+    }
+    out
+}
+
+/// Planes `[N]` of padded size cropped to the image and made non-increasing in one pass: plane `i`'s
+/// row is copied and held under plane `i − 1`'s (`[N][H·W]`, as [`running_min`] of the crops).
+pub fn monotone_crop(padded: &[f32], planes: usize, crop: &Crop) -> Vec<f32> {
+    let (w, px) = (crop.width, crop.width * crop.height);
+    let hw = crop.padded_height * crop.padded_width;
+    let mut out = vec![0f32; planes * px];
+    for i in 0..planes {
+        let (done, cur) = out.split_at_mut(i * px);
+        let prev = done.get((i.max(1) - 1) * px..);
+        for y in 0..crop.height {
+            let src = i * hw + (crop.top + y) * crop.padded_width + crop.left;
+            let row = &mut cur[y * w..(y + 1) * w];
+            row.copy_from_slice(&padded[src..src + w]);
+            if let (Some(prev), true) = (prev, i > 0) {
+                for (c, &p) in row.iter_mut().zip(&prev[y * w..(y + 1) * w]) {
+                    *c = c.min(p);
+                }
+            }
         }
     }
     out
@@ -119,6 +144,17 @@ mod tests {
             running_min(&conf, 4, 2),
             vec![0.45, 0.9, 0.1, 0.8, 0.1, 0.6, 0.05, 0.1]
         );
+    }
+
+    #[test]
+    fn monotone_crops_are_the_running_minimum_of_the_crops() {
+        // two planes of a 3x4 padded canvas holding a 2x2 image at its bottom right
+        let crop = Crop::new(2, 2, (3, 4));
+        let padded: Vec<f32> = (0..24).map(|i| ((i * 7) % 11) as f32 / 10.0).collect();
+        let crops: Vec<f32> = (0..2)
+            .flat_map(|i| crop.apply(&padded[i * 12..(i + 1) * 12]))
+            .collect();
+        assert_eq!(monotone_crop(&padded, 2, &crop), running_min(&crops, 2, 4));
     }
 
     #[test]

@@ -201,7 +201,8 @@ pub async fn estimate(
             let monotone = heads::running_min(&cropped, n, px);
             let (mut levels, mut disparity, head) = if request.head == DepthHead::Sgm {
                 let (agg, _) =
-                    aggregated(engine, monotone.clone(), planes_px, &mids, left, None).await?;
+                    aggregated(engine, monotone.clone(), planes_px, &mids, left, None, true)
+                        .await?;
                 let levels: Vec<u8> = agg.bins.iter().map(|&b| b as u8).collect();
                 let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
                 (levels, disparity, "aggregated")
@@ -219,13 +220,9 @@ pub async fn estimate(
             (DepthMap::Quantized { levels, disparity }, None, Some(u))
         }
         PlanePlan::Selective(r) | PlanePlan::Full(r) if request.head == DepthHead::Sgm => {
-            let conf = plane_out.host()?;
-            let cropped: Vec<f32> = (0..n)
-                .flat_map(|i| crop.apply(&conf[i * hw..(i + 1) * hw]))
-                .collect();
+            let monotone = heads::monotone_crop(plane_out.host()?, n, &crop);
             let mids = bin_midpoints(&planes, max);
             let full = matches!(request.plan, PlanePlan::Full(_));
-            let monotone = heads::running_min(&cropped, n, px);
             // selective: labelled by where the curve crosses 0.5 over the range, as the learned head
             let labels = if full {
                 vec![heads::LABEL_IN_RANGE; px]
@@ -233,8 +230,16 @@ pub async fn estimate(
                 heads::range_labels(&monotone[(n - 1) * px..], &monotone[..px])
             };
             let (scale, calibrated) = bundle.uncertainty_scale("aggregated");
-            let (agg, sigma) =
-                aggregated(engine, monotone, &planes, &mids, left, Some((max, scale))).await?;
+            let (agg, sigma) = aggregated(
+                engine,
+                monotone,
+                &planes,
+                &mids,
+                left,
+                Some((max, scale)),
+                true,
+            )
+            .await?;
             let sigma = sigma.unwrap_or_default();
             let (lo, hi) = (r.d_min_px as f32, r.d_max_px as f32);
             let mut disparity: Vec<f32> = agg
@@ -365,8 +370,7 @@ fn bounded(
 /// The aggregated head over confidences `[N][H·W]` at the image's size, and with `sigma` (the head's
 /// largest disparity and σ's scale) their σ
 /// ([`uncertainty::sigma`]), on the blocking pool (the aggregation runs its rows on its own threads).
-/// Quantized confidences arrive raw and are made monotone here; made monotone twice they stay as
-/// they are.
+/// `monotone`: the confidences are non-increasing over the planes already (else they are made so).
 async fn aggregated(
     engine: &Engine,
     conf: Vec<f32>,
@@ -374,6 +378,7 @@ async fn aggregated(
     mids: &[f32],
     left: &RgbImage,
     sigma: Option<(u32, f32)>,
+    monotone: bool,
 ) -> Result<(aggregate::Aggregated, Option<Vec<f32>>), StageError> {
     let Some(agg) = engine.bundle.capabilities().aggregation else {
         return Err(StageError::Runtime(
@@ -385,7 +390,12 @@ async fn aggregated(
     let (planes, mids, image) = (planes.to_vec(), mids.to_vec(), left.clone());
     tokio::task::spawn_blocking(move || {
         let px = (image.width * image.height) as usize;
-        let conf = heads::running_min(&conf, planes.len(), px);
+        // a request's confidences arrive monotone already (selective, full) or raw (quantized)
+        let conf = if monotone {
+            conf
+        } else {
+            heads::running_min(&conf, planes.len(), px)
+        };
         let agg = aggregate::aggregate(&conf, &planes, &mids, &image, &params, &table);
         let sigma = sigma.map(|(max, s)| uncertainty::sigma(&conf, &planes, max, px, s));
         (agg, sigma)
