@@ -638,18 +638,24 @@ async fn the_smaller_abuses() {
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     assert!(e.message().contains("output"), "{e:?}");
-    // with one slot: a refused request counts under its mode; a client that leaves counts as cancelled
+    // with one slot: a refused request counts under its mode; a client that leaves counts as
+    // cancelled (a gRPC call with a deadline: HTTP/1.1 clients that close after their request are
+    // answered, since a half-close looks the same, see the half-closed client test)
     let big = png_gray(960, 540);
     let slow = {
-        let s = server.http.clone();
-        let (bl, br) = (big.clone(), big.clone());
+        let mut c = client(&server).await;
+        let big = big.clone();
         tokio::spawn(async move {
-            reqwest::Client::new()
-                .post(format!("{s}/depth?mode=full"))
-                .multipart(form(bl, br))
-                .timeout(Duration::from_millis(1500))
-                .send()
-                .await
+            let mut req = tonic::Request::new(pb::EstimateRequest {
+                left: image(big.clone()),
+                right: image(big),
+                params: Some(pb::DepthParams {
+                    mode: pb::Mode::Full as i32,
+                    ..Default::default()
+                }),
+            });
+            req.set_timeout(Duration::from_millis(1500));
+            c.estimate(req).await
         })
     };
     tokio::time::sleep(Duration::from_millis(600)).await;
@@ -1158,4 +1164,205 @@ async fn with_default_flags_a_connection_without_a_complete_request_is_closed_wi
     let grpc_open = metric(&text, "bi3d_open_connections", &[("listener", "grpc")]);
     assert_eq!(grpc_open, 0.0, "every gRPC connection closed");
     drop(channels);
+}
+
+/// A whole multipart /depth request of a small pair, as bytes.
+fn raw_depth_request(query: &str, extra_headers: &str) -> Vec<u8> {
+    let png = png_gray(64, 48);
+    let mut body: Vec<u8> = Vec::new();
+    for name in ["left", "right"] {
+        body.extend(
+            format!(
+                "--b\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}.png\"\r\n\r\n"
+            )
+            .as_bytes(),
+        );
+        body.extend(&png);
+        body.extend(b"\r\n");
+    }
+    body.extend(b"--b--\r\n");
+    let mut req = format!(
+        "POST /depth?{query} HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: {}\r\n{extra_headers}\r\n",
+        body.len()
+    )
+    .into_bytes();
+    req.extend(body);
+    req
+}
+
+/// A raw HTTP/2 gRPC call of Estimate with `body` as its request body and `headers`; the answer's
+/// grpc-status and grpc-message (tonic answers a call that fails before its handler in the headers).
+async fn grpc_raw(server: &Server, body: &[u8], headers: &[(&str, &str)]) -> (String, String) {
+    use tower::ServiceExt;
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut req = http::Request::builder()
+        .method("POST")
+        .uri("/bi3d.v1.Depth/Estimate")
+        .header("content-type", "application/grpc")
+        .header("te", "trailers");
+    for (k, v) in headers {
+        req = req.header(*k, *v);
+    }
+    // every byte below 0x80: the body travels as a String
+    let body = String::from_utf8(body.to_vec()).expect("ASCII bytes");
+    let r = channel
+        .oneshot(req.body(tonic::body::Body::new(body)).unwrap())
+        .await
+        .unwrap();
+    let h = r.headers();
+    let get = |k: &str| {
+        h.get(k)
+            .map(|v| v.to_str().unwrap_or("").to_string())
+            .unwrap_or_default()
+    };
+    (get("grpc-status"), get("grpc-message"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn half_closed_clients_echoed_values_lists_framing_and_declared_sizes() {
+    let server = Server::start(&[]);
+    let addr = host(&server);
+    // a client that half-closes after its whole request still reads the answer
+    let mut s = TcpStream::connect(&addr).unwrap();
+    s.write_all(&raw_depth_request(
+        "mode=binary&disparity=9&format=json",
+        "",
+    ))
+    .unwrap();
+    s.shutdown(std::net::Shutdown::Write).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut answer = String::new();
+    let _ = s.read_to_string(&mut answer);
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer:?}");
+
+    // request ids: a plain one is kept; one that could forge a log line, or a long one, is replaced
+    let http = reqwest::Client::new();
+    let send_id = |id: String| {
+        let http = http.clone();
+        let url = format!("{}/healthz", server.http);
+        async move {
+            let r = http
+                .get(url)
+                .header("x-request-id", id)
+                .send()
+                .await
+                .unwrap();
+            r.headers()["x-request-id"].to_str().unwrap().to_string()
+        }
+    };
+    assert_eq!(send_id("rig-7:frame/42".into()).await, "rig-7:frame/42");
+    for bad in [
+        "evil} answered mode=\"full\" id=\"spoof".to_string(),
+        "a".repeat(300),
+    ] {
+        let got = send_id(bad.clone()).await;
+        assert!(
+            got != bad && got.len() == 36,
+            "{bad:?} came back as {got:?}"
+        );
+    }
+    let mut c = client(&server).await;
+    let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest::default());
+    req.metadata_mut()
+        .insert("x-request-id", "x\"spoof".parse().unwrap());
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let r = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(req)
+        .await
+        .unwrap();
+    let id = r.metadata().get("x-request-id").unwrap().to_str().unwrap();
+    assert!(!id.contains("spoof") && id.len() == 36, "{id}");
+
+    // numbers: computed ones at a fixed precision, calibration values range-checked
+    for (q, code_want, needle) in [
+        (
+            "mode=binary&depth_m=1e-300&focal_px=720&baseline_m=0.5",
+            "bad_calibration",
+            "e302 px",
+        ),
+        (
+            "mode=binary&depth_m=10&focal_px=1e-300&baseline_m=0.5",
+            "bad_calibration",
+            "focal_px",
+        ),
+        (
+            "mode=quantized&planes=,9,,12,",
+            "bad_parameter",
+            "no empty entries",
+        ),
+    ] {
+        let (status, body, _) = post(&server, q, form(png_gray(64, 48), png_gray(64, 48))).await;
+        let m = body["error"]["message"].as_str().unwrap_or("");
+        assert!(
+            status == 400 && code(&body) == code_want && m.contains(needle) && m.len() < 200,
+            "{q}: {status} {body}"
+        );
+    }
+    // depths in metres may come in any order (the planes are theirs, ascending in disparity)
+    let r = http
+        .post(format!(
+            "{}/depth?mode=quantized&depths_m=5,2,1&focal_px=300&baseline_m=0.1",
+            server.http
+        ))
+        .multipart(form(png_gray(64, 48), png_gray(64, 48)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-bi3d-planes"], "6,15,30");
+
+    // malformed gRPC framing is the client's error
+    for (what, body, headers) in [
+        (
+            "a message cut short",
+            &b"\x00\x00\x00\x00\x64abcdefghij"[..],
+            &[][..],
+        ),
+        ("an empty unary body", &b""[..], &[][..]),
+        (
+            "a compressed flag without grpc-encoding",
+            &b"\x01\x00\x00\x00\x02ab"[..],
+            &[][..],
+        ),
+    ] {
+        let (status, message) = grpc_raw(&server, body, headers).await;
+        assert_eq!(status, "3", "{what}: {status} {message}");
+        println!("gRPC {what}: INVALID_ARGUMENT ({message})");
+    }
+    assert_eq!(unary(&server).await, tonic::Code::Ok);
+    drop(c.estimate(pb::EstimateRequest::default()).await);
+
+    // a body declared over the limit is refused at once, not after the body timeout
+    let mut s = TcpStream::connect(&addr).unwrap();
+    write!(
+        s,
+        "POST /depth?mode=binary&disparity=9 HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: 100000000\r\n\r\n--b\r\n"
+    )
+    .unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let t = Instant::now();
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head).unwrap();
+    let took = t.elapsed();
+    assert_eq!(
+        &head,
+        b"HTTP/1.1 413",
+        "{:?}",
+        String::from_utf8_lossy(&head)
+    );
+    assert!(took < Duration::from_secs(1), "{took:?}");
+    println!("a declared 100 MB body: 413 in {took:?}");
+    // nothing a client sent above reached a log line unescaped
+    assert!(
+        !server.log().contains("spoof"),
+        "a client's id reached the log"
+    );
 }

@@ -12,7 +12,7 @@
 //!
 //! Pure planning over [`PlaneRules`]; the cost model that predicts each rung's time is the server's.
 
-use crate::planes::fmt_num;
+use crate::planes::{fmt_fixed, fmt_num};
 use crate::{PlanePlan, PlaneRange, PlaneRules, RequestError};
 
 /// The largest budget accepted: ten minutes. A budget is a latency goal; more than this is a typo.
@@ -151,12 +151,12 @@ pub fn too_small_message(
     spent_ms: f64,
 ) -> String {
     format!(
-        "the budget of {} ms is below the predicted minimum of {:.1} ms for {what} ({:.1} ms of work, {:.1} ms of work queued ahead, {:.1} ms already spent decoding, with the margin for the 90th percentile); raise budget_ms or send a smaller image",
+        "the budget of {} ms is below the predicted minimum of {} ms for {what} ({} ms of work, {} ms of work queued ahead, {} ms already spent decoding, with the margin for the 90th percentile); raise budget_ms or send a smaller image",
         fmt_num(budget_ms),
-        predicted_min_ms,
-        work_ms,
-        queued_ms,
-        spent_ms
+        fmt_fixed(predicted_min_ms, 1),
+        fmt_fixed(work_ms, 1),
+        fmt_fixed(queued_ms, 1),
+        fmt_fixed(spent_ms, 1)
     )
 }
 

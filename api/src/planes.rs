@@ -92,7 +92,8 @@ impl PlaneRules {
     pub fn snap(&self, disparity_px: f64) -> Result<u32, RequestError> {
         if !disparity_px.is_finite() {
             return Err(planes_err(format!(
-                "disparity must be a finite number, got {disparity_px}"
+                "disparity must be a finite number, got {}",
+                fmt_num(disparity_px)
             )));
         }
         if disparity_px < 0.0 || disparity_px > self.max_disparity as f64 {
@@ -242,7 +243,20 @@ impl PlaneRules {
 /// `12`, `12.5`: numbers as a person wrote them, for error messages.
 /// A number as a message shows it: integers plainly, very large or very small ones in scientific
 /// notation (1e308 is "1e308", not 309 digits).
-pub(crate) fn fmt_num(v: f64) -> String {
+/// A computed number in a message at a fixed precision: `decimals` places while it has at most 9
+/// digits before the point, else in scientific notation (`1.000e296`), so a message never grows with
+/// what a client's extreme input made of it.
+pub fn fmt_fixed(v: f64, decimals: usize) -> String {
+    if v.is_finite() && v.abs() < 1e9 {
+        format!("{v:.decimals$}")
+    } else {
+        format!("{v:.3e}")
+    }
+}
+
+/// A client's number as a message quotes it: as written when short, in scientific notation when it is
+/// very large or very small (at most 24 characters).
+pub fn fmt_num(v: f64) -> String {
     if v.fract() == 0.0 && v.abs() < 1e15 {
         format!("{}", v as i64)
     } else if v != 0.0 && (v.abs() >= 1e15 || v.abs() < 1e-4) {
@@ -408,6 +422,11 @@ mod tests {
     #[test]
     fn numbers_in_messages_stay_short() {
         assert_eq!(fmt_num(1e308), "1e308");
+        assert_eq!(fmt_num(-1e-300), "-1e-300");
+        assert!(fmt_num(0.1 + 0.2).len() <= 24);
+        assert_eq!(fmt_fixed(1e300, 1), "1.000e300");
+        assert_eq!(fmt_fixed(38.96103, 1), "39.0");
+        assert_eq!(fmt_fixed(f64::INFINITY, 3), "inf");
         assert_eq!(fmt_num(12.0), "12");
         assert_eq!(fmt_num(4.5), "4.5");
         let e = R2.snap(1e308).unwrap_err().to_string();

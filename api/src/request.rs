@@ -4,8 +4,8 @@
 use std::fmt;
 
 use crate::aggregate::{Aggregation, DepthHead};
-use crate::planes::fmt_num;
 use crate::planes::PlaneRange;
+use crate::planes::{fmt_fixed, fmt_num};
 use crate::upscale::{Upscale, UpscaleRule};
 use crate::{Calibration, PlanePlan, PlaneRules, RequestError};
 
@@ -538,22 +538,18 @@ fn parse_f64(name: &str, v: &str) -> Result<f64, RequestError> {
     Ok(x)
 }
 
+/// `d1,d2,…`: every entry a number, none empty (`planes=,9,,12,` is refused, not read as 9,12: a
+/// list the client wrote wrong is not guessed at).
 fn parse_list(name: &str, v: &str) -> Result<Vec<f64>, RequestError> {
-    v.split(',')
-        .filter(|s| !s.trim().is_empty())
-        .map(|s| parse_f64(name, s))
-        .collect::<Result<Vec<_>, _>>()
-        .and_then(|l| {
-            if l.is_empty() {
-                Err(RequestError::BadParameter {
-                    name: name.to_string(),
-                    expected: "a comma-separated list of numbers",
-                    value: v.to_string(),
-                })
-            } else {
-                Ok(l)
-            }
-        })
+    let entries: Vec<&str> = v.split(',').collect();
+    if entries.iter().any(|s| s.trim().is_empty()) {
+        return Err(RequestError::BadParameter {
+            name: name.to_string(),
+            expected: "a comma-separated list of numbers with no empty entries",
+            value: v.to_string(),
+        });
+    }
+    entries.iter().map(|s| parse_f64(name, s)).collect()
 }
 
 impl DepthParams {
@@ -1084,11 +1080,11 @@ fn metres_to_px(
     if d > rules.max_disparity as f64 {
         let closest = c.fb() / rules.max_disparity as f64;
         return Err(RequestError::Calibration(format!(
-            "{name} {} m is a disparity of {:.1} px, beyond the model's {} px; with this calibration the closest testable depth is {:.3} m",
+            "{name} {} m is a disparity of {} px, beyond the model's {} px; with this calibration the closest testable depth is {} m",
             fmt_num(z),
-            d,
+            fmt_fixed(d, 1),
             rules.max_disparity,
-            closest
+            fmt_fixed(closest, 3)
         )));
     }
     Ok(d)
@@ -1248,6 +1244,17 @@ mod tests {
             ),
             ("mode=quantized&planes=30,20", "bad_planes"),
             ("mode=quantized&planes=", "bad_parameter"),
+            ("mode=quantized&planes=,9,,12,", "bad_parameter"),
+            ("mode=quantized&planes=9,12,", "bad_parameter"),
+            ("mode=quantized&planes=9, ,12", "bad_parameter"),
+            (
+                "mode=quantized&depths_m=5,,2&focal_px=720&baseline_m=0.5",
+                "bad_parameter",
+            ),
+            (
+                "mode=binary&depth_m=10&focal_px=1e-300&baseline_m=0.5",
+                "bad_calibration",
+            ),
             ("mode=selective&min=40&max=40", "bad_planes"),
             ("mode=selective&min=40", "missing_parameter"),
             ("mode=full&min=3", "bad_parameter"),
@@ -1267,6 +1274,10 @@ mod tests {
             parse("mode=quantized&levels=1").unwrap_err().to_string(),
             "levels must be between 2 and 64, got 1"
         );
+        // a computed number in a message has a fixed precision, whatever the input made of it
+        let e = parse("mode=binary&depth_m=1e-300&focal_px=720&baseline_m=0.5").unwrap_err();
+        let m = e.to_string();
+        assert!(m.len() < 200 && m.contains("3.600e302 px"), "{m}");
     }
 
     #[test]

@@ -221,6 +221,10 @@ pub async fn serve(
         Some((Ok::<_, std::io::Error>(conn), (listener, doors)))
     });
     let r = tonic::transport::Server::builder()
+        // a client's x-request-id is kept only when it is short and plain (else a new one is made)
+        .layer(tower::util::MapRequestLayer::new(
+            crate::telemetry::scrub_request_id::<tonic::body::Body>,
+        ))
         // every call has an id (the client's x-request-id, or a new UUID) in its span and in the
         // response metadata
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
@@ -233,6 +237,9 @@ pub async fn serve(
         .layer(PropagateRequestIdLayer::x_request_id())
         // a call is its connection's request in progress until its answer ends (`net`)
         .layer(net::Track::layer())
+        .layer(tower::util::MapResponseLayer::new(
+            framing_errors_are_the_clients,
+        ))
         .http2_keepalive_interval(c.keepalive)
         .http2_keepalive_timeout(Some(c.keepalive_timeout))
         .http2_adaptive_window(Some(true))
@@ -246,6 +253,65 @@ pub async fn serve(
     r.map_err(|e| anyhow::anyhow!("gRPC server: {e}"))
 }
 
+/// What tonic answers INTERNAL before a handler runs, though the client sent it: a message cut short,
+/// a unary call without its message, a compressed message without a `grpc-encoding`. (A message
+/// that is not protobuf is the codec's, already INVALID_ARGUMENT.)
+const FRAMING_ERRORS: [(&str, &str); 3] = [
+    (
+        "Unexpected EOF decoding stream",
+        "the request body ends inside a gRPC message (truncated): send each message's 5-byte header and all the bytes it declares",
+    ),
+    (
+        "Missing request message",
+        "the request body holds no message: a unary call sends exactly one",
+    ),
+    (
+        "received message with compressed-flag but no grpc-encoding",
+        "a message is flagged compressed but the request has no grpc-encoding header: send it uncompressed (flag 0) or name its encoding",
+    ),
+];
+
+/// A failed call's status as tonic wrote it in the headers (a trailers-only answer), with the
+/// framing errors of [`FRAMING_ERRORS`] made the client's: INVALID_ARGUMENT and what to send instead.
+fn framing_errors_are_the_clients<B>(mut response: http::Response<B>) -> http::Response<B> {
+    let h = response.headers();
+    if h.get("grpc-status").map(|v| v.as_bytes()) != Some(b"13") {
+        return response;
+    }
+    let message = percent_decoded(h.get("grpc-message").map_or(&b""[..], |v| v.as_bytes()));
+    if let Some((_, ours)) = FRAMING_ERRORS.iter().find(|(t, _)| message.contains(t)) {
+        let h = response.headers_mut();
+        h.insert("grpc-status", http::HeaderValue::from_static("3"));
+        // grpc-message is percent-encoded: ours are plain ASCII without '%'
+        h.insert("grpc-message", http::HeaderValue::from_static(ours));
+    }
+    response
+}
+
+/// A `grpc-message` as sent (percent-encoded), decoded; bytes that are not UTF-8 become U+FFFD.
+fn percent_decoded(v: &[u8]) -> String {
+    let hex = |b: u8| (b as char).to_digit(16).map(|d| d as u8);
+    let mut out = Vec::with_capacity(v.len());
+    let mut i = 0;
+    while i < v.len() {
+        match (
+            v[i],
+            v.get(i + 1).copied().and_then(hex),
+            v.get(i + 2).copied().and_then(hex),
+        ) {
+            (b'%', Some(h), Some(l)) => {
+                out.push(h << 4 | l);
+                i += 3;
+            }
+            (b, _, _) => {
+                out.push(b);
+                i += 1;
+            }
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
 impl tonic::transport::server::Connected for Conn {
     type ConnectInfo = net::ConnInfo;
     fn connect_info(&self) -> Self::ConnectInfo {
@@ -256,3 +322,29 @@ impl tonic::transport::server::Connected for Conn {
     }
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tonic_framing_errors_become_invalid_argument() {
+        let answer = |status: &str, message: &str| {
+            http::Response::builder()
+                .header("grpc-status", status)
+                .header("grpc-message", message)
+                .body(())
+                .unwrap()
+        };
+        let r =
+            framing_errors_are_the_clients(answer("13", "Unexpected%20EOF%20decoding%20stream."));
+        assert_eq!(r.headers()["grpc-status"], "3");
+        assert!(r.headers()["grpc-message"]
+            .to_str()
+            .unwrap()
+            .contains("truncated"));
+        // INTERNAL for anything else stays the server's
+        let r = framing_errors_are_the_clients(answer("13", "internal%20error%3A%20boom"));
+        assert_eq!(r.headers()["grpc-status"], "13");
+        assert_eq!(percent_decoded(b"a%20b%3A%zz%4"), "a b:%zz%4");
+    }
+}

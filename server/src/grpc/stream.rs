@@ -128,7 +128,10 @@ pub async fn start(
     stop: CancellationToken,
 ) -> Result<ResponseStream, Status> {
     let first = tokio::select! {
-        m = inbound.message() => m?,
+        m = inbound.message() => m.map_err(|e| {
+            let (code, reason) = read_error(&e);
+            Status::new(code, reason)
+        })?,
         _ = tokio::time::sleep(limits.config_timeout) => {
             return Err(Status::deadline_exceeded(format!(
                 "no StreamConfig within {:?} (--stream-config-timeout-s); send it as the first message",

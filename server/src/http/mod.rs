@@ -43,6 +43,7 @@ const MAX_QUERY_BYTES: usize = 16 << 10;
 /// once (the listener waits for one to close before accepting more), each held to its deadlines
 /// until it is useful (`net`), whether it speaks HTTP/1.1 or HTTP/2; an HTTP/1.1 request's head
 /// must arrive within `header_timeout`, and bodies within the body timeout (checked by the handler).
+/// A client that half-closes its side after its request still reads the answer.
 pub async fn serve(
     listener: TcpListener,
     router: Router,
@@ -58,6 +59,7 @@ pub async fn serve(
         .http1()
         .timer(TokioTimer::new())
         .header_read_timeout(options.header_timeout)
+        .half_close(true)
         .max_buf_size(MAX_HEAD_BYTES);
     builder
         .http2()
@@ -114,6 +116,10 @@ pub fn router(service: Arc<Service>, options: HttpOptions) -> Router {
                 .on_failure(()),
         )
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        // a client's x-request-id is kept only when it is short and plain (else a new one is made)
+        .layer(tower::util::MapRequestLayer::new(
+            crate::telemetry::scrub_request_id::<Body>,
+        ))
         .layer(axum::Extension(options))
         .with_state(service)
 }
@@ -254,6 +260,7 @@ async fn depth(
     State(s): State<Arc<Service>>,
     axum::Extension(options): axum::Extension<HttpOptions>,
     uri: axum::http::Uri,
+    request_headers: HeaderMap,
     query: Result<Query<Vec<(String, String)>>, QueryRejection>,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Response {
@@ -291,6 +298,16 @@ async fn depth(
     };
     let pending = s.begin(call, mode);
     let (limit, size, timeout) = (s.max_body_bytes, s.size_limit, options.body_timeout);
+    // a body declared over the limit is refused before a byte of it is waited for
+    let declared = request_headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return pending
+            .refuse(ServiceError::BodyTooLarge { limit })
+            .into_response();
+    }
     // the parameters are checked before the body is read, and validated once it is there (a calib
     // part is part of them)
     let body = match params {
