@@ -8,9 +8,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use bi3d_api::proto as pb;
-use bi3d_api::DepthParams;
 use bi3d_server::grpc::DepthClient;
 use clap::Parser;
+
+#[path = "common/params.rs"]
+mod params;
 
 #[derive(Parser)]
 #[command(about = "Stream a folder of stereo pairs through bi3d-server's gRPC StreamEstimate")]
@@ -99,62 +101,6 @@ fn list(root: &Path) -> anyhow::Result<Vec<(String, PathBuf, PathBuf)>> {
     Ok(out)
 }
 
-fn to_proto(q: &str, png: bool) -> anyhow::Result<pb::DepthParams> {
-    let pairs: Vec<(&str, &str)> = q
-        .split('&')
-        .filter(|s| !s.is_empty())
-        .map(|kv| kv.split_once('=').unwrap_or((kv, "")))
-        .collect();
-    let p = DepthParams::from_pairs(pairs)?;
-    let mode = match p.mode.as_deref() {
-        Some("binary") => pb::Mode::Binary,
-        Some("quantized") => pb::Mode::Quantized,
-        Some("selective") => pb::Mode::Selective,
-        Some("full") => pb::Mode::Full,
-        other => {
-            anyhow::bail!("--params needs mode=binary|quantized|selective|full, got {other:?}")
-        }
-    };
-    Ok(pb::DepthParams {
-        mode: mode as i32,
-        disparity: p.disparity,
-        depth_m: p.depth_m,
-        levels: p.levels,
-        planes: p.planes.unwrap_or_default(),
-        depths_m: p.depths_m.unwrap_or_default(),
-        min: p.min,
-        max: p.max,
-        min_depth_m: p.min_depth_m,
-        max_depth_m: p.max_depth_m,
-        cdf: p.cdf,
-        upscale: p.upscale,
-        head: p.head,
-        max_uncertainty_px: p.max_uncertainty_px,
-        max_uncertainty_m: p.max_uncertainty_m,
-        keep: p.keep,
-        min_confidence: p.min_confidence,
-        calibration: match (p.focal_px, p.baseline_m) {
-            (Some(f), Some(b)) => Some(pb::Calibration {
-                focal_px: f,
-                baseline_m: b,
-                cx: p.cx,
-                cy: p.cy,
-                doffs: p.doffs,
-                file: Vec::new(),
-            }),
-            _ => None,
-        },
-        output: if png {
-            pb::OutputEncoding::Png
-        } else {
-            pb::OutputEncoding::Raw
-        } as i32,
-        timeout_ms: p.timeout_ms.unwrap_or(0),
-        budget_ms: p.budget_ms,
-        point_cloud: false,
-    })
-}
-
 fn image(path: &Path, raw: bool) -> anyhow::Result<pb::Image> {
     if raw {
         let img = image::open(path)?.to_rgb8();
@@ -194,7 +140,14 @@ fn npy(shape: &[u32], data: &[u8]) -> Vec<u8> {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let pairs = list(&a.pairs)?;
-    let params = to_proto(&a.params, a.png)?;
+    let params = params::depth_params(
+        &a.params,
+        if a.png {
+            pb::OutputEncoding::Png
+        } else {
+            pb::OutputEncoding::Raw
+        },
+    )?;
     if let Some(o) = &a.out {
         std::fs::create_dir_all(o)?;
     }

@@ -125,6 +125,7 @@ impl Depth for DepthService {
             execution_provider: s.execution_provider.clone(),
             inference_precision: s.inference_precision.clone(),
             stage_io: s.stage_io.clone(),
+            server_version: env!("CARGO_PKG_VERSION").to_string(),
             summary_json: serde_json::to_string(s).unwrap_or_default(),
             cost_model: s
                 .cost_model

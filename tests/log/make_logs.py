@@ -1,0 +1,161 @@
+"""Input logs for the log tool's test, written with third-party writers from the dev pairs.
+
+    python tests/log/make_logs.py OUT_DIR LEFT.png RIGHT.png
+
+Writes, all at 10 Hz from stamp 1700000000 s, each frame of the same pair, with a stereo calibration
+(left P: f, cx, cy; right P[3] = -f * B):
+
+- ros2.mcap (mcap-ros2-support, zstd chunks): sensor_msgs/Image rgb8 on /stereo/{left,right}/image_rect
+  and sensor_msgs/CameraInfo on /stereo/{left,right}/camera_info; FRAMES pairs, then a left picture
+  without its right (unpaired), then a pair whose left declares one row more than its data (the
+  service refuses it), then one more good pair.
+- compressed.mcap (mcap-ros2-support): sensor_msgs/CompressedImage png of the pair's files.
+- foxglove.mcap (mcap-protobuf-support): foxglove.CompressedImage png + foxglove.CameraCalibration.
+- bag/ (rosbags, rosbag2 with MCAP storage, metadata.yaml): sensor_msgs/Image bgr8 + CameraInfo.
+- calib.json: the calibration, and every frame's stamp and frame id as written.
+
+Message definitions come from rosbags' ROS 2 Humble type store, not from the tool under test.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+FRAMES = 3
+F, B = 500.0, 0.12
+T0 = 1_700_000_000
+LEFT_ID, RIGHT_ID = "stereo_left_optical", "stereo_right_optical"
+
+
+def stamp(i: int) -> tuple[int, int]:
+    return T0 + i // 10, (i % 10) * 100_000_000
+
+
+def ns(i: int) -> int:
+    s, n = stamp(i)
+    return s * 1_000_000_000 + n
+
+
+def main() -> None:
+    out, left_png, right_png = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
+    out.mkdir(parents=True, exist_ok=True)
+    left = np.asarray(Image.open(left_png).convert("RGB"))
+    right = np.asarray(Image.open(right_png).convert("RGB"))
+    h, w = left.shape[:2]
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
+    Img, Info, Roi = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"], T["sensor_msgs/msg/RegionOfInterest"]
+    Comp = T["sensor_msgs/msg/CompressedImage"]
+
+    def header(i: int, frame_id: str):
+        s, n = stamp(i)
+        return Header(stamp=Time(sec=s, nanosec=n), frame_id=frame_id)
+
+    def info(i: int, frame_id: str, tx: float):
+        return Info(
+            header=header(i, frame_id), height=h, width=w, distortion_model="plumb_bob",
+            d=np.zeros(5), k=np.array([F, 0, cx, 0, F, cy, 0, 0, 1.0]), r=np.eye(3).ravel(),
+            p=np.array([F, 0, cx, tx, 0, F, cy, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
+            roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+        )
+
+    def image(i: int, frame_id: str, px: np.ndarray, encoding: str, height: int | None = None):
+        return Img(header=header(i, frame_id), height=height or px.shape[0], width=px.shape[1], encoding=encoding,
+                   is_bigendian=0, step=px.shape[1] * 3, data=np.ascontiguousarray(px).ravel())
+
+    frames: list[dict] = []
+    # ros2.mcap: raw rgb8, an unpaired left, a refused pair, a last good pair
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    def msgdef(name: str) -> str:
+        return ts.generate_msgdef(name, ros_version=2)[0]
+
+    def as_dict(msg) -> dict:
+        """rosbags' message objects as the plain dicts mcap-ros2-support serialises."""
+        if hasattr(msg, "__dataclass_fields__"):
+            return {k: as_dict(getattr(msg, k)) for k in msg.__dataclass_fields__ if k != "__msgtype__"}
+        if isinstance(msg, np.ndarray):
+            return bytes(msg) if msg.dtype == np.uint8 else msg.tolist()
+        return msg
+
+    with open(out / "ros2.mcap", "wb") as f:
+        wr = Ros2Writer(f)
+        s_img, s_info = wr.register_msgdef("sensor_msgs/msg/Image", msgdef("sensor_msgs/msg/Image")), wr.register_msgdef(
+            "sensor_msgs/msg/CameraInfo", msgdef("sensor_msgs/msg/CameraInfo"))
+        plan = ["pair"] * FRAMES + ["left_only", "refused", "pair"]
+        for i, kind in enumerate(plan):
+            t = ns(i)
+            wr.write_message("/stereo/left/camera_info", s_info, as_dict(info(i, LEFT_ID, 0.0)), t, t)
+            wr.write_message("/stereo/right/camera_info", s_info, as_dict(info(i, RIGHT_ID, -F * B)), t, t)
+            lh = h + 1 if kind == "refused" else None
+            wr.write_message("/stereo/left/image_rect", s_img, as_dict(image(i, LEFT_ID, left, "rgb8", lh)), t, t)
+            if kind != "left_only":
+                wr.write_message("/stereo/right/image_rect", s_img, as_dict(image(i, RIGHT_ID, right, "rgb8")), t + 1000, t + 1000)
+            frames.append({"i": i, "kind": kind, "sec": stamp(i)[0], "nanosec": stamp(i)[1], "log_time": t})
+        wr.finish()
+
+    # compressed.mcap: the pair's PNG files as sensor_msgs/CompressedImage
+    with open(out / "compressed.mcap", "wb") as f:
+        wr = Ros2Writer(f)
+        s_c = wr.register_msgdef("sensor_msgs/msg/CompressedImage", msgdef("sensor_msgs/msg/CompressedImage"))
+        s_info = wr.register_msgdef("sensor_msgs/msg/CameraInfo", msgdef("sensor_msgs/msg/CameraInfo"))
+        for i in range(2):
+            t = ns(i)
+            wr.write_message("/cam/left/camera_info", s_info, as_dict(info(i, LEFT_ID, 0.0)), t, t)
+            wr.write_message("/cam/right/camera_info", s_info, as_dict(info(i, RIGHT_ID, -F * B)), t, t)
+            for topic, fid, png in (("/cam/left/image_rect/compressed", LEFT_ID, left_png), ("/cam/right/image_rect/compressed", RIGHT_ID, right_png)):
+                wr.write_message(topic, s_c, as_dict(Comp(header=header(i, fid), format="png", data=np.frombuffer(png.read_bytes(), np.uint8))), t, t)
+        wr.finish()
+
+    # foxglove.mcap: Foxglove's protobuf CompressedImage + CameraCalibration
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap_protobuf.writer import Writer as PbWriter
+
+    with open(out / "foxglove.mcap", "wb") as f:
+        wr = PbWriter(f)
+        for i in range(2):
+            t = ns(i)
+            for side, fid, png, tx in (("left", LEFT_ID, left_png, 0.0), ("right", RIGHT_ID, right_png, -F * B)):
+                cal = CameraCalibration(frame_id=fid, width=w, height=h, distortion_model="plumb_bob", D=[0.0] * 5,
+                                        K=[F, 0, cx, 0, F, cy, 0, 0, 1.0], R=list(np.eye(3).ravel()),
+                                        P=[F, 0, cx, tx, 0, F, cy, 0, 0, 0, 1.0, 0])
+                cal.timestamp.FromNanoseconds(t)
+                wr.write_message(f"/{side}/calibration", cal, log_time=t, publish_time=t)
+                img = CompressedImage(frame_id=fid, data=png.read_bytes(), format="png")
+                img.timestamp.FromNanoseconds(t)
+                wr.write_message(f"/{side}/image", img, log_time=t, publish_time=t)
+        wr.finish()
+
+    # bag/: a rosbag2 folder with MCAP storage, bgr8 pictures
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    with Writer(out / "bag", version=8, storage_plugin=StoragePlugin.MCAP) as bag:
+        conns = {
+            topic: bag.add_connection(topic, typ, typestore=ts)
+            for topic, typ in (("/stereo/left/image_rect", Img.__msgtype__), ("/stereo/right/image_rect", Img.__msgtype__),
+                               ("/stereo/left/camera_info", Info.__msgtype__), ("/stereo/right/camera_info", Info.__msgtype__))
+        }
+        for i in range(2):
+            t = ns(i)
+            bag.write(conns["/stereo/left/camera_info"], t, ts.serialize_cdr(info(i, LEFT_ID, 0.0), Info.__msgtype__))
+            bag.write(conns["/stereo/right/camera_info"], t, ts.serialize_cdr(info(i, RIGHT_ID, -F * B), Info.__msgtype__))
+            bag.write(conns["/stereo/left/image_rect"], t, ts.serialize_cdr(image(i, LEFT_ID, left[:, :, ::-1], "bgr8"), Img.__msgtype__))
+            bag.write(conns["/stereo/right/image_rect"], t, ts.serialize_cdr(image(i, RIGHT_ID, right[:, :, ::-1], "bgr8"), Img.__msgtype__))
+
+    (out / "calib.json").write_text(json.dumps({"focal_px": F, "baseline_m": B, "cx": cx, "cy": cy, "width": w, "height": h,
+                                                "left_frame_id": LEFT_ID, "frames": frames}))
+
+
+if __name__ == "__main__":
+    main()
