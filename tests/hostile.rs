@@ -639,8 +639,7 @@ async fn the_smaller_abuses() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     assert!(e.message().contains("output"), "{e:?}");
     // with one slot: a refused request counts under its mode; a client that leaves counts as
-    // cancelled (a gRPC call with a deadline: HTTP/1.1 clients that close after their request are
-    // answered, since a half-close looks the same, see the half-closed client test)
+    // cancelled (here a gRPC call with a deadline)
     let big = png_gray(960, 540);
     let slow = {
         let mut c = client(&server).await;
@@ -1237,7 +1236,12 @@ async fn half_closed_clients_echoed_values_lists_framing_and_declared_sizes() {
     s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
     let mut answer = String::new();
     let _ = s.read_to_string(&mut answer);
+    // the interim answer that told it from a closed client, then its answer
+    let answer = answer
+        .strip_prefix("HTTP/1.1 100 Continue\r\n\r\n")
+        .unwrap_or_else(|| panic!("no interim answer first: {answer:?}"));
     assert!(answer.starts_with("HTTP/1.1 200"), "{answer:?}");
+    assert!(answer.contains("\"mode\""), "{answer:?}");
 
     // request ids: a plain one is kept; one that could forge a log line, or a long one, is replaced
     let http = reqwest::Client::new();

@@ -10,7 +10,7 @@
 
 use std::future::Future as _;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll, Waker};
 use std::time::{Duration, Instant};
@@ -119,6 +119,10 @@ impl Listener {
                             expired: None,
                             counters: self.expired.clone(),
                         },
+                        first: ([0; 3], 0),
+                        wrote_for: 0,
+                        write_waits: false,
+                        ended: None,
                     });
                 }
                 Err(e) => {
@@ -153,6 +157,10 @@ struct RequestsState {
     open: AtomicUsize,
     /// Whether any request has started on the connection.
     started: AtomicBool,
+    /// How many requests have started (which one a write belongs to, see [`Conn`]).
+    begun: AtomicU64,
+    /// Whether the latest request may be sent an interim (1xx) answer: an HTTP/1.1 request.
+    interim: AtomicBool,
     /// When the last request ended (None before the first).
     idle_since: Mutex<Option<Instant>>,
     /// The connection's reader, woken when its last request ends so it sets its idle deadline.
@@ -162,9 +170,23 @@ struct RequestsState {
 impl Requests {
     /// A request has started (its headers arrived); it is in progress until the guard is dropped.
     pub fn begin(&self) -> InProgress {
+        self.begin_version(http::Version::HTTP_2)
+    }
+
+    /// [`Requests::begin`] for a request of this HTTP version (an HTTP/1.1 one may be sent an
+    /// interim answer, see [`Conn`]).
+    pub fn begin_version(&self, version: http::Version) -> InProgress {
+        self.0
+            .interim
+            .store(version == http::Version::HTTP_11, Ordering::Release);
+        self.0.begun.fetch_add(1, Ordering::AcqRel);
         self.0.open.fetch_add(1, Ordering::AcqRel);
         self.0.started.store(true, Ordering::Release);
         InProgress(self.0.clone())
+    }
+
+    fn in_progress(&self) -> bool {
+        self.0.open.load(Ordering::Acquire) > 0
     }
 
     fn register(&self, waker: &Waker) {
@@ -247,7 +269,7 @@ where
                     .get::<ConnInfo>()
                     .map(|c| c.requests.clone())
             })
-            .map(|r| r.begin());
+            .map(|r| r.begin_version(req.version()));
         let answer = self.inner.call(req);
         Box::pin(async move {
             let response = answer.await?;
@@ -356,13 +378,42 @@ const LINGER_MAX_BYTES: usize = 64 << 20;
 /// until the client closes too, for at most [`LINGER`]. Closing a socket with unread bytes makes the
 /// kernel answer with a reset, and a reset can destroy the replies the client has not read yet: a
 /// stream's final status on shutdown would reach the client as "connection reset".
+///
+/// An HTTP/1.1 client's end of input while its request is in progress is held back from the server
+/// until the request ends: a client that half-closes after its request reads its answer, and one
+/// that closed altogether has its request cancelled. TCP does not tell the two apart until the
+/// server writes: a closed socket answers bytes with a reset, a half-closed one takes them. So if
+/// nothing of the answer has been written yet, the connection writes an interim `100 Continue`
+/// (which HTTP/1.1 clients must accept before any answer, and skip), and watches for the reset; a
+/// reset ends the connection, and with it the request.
 pub struct Conn {
     stream: TcpStream,
     _place: Place,
     /// Set once the write half is shut: when the lingering ends, and the bytes read while lingering.
     linger: Option<(Pin<Box<tokio::time::Sleep>>, usize)>,
     watch: Watch,
+    /// The connection's first bytes (up to three), which tell HTTP/2 (`PRI`) from HTTP/1.1.
+    first: ([u8; 3], usize),
+    /// Which request (its number among those begun) the last bytes written belong to.
+    wrote_for: u64,
+    /// Whether the last write had to wait for room (part of an answer is still to go).
+    write_waits: bool,
+    /// Set at an HTTP/1.1 client's end of input during a request: when to look for a reset next,
+    /// and how many looks so far.
+    ended: Option<(Pin<Box<tokio::time::Sleep>>, usize)>,
 }
+
+/// The interim answer that tells a half-closed client from a closed one (see [`Conn`]).
+const PROBE: &[u8] = b"HTTP/1.1 100 Continue\r\n\r\n";
+/// When to look for the client's reset after its end of input: soon (a reset takes a round trip),
+/// then every second until the request ends.
+const LOOKS: [Duration; 5] = [
+    Duration::from_millis(2),
+    Duration::from_millis(10),
+    Duration::from_millis(50),
+    Duration::from_millis(250),
+    Duration::from_secs(1),
+];
 
 impl Conn {
     pub fn stream(&self) -> &TcpStream {
@@ -388,12 +439,85 @@ impl AsyncRead for Conn {
         if let Some(why) = this.watch.expired {
             return Poll::Ready(Err(expired(why)));
         }
+        if this.ended.is_some() {
+            return this.poll_ended(cx);
+        }
         let before = buf.filled().len();
+        let room = buf.remaining() > 0;
         if let Poll::Ready(r) = Pin::new(&mut this.stream).poll_read(cx, buf) {
-            this.watch.spoke |= buf.filled().len() > before;
+            let got = &buf.filled()[before..];
+            let (first, seen) = &mut this.first;
+            for &b in got.iter().take(3 - *seen) {
+                first[*seen] = b;
+                *seen += 1;
+            }
+            this.watch.spoke |= !got.is_empty();
+            if r.is_ok() && got.is_empty() && room && this.holds_end_back() {
+                this.end_during_request()?;
+                return this.poll_ended(cx);
+            }
             return Poll::Ready(r);
         }
         this.watch.poll_expired(cx).map(|why| Err(expired(why)))
+    }
+}
+
+impl Conn {
+    /// Whether an end of input now is an HTTP/1.1 client's during its request (see [`Conn`]).
+    fn holds_end_back(&self) -> bool {
+        let (first, seen) = &self.first;
+        *seen == 3 && first != b"PRI" && self.watch.requests.in_progress()
+    }
+
+    /// The client's end of input has come during its request: if nothing of the answer has gone
+    /// yet, the interim answer that a closed socket resets.
+    fn end_during_request(&mut self) -> std::io::Result<()> {
+        let s = &self.watch.requests.0;
+        let answering = self.wrote_for == s.begun.load(Ordering::Acquire);
+        if !answering && s.interim.load(Ordering::Acquire) {
+            // nothing waits to be written, so there is room for it; were there none, the answer's
+            // own bytes would draw the reset
+            match self.stream.try_write(PROBE) {
+                Ok(_) => self.wrote_for = s.begun.load(Ordering::Acquire),
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => return Err(e),
+            }
+        }
+        self.ended = Some((Box::pin(tokio::time::sleep(LOOKS[0])), 0));
+        Ok(())
+    }
+
+    /// After an HTTP/1.1 client's end of input during its request: an error once the client is seen
+    /// to have reset the connection, the end of input once the request has ended (and its answer
+    /// is written), else waiting.
+    fn poll_ended(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        loop {
+            if let Some(e) = self.stream.take_error()? {
+                return Poll::Ready(Err(e));
+            }
+            self.watch.requests.register(cx.waker());
+            if !self.watch.requests.in_progress() && !self.write_waits {
+                return Poll::Ready(Ok(()));
+            }
+            let (timer, looks) = self.ended.as_mut().expect("set at the end of input");
+            std::task::ready!(timer.as_mut().poll(cx));
+            *looks += 1;
+            let next = LOOKS[(*looks).min(LOOKS.len() - 1)];
+            timer.as_mut().reset(tokio::time::Instant::now() + next);
+        }
+    }
+
+    /// Notes a write's outcome: which request the bytes belong to, and whether it had to wait.
+    fn wrote<T>(&mut self, r: Poll<std::io::Result<T>>) -> Poll<std::io::Result<T>> {
+        match &r {
+            Poll::Ready(Ok(_)) => {
+                self.write_waits = false;
+                self.wrote_for = self.watch.requests.0.begun.load(Ordering::Acquire);
+            }
+            Poll::Pending => self.write_waits = true,
+            Poll::Ready(Err(_)) => {}
+        }
+        r
     }
 }
 
@@ -410,7 +534,8 @@ impl AsyncWrite for Conn {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<std::io::Result<usize>> {
-        Pin::new(&mut self.stream).poll_write(cx, buf)
+        let r = Pin::new(&mut self.stream).poll_write(cx, buf);
+        self.wrote(r)
     }
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
         Pin::new(&mut self.stream).poll_flush(cx)
@@ -447,7 +572,8 @@ impl AsyncWrite for Conn {
         cx: &mut Context<'_>,
         bufs: &[std::io::IoSlice<'_>],
     ) -> Poll<std::io::Result<usize>> {
-        Pin::new(&mut self.stream).poll_write_vectored(cx, bufs)
+        let r = Pin::new(&mut self.stream).poll_write_vectored(cx, bufs);
+        self.wrote(r)
     }
     fn is_write_vectored(&self) -> bool {
         self.stream.is_write_vectored()
@@ -546,6 +672,68 @@ mod tests {
         let (_, expired) = read_until_closed(&mut conn).await;
         let took = ended.elapsed();
         assert!(expired && took >= idle && took < idle * 4, "{took:?}");
+    }
+
+    #[tokio::test]
+    async fn a_half_closed_client_keeps_its_request_and_a_closed_one_ends_it() {
+        for closes in [false, true] {
+            let (mut conn, mut client) = pair().await;
+            client.write_all(b"GET / HTTP/1.1\r\n\r\n").await.unwrap();
+            let request = conn.requests().begin_version(http::Version::HTTP_11);
+            let mut buf = [0u8; 64];
+            assert_eq!(conn.read(&mut buf).await.unwrap(), 18);
+            if !closes {
+                client.shutdown().await.unwrap();
+                // its end of input waits while the request is in progress
+                assert!(
+                    tokio::time::timeout(Duration::from_millis(500), conn.read(&mut buf))
+                        .await
+                        .is_err(),
+                    "a half-closed client's end of input ended its request"
+                );
+                // it got the interim answer, and the answer after it
+                let mut interim = [0u8; PROBE.len()];
+                client.read_exact(&mut interim).await.unwrap();
+                assert_eq!(&interim[..], PROBE);
+                conn.write_all(b"HTTP/1.1 204 No Content\r\n\r\n")
+                    .await
+                    .unwrap();
+                drop(request);
+                let n = tokio::time::timeout(Duration::from_secs(2), conn.read(&mut buf))
+                    .await
+                    .expect("the end of input once the request ended")
+                    .unwrap();
+                assert_eq!(n, 0);
+                drop(conn);
+                let mut rest = Vec::new();
+                client.read_to_end(&mut rest).await.unwrap_or_default();
+                assert!(rest.starts_with(b"HTTP/1.1 204"), "{rest:?}");
+            } else {
+                drop(client);
+                let t = Instant::now();
+                let r = tokio::time::timeout(Duration::from_secs(2), conn.read(&mut buf))
+                    .await
+                    .expect("a closed client is noticed during its request");
+                assert!(r.is_err(), "{r:?}");
+                assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+                drop(request);
+            }
+        }
+    }
+
+    #[tokio::test]
+    async fn an_http2_client_s_end_of_input_is_not_held_back() {
+        let (mut conn, mut client) = pair().await;
+        client.write_all(b"PRI * HTTP/2.0\r\n").await.unwrap();
+        let _request = conn.requests().begin();
+        let mut buf = [0u8; 64];
+        assert_eq!(conn.read(&mut buf).await.unwrap(), 16);
+        client.shutdown().await.unwrap();
+        let n = tokio::time::timeout(Duration::from_secs(2), conn.read(&mut buf))
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(n, 0);
     }
 
     #[tokio::test]

@@ -43,7 +43,8 @@ const MAX_QUERY_BYTES: usize = 16 << 10;
 /// once (the listener waits for one to close before accepting more), each held to its deadlines
 /// until it is useful (`net`), whether it speaks HTTP/1.1 or HTTP/2; an HTTP/1.1 request's head
 /// must arrive within `header_timeout`, and bodies within the body timeout (checked by the handler).
-/// A client that half-closes its side after its request still reads the answer.
+/// A client that half-closes its side after its request still reads the answer, and one that closes
+/// has its request cancelled (`net::Conn` tells them apart).
 pub async fn serve(
     listener: TcpListener,
     router: Router,
@@ -59,7 +60,6 @@ pub async fn serve(
         .http1()
         .timer(TokioTimer::new())
         .header_read_timeout(options.header_timeout)
-        .half_close(true)
         .max_buf_size(MAX_HEAD_BYTES);
     builder
         .http2()
