@@ -423,7 +423,12 @@ async fn cut_short_runs_leave_valid_files_that_resume_completes() {
     std::fs::write(&cut, &input[..input.len() * 55 / 100]).unwrap();
     let out = dir.join("out.mcap");
     let o = tool(&server, &cut, &out, &params);
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert_eq!(
+        o.status.code(),
+        Some(65),
+        "a damaged log exits EX_DATAERR: {}",
+        text(&o)
+    );
     let err = text(&o);
     assert!(
         err.contains("cut.mcap: truncated") && err.contains("read to byte"),

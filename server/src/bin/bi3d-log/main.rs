@@ -35,7 +35,8 @@ use ros::CameraInfo;
 
 #[derive(Parser)]
 #[command(
-    about = "Depth for a recorded MCAP / rosbag2 log through bi3d-server's gRPC stream, written as an MCAP"
+    about = "Depth for a recorded MCAP / rosbag2 log through bi3d-server's gRPC stream, written as an MCAP",
+    after_help = "Exit status: 0 done; 65 the input is truncated or corrupt (the output has every frame before the damage); 130 interrupted (the output is finished: --resume goes on); 1 any other failure."
 )]
 struct Args {
     /// The recorded log: an MCAP file, or a rosbag2 folder with MCAP storage (metadata.yaml).
@@ -92,6 +93,10 @@ struct Args {
     #[arg(long, env = "BI3D_LOG_PROGRESS_EVERY_S", default_value_t = 10.0)]
     progress_every_s: f64,
 }
+
+/// The exit status of a truncated or corrupt input (sysexits' EX_DATAERR); other failures exit 1,
+/// Ctrl-C 130.
+const EXIT_DAMAGED_LOG: i32 = 65;
 
 /// What the answer loop needs to know of a frame it sent.
 struct Sent {
@@ -271,17 +276,24 @@ fn calibration_from(left: &CameraInfo, right: &CameraInfo) -> Option<pb::Calibra
     })
 }
 
-/// The first camera info of each side, from the start of the log.
+/// The first camera info of each side, from the start of the log (its first 100 left pictures).
 fn first_camera_infos(
     files: &[PathBuf],
     chosen: &Chosen,
     schemas: &BTreeMap<String, Schema>,
 ) -> (Option<CameraInfo>, Option<CameraInfo>) {
     let (mut left, mut right) = (None, None);
-    for m in LogMessages::new(files.to_vec())
-        .take(20_000)
-        .map_while(Result::ok)
-    {
+    if chosen.left_info.is_none() || chosen.right_info.is_none() {
+        return (left, right);
+    }
+    let mut pictures = 0;
+    for m in LogMessages::new(files.to_vec()).map_while(Result::ok) {
+        if m.channel.topic == chosen.left {
+            pictures += 1;
+            if pictures > 100 {
+                break; // camera infos come with the pictures, or not at all
+            }
+        }
         let topic = Some(m.channel.topic.as_str());
         let decode = || {
             schemas
@@ -383,58 +395,64 @@ async fn run(a: Args) -> anyhow::Result<()> {
         .map(params::adaptive_config)
         .transpose()?;
 
-    // the output, and what a previous run left of it
-    let partial = with_suffix(&a.output, ".partial");
-    let previous = with_suffix(&a.output, ".previous");
-    let source = if !a.resume {
-        None
-    } else if partial.exists() {
-        Some(partial.clone())
-    } else if a.output.exists() {
-        Some(a.output.clone())
-    } else {
-        None
-    };
-    if let Some(s) = &source {
-        std::fs::rename(s, &previous).with_context(|| format!("moving {} aside", s.display()))?;
-    }
-    let mut out = DepthLog::create(&partial)?;
-    let diagnostics_topic = format!("{}/diagnostics", a.prefix);
-    let carried = match &source {
-        Some(_) => {
-            let prev = resume::carry_over(
-                LogMessages::new(vec![previous.clone()]),
-                &diagnostics_topic,
-                &mut out,
-            )?;
-            eprintln!(
-                "bi3d-log: resuming: {} frames done before{}{}",
-                prev.done.len(),
-                if prev.dropped_messages > 0 {
-                    format!(
-                        ", {} messages of an unfinished frame dropped",
-                        prev.dropped_messages
-                    )
-                } else {
-                    String::new()
-                },
-                prev.cut_short
-                    .as_ref()
-                    .map(|_| " (the previous file was cut short)")
-                    .unwrap_or_default()
-            );
-            Some(prev)
-        }
-        None => None,
-    };
-    let done = carried.as_ref().map(|p| p.done.clone()).unwrap_or_default();
-
+    // the server first: nothing on disk is touched until it answers
     let mut client = DepthClient::connect(a.url.clone())
         .await
         .with_context(|| format!("connecting to {}", a.url))?
         .max_decoding_message_size(256 << 20)
         .max_encoding_message_size(256 << 20);
     let model = client.get_model(pb::GetModelRequest {}).await?.into_inner();
+
+    // the output, and what earlier runs left of it: OUTPUT (finished, interrupted or damaged) and
+    // OUTPUT.partial (a crashed run). A fresh run writes OUTPUT.partial; a resumed one writes
+    // OUTPUT.resuming, so its sources stay whole until the new file is finished and renamed.
+    let partial = with_suffix(&a.output, ".partial");
+    let sources: Vec<PathBuf> = if a.resume {
+        [a.output.clone(), partial.clone()]
+            .into_iter()
+            .filter(|p| p.exists())
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let writing = if a.resume {
+        with_suffix(&a.output, ".resuming")
+    } else {
+        partial.clone()
+    };
+    let mut out = DepthLog::create(&writing)?;
+    let diagnostics_topic = format!("{}/diagnostics", a.prefix);
+    let mut carried = resume::Previous::default();
+    for source in &sources {
+        resume::carry_over(
+            LogMessages::new(vec![source.clone()]),
+            &diagnostics_topic,
+            &mut out,
+            &mut carried,
+        )?;
+    }
+    if a.resume {
+        eprintln!(
+            "bi3d-log: resuming: {} frames done before ({} of them refused){}{}",
+            carried.done.len(),
+            carried.refused,
+            if carried.dropped_messages > 0 {
+                format!(
+                    ", {} messages of an unfinished frame dropped",
+                    carried.dropped_messages
+                )
+            } else {
+                String::new()
+            },
+            if carried.cut_short {
+                " (a previous file was cut short)"
+            } else {
+                ""
+            }
+        );
+    }
+    let done = carried.done.clone();
+
     let mut meta = BTreeMap::new();
     let mut put = |k: &str, v: String| {
         meta.insert(k.to_string(), v);
@@ -506,21 +524,27 @@ async fn run(a: Args) -> anyhow::Result<()> {
         })
     };
 
-    let mut responses = client
+    let mut stream_error: Option<tonic::Status> = None;
+    let mut responses = match client
         .stream_estimate(tokio_stream::wrappers::ReceiverStream::new(frames_rx))
-        .await?
-        .into_inner();
+        .await
+    {
+        Ok(r) => Some(r.into_inner()),
+        Err(status) => {
+            stream_error = Some(status); // the file is still finished below
+            None
+        }
+    };
     let mut progress = progress::Progress::new(
         std::io::stderr().is_terminal(),
-        expected.map(|n| n.saturating_sub(carried.as_ref().map_or(0, |p| p.done.len() as u64))),
+        expected.map(|n| n.saturating_sub(carried.done.len() as u64)),
         Duration::from_secs_f64(a.progress_every_s.max(0.1)),
     );
     let (mut answered, mut refused, mut interrupts) = (0u64, 0u64, 0u32);
-    let mut stream_error: Option<tonic::Status> = None;
     let mut write_error: Option<anyhow::Error> = None;
-    loop {
+    while let Some(stream) = responses.as_mut() {
         let r = tokio::select! {
-            r = responses.message() => r,
+            r = stream.message() => r,
             _ = tokio::signal::ctrl_c(), if interrupts < 2 => {
                 interrupts += 1;
                 stop.store(true, Ordering::Relaxed);
@@ -602,12 +626,13 @@ async fn run(a: Args) -> anyhow::Result<()> {
         .map_err(|_| anyhow::anyhow!("the log reader panicked"))?;
     progress.done(answered + refused, refused);
     out.finish()?;
-    std::fs::rename(&partial, &a.output)?;
-    if source.is_some() {
-        let _ = std::fs::remove_file(&previous);
+    std::fs::rename(&writing, &a.output)?;
+    if partial.exists() && writing != partial {
+        // carried into OUTPUT with the rest
+        let _ = std::fs::remove_file(&partial);
     }
 
-    let before = carried.as_ref().map_or(0, |p| p.done.len());
+    let before = carried.done.len();
     println!(
         "bi3d-log: {} frames in {} ({answered} answered, {refused} refused{}); {} pairs in the log, {} left and {} right pictures unpaired, {} messages unreadable",
         before as u64 + answered + refused,
@@ -630,7 +655,10 @@ async fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     if let Some(e) = report.error {
-        anyhow::bail!("{e}");
+        // its own exit status (EX_DATAERR), so a batch runner tells a damaged log, which a retry
+        // cannot mend, from a failure worth retrying (deploy/k8s/components/log-job)
+        eprintln!("bi3d-log: {e}");
+        std::process::exit(EXIT_DAMAGED_LOG);
     }
     if interrupts > 0 {
         eprintln!(

@@ -33,6 +33,7 @@ impl DepthLog {
             .compression(Some(mcap::Compression::Zstd))
             .profile("ros2")
             .library(concat!("bi3d-log/", env!("CARGO_PKG_VERSION")))
+            // compress on the writing thread: a server on the same machine needs the cores
             .compression_threads(0)
             .create(BufWriter::with_capacity(1 << 20, file))?;
         Ok(DepthLog {
