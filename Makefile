@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: log-env gpu-burst burst-return gpu-pieces gpu-check-dry ui-test budget-bench train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: log-env log-bench gpu-burst burst-return gpu-pieces gpu-check-dry ui-test budget-bench train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -163,6 +163,20 @@ budget-bench: $(RUN_LIB) model-env
 	./target/release/bi3d-budget --url http://127.0.0.1:18082 --pair $(BUDGET_PAIR) $(BUDGET_ARGS); \
 	curl -s 127.0.0.1:18082/v1/model | $(PY) -c 'import json,sys; m=json.load(sys.stdin); print(json.dumps({"cost_model": m["cost_model"], "queue_factor": m["queue_factor"]}))'; \
 	kill $$pid; wait $$pid || true
+
+## bi3d-log on a long log (issue 37): frames/s for a log of 100 KITTI-size pairs (1242x375, generated) on
+## loopback, binary, quantized 8 and adaptive, and the tool's CPU beside the server's (tests/log/bench.py),
+## on the provider `make run` serves (EP=...). Logs and outputs in runs/log-bench/.
+LOG_BENCH_FRAMES ?= 100
+log-bench: $(RUN_LIB) model-env log-env
+	$(CARGO) build --release -p bi3d-server
+	test -f $(BENCH_KITTI)/left.png || $(PY) -m bi3d_model synth --held-out --count 1 --height 375 --width 1242 --out runs/bench/kitti
+	ORT_DYLIB_PATH=$(CURDIR)/$(RUN_LIB) ./target/release/bi3d-server --model $(MODEL) --execution-provider $(EP) \
+	  --http-addr 127.0.0.1:18084 --grpc-addr 127.0.0.1:18085 --log warn --warmup 375x1242 & pid=$$!; \
+	until curl -sf 127.0.0.1:18084/readyz >/dev/null; do sleep 0.5; done; \
+	rc=0; $(LOG_VENV)/bin/python tests/log/bench.py --tool ./target/release/bi3d-log --url http://127.0.0.1:18085 \
+	  --server-pid $$pid --pair $(BENCH_KITTI) --frames $(LOG_BENCH_FRAMES) --out runs/log-bench || rc=$$?; \
+	kill $$pid; wait $$pid || true; exit $$rc
 
 ## Thread and batch layout by measurement: both providers x sessions per stage x SegNet batch, 1 and 8
 ## clients (closed loop, binary + quantized 4 on the KITTI-size frame), one server start per layout.

@@ -378,6 +378,48 @@ def cmd_split(args) -> int:
     return pb.finish(f"{args.rendered}: {len(std)} standard objects, {len(crd)} CRD objects ({', '.join(sorted({d['kind'] for d in crd})) or 'none'})")
 
 
+def check_log_job(pb: "Problems", name: str, j: dict, server: dict, cms: dict, svcs: list[dict]) -> None:
+    """The log Job (components/log-job): bi3d-log from the server's image, one index per listed log,
+    against a Service of the render, resuming, never selected by the server's Services."""
+    jname = j["metadata"]["name"]
+    spec = j["spec"]
+    pod = spec["template"]
+    pspec = pod["spec"]
+    jc = pspec["containers"][0]
+    pb.check(spec.get("completionMode") == "Indexed", f"{name}: Job {jname} must be an Indexed Job")
+    lists = [cms[v["configMap"]["name"]] for v in pspec.get("volumes", []) if "configMap" in v and v["configMap"]["name"] in cms]
+    logs = [line for cm in lists for line in cm.get("data", {}).get("logs.txt", "").splitlines() if line.strip()]
+    pb.check(bool(logs) and spec.get("completions") == len(logs),
+             f"{name}: Job {jname} completions {spec.get('completions')} must equal the {len(logs)} lines of logs.txt")
+    pb.check(spec.get("parallelism", 1) <= spec.get("completions", 1), f"{name}: Job {jname} parallelism exceeds completions")
+    pb.check("backoffLimitPerIndex" in spec, f"{name}: Job {jname} needs backoffLimitPerIndex (a failed log must not fail the others)")
+    pb.check(pspec.get("restartPolicy") == "Never", f"{name}: Job {jname} needs restartPolicy Never (its podFailurePolicy)")
+    pb.check(jc.get("image") == server["image"], f"{name}: Job {jname} runs {jc.get('image')}, the server pods run {server['image']}")
+    script = " ".join(jc.get("command", []) + jc.get("args", []))
+    pb.check("/usr/local/bin/bi3d-log" in script and "--resume" in script, f"{name}: Job {jname} must run bi3d-log with --resume")
+    env = {}
+    for ef in jc.get("envFrom", []):
+        ref = (ef.get("configMapRef") or {}).get("name")
+        if pb.check(ref in cms, f"{name}: Job {jname} envFrom references ConfigMap {ref}, which is not in the render"):
+            env.update(cms[ref].get("data", {}))
+    url = env.get("BI3D_LOG_URL", "")
+    host_port = url.split("://", 1)[-1]
+    host, _, port = host_port.partition(":")
+    pb.check(any(s["metadata"]["name"] == host.split(".")[0] for s in svcs) and port == "8001",
+             f"{name}: Job {jname} BI3D_LOG_URL {url!r} must be a Service of the render on its grpc port 8001")
+    labels = pod["metadata"].get("labels", {})
+    for s in svcs:
+        pb.check(not selects({"matchLabels": s["spec"].get("selector", {})}, labels),
+                 f"{name}: Service {s['metadata']['name']} selects the Job's pods")
+    jsc = pspec.get("securityContext", {})
+    csc = jc.get("securityContext") or {}
+    pb.check(jsc.get("runAsNonRoot") is True and csc.get("readOnlyRootFilesystem") is True and csc.get("allowPrivilegeEscalation") is False,
+             f"{name}: Job {jname} must run as non-root with a read-only root filesystem and no privilege escalation")
+    res = jc.get("resources", {})
+    pb.check(bool((res.get("requests") or {}).get("cpu")) and bool((res.get("limits") or {}).get("memory")),
+             f"{name}: Job {jname} needs a cpu request and a memory limit")
+
+
 def cmd_semantics(args) -> int:
     """Schema of the CRD objects plus cross-object invariants kubernetes-validate cannot see."""
     import jsonschema
@@ -502,7 +544,10 @@ def cmd_semantics(args) -> int:
                    if (v.get("persistentVolumeClaim") or {}).get("claimName") == cname]
         pb.check(len(writers) == 1, f"{name}: ReadWriteMany claim {cname} needs exactly one writing Job, has {len(writers)}")
         pb.check(name.endswith("-shared"), f"{name}: a ReadWriteMany claim outside an opt-in (-shared) overlay")
-    for j in jobs:
+    log_jobs = [j for j in jobs if (j["metadata"].get("labels") or {}).get("app.kubernetes.io/component") == "log-depth"]
+    for j in log_jobs:
+        check_log_job(pb, name, j, c, cms, svcs=by_kind.get("Service", []))
+    for j in (j for j in jobs if j not in log_jobs):
         jspec = j["spec"]["template"]["spec"]
         jc = jspec["containers"][0]
         jenv = {e["name"]: e.get("value") for e in jc.get("env", [])}
