@@ -392,6 +392,79 @@ async fn recorded_logs_in_depth_topics_out() {
             "{m}"
         );
     }
+
+    // raw cameras (distorted, unrectified; make_logs.py made them from the pair with a known
+    // calibration), rectified by the tool: depth in the rectified left camera, close to HTTP's answer
+    // for the rectified pair. Bounds, measured on this pair (inner 80 % of the image, away from the
+    // black corners distortion leaves): median relative depth difference 0.43 %, 97.0 % of pixels
+    // within 5 %, disparity EPE against the ground truth 0.758 px rectified from raw vs 0.758 px on the
+    // pair itself; the two bilinear resamplings (making the raw pictures, rectifying them) blur by
+    // less than a pixel. Without --rectify the same log gives an EPE of 24 px.
+    let http = http_npy(&server, "mode=full&format=depth", &calib).await;
+    let (gt, h, w) = common::dev_gt(PAIR);
+    let inner = |i: usize| {
+        let (y, x) = (i / w, i % w);
+        y >= h / 10 && y < h * 9 / 10 && x >= w / 10 && x < w * 9 / 10
+    };
+    let (f, b) = (
+        calib["focal_px"].as_f64().unwrap() as f32,
+        calib["baseline_m"].as_f64().unwrap() as f32,
+    );
+    let epe = |depth: &[f32]| {
+        let e: Vec<f32> = (0..depth.len())
+            .filter(|&i| inner(i) && gt[i].is_finite() && depth[i].is_finite())
+            .map(|i| (f * b / depth[i] - gt[i]).abs())
+            .collect();
+        e.iter().sum::<f32>() / e.len() as f32
+    };
+    let mut runs = Vec::new();
+    for (name, extra) in [("rectified", &["--rectify"][..]), ("raw", &[][..])] {
+        let out = dir.join(format!("{name}.mcap"));
+        let args = [&["--params", "mode=full"][..], extra].concat();
+        let o = tool(&server, &dir.join("raw.mcap"), &out, &args);
+        assert!(o.status.success(), "{}", text(&o));
+        let arrays = dir.join(format!("{name}-arrays"));
+        let log = read_back(&py, &out, &arrays);
+        assert_eq!(count(&log, "/bi3d/depth"), 2, "{name}");
+        runs.push((log, depth_arrays(&arrays, "/bi3d/depth")));
+    }
+    let (rectified, raw) = (&runs[0], &runs[1]);
+    for m in messages(&rectified.0, "/bi3d/camera_info") {
+        // the rectified camera: K is the projection's, no distortion
+        assert_eq!(
+            (m["k"][0].as_f64(), m["k"][2].as_f64(), m["k"][5].as_f64()),
+            (Some(500.0), calib["cx"].as_f64(), calib["cy"].as_f64())
+        );
+    }
+    assert_eq!(rectified.0["metadata"]["bi3d"]["rectify"], "true");
+    let reference = epe(&http);
+    for d in rectified.1.values() {
+        let rel: Vec<f32> = (0..d.len())
+            .filter(|&i| inner(i) && http[i].is_finite() && d[i].is_finite())
+            .map(|i| (d[i] - http[i]).abs() / http[i])
+            .collect();
+        let within = rel.iter().filter(|&&r| r < 0.05).count() as f32 / rel.len() as f32;
+        let mut sorted = rel.clone();
+        sorted.sort_by(f32::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        let got = epe(d);
+        println!("rectified from raw: median relative depth difference {median:.4}, {within:.3} within 5 %, EPE {got:.3} px (the pair itself {reference:.3})");
+        assert!(
+            median < 0.01 && within >= 0.95,
+            "median {median}, within 5 %: {within}"
+        );
+        assert!(
+            got <= reference + 0.1,
+            "EPE {got} px rectified from raw, {reference} px on the pair"
+        );
+    }
+    for d in raw.1.values() {
+        assert!(
+            epe(d) > 5.0 * reference,
+            "the raw pictures unrectified should be far off: EPE {}",
+            epe(d)
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]

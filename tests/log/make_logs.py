@@ -12,6 +12,9 @@ Writes, all at 10 Hz from stamp 1700000000 s, each frame of the same pair, with 
 - compressed.mcap (mcap-ros2-support): sensor_msgs/CompressedImage png of the pair's files.
 - foxglove.mcap (mcap-protobuf-support): foxglove.CompressedImage png + foxglove.CameraCalibration.
 - bag/ (rosbags, rosbag2 with MCAP storage, metadata.yaml): sensor_msgs/Image bgr8 + CameraInfo.
+- raw.mcap (mcap-ros2-support): the pair as raw cameras would have taken it, made with a known
+  calibration: each side's raw camera (K_raw, plumb_bob D, a small rotation R into the rectified
+  frame) sampled from the rectified picture, with that CameraInfo (D, K, R and the rectified P).
 - calib.json: the calibration, and every frame's stamp and frame id as written.
 
 Message definitions come from rosbags' ROS 2 Humble type store, not from the tool under test.
@@ -39,6 +42,40 @@ def stamp(i: int) -> tuple[int, int]:
 def ns(i: int) -> int:
     s, n = stamp(i)
     return s * 1_000_000_000 + n
+
+
+def rot(ax: float, ay: float) -> np.ndarray:
+    """A rotation by ax about x, then ay about y (rad)."""
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    return ry @ rx
+
+
+def distorted(rect: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
+    """What a raw camera (K, plumb_bob D, R: raw to rectified) sees of a rectified picture whose camera is
+    the pinhole (f, cx, cy): each raw pixel undistorted (fixed-point iteration, as OpenCV's
+    undistortPoints), rotated into the rectified frame, projected, and the picture sampled there."""
+    h, w = rect.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    xd, yd = (u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1]
+    k1, k2, p1, p2, k3 = d
+    x, y = xd.copy(), yd.copy()
+    for _ in range(20):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        x = (xd - (2 * p1 * x * y + p2 * (r2 + 2 * x * x))) / radial
+        y = (yd - (p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)) / radial
+    ray = np.stack([x, y, np.ones_like(x)], -1) @ r.T
+    su, sv = f * ray[..., 0] / ray[..., 2] + cx, f * ray[..., 1] / ray[..., 2] + cy
+    x0, y0 = np.floor(su).astype(int), np.floor(sv).astype(int)
+    fx, fy = (su - x0)[..., None], (sv - y0)[..., None]
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
+    img = rect.astype(np.float64)
+    out = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
+           + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+    out[~inside] = 0
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
 def main() -> None:
@@ -152,6 +189,27 @@ def main() -> None:
             bag.write(conns["/stereo/right/camera_info"], t, ts.serialize_cdr(info(i, RIGHT_ID, -F * B), Info.__msgtype__))
             bag.write(conns["/stereo/left/image_rect"], t, ts.serialize_cdr(image(i, LEFT_ID, left[:, :, ::-1], "bgr8"), Img.__msgtype__))
             bag.write(conns["/stereo/right/image_rect"], t, ts.serialize_cdr(image(i, RIGHT_ID, right[:, :, ::-1], "bgr8"), Img.__msgtype__))
+
+    # raw.mcap: distorted, unrectified pictures of the same scene and their raw CameraInfo
+    raw_cams = {
+        "left": (np.array([[F, 0, cx + 4.0], [0, F, cy - 3.0], [0, 0, 1]]), [-0.18, 0.04, 0.001, -0.0008, 0.0], rot(0.012, -0.008)),
+        "right": (np.array([[F * 1.01, 0, cx - 3.0], [0, F * 1.01, cy + 2.0], [0, 0, 1]]), [-0.16, 0.03, -0.0006, 0.001, 0.0], rot(-0.01, 0.006)),
+    }
+    with open(out / "raw.mcap", "wb") as f:
+        wr = Ros2Writer(f)
+        s_img = wr.register_msgdef("sensor_msgs/msg/Image", msgdef("sensor_msgs/msg/Image"))
+        s_info = wr.register_msgdef("sensor_msgs/msg/CameraInfo", msgdef("sensor_msgs/msg/CameraInfo"))
+        for side, px, tx, fid in (("left", left, 0.0, LEFT_ID), ("right", right, -F * B, RIGHT_ID)):
+            k, d, r = raw_cams[side]
+            raw_px = distorted(px, k, np.array(d), r, F, cx, cy)
+            Image.fromarray(raw_px).save(out / f"raw_{side}.png")
+            for i in range(2):
+                t = ns(i)
+                cam = info(i, fid, tx)
+                cam.k, cam.d, cam.r = k.ravel(), np.array(d), r.ravel()
+                wr.write_message(f"/stereo/{side}/camera_info", s_info, as_dict(cam), t, t)
+                wr.write_message(f"/stereo/{side}/image_raw", s_img, as_dict(image(i, fid, raw_px, "rgb8")), t, t)
+        wr.finish()
 
     (out / "calib.json").write_text(json.dumps({"focal_px": F, "baseline_m": B, "cx": cx, "cy": cy, "width": w, "height": h,
                                                 "left_frame_id": LEFT_ID, "frames": frames}))

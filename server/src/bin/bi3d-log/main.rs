@@ -11,6 +11,7 @@ mod input;
 mod output;
 mod pair;
 mod progress;
+mod rectify;
 mod resume;
 mod ros;
 
@@ -89,6 +90,11 @@ struct Args {
     /// again, the rest of the log runs.
     #[arg(long, env = "BI3D_LOG_RESUME")]
     resume: bool,
+    /// Rectify the pictures with their camera infos (D, K, R, P; plumb_bob, rational_polynomial,
+    /// equidistant) before they are sent, for logs of raw cameras; the answers are then in the
+    /// rectified left camera, whose info is written. Without it the pictures must be rectified.
+    #[arg(long, env = "BI3D_LOG_RECTIFY")]
+    rectify: bool,
     /// Seconds between progress lines when stderr is not a terminal.
     #[arg(long, env = "BI3D_LOG_PROGRESS_EVERY_S", default_value_t = 10.0)]
     progress_every_s: f64,
@@ -138,13 +144,15 @@ fn read_log(
     tolerance_ns: i64,
     done: HashSet<u64>,
     copy_inputs: bool,
+    rectify: bool,
     stop: Arc<AtomicBool>,
     frames: tokio::sync::mpsc::Sender<pb::StreamRequest>,
     sent: tokio::sync::mpsc::UnboundedSender<Sent>,
 ) -> ReadReport {
     let mut report = ReadReport::default();
     let mut pairer: pair::Pairer<Waiting> = pair::Pairer::new(tolerance_ns, 64);
-    let mut left_info: Option<CameraInfo> = None;
+    let (mut left_info, mut right_info): (Option<CameraInfo>, Option<CameraInfo>) = (None, None);
+    let (mut left_map, mut right_map) = (None, None);
     let (mut left_info_msg, mut right_info_msg) = (None, None);
     let mut sequence = 0u64;
     let unreadable = |report: &mut ReadReport, topic: &str, e: String| {
@@ -180,7 +188,8 @@ fn read_log(
                     left_info = Some(info);
                     left_info_msg = copy_inputs.then(|| m.clone());
                 }
-                Ok(_) => {
+                Ok(info) => {
+                    right_info = Some(info);
                     right_info_msg = copy_inputs.then(|| m.clone());
                 }
                 Err(e) => unreadable(&mut report, topic, e.to_string()),
@@ -214,6 +223,29 @@ fn read_log(
                 report.skipped_done += 1;
                 continue;
             }
+            let (left, right, camera_info) = if rectify {
+                let pair = rectified(&mut left_map, left_info.as_ref(), &p.left.image, "left")
+                    .and_then(|l| {
+                        Ok((
+                            l,
+                            rectified(
+                                &mut right_map,
+                                right_info.as_ref(),
+                                &p.right.image,
+                                "right",
+                            )?,
+                        ))
+                    });
+                match pair {
+                    Ok((l, r)) => (l, r, left_info.as_ref().map(rectify::rectified_info)),
+                    Err(e) => {
+                        unreadable(&mut report, &chosen.left, e);
+                        continue;
+                    }
+                }
+            } else {
+                (p.left.image, p.right.image, left_info.clone())
+            };
             let mut copies: Vec<mcap::Message<'static>> = [p.left.message, p.right.message]
                 .into_iter()
                 .flatten()
@@ -224,15 +256,15 @@ fn read_log(
             }
             let frame = pb::Frame {
                 sequence,
-                timestamp_ns: stamp,
-                left: Some(p.left.image),
-                right: Some(p.right.image),
+                timestamp_ns: p.left_ns,
+                left: Some(left),
+                right: Some(right),
             };
             let bookkeeping = Sent {
                 sequence,
                 log_time: p.left.log_time,
                 header: p.left.header,
-                camera_info: left_info.clone(),
+                camera_info,
                 copies,
             };
             sequence += 1;
@@ -251,6 +283,21 @@ fn read_log(
     report.unpaired_left = pairer.unpaired_left;
     report.unpaired_right = pairer.unpaired_right;
     report
+}
+
+/// A picture rectified with its camera's latest info, the map rebuilt when the info changes.
+fn rectified(
+    map: &mut Option<rectify::RectifyMap>,
+    info: Option<&CameraInfo>,
+    image: &pb::Image,
+    side: &str,
+) -> Result<pb::Image, String> {
+    let info =
+        info.ok_or_else(|| format!("no {side} camera info yet to rectify the picture with"))?;
+    if !map.as_ref().is_some_and(|m| m.fits(info)) {
+        *map = Some(rectify::RectifyMap::build(info).map_err(|e| format!("{side} camera: {e}"))?);
+    }
+    map.as_ref().expect("built above").rectify(image)
 }
 
 /// The stream's calibration from the pair's camera infos (their rectified projections P): focal
@@ -483,6 +530,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
         chosen.right_info.clone().unwrap_or_default(),
     );
     put("tolerance_ms", a.tolerance_ms.to_string());
+    put("rectify", a.rectify.to_string());
     put("calibration_source", calibration_source.into());
     if let Some(c) = &params.calibration {
         put("focal_px", c.focal_px.to_string());
@@ -517,6 +565,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 tolerance_ns,
                 done,
                 a.copy_inputs,
+                a.rectify,
                 stop,
                 frames_tx,
                 sent_tx,
