@@ -199,7 +199,7 @@ async fn recorded_logs_in_depth_topics_out() {
         &server,
         &dir.join("ros2.mcap"),
         &out,
-        &["--params", "mode=full", "--copy-inputs"],
+        &["--params", "mode=full", "--copy-inputs", "--point-cloud"],
     );
     assert!(o.status.success(), "{}", text(&o));
     let report = text(&o);
@@ -308,6 +308,48 @@ async fn recorded_logs_in_depth_topics_out() {
         );
     }
     println!("full: 4 depth frames equal HTTP's within 1e-4 m");
+    // the point cloud: a point per pixel with a depth, z that depth, x right and y down
+    assert_topic(&log, "/bi3d/points", "sensor_msgs/msg/PointCloud2", 4);
+    for m in messages(&log, "/bi3d/points") {
+        assert_eq!(
+            m["fields"],
+            serde_json::json!(["x", "y", "z", "rgb"]),
+            "{m}"
+        );
+        assert_eq!(
+            (m["height"].as_u64(), m["point_step"].as_u64()),
+            (Some(1), Some(16))
+        );
+    }
+    let clouds = depth_arrays(&arrays, "/bi3d/points");
+    for (t, d) in &depths {
+        let z: Vec<f32> = d
+            .iter()
+            .copied()
+            .filter(|z| z.is_finite() && *z > 0.0)
+            .collect();
+        let xyz = &clouds[t];
+        assert_eq!(
+            xyz.len(),
+            z.len() * 3,
+            "frame at {t}: a point per pixel with a depth"
+        );
+        assert!(
+            xyz.chunks(3)
+                .zip(&z)
+                .all(|(p, z)| (p[2] - z).abs() <= 1e-6 * z),
+            "frame at {t}: z is the depth"
+        );
+        let first = d.iter().position(|z| z.is_finite() && *z > 0.0).unwrap();
+        let (u, v) = ((first % 384) as f32, (first / 384) as f32);
+        let x_want = (u - calib["cx"].as_f64().unwrap() as f32) * z[0] / 500.0;
+        let y_want = (v - calib["cy"].as_f64().unwrap() as f32) * z[0] / 500.0;
+        assert!(
+            (xyz[0] - x_want).abs() < 1e-3 && (xyz[1] - y_want).abs() < 1e-3,
+            "{:?} vs ({x_want}, {y_want})",
+            &xyz[..3]
+        );
+    }
 
     // PNG CompressedImages, binary mode: the mask and the confidence
     let out = dir.join("binary.mcap");

@@ -52,6 +52,12 @@ def main() -> None:
                     row["values"] = sorted(set(data))[:16]
             if schema.name == "stereo_msgs/msg/DisparityImage":
                 row.update(f=m.f, t=m.t, min_disparity=m.min_disparity, max_disparity=m.max_disparity, delta_d=m.delta_d)
+            if schema.name == "sensor_msgs/msg/PointCloud2":
+                fields = [(fl.name, fl.offset, fl.datatype, fl.count) for fl in m.fields]
+                row.update(fields=[fl[0] for fl in fields], width=m.width, height=m.height, point_step=m.point_step,
+                           is_dense=m.is_dense)
+                pts = np.frombuffer(bytes(m.data), "<f4").reshape(-1, m.point_step // 4)[:, :3]
+                np.save(arrays / f"{channel.topic.strip('/').replace('/', '_')}_{message.log_time}.npy", np.ascontiguousarray(pts))
             if schema.name == "sensor_msgs/msg/CameraInfo":
                 row.update(k=list(m.k), p=list(m.p), width=m.width, height=m.height)
             if schema.name == "diagnostic_msgs/msg/DiagnosticArray":

@@ -95,6 +95,10 @@ struct Args {
     /// rectified left camera, whose info is written. Without it the pictures must be rectified.
     #[arg(long, env = "BI3D_LOG_RECTIFY")]
     rectify: bool,
+    /// Also ask for the point cloud (needs a calibration; not binary) and write it as
+    /// sensor_msgs/PointCloud2 on PREFIX/points: x, y, z in metres in the left optical frame, rgb.
+    #[arg(long, env = "BI3D_LOG_POINT_CLOUD")]
+    point_cloud: bool,
     /// Seconds between progress lines when stderr is not a terminal.
     #[arg(long, env = "BI3D_LOG_PROGRESS_EVERY_S", default_value_t = 10.0)]
     progress_every_s: f64,
@@ -436,6 +440,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
             "none"
         }
     };
+    params.point_cloud = a.point_cloud;
     let adaptive = a
         .adaptive
         .as_deref()

@@ -163,8 +163,8 @@ fn array_of(a: &Option<pb::Array>, dtype: pb::ElementType) -> Option<(u32, u32, 
 /// The messages of an answered frame, diagnostics last: depth (32FC1 metres, REP 118), disparity
 /// (DisparityImage), the binary mask (mono8: 255 closer than the plane, 128 undecided, 0 farther),
 /// quantized levels (mono8 level index, 255 invalid), selective labels (mono8 0 farther, 1 inside,
-/// 2 closer), the binary confidence (32FC1), the uncertainty (32FC1 px, and metres), the depth
-/// frame's camera info.
+/// 2 closer), the binary confidence (32FC1), the uncertainty (32FC1 px, and metres), the point
+/// cloud (PointCloud2, when asked for), the depth frame's camera info.
 pub fn answer_messages(ctx: &FrameContext<'_>, d: &pb::EstimateResponse) -> Vec<Outgoing> {
     let topic = |name: &str| format!("{}/{name}", ctx.prefix);
     let mode = pb::Mode::try_from(d.mode).unwrap_or(pb::Mode::Unspecified);
@@ -236,6 +236,20 @@ pub fn answer_messages(ctx: &FrameContext<'_>, d: &pb::EstimateResponse) -> Vec<
                 delta_d: step,
             }),
         });
+    }
+    if let (Some(points), Some(colors)) = (&d.points, &d.colors) {
+        let n = points.shape.first().copied().unwrap_or(0) as usize;
+        if points.data.len() == n * 12 && colors.data.len() == n * 3 {
+            out.push(Outgoing {
+                topic: topic("points"),
+                schema: ros::POINT_CLOUD,
+                data: ros::write_point_cloud(&ros::PointsOut {
+                    header: ctx.header,
+                    xyz: &points.data,
+                    rgb: &colors.data,
+                }),
+            });
+        }
     }
     if let Some(info) = depth_camera_info(ctx, d.width, d.height) {
         out.push(Outgoing {

@@ -98,6 +98,14 @@ pub struct DisparityOut<'a> {
     pub delta_d: f32,
 }
 
+/// `sensor_msgs/PointCloud2` of unordered points: x, y, z (float32, metres) and rgb (the colour's
+/// 0x00RRGGBB bits as a float32, the layout RViz and Foxglove read), 16 bytes a point.
+pub struct PointsOut<'a> {
+    pub header: &'a Header,
+    pub xyz: &'a [u8],
+    pub rgb: &'a [u8],
+}
+
 /// One `diagnostic_msgs/DiagnosticStatus` in a `DiagnosticArray`.
 pub struct Diagnostic<'a> {
     /// 0 OK, 1 WARN, 2 ERROR.
@@ -309,6 +317,33 @@ pub fn write_camera_info(c: &CameraInfo) -> Vec<u8> {
     w.finish()
 }
 
+pub fn write_point_cloud(c: &PointsOut<'_>) -> Vec<u8> {
+    let n = (c.xyz.len() / 12).min(c.rgb.len() / 3);
+    let mut w = CdrWriter::with_capacity(n * 16 + 256);
+    write_header(&mut w, c.header);
+    w.u32(1); // height: unordered
+    w.u32(n as u32);
+    w.u32(4);
+    for (i, name) in ["x", "y", "z", "rgb"].iter().enumerate() {
+        w.string(name);
+        w.u32(4 * i as u32);
+        w.u8(7); // FLOAT32
+        w.u32(1);
+    }
+    w.bool(false);
+    w.u32(16);
+    w.u32(16 * n as u32);
+    let mut data = Vec::with_capacity(n * 16);
+    for i in 0..n {
+        data.extend_from_slice(&c.xyz[i * 12..i * 12 + 12]);
+        let [r, g, b] = [c.rgb[i * 3], c.rgb[i * 3 + 1], c.rgb[i * 3 + 2]];
+        data.extend_from_slice(&(((r as u32) << 16) | ((g as u32) << 8) | b as u32).to_le_bytes());
+    }
+    w.bytes(&data);
+    w.bool(true); // every point finite
+    w.finish()
+}
+
 pub fn write_diagnostics(header: &Header, status: &[Diagnostic<'_>]) -> Vec<u8> {
     let mut w = CdrWriter::with_capacity(256);
     write_header(&mut w, header);
@@ -428,6 +463,13 @@ pub fn schema_text(name: &str) -> String {
             ROI,
         ]
         .join(SEP),
+        POINT_CLOUD => [
+            "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
+            HEADER,
+            TIME,
+            "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
+        ]
+        .join(SEP),
         DIAGNOSTICS => [
             "std_msgs/Header header\ndiagnostic_msgs/DiagnosticStatus[] status",
             HEADER,
@@ -445,6 +487,7 @@ pub const COMPRESSED_IMAGE: &str = "sensor_msgs/msg/CompressedImage";
 pub const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
 pub const DISPARITY: &str = "stereo_msgs/msg/DisparityImage";
 pub const DIAGNOSTICS: &str = "diagnostic_msgs/msg/DiagnosticArray";
+pub const POINT_CLOUD: &str = "sensor_msgs/msg/PointCloud2";
 
 #[cfg(test)]
 mod tests {
@@ -507,8 +550,28 @@ mod tests {
     }
 
     #[test]
+    fn a_point_cloud_packs_xyz_and_rgb_in_16_bytes() {
+        let h = header();
+        let xyz: Vec<u8> = [1.0f32, 2.0, 3.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let b = write_point_cloud(&PointsOut {
+            header: &h,
+            xyz: &xyz,
+            rgb: &[0x12, 0x34, 0x56],
+        });
+        // the payload ends with data (count 16, then the point) and is_dense
+        let tail = &b[b.len() - 21..];
+        assert_eq!(&tail[..4], &16u32.to_le_bytes());
+        assert_eq!(&tail[4..16], &xyz[..]);
+        assert_eq!(&tail[16..20], &0x0012_3456u32.to_le_bytes());
+        assert_eq!(tail[20], 1);
+    }
+
+    #[test]
     fn schema_texts_name_every_type_they_use() {
-        for name in [IMAGE, CAMERA_INFO, DISPARITY, DIAGNOSTICS] {
+        for name in [IMAGE, CAMERA_INFO, DISPARITY, DIAGNOSTICS, POINT_CLOUD] {
             let text = schema_text(name);
             for used in ["std_msgs/Header", "builtin_interfaces/Time"] {
                 assert!(
