@@ -23,7 +23,7 @@ MODEL ?= models/bi3d-small-synth
 PYTHON ?= python3
 CARGO ?= cargo
 
-.PHONY: log-env log-bench gpu-burst burst-return gpu-pieces gpu-check-dry ui-test budget-bench train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
+.PHONY: openapi-env log-env log-bench gpu-burst burst-return gpu-pieces gpu-check-dry ui-test budget-bench train-stage5 fuzz lint run test ort ort-openvino bench-paper layout-bench model-env model-test rust-test deploy-check bench load-bench train-default eval-default fmt clippy clean
 
 ## Run the service on the shipped default model (HTTP :8000, gRPC :8001).
 run: $(RUN_LIB)
@@ -76,14 +76,22 @@ $(VENV)/.installed: model/requirements.txt model/pyproject.toml
 model-test: model-env
 	cd model && .venv/bin/python -m pytest -q
 
-rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env log-env
-	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --workspace --release
+rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env log-env openapi-env
+	ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) BI3D_OPENAPI_PYTHON=$(CURDIR)/$(OPENAPI_VENV)/bin/python $(CARGO) test --workspace --release
 	# the gRPC suite again with every server on the device-resident path (adaptive streams included)
 	BI3D_STAGE_IO=device ORT_DYLIB_PATH=$(CURDIR)/$(ORT_LIB) BI3D_PYTHON=$(CURDIR)/$(PY) $(CARGO) test --release -p bi3d-server --test grpc
 
 ## The third-party MCAP / rosbag2 writers and readers tests/log.rs drives bi3d-log with (PyPI's mcap,
 ## mcap-ros2-support, mcap-protobuf-support, rosbags), in their own virtualenv (tests/log/setup.sh; the
 ## test runs it too, so `cargo test` alone works on a machine that reaches PyPI).
+## The OpenAPI test's validator (PyPI's openapi-spec-validator) in a small virtualenv of its own.
+OPENAPI_VENV := .cache/openapi-venv
+openapi-env: $(OPENAPI_VENV)/.installed
+$(OPENAPI_VENV)/.installed: tests/openapi/requirements.txt
+	test -x $(OPENAPI_VENV)/bin/python || $(PYTHON) -m venv $(OPENAPI_VENV)
+	$(OPENAPI_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/openapi/requirements.txt
+	touch $@
+
 LOG_VENV := .cache/log-venv
 log-env:
 	tests/log/setup.sh $(LOG_VENV)

@@ -1,6 +1,7 @@
-//! The HTTP API (axum): `POST /depth`, `GET /healthz`, `/readyz`, `/metrics`, `/v1/model`, and the
-//! page to try it (`GET /`, [`ui`]).
+//! The HTTP API (axum): `POST /depth`, `GET /healthz`, `/readyz`, `/metrics`, `/v1/model`,
+//! `/openapi.json` ([`openapi`]), and the page to try it (`GET /`, [`ui`]).
 
+pub mod openapi;
 pub mod ui;
 
 use std::sync::Arc;
@@ -92,8 +93,18 @@ pub async fn serve(
 
 pub fn router(service: Arc<Service>, options: HttpOptions) -> Router {
     let limit = service.max_body_bytes;
+    let document = Bytes::from(serde_json::to_vec(&openapi::document()).unwrap_or_default());
     Router::new()
         .merge(ui::routes())
+        .route(
+            "/openapi.json",
+            get(move || async move {
+                (
+                    [(header::CONTENT_TYPE, "application/json")],
+                    document.clone(),
+                )
+            }),
+        )
         .route("/depth", post(depth))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -159,7 +170,7 @@ async fn not_found() -> Response {
     error_response(
         StatusCode::NOT_FOUND,
         "not_found",
-        "no such endpoint; use POST /depth, GET /healthz, /readyz, /metrics, /v1/model, or / (the page to try it)",
+        "no such endpoint; use POST /depth, GET /healthz, /readyz, /metrics, /v1/model, /openapi.json, or / (the page to try it)",
     )
 }
 
