@@ -21,6 +21,7 @@ LAYERS: list[list[str]] = [
     ["telemetry"],  # logging set-up and the request span
     ["config"],  # the command line, turned into each part's own options
     ["service"],  # admission, the request pipeline and its metrics lifecycle
+    ["memory"],  # host memory: the budget's default, the resident set, the peak model (keyed like the cost model)
     ["render", "error", "budget"],  # results -> bytes and summaries; the one error table; the cost model
     ["depth"],  # mode pipelines: input preparation, plane plans, heads
     ["engine"],  # bundle, ONNX Runtime sessions, the batched stages

@@ -257,6 +257,9 @@ pub struct ModelSummary {
     /// 90th percentile of (time taken / time predicted) so far.
     #[serde(default)]
     pub budget_margin: f64,
+    /// The host-memory budget's model: each measured peak growth of the resident set.
+    #[serde(default)]
+    pub memory_model: Vec<MemoryEntry>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -266,4 +269,32 @@ pub struct Limits {
     /// The memory budget requests' stage tensors are admitted against (0: none).
     #[serde(default)]
     pub device_memory_budget_bytes: u64,
+    /// The host-memory budget (`--memory-budget-mb`, else the default rule): what the server's
+    /// resident set may reach, the idle server's included (0: none).
+    #[serde(default)]
+    pub memory_budget_bytes: u64,
+    /// How the host-memory budget was set: the flag, or the default rule with the limit it read.
+    #[serde(default)]
+    pub memory_budget_rule: String,
+    /// The warmed-up server's resident set at ready: requests reserve their predicted peaks from
+    /// the budget less this (0 until ready).
+    #[serde(default)]
+    pub memory_idle_bytes: u64,
+    /// Bytes requests in flight have reserved of the host-memory budget now.
+    #[serde(default)]
+    pub memory_reserved_bytes: u64,
+}
+
+/// One point of the host-memory model: the peak growth of the server's resident set measured for
+/// work of one head at one padded size and plane count (requests that ran alone; a larger peak is
+/// taken at once, a smaller one a quarter of the way).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MemoryEntry {
+    /// "binary", "continuous" or "aggregated", as the cost model's lines.
+    pub head: String,
+    /// The padded network input, `[height, width]`.
+    pub padded: [u32; 2],
+    pub planes: u32,
+    pub peak_mib: f64,
+    pub samples: u64,
 }

@@ -10,10 +10,11 @@ use clap::{Parser, ValueEnum};
 
 use crate::engine::profiles::ShapeLimits;
 use crate::engine::resident::StageIo;
-use crate::engine::runtime::SessionConfig;
+use crate::engine::runtime::{CpuArena, SessionConfig};
 pub use crate::engine::runtime::{CudnnConvSearch, ExecutionProvider, InferencePrecision};
 use crate::engine::BatchConfig;
 use crate::engine::Bundle;
+use crate::memory;
 use crate::net::Deadlines;
 
 /// A listener's connection options (`--max-connections`, the deadlines, HTTP/2 keep-alive), the same
@@ -213,6 +214,23 @@ pub struct Config {
     #[arg(long, env = "BI3D_DEVICE_MEMORY_BUDGET_MB", default_value_t = 0)]
     pub device_memory_budget_mb: u64,
 
+    /// Host memory, MiB, the server's resident set may reach (0: no budget). Default: 80 % of the
+    /// cgroup's memory limit (v2 memory.max, v1 memory.limit_in_bytes), or of MemTotal where no
+    /// cgroup limit is below it. Requests reserve their predicted peak growth of the resident set
+    /// (measured per padded size, head and plane count at warm-up and on requests that run alone)
+    /// from the budget less the idle server's resident set: one that could never fit gets 413 /
+    /// RESOURCE_EXHAUSTED, one that finds it held by others 429 with Retry-After (stream frames wait,
+    /// within their deadline).
+    #[arg(long, env = "BI3D_MEMORY_BUDGET_MB")]
+    pub memory_budget_mb: Option<u64>,
+
+    /// ONNX Runtime's CPU memory arena: `shrink` frees its unused regions after every run, so a
+    /// large request's memory goes back to the allocator (and, trimmed when the server goes idle,
+    /// to the kernel); `keep` holds each session's largest run for good (8 concurrent 1080p requests
+    /// left 9.2 GB resident); `off` allocates every tensor afresh (twice the latency at 1080p).
+    #[arg(long, env = "BI3D_CPU_ARENA", value_enum, default_value = "shrink")]
+    pub cpu_arena: CpuArena,
+
     /// Default per-request deadline in milliseconds when the client sets none (0: none).
     #[arg(long, env = "BI3D_DEFAULT_TIMEOUT_MS", default_value_t = 60_000)]
     pub default_timeout_ms: u64,
@@ -384,7 +402,33 @@ impl Config {
             cudnn_conv_search: c.cudnn_conv_search,
             gpu_mem_limit: c.gpu_mem_limit_mb << 20,
             device_resident: c.stage_io.resolve(c.execution_provider),
+            cpu_arena: c.cpu_arena,
         })
+    }
+
+    /// The host-memory budget in bytes (0: none) and the rule it was set by, for the start-up log
+    /// and `/v1/model`: the flag as given, else [`memory::DEFAULT_SHARE`] of the limit detected.
+    pub fn memory_budget(&self) -> (u64, String) {
+        match self.memory_budget_mb {
+            Some(0) => (0, "--memory-budget-mb 0: no budget".to_string()),
+            Some(mb) => (mb << 20, format!("--memory-budget-mb {mb}")),
+            None => match memory::detect_limit() {
+                Some(l) => {
+                    let bytes = (l.bytes as f64 * memory::DEFAULT_SHARE) as u64;
+                    let rule = format!(
+                        "{:.0} % of the {} MiB of {} (the default; set --memory-budget-mb to choose)",
+                        memory::DEFAULT_SHARE * 100.0,
+                        l.bytes >> 20,
+                        l.source
+                    );
+                    (bytes, rule)
+                }
+                None => (
+                    0,
+                    "no budget: neither a cgroup limit nor /proc/meminfo could be read".to_string(),
+                ),
+            },
+        }
     }
 
     /// The batching options of the three stages (`sessions_per_stage` 0 resolved per provider).

@@ -43,6 +43,17 @@ pub enum ServiceError {
         need_mib: f64,
         budget_mib: f64,
     },
+    /// The request's predicted peak host memory alone is over what the host-memory budget leaves
+    /// for requests.
+    #[error("at {height}x{width} (padded) with {planes} planes this request is predicted to need {need_mib:.0} MiB of host memory at its peak, over the {for_requests_mib:.0} MiB that the server's budget of {budget_mib:.0} MiB (--memory-budget-mb) leaves for requests beside the idle server; send a smaller image or fewer planes")]
+    OverHostMemory {
+        height: u32,
+        width: u32,
+        planes: usize,
+        need_mib: f64,
+        for_requests_mib: f64,
+        budget_mib: f64,
+    },
     #[error("the request was cancelled")]
     Cancelled,
     #[error("the server is not ready: {0}")]
@@ -76,7 +87,9 @@ impl ServiceError {
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "deadline_exceeded",
             ServiceError::BudgetTooSmall { .. } => "budget_too_small",
-            ServiceError::OverMemoryBudget { .. } => "over_memory_budget",
+            ServiceError::OverMemoryBudget { .. } | ServiceError::OverHostMemory { .. } => {
+                "over_memory_budget"
+            }
             ServiceError::Cancelled => "cancelled",
             ServiceError::Unavailable(_) => "unavailable",
             ServiceError::Internal(_) => "internal",
@@ -92,9 +105,9 @@ impl ServiceError {
             ServiceError::Request(_) | ServiceError::Decode(_) | ServiceError::Upload { .. } => {
                 "bad_request"
             }
-            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
-                "too_large"
-            }
+            ServiceError::BodyTooLarge { .. }
+            | ServiceError::OverMemoryBudget { .. }
+            | ServiceError::OverHostMemory { .. } => "too_large",
             ServiceError::BodyTimeout(_) | ServiceError::QueryTooLong { .. } => "bad_request",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Timeout(_) => "timeout",
@@ -113,9 +126,9 @@ impl ServiceError {
                 DecodeError::TooLarge { .. } | DecodeError::OverProfile { .. },
             ) => S::PAYLOAD_TOO_LARGE,
             ServiceError::Decode(_) => S::BAD_REQUEST,
-            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
-                S::PAYLOAD_TOO_LARGE
-            }
+            ServiceError::BodyTooLarge { .. }
+            | ServiceError::OverMemoryBudget { .. }
+            | ServiceError::OverHostMemory { .. } => S::PAYLOAD_TOO_LARGE,
             ServiceError::BodyTimeout(_) => S::REQUEST_TIMEOUT,
             ServiceError::QueryTooLong { .. } => S::URI_TOO_LONG,
             ServiceError::Overloaded(_) => S::TOO_MANY_REQUESTS,
@@ -134,9 +147,9 @@ impl ServiceError {
             ServiceError::Request(_) | ServiceError::Decode(_) | ServiceError::Upload { .. } => {
                 C::InvalidArgument
             }
-            ServiceError::BodyTooLarge { .. } | ServiceError::OverMemoryBudget { .. } => {
-                C::ResourceExhausted
-            }
+            ServiceError::BodyTooLarge { .. }
+            | ServiceError::OverMemoryBudget { .. }
+            | ServiceError::OverHostMemory { .. } => C::ResourceExhausted,
             ServiceError::BodyTimeout(_) => C::DeadlineExceeded,
             ServiceError::QueryTooLong { .. } => C::InvalidArgument,
             ServiceError::Overloaded(_) => C::ResourceExhausted,

@@ -18,6 +18,7 @@ pub mod engine;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod memory;
 pub mod metrics;
 pub mod net;
 pub mod render;
@@ -61,6 +62,9 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     )?;
     let lib = runtime::locate_library(config.ort_lib.as_deref(), provider)?;
     let env = runtime::init_environment(&lib, config.intra_threads)?;
+    if config.cpu_arena == runtime::CpuArena::Shrink {
+        runtime::register_cpu_arena(&env)?;
+    }
     let version = runtime::library_version();
     tracing::info!(
         library = %lib.display(),
@@ -99,6 +103,12 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         stage_io
     );
     tracing::info!(model = %name, dir = %dir.display(), "model bundle loaded");
+    let (memory_budget, memory_budget_rule) = config.memory_budget();
+    tracing::info!(
+        budget_mib = memory_budget >> 20,
+        rule = %memory_budget_rule,
+        "host-memory budget (what requests may reserve is known after the warm-up)"
+    );
     Ok(Arc::new(Service::new(
         Arc::new(engine),
         metrics,
@@ -111,6 +121,8 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
             default_timeout_ms: config.default_timeout_ms,
             max_input: sessions.trt_shapes.as_ref().map(|l| l.max_size),
             device_memory_budget: config.device_memory_budget_mb << 20,
+            memory_budget,
+            memory_budget_rule,
         },
     )))
 }

@@ -45,6 +45,9 @@ pub mod names {
     pub const UPSCALED: &str = "bi3d_upscaled_requests";
     pub const OPEN_CONNECTIONS: &str = "bi3d_open_connections";
     pub const CONNECTION_TIMEOUTS: &str = "bi3d_connection_timeouts";
+    pub const HOST_MEMORY_BUDGET: &str = "bi3d_host_memory_budget";
+    pub const HOST_MEMORY_RESERVED: &str = "bi3d_host_memory_reserved";
+    pub const HOST_MEMORY_REFUSALS: &str = "bi3d_host_memory_refusals";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
     pub const EXPORTED: &[&str] = &[
@@ -80,6 +83,9 @@ pub mod names {
         "bi3d_upscaled_requests_total",
         "bi3d_open_connections",
         "bi3d_connection_timeouts_total",
+        "bi3d_host_memory_budget_bytes",
+        "bi3d_host_memory_reserved_bytes",
+        "bi3d_host_memory_refusals_total",
     ];
 }
 
@@ -102,6 +108,9 @@ pub const REQUEST_STAGES: [&str; 5] = ["decode", "featnet", "planes", "head", "e
 pub const LISTENERS: [&str; 2] = ["http", "grpc"];
 /// Why a connection was closed before it was useful, in the order of `net::Expiry`.
 pub const CONNECTION_TIMEOUTS: [&str; 3] = ["handshake", "header", "idle"];
+/// Why the host-memory budget refused a request: its predicted peak alone is over what the budget
+/// leaves for requests (413), or requests in flight hold too much of it now (429).
+pub const HOST_MEMORY_REFUSALS: [&str; 2] = ["over_budget", "held"];
 pub const FAILURE_REASONS: [&str; 8] = [
     "bad_request",
     "budget_too_small",
@@ -145,6 +154,11 @@ pub struct ListenerLabels {
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct TimeoutLabels {
     pub listener: &'static str,
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ReasonLabels {
     pub reason: &'static str,
 }
 
@@ -234,6 +248,9 @@ pub struct Metrics {
     upscaled: Family<UpscaleLabels, Counter>,
     open_connections: Family<ListenerLabels, Gauge>,
     connection_timeouts: Family<TimeoutLabels, Counter>,
+    host_budget: Gauge,
+    host_reserved: Gauge,
+    host_refusals: Family<ReasonLabels, Counter>,
 }
 
 impl Default for Metrics {
@@ -279,6 +296,9 @@ impl Metrics {
             upscaled: Family::default(),
             open_connections: Family::default(),
             connection_timeouts: Family::default(),
+            host_budget: Gauge::default(),
+            host_reserved: Gauge::default(),
+            host_refusals: Family::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -450,7 +470,27 @@ impl Metrics {
             "Connections closed before they were useful: nothing sent (handshake), no request (header), none since the last answer (idle)",
             m.connection_timeouts.clone(),
         );
+        r.register_with_unit(
+            HOST_MEMORY_BUDGET,
+            "The host-memory budget (--memory-budget-mb or its default): what the resident set may reach (0: none)",
+            Unit::Bytes,
+            m.host_budget.clone(),
+        );
+        r.register_with_unit(
+            HOST_MEMORY_RESERVED,
+            "Predicted peak host memory reserved by requests in flight against the host-memory budget",
+            Unit::Bytes,
+            m.host_reserved.clone(),
+        );
+        r.register(
+            HOST_MEMORY_REFUSALS,
+            "Requests the host-memory budget refused: over_budget (could never fit, 413), held (others hold it, 429)",
+            m.host_refusals.clone(),
+        );
         let m = Metrics { registry: r, ..m };
+        for reason in crate::metrics::HOST_MEMORY_REFUSALS {
+            let _ = m.host_refusals.get_or_create(&ReasonLabels { reason });
+        }
         // Series that alerts, dashboards and the autoscaler read exist from the start at 0, so rate()
         // and ratios work before the first event and an idle pod reports 0 in flight, not nothing.
         for transport in TRANSPORTS {
@@ -617,6 +657,17 @@ impl Metrics {
     pub fn device_memory(&self, budget: u64) -> Gauge {
         self.device_budget.set(budget as i64);
         self.device_reserved.clone()
+    }
+
+    /// The host-memory budget, the gauge of what requests in flight reserve of it and the refusal
+    /// counters (`HOST_MEMORY_REFUSALS` order).
+    pub fn host_memory(&self, budget: u64) -> (Gauge, [Counter; 2]) {
+        self.host_budget.set(budget as i64);
+        let refusals = HOST_MEMORY_REFUSALS.map(|reason| {
+            self.host_refusals
+                .get_or_create_owned(&ReasonLabels { reason })
+        });
+        (self.host_reserved.clone(), refusals)
     }
 
     /// A listener's open-connections gauge and its timeout counters (`net::Expiry` order).

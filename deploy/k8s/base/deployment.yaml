@@ -96,6 +96,10 @@ spec:
               cpu: "2"
               memory: 2Gi
             limits:
+              # The host-memory budget (BI3D_MEMORY_BUDGET_MB, unset) defaults to 80 % of this
+              # limit, read from the container's cgroup (memory.max): 3.2 GiB, of which the idle
+              # server holds about 0.15 GiB; a request predicted to peak above the rest gets 413,
+              # one that finds it held 429. Set BI3D_MEMORY_BUDGET_MB in server.env to override.
               memory: 4Gi
           securityContext:
             runAsNonRoot: true

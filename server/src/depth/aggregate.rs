@@ -397,8 +397,15 @@ fn sweep_fast(
 }
 
 /// Aggregated-cost volumes kept between requests: a fresh volume of tens of MB costs more in page
-/// faults than its sweep does. At most two are kept, the largest needed last.
+/// faults than its sweep does. At most two are kept, the largest needed last, each at most
+/// [`POOLED_VOLUME_BYTES`].
 static VOLUMES: Mutex<Vec<Vec<i16>>> = Mutex::new(Vec::new());
+
+/// The largest volume kept for the next request: 128 MiB holds 65 planes at 1280x768 (a KITTI frame
+/// takes 62 MB). A larger one costs more in its sweep than in its page faults (1080p: 287 MB in a
+/// request of tens of seconds), and kept it would hold the resident set up by gigabytes after a
+/// large request (two 3840x2304 volumes: 2.3 GB).
+const POOLED_VOLUME_BYTES: usize = 128 << 20;
 
 /// A volume of `len` values (its content is whatever it held: every sweep writes all of it).
 fn volume(len: usize) -> Vec<i16> {
@@ -414,6 +421,9 @@ fn volume(len: usize) -> Vec<i16> {
 }
 
 fn give_back(v: Vec<i16>) {
+    if v.capacity() * std::mem::size_of::<i16>() > POOLED_VOLUME_BYTES {
+        return;
+    }
     let mut pool = VOLUMES.lock().unwrap_or_else(|e| e.into_inner());
     pool.push(v);
     if pool.len() > 2 {

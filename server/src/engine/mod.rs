@@ -65,6 +65,8 @@ pub struct Engine {
     featnet_index: BTreeMap<String, usize>,
     segnet_index: BTreeMap<String, usize>,
     segnet_chunk: usize,
+    /// `--cpu-arena shrink`: shrinks the environment's CPU arena when the server goes idle.
+    sweeper: Option<runtime::ArenaSweeper>,
 }
 
 /// The SegNet logits of a range's uniform planes, for the continuous head.
@@ -232,6 +234,7 @@ impl Engine {
                 ps.push(optional_session(t.and_then(|t| t.pair_graph.as_deref()))?);
             }
             feat_runners.push(FeatRunner {
+                run_options: runtime::run_options(sessions.cpu_arena)?,
                 io: io()?,
                 pair_sessions: ps,
                 sessions: fs,
@@ -261,6 +264,7 @@ impl Engine {
                 rs.push(refine);
             }
             seg_runners.push(SegRunner {
+                run_options: runtime::run_options(sessions.cpu_arena)?,
                 io: io()?,
                 segnet: ss,
                 segrefine: rs,
@@ -270,6 +274,7 @@ impl Engine {
                 let g = &m.graphs[&h.graph];
                 let paper = optional_session(h.paper_graph.as_deref())?;
                 reg_runners.push(RegRunner {
+                    run_options: runtime::run_options(sessions.cpu_arena)?,
                     io: io()?,
                     session: runtime::build_session(
                         env,
@@ -331,6 +336,9 @@ impl Engine {
             segnet,
             regnet,
             segnet_chunk: batching.segnet_max_batch,
+            sweeper: (sessions.cpu_arena == runtime::CpuArena::Shrink)
+                .then(|| runtime::ArenaSweeper::new(env, sessions))
+                .transpose()?,
         })
     }
 
@@ -540,6 +548,16 @@ impl Engine {
             }
         }
         Ok(total)
+    }
+
+    /// Hands the CPU arena's free regions back to the allocator (`--cpu-arena shrink`; blocking,
+    /// a run of a one-node graph): called when nothing is in flight.
+    pub fn shrink_arena(&self) {
+        if let Some(s) = &self.sweeper {
+            if let Err(e) = s.sweep() {
+                tracing::warn!("{e}");
+            }
+        }
     }
 
     /// Whether the binary and continuous heads share one FeatNet graph (so one FeatNet run serves both).

@@ -243,7 +243,11 @@ impl DeviceIo {
                 .bind_output_to_device(*name, info)
                 .map_err(ort_error)?;
         }
-        let mut result = session.run_binding(&binding).map_err(ort_error)?;
+        let options = super::runtime::run_options(self.cfg.cpu_arena)
+            .map_err(|e| StageError::Runtime(e.to_string()))?;
+        let mut result = session
+            .run_binding_with_options(&binding, &options)
+            .map_err(ort_error)?;
         outputs
             .iter()
             .map(|o| {

@@ -252,6 +252,137 @@ pub struct SessionConfig {
     pub gpu_mem_limit: usize,
     /// Stages hand tensors on where the provider computed them (`--stage-io`, resolved).
     pub device_resident: bool,
+    /// What ONNX Runtime's CPU memory arena keeps between runs (`--cpu-arena`).
+    pub cpu_arena: CpuArena,
+}
+
+/// ONNX Runtime's CPU memory arena (`--cpu-arena`). Measured on 1080p binary requests (AMD EPYC,
+/// 2 cores shared with other builds, CPU provider, servers alternated in one sitting): `keep` holds
+/// each session's largest run for the server's life (idle 1.2 GB after warm-up, 9.2 GB resident
+/// after 8 concurrent requests) and answered in 1.5-2.2 s; `off` allocates every intermediate
+/// tensor afresh, gives nearly everything back (0.2 GB after one request) and took 3.8-4.0 s;
+/// `shrink` reuses memory within a run, releases the arena's free regions after it and, swept when
+/// the server goes idle, leaves 0.19 GB after one request and 0.6-0.7 GB after 8, in 2.3-2.9 s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CpuArena {
+    /// One arena for all sessions, grown by what is asked, its free regions released at the end
+    /// of every run (`memory.enable_memory_arena_shrinkage`) and when the server goes idle.
+    Shrink,
+    /// An arena per session that keeps its largest size (ONNX Runtime's default).
+    Keep,
+    /// No arena: every CPU tensor from the allocator.
+    Off,
+}
+
+/// Registers one CPU arena for the whole environment that grows by what each allocation asks
+/// (`arena_extend_strategy` 1, kSameAsRequested) instead of doubling, so a region that still holds
+/// a run's outputs when the run's shrink comes is no larger than what was asked of it (per-session
+/// doubling arenas held 0.6-0.9 GB after each 1080p request). Sessions use it through
+/// `session.use_env_allocators`.
+pub fn register_cpu_arena(env: &Environment) -> Result<(), EngineError> {
+    use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
+    use ort::AsPointer;
+    let api = ort::api();
+    let check = |status: ort::sys::OrtStatusPtr, what: &str| -> Result<(), EngineError> {
+        if status.0.is_null() {
+            return Ok(());
+        }
+        // SAFETY: a non-null status from the API; its message is a C string it owns until released
+        let msg = unsafe {
+            let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status.0))
+                .to_string_lossy()
+                .into_owned();
+            (api.ReleaseStatus)(status.0);
+            m
+        };
+        Err(EngineError::Runtime(format!("{what}: {msg}")))
+    };
+    let keys = [c"arena_extend_strategy".as_ptr()];
+    let values = [1usize];
+    let mut cfg: *mut ort::sys::OrtArenaCfg = std::ptr::null_mut();
+    // SAFETY: one key and one value, as counted; `cfg` is written by the call
+    check(
+        unsafe { (api.CreateArenaCfgV2)(keys.as_ptr(), values.as_ptr(), 1, &mut cfg) },
+        "CPU arena config",
+    )?;
+    let info = MemoryInfo::new(
+        AllocationDevice::CPU,
+        0,
+        AllocatorType::Arena,
+        MemoryType::Default,
+    )
+    .map_err(|e| EngineError::Runtime(format!("CPU arena memory info: {e}")))?;
+    // SAFETY: the environment, memory info and config are live; the environment copies what it keeps
+    let r = check(
+        unsafe { (api.CreateAndRegisterAllocator)(env.ptr() as *mut _, info.ptr(), cfg) },
+        "registering the CPU arena",
+    );
+    // SAFETY: created above, not used after
+    unsafe { (api.ReleaseArenaCfg)(cfg) };
+    r
+}
+
+/// A one-node graph (`y = Neg(x)`, one float) on the environment's CPU arena, run with
+/// shrinkage when the server goes idle: a run shrinks the arena only at its own end, so the regions
+/// that the last runs' outputs held (freed after they ended) would otherwise stay resident until
+/// the next request — after 8 concurrent 1080p requests, 3.5 GB of them.
+pub struct ArenaSweeper {
+    session: std::sync::Mutex<Session>,
+    options: std::sync::Mutex<ort::session::RunOptions>,
+}
+
+impl ArenaSweeper {
+    pub fn new(env: &Environment, cfg: &SessionConfig) -> Result<ArenaSweeper, EngineError> {
+        use ort::editor::{Graph, Model, Node, Opset, ONNX_DOMAIN};
+        use ort::value::{Outlet, Shape, SymbolicDimensions, TensorElementType, ValueType};
+        let e = |x: ort::Error| EngineError::Runtime(format!("arena sweeper graph: {x}"));
+        let one = || ValueType::Tensor {
+            ty: TensorElementType::Float32,
+            shape: Shape::new([1]),
+            dimension_symbols: SymbolicDimensions::empty(1),
+        };
+        let mut graph = Graph::new().map_err(e)?;
+        graph.set_inputs([Outlet::new("x", one())]).map_err(e)?;
+        graph.set_outputs([Outlet::new("y", one())]).map_err(e)?;
+        graph
+            .add_node(Node::new("Neg", ONNX_DOMAIN, "neg", ["x"], ["y"], []).map_err(e)?)
+            .map_err(e)?;
+        let mut model = Model::new([Opset::new(ONNX_DOMAIN, 17).map_err(e)?]).map_err(e)?;
+        model.set_graph(graph).map_err(e)?;
+        let cpu = SessionConfig {
+            provider: ExecutionProvider::Cpu,
+            ..cfg.clone()
+        };
+        let builder = session_builder(env, &cpu, None)?;
+        Ok(ArenaSweeper {
+            session: std::sync::Mutex::new(model.into_session(&builder).map_err(e)?),
+            options: std::sync::Mutex::new(run_options(CpuArena::Shrink)?),
+        })
+    }
+
+    /// Runs the graph once with shrinkage: the arena's free regions go back to the allocator.
+    pub fn sweep(&self) -> Result<(), EngineError> {
+        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
+        let options = self.options.lock().unwrap_or_else(|p| p.into_inner());
+        let x = ort::value::Tensor::from_array(([1usize], vec![0f32]))
+            .map_err(|e| EngineError::Runtime(format!("arena sweeper input: {e}")))?;
+        session
+            .run_with_options(ort::inputs!["x" => x], &*options)
+            .map(drop)
+            .map_err(|e| EngineError::Runtime(format!("arena sweep: {e}")))
+    }
+}
+
+/// The options every run of a session is given: with `--cpu-arena shrink`, the CPU arena's unused
+/// regions are freed at the run's end.
+pub fn run_options(arena: CpuArena) -> Result<ort::session::RunOptions, EngineError> {
+    let mut o = ort::session::RunOptions::new()
+        .map_err(|e| EngineError::Runtime(format!("run options: {e}")))?;
+    if arena == CpuArena::Shrink {
+        o.set("memory.enable_memory_arena_shrinkage", "cpu:0")
+            .map_err(|e| EngineError::Runtime(format!("arena shrinkage: {e}")))?;
+    }
+    Ok(o)
 }
 
 /// How cuDNN picks convolution algorithms (`--cudnn-conv-search`).
@@ -406,6 +537,21 @@ pub fn session_builder(
                 .map_err(e)
                 .map_err(ort_err("OpenVINO execution provider for", path))?;
         }
+    }
+    // Whatever the provider, the CPU arena setting is ONNX Runtime's session option (the CPU
+    // provider's registration only sets it): with the arena, every session keeps its largest run's
+    // CPU tensors for its whole life; OpenVINO's plugin allocates through its own allocator.
+    b = b
+        .with_execution_providers([ep::CPU::default()
+            .with_arena_allocator(cfg.cpu_arena != CpuArena::Off)
+            .build()])
+        .map_err(e)
+        .map_err(ort_err("CPU memory arena for", path))?;
+    if cfg.cpu_arena == CpuArena::Shrink {
+        b = b
+            .with_env_allocators()
+            .map_err(e)
+            .map_err(ort_err("the environment's CPU arena for", path))?;
     }
     if cfg.disallow_cpu_fallback && cfg.provider != ExecutionProvider::Cpu {
         b = b

@@ -11,7 +11,7 @@ use std::borrow::Cow;
 use std::sync::Arc;
 use std::time::Instant;
 
-use ort::session::Session;
+use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, Tensor, TensorRef};
 use tokio::sync::oneshot;
 
@@ -252,6 +252,8 @@ pub struct FeatRunner {
     /// SegNet takes, with their channel counts.
     pub pair_sessions: Vec<Option<Session>>,
     pub pair_outputs: Vec<Vec<(String, usize)>>,
+    /// Every run's options (`--cpu-arena shrink`: the CPU arena shrunk at its end).
+    pub run_options: RunOptions,
 }
 
 impl FeatRunner {
@@ -277,10 +279,10 @@ impl FeatRunner {
         let guide_c = self.guide_channels[graph];
         let session = &mut self.sessions[graph];
         let mut outputs = session
-            .run(ort::inputs![
+            .run_with_options(ort::inputs![
                 "left" => TensorRef::from_array_view(([r, 3, hh, ww], &left[..])).map_err(ort_error)?,
                 "right" => TensorRef::from_array_view(([r, 3, hh, ww], &right[..])).map_err(ort_error)?,
-            ])
+            ], &self.run_options)
             .map_err(ort_error)?;
         let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
         if let Some(pair_session) = self.pair_sessions[graph].as_mut() {
@@ -293,10 +295,10 @@ impl FeatRunner {
                 .map_err(ort_error)?
                 .1;
             let mut pair_out = pair_session
-                .run(ort::inputs![
+                .run_with_options(ort::inputs![
                     "left_features" => TensorRef::from_array_view(([r, c, h, w], lf)).map_err(ort_error)?,
                     "right_features" => TensorRef::from_array_view(([r, c, h, w], rf)).map_err(ort_error)?,
-                ])
+                ], &self.run_options)
                 .map_err(ort_error)?;
             for (name, pc) in &self.pair_outputs[graph] {
                 let slabs = Slab::split(&mut pair_out, name, r, pc * h * w)?;
@@ -540,6 +542,8 @@ pub struct SegRunner {
     pub segrefine: Vec<Option<Session>>,
     /// Per SegNet graph: whether it takes `plane_pad_left` (its trunk has a `left_border`).
     pub pad_input: Vec<bool>,
+    /// Every run's options (`--cpu-arena shrink`: the CPU arena shrunk at its end).
+    pub run_options: RunOptions,
 }
 
 /// One tensor of the distinct feature sets of a batch, concatenated; borrowed when there is one set
@@ -719,7 +723,9 @@ impl SegRunner {
                         .into(),
                 ));
             }
-            let outputs = self.segnet[graph].run(inputs).map_err(ort_error)?;
+            let outputs = self.segnet[graph]
+                .run_with_options(inputs, &self.run_options)
+                .map_err(ort_error)?;
             let (_, data) = outputs["logits"]
                 .try_extract_tensor::<f32>()
                 .map_err(ort_error)?;
@@ -760,11 +766,11 @@ impl SegRunner {
             }
             let pr = pack.refine_request.len();
             let outputs = session
-                .run(ort::inputs![
+                .run_with_options(ort::inputs![
                     "logits" => TensorRef::from_array_view(([pr, 1, h, w], &sel_logits[..])).map_err(ort_error)?,
                     "left_guide" => TensorRef::from_array_view(([pack.refine_sets.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
                     "plane_request" => TensorRef::from_array_view(([pr], &pack.refine_request[..])).map_err(ort_error)?,
-                ])
+                ], &self.run_options)
                 .map_err(ort_error)?;
             refined = Some(confidence(&outputs["confidence"], pr * hh * ww)?);
         }
@@ -985,6 +991,8 @@ pub struct RegRunner {
     pub wants_features: bool,
     /// Graphs with a `d_step` input accept plane spacings other than the trained one.
     pub takes_step: bool,
+    /// Every run's options (`--cpu-arena shrink`: the CPU arena shrunk at its end).
+    pub run_options: RunOptions,
 }
 
 impl RegRunner {
@@ -1032,7 +1040,9 @@ impl RegRunner {
             ));
         }
         let session = head_session(&mut self.session, self.paper.as_mut(), j0.paper)?;
-        let outputs = session.run(inputs).map_err(ort_error)?;
+        let outputs = session
+            .run_with_options(inputs, &self.run_options)
+            .map_err(ort_error)?;
         split_continuous(
             CONTINUOUS_OUTPUTS.map(|name| (name, &outputs[name])),
             r,

@@ -60,6 +60,19 @@ impl Service {
             }
             _ => None,
         };
+        // the host-memory budget: its predicted peak (at least its stage tensors) and its decoded
+        // pair, which was allocated before its measurement starts
+        let (heads, binary_planes, range_planes) = work.footprint();
+        let floor = self
+            .engine
+            .request_bytes(&heads, planned.padded, binary_planes, range_planes)
+            .unwrap_or(0);
+        let held = ((pair.left.pixels.len() + pair.right.pixels.len()) * 4) as u64;
+        let _host = within(
+            limit,
+            self.host.begin(work, planned.padded, floor, held, admit),
+        )
+        .await??;
         let Pair {
             left,
             right,

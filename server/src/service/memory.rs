@@ -1,14 +1,20 @@
-//! The stage-tensor memory budget (`--device-memory-budget-mb`): what a request's stage tensors hold
-//! at the size they run at, reserved before its planes run and returned when it ends.
+//! The memory budgets: the stage-tensor budget (`--device-memory-budget-mb`: what a request's stage
+//! tensors hold at the size they run at, from the manifest's shapes) and the host-memory budget
+//! (`--memory-budget-mb`: the peak growth of the server's resident set a request's work is measured
+//! to cause), each reserved before a request's planes run and returned when it ends.
 
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
+use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::{Admit, Work};
+use crate::budget::CostHead;
 use crate::engine::Engine;
 use crate::error::ServiceError;
+use crate::memory::{self, PeakModel};
 
 /// Permits of 1 KiB.
 pub(super) struct MemoryBudget {
@@ -102,5 +108,247 @@ impl MemoryBudget {
             bytes,
             reserved: self.reserved.clone(),
         })
+    }
+}
+
+/// The host-memory budget (`--memory-budget-mb`): each request reserves its predicted peak growth
+/// of the server's resident set before it runs, from the budget less what the warmed-up idle server
+/// holds; the prediction is [`PeakModel`]'s, learned from the requests that run alone. Permits of
+/// 1 KiB, none until [`HostBudget::open`] has measured the idle server.
+pub(super) struct HostBudget {
+    /// Bytes the resident set may reach (0: no budget, nothing is refused; peaks are still learned).
+    pub budget: u64,
+    pub rule: String,
+    permits: Arc<Semaphore>,
+    /// The budget less the idle resident set, KiB (0 until open).
+    capacity_kib: AtomicU64,
+    idle: AtomicU64,
+    /// The lowest resident set, less the request's own pair, that a request running alone began
+    /// at: what its peak is measured from. Not its own starting point: memory a previous request
+    /// left (an arena region, a pooled volume) is reused by the next one, and its peak above its
+    /// own start would understate what it needs from an idle server.
+    floor: AtomicU64,
+    pub model: PeakModel,
+    solo: Arc<Mutex<Solo>>,
+    reserved: Gauge,
+    /// Shrinks ONNX Runtime's CPU arena when the server goes idle.
+    engine: Arc<Engine>,
+    /// `bi3d_host_memory_refusals_total` by `metrics::HOST_MEMORY_REFUSALS`.
+    refusals: [Counter; 2],
+}
+
+/// Requests that have begun and not ended, and how many have begun: a request ran alone when none
+/// was in flight as it began and none began before it ended.
+#[derive(Debug, Default)]
+struct Solo {
+    inflight: usize,
+    begun: u64,
+}
+
+/// What a request measures when it runs alone: the floor its peak counts from (its pair added).
+struct Measure {
+    begun: u64,
+    base: u64,
+    head: CostHead,
+    padded: (u32, u32),
+    planes: usize,
+}
+
+/// A request's reservation of the host-memory budget and, when it runs alone, its measurement; on
+/// drop the reservation is returned, the measured peak taught to the model, and when nothing is left
+/// in flight the allocator's free memory is handed back to the kernel.
+pub(super) struct HostHold<'a> {
+    _permit: Option<OwnedSemaphorePermit>,
+    bytes: i64,
+    budget: &'a HostBudget,
+    measure: Option<Measure>,
+}
+
+impl Drop for HostHold<'_> {
+    fn drop(&mut self) {
+        let b = self.budget;
+        b.reserved.dec_by(self.bytes);
+        let mut solo = b.solo.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(m) = self.measure.take().filter(|m| m.begun == solo.begun) {
+            if let Some(r) = memory::resident() {
+                b.model
+                    .observe(m.head, m.padded, m.planes, r.peak.saturating_sub(m.base));
+            }
+        }
+        solo.inflight = solo.inflight.saturating_sub(1);
+        if solo.inflight == 0 {
+            // off the request's path (its answer is still to be sent); the next request to run
+            // alone trims again before its starting point is read, which is quick when this has run
+            let engine = b.engine.clone();
+            let release = move || {
+                engine.shrink_arena();
+                memory::trim();
+            };
+            match tokio::runtime::Handle::try_current() {
+                Ok(rt) => drop(rt.spawn_blocking(release)),
+                Err(_) => release(),
+            }
+        }
+    }
+}
+
+impl HostBudget {
+    pub(super) fn new(
+        engine: Arc<Engine>,
+        budget: u64,
+        rule: String,
+        reserved: Gauge,
+        refusals: [Counter; 2],
+    ) -> HostBudget {
+        HostBudget {
+            budget,
+            rule,
+            permits: Arc::new(Semaphore::new(0)),
+            capacity_kib: AtomicU64::new(0),
+            idle: AtomicU64::new(0),
+            floor: AtomicU64::new(u64::MAX),
+            model: PeakModel::default(),
+            solo: Arc::default(),
+            reserved,
+            engine,
+            refusals,
+        }
+    }
+
+    /// After the warm-up: the idle server's resident set (trimmed) is what requests' reservations
+    /// come on top of. An idle server already over the budget fails start-up: it would refuse every
+    /// request.
+    pub(super) fn open(&self) -> anyhow::Result<()> {
+        self.engine.shrink_arena();
+        memory::trim();
+        let idle = memory::resident().map_or(0, |r| r.now);
+        self.idle.store(idle, Ordering::Relaxed);
+        self.floor.fetch_min(idle, Ordering::Relaxed);
+        if self.budget == 0 {
+            tracing::info!(idle_mib = idle >> 20, rule = %self.rule, "no host-memory budget");
+            return Ok(());
+        }
+        if idle >= self.budget {
+            anyhow::bail!(
+                "the idle server holds {} MiB, over the host-memory budget of {} MiB ({}): raise --memory-budget-mb",
+                idle >> 20,
+                self.budget >> 20,
+                self.rule
+            );
+        }
+        let kib = (self.budget - idle) >> 10;
+        self.capacity_kib.store(kib, Ordering::Relaxed);
+        self.permits
+            .add_permits(kib.min(Semaphore::MAX_PERMITS as u64 / 2) as usize);
+        tracing::info!(
+            budget_mib = self.budget >> 20,
+            idle_mib = idle >> 20,
+            for_requests_mib = kib >> 10,
+            rule = %self.rule,
+            "host-memory budget"
+        );
+        Ok(())
+    }
+
+    pub(super) fn idle_bytes(&self) -> u64 {
+        self.idle.load(Ordering::Relaxed)
+    }
+
+    /// What requests in flight have reserved now, bytes.
+    pub(super) fn reserved_bytes(&self) -> u64 {
+        self.reserved.get().max(0) as u64
+    }
+
+    /// The predicted peak growth of `work` at `padded`, bytes: the model's, never less than its
+    /// stage tensors (`floor`: what a head the warm-up has not measured holds at least).
+    fn predict(&self, work: &Work, padded: (u32, u32), floor: u64) -> u64 {
+        self.model
+            .predict(work.cost_head(), padded, work.plane_count())
+            .unwrap_or(0)
+            .max(floor)
+    }
+
+    /// Begins `work` at `padded`: with `admit` (a request, not the warm-up) and a budget, reserves
+    /// its predicted peak plus `held` (its decoded pair, allocated before it began) — refused with 413
+    /// when that is over what the budget leaves for requests, and with 429 when requests in flight
+    /// hold too much of it for now (stream frames wait; the caller bounds the wait by the deadline).
+    pub(super) async fn begin(
+        &self,
+        work: &Work,
+        padded: (u32, u32),
+        floor: u64,
+        held: u64,
+        admit: Option<Admit>,
+    ) -> Result<HostHold<'_>, ServiceError> {
+        let capacity = self.capacity_kib.load(Ordering::Relaxed);
+        let mut hold = HostHold {
+            _permit: None,
+            bytes: 0,
+            budget: self,
+            measure: None,
+        };
+        if let (Some(admit), true) = (admit, self.budget > 0 && capacity > 0) {
+            let need = self.predict(work, padded, floor) + held;
+            let kib = need.div_ceil(1024).max(1);
+            if kib > capacity {
+                self.refusals[0].inc();
+                return Err(ServiceError::OverHostMemory {
+                    height: padded.0,
+                    width: padded.1,
+                    planes: work.plane_count(),
+                    need_mib: mib(kib),
+                    for_requests_mib: mib(capacity),
+                    budget_mib: (self.budget >> 20) as f64,
+                });
+            }
+            let n = kib as u32;
+            let permit = match admit {
+                Admit::Refuse => self
+                    .permits
+                    .clone()
+                    .try_acquire_many_owned(n)
+                    .map_err(|_| {
+                        self.refusals[1].inc();
+                        let free = (self.permits.available_permits() as u64).min(capacity);
+                        ServiceError::Overloaded(format!(
+                            "requests in flight hold {:.0} of the {:.0} MiB of host memory the budget \
+                             (--memory-budget-mb) leaves for requests, and this one is predicted to need {:.0}",
+                            mib(capacity - free),
+                            mib(capacity),
+                            mib(kib)
+                        ))
+                    })?,
+                Admit::StreamFrame => self
+                    .permits
+                    .clone()
+                    .acquire_many_owned(n)
+                    .await
+                    .map_err(|_| {
+                        ServiceError::Unavailable("the server is shutting down".into())
+                    })?,
+            };
+            hold._permit = Some(permit);
+            hold.bytes = (kib << 10) as i64;
+            self.reserved.inc_by(hold.bytes);
+        }
+        let mut solo = self.solo.lock().unwrap_or_else(|p| p.into_inner());
+        solo.begun += 1;
+        solo.inflight += 1;
+        if solo.inflight == 1 {
+            memory::trim();
+            memory::reset_peak();
+            if let Some(r) = memory::resident() {
+                let start = r.now.saturating_sub(held);
+                let floor = self.floor.fetch_min(start, Ordering::Relaxed).min(start);
+                hold.measure = Some(Measure {
+                    begun: solo.begun,
+                    base: floor + held,
+                    head: work.cost_head(),
+                    padded,
+                    planes: work.plane_count(),
+                });
+            }
+        }
+        Ok(hold)
     }
 }

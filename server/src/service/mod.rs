@@ -43,7 +43,7 @@ pub use work::Work;
 
 use admission::Admission;
 use guard::RequestGuard;
-use memory::MemoryBudget;
+use memory::{HostBudget, MemoryBudget};
 
 /// The transport a request came by (the `transport` label of the request metrics).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -117,6 +117,9 @@ pub struct Service {
     pub metrics: Arc<Metrics>,
     admission: Admission,
     memory: Option<MemoryBudget>,
+    /// The host-memory budget and the peak model it predicts with (always there: with no budget
+    /// it still measures, and returns memory after requests).
+    host: HostBudget,
     /// The pixel limit on the padded network input (`--max-pixels`, the bundle's padding).
     pub size_limit: SizeLimit,
     pub max_body_bytes: usize,
@@ -128,7 +131,7 @@ pub struct Service {
 }
 
 /// Admission limits of the service.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct ServiceLimits {
     pub max_inflight: usize,
     /// Stream frames in flight over all streams.
@@ -143,6 +146,9 @@ pub struct ServiceLimits {
     pub max_input: Option<(u32, u32)>,
     /// Bytes the stage tensors of requests in flight may hold (0: no budget).
     pub device_memory_budget: u64,
+    /// Bytes the server's resident set may reach (0: no budget), and the rule that set it.
+    pub memory_budget: u64,
+    pub memory_budget_rule: String,
 }
 
 /// A request handed over by its transport ([`Service::begin`]): its outcome is recorded once,
@@ -240,6 +246,7 @@ impl Service {
         };
         let summary = summary::model_summary(&engine, &capabilities, &limits);
         let reserved = metrics.device_memory(limits.device_memory_budget);
+        let (host_reserved, host_refusals) = metrics.host_memory(limits.memory_budget);
         Service {
             admission: Admission::new(
                 limits.max_inflight,
@@ -248,6 +255,13 @@ impl Service {
                 metrics.clone(),
             ),
             memory: MemoryBudget::new(limits.device_memory_budget, reserved),
+            host: HostBudget::new(
+                engine.clone(),
+                limits.memory_budget,
+                limits.memory_budget_rule.clone(),
+                host_reserved,
+                host_refusals,
+            ),
             engine,
             metrics,
             size_limit,
@@ -271,9 +285,15 @@ impl Service {
         }
     }
 
-    /// The model summary of `/v1/model` and `GetModel`, with the cost model as learned so far.
+    /// The model summary of `/v1/model` and `GetModel`, with the cost model and the host-memory
+    /// model as learned so far.
     pub fn model_summary(&self) -> ModelSummary {
+        let mut limits = self.summary.limits.clone();
+        limits.memory_idle_bytes = self.host.idle_bytes();
+        limits.memory_reserved_bytes = self.host.reserved_bytes();
         ModelSummary {
+            limits,
+            memory_model: self.host.model.snapshot(),
             cost_model: self.cost.snapshot(),
             queue_factor: (self.cost.queue_factor() * 1e3).round() / 1e3,
             budget_margin: (self.cost.margin() * 1e3).round() / 1e3,

@@ -57,6 +57,10 @@ pub(super) fn model_summary(
             max_pixels: limits.max_pixels,
             max_body_bytes: limits.max_body_bytes as u64,
             device_memory_budget_bytes: limits.device_memory_budget,
+            memory_budget_bytes: limits.memory_budget,
+            memory_budget_rule: limits.memory_budget_rule.clone(),
+            memory_idle_bytes: 0,
+            memory_reserved_bytes: 0,
         },
         formats: capabilities
             .modes()
@@ -85,5 +89,6 @@ pub(super) fn model_summary(
         cost_model: Vec::new(),
         queue_factor: 1.0,
         budget_margin: 1.1,
+        memory_model: Vec::new(),
     }
 }

@@ -1,6 +1,8 @@
 //! Warm-up before readiness: every head at each warm-up size with every stage at its largest batch
 //! (the first client pays no first-run cost and ONNX Runtime's arena reaches its working size), then
-//! the first points of the latency budget's cost model.
+//! the first points of the latency budget's cost model and of the host-memory model (each
+//! calibration run runs alone and is measured), and the idle resident set the host-memory budget
+//! counts from.
 
 use std::time::{Duration, Instant};
 
@@ -74,7 +76,9 @@ impl Service {
             }
             tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
         }
-        self.calibrate(&sizes).await
+        self.calibrate(&sizes).await?;
+        // the idle server, warmed up and trimmed: what the host-memory budget leaves for requests
+        self.host.open()
     }
 
     /// The warm-up sizes, then (marked true) the size `upscale=auto` runs each at, where the bundle's
@@ -105,6 +109,17 @@ impl Service {
     /// costs); at an upsampled size (marked true), the binary head only.
     async fn calibrate(&self, sizes: &[((u32, u32), bool)]) -> anyhow::Result<()> {
         self.cost.forget();
+        // and at half the first size, so the host-memory model has two sizes of each head and can
+        // tell what grows with the pixels from what does not (a quarter of the pixels: quick)
+        let mut sizes = sizes.to_vec();
+        if let Some(&((h, w), _)) = sizes.iter().find(|(_, up)| !up) {
+            let half = (h / 2, w / 2);
+            if self.size_limit.check("--warmup", half.1, half.0).is_ok()
+                && !sizes.iter().any(|(s, _)| *s == half)
+            {
+                sizes.push((half, false));
+            }
+        }
         let mut queries = Vec::new();
         if let Some(rules) = self.capabilities.binary {
             queries.push(DepthParams {
@@ -137,7 +152,7 @@ impl Service {
                 }
             }
         }
-        for &((h, w), upscaled) in sizes {
+        for &((h, w), upscaled) in &sizes {
             let t = Instant::now();
             let img = RgbImage {
                 width: w,

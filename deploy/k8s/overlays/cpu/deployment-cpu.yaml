@@ -17,4 +17,7 @@ spec:
               memory: 3Gi
             limits:
               cpu: "4"
+              # the host-memory budget defaults to 80 % of it (2.4 GiB, from the cgroup): a 1080p
+              # binary request peaks at about 1.1 GB, so two run at once and a third waits for 429's
+              # Retry-After; 1080p full mode (2.4 GB) is refused with 413 until this is raised
               memory: 3Gi

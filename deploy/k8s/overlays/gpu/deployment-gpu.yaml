@@ -34,6 +34,8 @@ spec:
               cpu: "4"
               memory: 8Gi
             limits:
+              # host memory: the budget defaults to 80 % of it from the cgroup (9.6 GiB); GPU
+              # memory has its own (BI3D_GPU_MEM_LIMIT_MB, BI3D_DEVICE_MEMORY_BUDGET_MB)
               memory: 12Gi
               nvidia.com/gpu: 1
       volumes:
