@@ -473,9 +473,11 @@ async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
             }
         }
     });
-    let rss_start = server.rss_kb();
     let mut out = c.stream_estimate(requests).await.unwrap().into_inner();
-    let (mut received, mut max_ahead, mut rss_max) = (0usize, 0usize, rss_start);
+    // the baseline is taken once ten frames are answered: the server starts from its trimmed idle
+    // (ONNX Runtime's CPU arena is released after runs, --cpu-arena shrink), and the first frames
+    // grow the working set of computing frames in flight, which is not frames held ahead
+    let (mut received, mut max_ahead, mut rss_start, mut rss_max) = (0usize, 0usize, 0, 0);
     while let Some(m) = out.message().await.unwrap() {
         assert!(matches!(
             m.result,
@@ -483,7 +485,10 @@ async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
         ));
         received += 1;
         max_ahead = max_ahead.max(pulled.load(Ordering::SeqCst) - received);
-        if received % 10 == 0 {
+        if received == 10 {
+            rss_start = server.rss_kb();
+            rss_max = rss_start;
+        } else if received % 10 == 0 {
             rss_max = rss_max.max(server.rss_kb());
         }
     }
