@@ -1,0 +1,322 @@
+//! Starting the engine, in named steps: what the bundle's graphs are ([`Graphs`]), which session
+//! settings each kind of graph runs with ([`Configs`]), the runners of each stage built from them
+//! ([`Builder`]), and the three batched stages started over the runners ([`Engine::start`]).
+
+use super::*;
+
+/// What the bundle's graphs are, as the runners need them.
+struct Graphs {
+    /// The distinct FeatNet and SegNet graphs (one of each for a shared trunk, two for separate trunks).
+    featnet: Vec<String>,
+    segnet: Vec<String>,
+    /// Which SegNet graphs take each plane's left padding (a trunk with a left border; checked
+    /// against the graph's inputs when the bundle loaded).
+    pad_input: Vec<bool>,
+    /// Each FeatNet graph's left-guide channels, if it has that output.
+    guide_channels: Vec<Option<usize>>,
+    /// Each FeatNet graph's per-pair graph (the matching cost), and the outputs SegNet takes from it.
+    pair_graph: Vec<Option<String>>,
+    pair_outputs: Vec<Vec<(String, usize)>>,
+}
+
+impl Graphs {
+    fn of(bundle: &Bundle) -> Graphs {
+        let m = &bundle.manifest;
+        let mut featnet: Vec<String> = Vec::new();
+        let mut segnet: Vec<String> = Vec::new();
+        for t in m.trunks.values() {
+            if !featnet.contains(&t.featnet) {
+                featnet.push(t.featnet.clone());
+            }
+            if !segnet.contains(&t.segnet) {
+                segnet.push(t.segnet.clone());
+            }
+        }
+        let pad_input = segnet
+            .iter()
+            .map(|g| m.graphs[g].has_input("plane_pad_left"))
+            .collect();
+        let guide_channels = featnet
+            .iter()
+            .map(|g| {
+                m.graphs[g]
+                    .outputs
+                    .iter()
+                    .find(|o| o.name == "left_guide")
+                    .and_then(|o| o.shape.get(1))
+                    .and_then(|v| v.as_u64())
+                    .map(|v| v as usize)
+            })
+            .collect();
+        let pair_trunks: Vec<Option<&bundle::TrunkSpec>> = featnet
+            .iter()
+            .map(|g| {
+                m.trunks
+                    .values()
+                    .find(|t| &t.featnet == g && t.pair_graph.is_some())
+            })
+            .collect();
+        let pair_outputs = pair_trunks
+            .iter()
+            .map(|t| match t {
+                Some(t) => {
+                    let pg = t.pair_graph.as_deref().expect("found with a pair graph");
+                    t.pair_inputs
+                        .iter()
+                        .map(|name| (name.clone(), bundle.pair_channels(pg, name)))
+                        .collect()
+                }
+                None => Vec::new(),
+            })
+            .collect();
+        Graphs {
+            pair_graph: pair_trunks
+                .iter()
+                .map(|t| t.and_then(|t| t.pair_graph.clone()))
+                .collect(),
+            featnet,
+            segnet,
+            pad_input,
+            guide_channels,
+            pair_outputs,
+        }
+    }
+
+    fn index(graphs: &[String]) -> BTreeMap<String, usize> {
+        graphs
+            .iter()
+            .cloned()
+            .enumerate()
+            .map(|(i, g)| (g, i))
+            .collect()
+    }
+}
+
+/// The session settings of each kind of graph.
+struct Configs {
+    /// FeatNet and SegNet: the provider and precision asked.
+    main: runtime::SessionConfig,
+    /// The memory-bound graphs (the matching cost, the continuous head, the paper head).
+    memory_bound: runtime::SessionConfig,
+    /// SegRefine.
+    refine: runtime::SessionConfig,
+}
+
+impl Configs {
+    fn for_bundle(sessions: &runtime::SessionConfig, bundle: &Bundle) -> Configs {
+        // OpenVINO's CPU plugin runs memory-bound graphs slower than ONNX Runtime's own kernels: the
+        // matching cost's reshapes and transposes (90 vs 42 ms at 1248x384) and the continuous head's
+        // full-resolution volume (65 planes: 883 vs 550 ms), so with OpenVINO those graphs stay on
+        // ONNX Runtime's CPU provider (in f32); every other provider runs them itself.
+        let memory_bound = match sessions.provider {
+            ExecutionProvider::Openvino => runtime::SessionConfig {
+                provider: ExecutionProvider::Cpu,
+                precision: InferencePrecision::F32,
+                ..sessions.clone()
+            },
+            _ => sessions.clone(),
+        };
+        // A binary head with a guided filter fits a 3x3 colour covariance per window; in bf16 (or
+        // fp16) the variance's cancellation is as large as the filter's eps, so that graph runs in
+        // f32, and with OpenVINO on ONNX Runtime's CPU kernels like the memory-bound graphs above (its
+        // full-resolution element-wise work: +29 ms a plane at 1248x384 on OpenVINO, +12 on those).
+        let guided = bundle
+            .manifest
+            .heads
+            .binary
+            .as_ref()
+            .is_some_and(|h| h.guided_filter.is_some());
+        let refine = match (guided, sessions.provider) {
+            (true, ExecutionProvider::Openvino) => memory_bound.clone(),
+            (true, _) => runtime::SessionConfig {
+                precision: InferencePrecision::F32,
+                trt_fp16: false,
+                ..sessions.clone()
+            },
+            (false, _) => sessions.clone(),
+        };
+        Configs {
+            main: sessions.clone(),
+            memory_bound,
+            refine,
+        }
+    }
+}
+
+/// Builds one runner of each stage at a time (a stage gets `--sessions-per-stage` of them).
+struct Builder<'a> {
+    env: &'a ort::environment::Environment,
+    bundle: &'a Bundle,
+    graphs: &'a Graphs,
+    configs: &'a Configs,
+}
+
+impl Builder<'_> {
+    fn session(
+        &self,
+        graph: &str,
+        config: &runtime::SessionConfig,
+    ) -> Result<ort::session::Session, EngineError> {
+        runtime::build_session(
+            self.env,
+            &self.bundle.graph_path(graph),
+            &self.bundle.manifest.graphs[graph],
+            config,
+        )
+    }
+
+    /// One device-resident I/O per runner (each owns its allocators and assembling graphs).
+    fn io(&self) -> Result<Option<resident::DeviceIo>, EngineError> {
+        let sessions = &self.configs.main;
+        if !sessions.device_resident {
+            return Ok(None);
+        }
+        resident::DeviceIo::new(self.env, sessions)
+            .map(Some)
+            .map_err(|e| EngineError::Runtime(format!("device-resident stage I/O: {e}")))
+    }
+
+    fn run_options(&self) -> Result<ort::session::RunOptions, EngineError> {
+        runtime::run_options(self.configs.main.cpu_arena)
+    }
+
+    fn feat_runner(&self) -> Result<FeatRunner, EngineError> {
+        let m = &self.bundle.manifest;
+        let g = self.graphs;
+        Ok(FeatRunner {
+            run_options: self.run_options()?,
+            io: self.io()?,
+            pair_sessions: g
+                .pair_graph
+                .iter()
+                .map(|p| {
+                    p.as_deref()
+                        .map(|p| self.session(p, &self.configs.memory_bound))
+                        .transpose()
+                })
+                .collect::<Result<_, _>>()?,
+            sessions: g
+                .featnet
+                .iter()
+                .map(|f| self.session(f, &self.configs.main))
+                .collect::<Result<_, _>>()?,
+            stride: m.feature_stride as usize,
+            channels: m.feature_channels as usize,
+            guide_channels: g.guide_channels.clone(),
+            pair_outputs: g.pair_outputs.clone(),
+        })
+    }
+
+    fn seg_runner(&self) -> Result<SegRunner, EngineError> {
+        let m = &self.bundle.manifest;
+        let binary = m
+            .heads
+            .binary
+            .as_ref()
+            .map(|h| (&m.trunks[&h.trunk].segnet, &h.graph));
+        let mut segnet = Vec::new();
+        let mut segrefine = Vec::new();
+        for g in &self.graphs.segnet {
+            segnet.push(self.session(g, &self.configs.main)?);
+            segrefine.push(match binary {
+                Some((trunk_segnet, refine)) if trunk_segnet == g => {
+                    Some(self.session(refine, &self.configs.refine)?)
+                }
+                _ => None,
+            });
+        }
+        Ok(SegRunner {
+            run_options: self.run_options()?,
+            io: self.io()?,
+            segnet,
+            segrefine,
+            pad_input: self.graphs.pad_input.clone(),
+        })
+    }
+
+    /// The continuous head's runner, where the bundle has that head.
+    fn reg_runner(&self) -> Result<Option<RegRunner>, EngineError> {
+        let Some(h) = &self.bundle.manifest.heads.continuous else {
+            return Ok(None);
+        };
+        let g = &self.bundle.manifest.graphs[&h.graph];
+        Ok(Some(RegRunner {
+            run_options: self.run_options()?,
+            io: self.io()?,
+            session: self.session(&h.graph, &self.configs.memory_bound)?,
+            paper: h
+                .paper_graph
+                .as_deref()
+                .map(|p| self.session(p, &self.configs.memory_bound))
+                .transpose()?,
+            wants_features: g.has_input("left_features"),
+            takes_step: g.has_input("d_step"),
+        }))
+    }
+}
+
+impl Engine {
+    /// Loads every session of `bundle` and starts the three batched stages over them.
+    pub fn start(
+        bundle: Bundle,
+        env: &ort::environment::Environment,
+        sessions: &runtime::SessionConfig,
+        batching: &BatchConfig,
+        metrics: Arc<Metrics>,
+    ) -> Result<Engine, EngineError> {
+        let graphs = Graphs::of(&bundle);
+        let configs = Configs::for_bundle(sessions, &bundle);
+        let builder = Builder {
+            env,
+            bundle: &bundle,
+            graphs: &graphs,
+            configs: &configs,
+        };
+        let (mut feat, mut seg, mut reg) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..batching.sessions_per_stage {
+            feat.push(builder.feat_runner()?);
+            seg.push(builder.seg_runner()?);
+            reg.extend(builder.reg_runner()?);
+        }
+        let policy = |max: usize| Policy {
+            max_cost: max,
+            max_wait: batching.max_wait,
+            capacity: batching.queue_capacity,
+        };
+        let featnet = Stage::start(
+            "featnet",
+            policy(batching.featnet_max_batch),
+            feat,
+            metrics.clone(),
+        );
+        let segnet = Stage::start(
+            "segnet",
+            policy(batching.segnet_max_batch),
+            seg,
+            metrics.clone(),
+        );
+        let regnet = (!reg.is_empty()).then(|| {
+            Stage::start(
+                "regnet",
+                policy(batching.regnet_max_batch),
+                reg,
+                metrics.clone(),
+            )
+        });
+        Ok(Engine {
+            featnet_index: Graphs::index(&graphs.featnet),
+            segnet_index: Graphs::index(&graphs.segnet),
+            bundle,
+            provider: sessions.provider,
+            precision: sessions.precision,
+            device_resident: sessions.device_resident,
+            featnet,
+            segnet,
+            regnet,
+            segnet_chunk: batching.segnet_max_batch,
+            sweeper: (sessions.cpu_arena == runtime::CpuArena::Shrink)
+                .then(|| runtime::ArenaSweeper::new(env, sessions))
+                .transpose()?,
+        })
+    }
+}
