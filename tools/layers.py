@@ -3,8 +3,10 @@
 
 Every top-level module of `server/src` has a layer (below); a module may use only modules of lower
 layers, never one of its own layer or above, so there is no import cycle. The crate root (`lib.rs`)
-wires the layers together and may use any of them. Each `crate::…` and `super::…` path in a module's
-files counts, in `use` items (grouped ones included) and inline in code.
+wires the layers together and may use any of them; nothing below it may use what the root itself
+defines (`crate::SOME_ITEM` is an arrow up to the top), so items live in the module that owns them.
+Each `crate::…` and `super::…` path in a module's files counts, in `use` items (grouped ones
+included) and inline in code. docs/DESIGN.md's table of layers must say the same as LAYERS.
 
     python3 tools/layers.py           # prints the module graph; exits 1 on a wrong-way edge
 """
@@ -74,13 +76,26 @@ def references(text: str, module_path: list[str]) -> set[str]:
             depth += {"{": 1, "}": -1}.get(text[i], 0)
             i += 1
         refs.update(top_level_paths(text[start : i - 1]))
-    refs.update(re.findall(r"\bcrate::([a-z_][a-z0-9_]*)\b", text))
+    refs.update(re.findall(r"\bcrate::([A-Za-z_][A-Za-z0-9_]*)\b", text))
     for m in re.finditer(r"\b((?:super::)+)([a-z_][a-z0-9_]*)\b", text):
         up = m.group(1).count("super::")
         parent = module_path[:-up] if up <= len(module_path) else []
         refs.add(parent[0] if parent else m.group(2))
     refs.discard("self")
     return refs
+
+
+def design_table_mismatches() -> list[str]:
+    """Where docs/DESIGN.md's table of layers (`| N | `a`, `b` | ... |`) differs from LAYERS."""
+    design = ROOT.parent.parent / "docs" / "DESIGN.md"
+    table: dict[int, set[str]] = {}
+    for m in re.finditer(r"^\| (\d+) \| ((?:`[a-z_]+`(?:, )?)+) \|", design.read_text(), re.M):
+        table[int(m.group(1))] = set(re.findall(r"`([a-z_]+)`", m.group(2)))
+    want = {i: set(names) for i, names in enumerate(LAYERS)}
+    if table == want:
+        return []
+    return [f"docs/DESIGN.md's layer table says {sorted(table.get(i, set()))} at layer {i}, tools/layers.py {sorted(want.get(i, set()))}"
+            for i in sorted(set(table) | set(want)) if table.get(i) != want.get(i)]
 
 
 def main() -> int:
@@ -95,6 +110,12 @@ def main() -> int:
         modules.setdefault(own, set()).update(r for r in refs if r != own)
     known = {n for layer in LAYERS for n in layer}
     bad = []
+    for mod, refs in sorted(modules.items()):
+        for r in sorted(refs - known):
+            if (ROOT / f"{r}.rs").exists() or (ROOT / r / "mod.rs").exists():
+                continue  # a module without a layer: reported below
+            bad.append(f"{mod} uses crate::{r}, an item of the crate root (move it into the module that owns it)")
+    bad.extend(design_table_mismatches())
     print("module      layer  uses")
     for mod in sorted(modules, key=lambda m: (layer_of(m), m)):
         uses = sorted(r for r in modules[mod] if r in known)

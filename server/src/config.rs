@@ -1,5 +1,5 @@
 //! Server configuration: every flag also reads an environment variable (`BI3D_…`), and `--help`,
-//! the environment and the README describe the same set.
+//! the environment and docs/configuration.md describe the same set (a test checks it).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -240,7 +240,7 @@ pub struct Config {
     pub featnet_max_batch: usize,
 
     /// SegNet(+SegRefine) batch size, in planes (of any requests). 4 measured best or equal on both
-    /// CPU providers at 1 and 8 clients (README, "Thread and batch layout").
+    /// CPU providers at 1 and 8 clients (docs/benchmarks.md, "Thread and batch layout").
     #[arg(long, env = "BI3D_SEGNET_MAX_BATCH", value_parser = positive(), default_value_t = 4)]
     pub segnet_max_batch: usize,
 
@@ -508,7 +508,7 @@ impl Config {
         if let Some(m) = &self.model {
             return Ok(m.clone());
         }
-        let name = crate::DEFAULT_MODEL;
+        let name = crate::engine::bundle::DEFAULT_MODEL;
         let mut candidates = vec![
             PathBuf::from("models").join(name),
             PathBuf::from("/opt/bi3d/models").join(name),

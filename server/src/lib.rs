@@ -38,8 +38,7 @@ use crate::engine::{Bundle, Engine};
 use crate::metrics::Metrics;
 use crate::service::{Service, ServiceLimits};
 
-/// The bundle served when `--model` is not given (shipped in `models/`).
-pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
+pub use crate::engine::bundle::DEFAULT_MODEL;
 
 /// Turns ONNX Runtime's telemetry off for this process: on Linux `DisableTelemetryEvents` (which the
 /// engine also calls) does not stop it writing a device id and an event database under

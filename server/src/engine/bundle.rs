@@ -13,6 +13,9 @@ use serde::Deserialize;
 use super::EngineError;
 
 pub const FORMAT: &str = "bi3d-bundle";
+/// The bundle served when `--model` is not given (shipped in `models/`).
+pub const DEFAULT_MODEL: &str = "bi3d-small-synth";
+
 /// The newest bundle format this server reads; it reads every version from 1 up to it.
 /// 2: a trunk may name a `pair_graph` run after FeatNet once per pair (the matching cost) and the
 /// `pair_inputs` of it SegNet takes; the continuous head may name a `paper_graph` (`cdf=paper`).
@@ -572,7 +575,7 @@ mod tests {
     fn shipped_bundle_loads_and_pads() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
-            .join(crate::DEFAULT_MODEL);
+            .join(DEFAULT_MODEL);
         let b = Bundle::load(&dir).expect("the shipped default bundle is valid");
         assert_eq!(b.padded_size(540, 960), (576, 960));
         assert_eq!(b.padded_size(375, 1242), (384, 1248));
@@ -600,7 +603,7 @@ mod tests {
         assert!(e.contains("manifest.json"), "{e}");
         let src = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
-            .join(crate::DEFAULT_MODEL)
+            .join(DEFAULT_MODEL)
             .join("manifest.json");
         let mut m: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&src).unwrap()).unwrap();
