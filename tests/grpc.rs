@@ -240,7 +240,16 @@ async fn unary_estimate_matches_http_for_every_mode() {
         .into_inner();
     assert_eq!(m.name, "bi3d-small-synth");
     assert_eq!(m.modes, vec!["binary", "quantized", "selective", "full"]);
-    assert!(serde_json::from_str::<serde_json::Value>(&m.summary_json).is_ok());
+    // typed fields and a link to the card, not the card's tables (issue 41: under 2 KB)
+    let size = prost::Message::encoded_len(&m);
+    assert!(size < 2048, "GetModel is {size} bytes");
+    assert_eq!(m.card_url, "/v1/model/card");
+    assert!(m
+        .limits
+        .as_ref()
+        .is_some_and(|l| l.max_pixels > 0 && l.max_body_bytes > 0));
+    let full = m.formats.iter().find(|f| f.mode == "full").unwrap();
+    assert!(full.formats.iter().any(|f| f == "uncertainty"), "{full:?}");
     let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone())
         .unwrap()
         .connect()

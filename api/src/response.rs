@@ -238,9 +238,12 @@ pub struct ModelSummary {
     /// The ONNX Runtime library's version.
     pub onnxruntime: String,
     pub provenance: serde_json::Value,
-    pub metrics: serde_json::Value,
+    /// Where the model card is (its training data, evaluation tables and limits): `/v1/model/card`
+    /// on the HTTP port, when the bundle has one (`README.md` beside its weights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub card: Option<String>,
     pub limits: Limits,
-    /// Each mode's answer formats, in the README's order (what `format=` takes for that mode).
+    /// Each mode's answer formats, in the docs' order (what `format=` takes for that mode).
     #[serde(default)]
     pub formats: std::collections::BTreeMap<String, Vec<FormatSummary>>,
     /// The colour ramp of `format=color` answers: stops at 0..1 of the colour range (`x-bi3d-color-range`;

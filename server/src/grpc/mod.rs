@@ -126,7 +126,22 @@ impl Depth for DepthService {
             inference_precision: s.inference_precision.clone(),
             stage_io: s.stage_io.clone(),
             server_version: env!("CARGO_PKG_VERSION").to_string(),
-            summary_json: serde_json::to_string(s).unwrap_or_default(),
+            card_url: s.card.clone().unwrap_or_default(),
+            limits: Some(pb::ModelLimits {
+                max_pixels: s.limits.max_pixels,
+                max_body_bytes: s.limits.max_body_bytes,
+                memory_budget_bytes: s.limits.memory_budget_bytes,
+                memory_budget_rule: s.limits.memory_budget_rule.clone(),
+                device_memory_budget_bytes: s.limits.device_memory_budget_bytes,
+            }),
+            formats: s
+                .formats
+                .iter()
+                .map(|(mode, formats)| pb::ModeFormats {
+                    mode: mode.clone(),
+                    formats: formats.iter().map(|f| f.format.clone()).collect(),
+                })
+                .collect(),
             cost_model: s
                 .cost_model
                 .iter()

@@ -110,6 +110,7 @@ pub fn router(service: Arc<Service>, options: HttpOptions) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/v1/model", get(model))
+        .route("/v1/model/card", get(model_card))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
@@ -164,6 +165,22 @@ async fn metrics(State(s): State<Arc<Service>>) -> Response {
 
 async fn model(State(s): State<Arc<Service>>) -> Response {
     Json(s.model_summary()).into_response()
+}
+
+/// The served bundle's model card (markdown), as `/v1/model`'s `card` links it.
+async fn model_card(State(s): State<Arc<Service>>) -> Response {
+    match s.model_card() {
+        Some(text) => (
+            [(header::CONTENT_TYPE, "text/markdown; charset=utf-8")],
+            text.to_string(),
+        )
+            .into_response(),
+        None => error_response(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            "the served bundle has no model card (README.md beside its weights)",
+        ),
+    }
 }
 
 async fn not_found() -> Response {

@@ -136,6 +136,11 @@ const GET_ROUTES: &[(&str, &str, &str)] = &[
         "The served model: its modes, formats, plane rules, limits and a link to its card.",
         "application/json",
     ),
+    (
+        "/v1/model/card",
+        "The served model's card (markdown): training data, evaluation, limits.",
+        "text/markdown",
+    ),
     ("/openapi.json", "This document.", "application/json"),
     (
         "/",

@@ -125,6 +125,8 @@ pub struct Service {
     pub max_body_bytes: usize,
     default_timeout: Option<Duration>,
     pub summary: ModelSummary,
+    /// The bundle's model card (markdown), read at start-up.
+    card: Option<Arc<str>>,
     pub capabilities: Capabilities,
     /// The latency budget's cost model (learned from every answered request).
     pub cost: Arc<CostModel>,
@@ -245,6 +247,9 @@ impl Service {
             max_input: limits.max_input,
         };
         let summary = summary::model_summary(&engine, &capabilities, &limits);
+        let card = std::fs::read_to_string(engine.bundle.dir.join(summary::CARD))
+            .ok()
+            .map(Arc::from);
         let reserved = metrics.device_memory(limits.device_memory_budget);
         let (host_reserved, host_refusals) = metrics.host_memory(limits.memory_budget);
         Service {
@@ -269,6 +274,7 @@ impl Service {
             default_timeout: (limits.default_timeout_ms > 0)
                 .then(|| Duration::from_millis(limits.default_timeout_ms)),
             summary,
+            card,
             capabilities,
             cost: Arc::new(CostModel::default()),
         }
@@ -283,6 +289,11 @@ impl Service {
             call,
             guard: RequestGuard::new(&self.metrics, call.transport, mode),
         }
+    }
+
+    /// The served bundle's model card (markdown), if it has one.
+    pub fn model_card(&self) -> Option<Arc<str>> {
+        self.card.clone()
     }
 
     /// The model summary of `/v1/model` and `GetModel`, with the cost model and the host-memory

@@ -7,6 +7,9 @@ use bi3d_api::response::{FormatSummary, GuidedFilterSummary, HeadSummary, Limits
 use bi3d_api::ModelSummary;
 
 use super::ServiceLimits;
+
+/// The model card's file in a bundle (served at `GET /v1/model/card`).
+pub const CARD: &str = "README.md";
 use crate::engine::bundle::HeadSpec;
 use crate::engine::Engine;
 
@@ -52,7 +55,12 @@ pub(super) fn model_summary(
         stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),
         onnxruntime: crate::engine::runtime::library_version(),
         provenance: m.provenance.clone(),
-        metrics: m.metrics.clone(),
+        card: engine
+            .bundle
+            .dir
+            .join(CARD)
+            .is_file()
+            .then(|| "/v1/model/card".to_string()),
         limits: Limits {
             max_pixels: limits.max_pixels,
             max_body_bytes: limits.max_body_bytes as u64,
