@@ -27,7 +27,7 @@ pub enum RequestError {
         value: String,
     },
     #[error(
-        "unknown parameter {}; see GET /v1/model and the README for the parameters of each mode",
+        "unknown parameter {}; see GET /openapi.json for every parameter and GET /v1/model for each mode's formats",
         clip(.0)
     )]
     UnknownParameter(String),

@@ -1,6 +1,6 @@
 //! `upscale=`: binary and quantized requests on a small pair run on the pair upsampled by a whole
 //! factor, the planes tested at that many times their disparity, each plane's confidence averaged back
-//! over the factor's blocks (README, "Upscaling small pairs"). The rule for `upscale=auto` is the
+//! over the factor's blocks (docs/http-api.md, upscaling). The rule for `upscale=auto` is the
 //! bundle's (`heads.binary.upscale` in its manifest); the Python reference (`bi3d_model.upscale`)
 //! applies the same one, and the end-to-end tests compare the two.
 

@@ -115,7 +115,7 @@ pub enum Cdf {
     /// from the nearest plane: a pixel farther than d_i is farther than every plane beyond), then the
     /// CDF bins, or for selective/full the area under that curve and labels read off it. Chosen by
     /// measurement over the raw form, pool-adjacent-violators and the running maximum from the far
-    /// end (README, "Monotone confidences").
+    /// end (docs/http-api.md, "Monotone confidences").
     #[default]
     Monotone,
     /// The paper's heads on the raw confidences: eqs. 5-6 for quantized (a non-monotone pixel can land
