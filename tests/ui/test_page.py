@@ -289,6 +289,9 @@ def test_the_uncertainty_view_and_its_bound(browser, server, network):
     n = seq(browser)
     choose_mode(browser, "selective")
     n = wait_answer(browser, n, mode="selective")
+    # the test before left the range at the far end, where no pixel is inside: back to its start
+    press(browser, "sel-min", Keys.HOME, 1)
+    n = wait_answer(browser, n, mode="selective")
     # each pixel's σ through the colour ramp, with its scale
     by_id(browser, "view").send_keys("uncertainty σ (px)")
     n = wait_answer(browser, n, mode="selective", view="uncertainty")
