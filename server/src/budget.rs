@@ -100,24 +100,33 @@ impl Entry {
         if self.by_planes.len() < 2 {
             return None;
         }
-        let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for (&n, s) in &self.by_planes {
-            let w = s.count.min(8) as f64;
-            let x = n as f64;
-            sw += w;
-            sx += w * x;
-            sy += w * s.ms;
-            sxx += w * x * x;
-            sxy += w * x * s.ms;
-        }
-        let det = sw * sxx - sx * sx;
-        if det <= f64::EPSILON {
-            return None;
-        }
-        let slope = ((sw * sxy - sx * sy) / det).max(0.0);
-        let fixed = ((sy - slope * sx) / sw).max(0.0);
-        Some((fixed, slope))
+        weighted_line(
+            self.by_planes
+                .iter()
+                .map(|(&n, s)| (n as f64, s.ms, s.count.min(8) as f64)),
+        )
     }
+}
+
+/// The weighted least-squares line `y = fixed + slope * x` through `(x, y, weight)` points, both
+/// parts clamped at 0 (a cost or a size is never negative); None when the points fix no line (fewer
+/// than two distinct x). The cost model fits time per plane with it, the host-memory model bytes.
+pub fn weighted_line(points: impl Iterator<Item = (f64, f64, f64)>) -> Option<(f64, f64)> {
+    let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (x, y, w) in points {
+        sw += w;
+        sx += w * x;
+        sy += w * y;
+        sxx += w * x * x;
+        sxy += w * x * y;
+    }
+    let det = sw * sxx - sx * sx;
+    if det <= f64::EPSILON {
+        return None;
+    }
+    let slope = ((sw * sxy - sx * sy) / det).max(0.0);
+    let fixed = ((sy - slope * sx) / sw).max(0.0);
+    Some((fixed, slope))
 }
 
 #[derive(Debug)]

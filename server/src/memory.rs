@@ -287,28 +287,14 @@ fn across_sizes(lines: &[(f64, (f64, f64))]) -> Option<(f64, f64, f64)> {
 /// `(fixed, per_plane)` through a size's peaks: least squares over two or more plane counts (both
 /// clamped at 0); None with fewer.
 fn fit(peaks: &BTreeMap<u32, Peak>) -> Option<(f64, f64)> {
-    match peaks.len() {
-        0 | 1 => None,
-        _ => {
-            let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-            for (&n, p) in peaks {
-                let w = p.count.min(8) as f64;
-                let x = n as f64;
-                sw += w;
-                sx += w * x;
-                sy += w * p.bytes;
-                sxx += w * x * x;
-                sxy += w * x * p.bytes;
-            }
-            let det = sw * sxx - sx * sx;
-            if det <= f64::EPSILON {
-                return None;
-            }
-            let slope = ((sw * sxy - sx * sy) / det).max(0.0);
-            let fixed = ((sy - slope * sx) / sw).max(0.0);
-            Some((fixed, slope))
-        }
+    if peaks.len() < 2 {
+        return None;
     }
+    crate::budget::weighted_line(
+        peaks
+            .iter()
+            .map(|(&n, p)| (n as f64, p.bytes, p.count.min(8) as f64)),
+    )
 }
 
 #[cfg(test)]
