@@ -12,15 +12,15 @@ import os
 import re
 import shutil
 import subprocess
-import tempfile
-import threading
-import time
-import urllib.request
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))
+import release_server  # noqa: E402
+
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "models").glob("*/README.md")),
         ROOT / "deploy" / "README.md"]
 FENCE = re.compile(r"^```(sh|bash|shell)\n(.*?)^```", re.S | re.M)
@@ -47,51 +47,11 @@ def examples() -> list[tuple[str, int, str]]:
     return out
 
 
-def _ort_lib() -> str:
-    lib = os.environ.get("ORT_DYLIB_PATH")
-    if lib:
-        return lib
-    found = sorted((ROOT / ".cache" / "onnxruntime").glob("libonnxruntime.so.*"))
-    assert found, "no ONNX Runtime library: run make ort (or set ORT_DYLIB_PATH)"
-    return str(found[-1])
-
-
 @pytest.fixture(scope="session")
 def server():
     """The release binary on free loopback ports with the shipped model: (http, grpc) addresses."""
-    binary = ROOT / "target" / "release" / "bi3d-server"
-    assert binary.exists(), f"{binary} is missing: cargo build --release -p bi3d-server"
-    log = tempfile.NamedTemporaryFile(prefix="bi3d-docs-server-", suffix=".log", delete=False)
-    proc = subprocess.Popen(
-        [str(binary), "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--warmup", "288x384",
-         "--execution-provider", "cpu", "--model", str(ROOT / "models" / "bi3d-small-synth")],
-        stdout=subprocess.PIPE, stderr=log, text=True,
-        env={**os.environ, "ORT_DYLIB_PATH": _ort_lib(), "BI3D_LOG": "warn"},
-    )
-    addrs = None
-    for line in proc.stdout:
-        m = re.match(r"bi3d-server listening http=(\S+) grpc=(\S+)", line)
-        if m:
-            addrs = (m.group(1), m.group(2))
-            break
-    threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-    assert addrs, f"the server did not start; see {log.name}"
-    deadline = time.time() + 240
-    while True:
-        try:
-            with urllib.request.urlopen(f"http://{addrs[0]}/readyz", timeout=5) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        assert time.time() < deadline, f"the server was not ready in 240 s; see {log.name}"
-        time.sleep(0.3)
-    yield addrs
-    proc.terminate()
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    with release_server.running(["--warmup", "288x384"], "docs") as addrs:
+        yield addrs
 
 
 # each call's URL, status and content type, written by the wrappers below
@@ -193,7 +153,6 @@ def test_the_docs_have_examples_and_every_format_is_known():
 
 
 def test_every_server_flag_is_in_the_configuration_reference():
-    import sys
     sys.path.insert(0, str(Path(__file__).parent))
     import config_doc
 

@@ -3,12 +3,8 @@ headless Chromium (Debian's) driven through ChromeDriver with its network log on
 
 import json
 import os
-import re
-import subprocess
+import sys
 import tempfile
-import threading
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -16,58 +12,21 @@ from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))
+import release_server  # noqa: E402
+
 ARTIFACTS = Path(os.environ.get("BI3D_UI_ARTIFACTS", ROOT / "runs" / "ui-test"))
 # the server's upload limit in these tests: above every sample pair, below what one test uploads
 MAX_BODY = 4_000_000
 
 
-def _ort_lib() -> str:
-    lib = os.environ.get("ORT_DYLIB_PATH")
-    if lib:
-        return lib
-    found = sorted((ROOT / ".cache" / "onnxruntime").glob("libonnxruntime.so.*"))
-    assert found, "no ONNX Runtime library: run make ort (or set ORT_DYLIB_PATH)"
-    return str(found[-1])
-
-
 @pytest.fixture(scope="session")
 def server():
     """The server binary on 127.0.0.1 (a free port), CPU provider, shipped bundle."""
-    binary = ROOT / "target" / "release" / "bi3d-server"
-    assert binary.exists(), f"{binary} is missing: cargo build --release -p bi3d-server"
-    log = tempfile.NamedTemporaryFile(prefix="bi3d-ui-server-", suffix=".log", delete=False)
-    proc = subprocess.Popen(
-        [str(binary), "--http-addr", "127.0.0.1:0", "--grpc-addr", "off", "--warmup", "288x384",
-         "--intra-threads", "2", "--execution-provider", "cpu", "--max-body-bytes", str(MAX_BODY),
-         "--model", str(ROOT / "models" / "bi3d-small-synth")],
-        stdout=subprocess.PIPE, stderr=log, text=True,
-        env={**os.environ, "ORT_DYLIB_PATH": _ort_lib(), "BI3D_LOG": "info,ort=warn"},
-    )
-    origin = None
-    for line in proc.stdout:
-        m = re.match(r"bi3d-server listening .*http=(\S+)", line)
-        if m:
-            origin = f"http://{m.group(1)}"
-            break
-    # keep reading its stdout so the server never blocks on a full pipe
-    threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-    assert origin, f"the server did not start; see {log.name}"
-    deadline = time.time() + 180
-    while True:
-        try:
-            with urllib.request.urlopen(f"{origin}/readyz", timeout=5) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        assert time.time() < deadline, f"the server was not ready in 180 s; see {log.name}"
-        time.sleep(0.3)
-    yield origin
-    proc.terminate()
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    with release_server.running(
+            ["--grpc-addr", "off", "--warmup", "288x384", "--intra-threads", "2",
+             "--max-body-bytes", str(MAX_BODY)], "ui", ready_s=180, log_filter="info,ort=warn") as (http, _):
+        yield f"http://{http}"
 
 
 @pytest.fixture(scope="session")
