@@ -452,7 +452,9 @@ async fn uncertainty_comes_as_raw_arrays() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
-    let server = Server::start(&[]);
+    // the arena kept at its warmed-up size (--cpu-arena keep): with the default, shrink, the resident
+    // set rises and falls by what each run's tensors take, which says nothing about frames held ahead
+    let server = Server::start(&["--cpu-arena", "keep"]);
     let mut c = client(&server).await;
     let (lp, rp) = dev_pair(TSUKUBA);
     let (li, ri) = (raw_image(&lp), raw_image(&rp));
@@ -483,9 +485,8 @@ async fn backpressure_holds_memory_flat_when_the_client_sends_faster() {
         }
     });
     let mut out = c.stream_estimate(requests).await.unwrap().into_inner();
-    // the baseline is taken once ten frames are answered: the server starts from its trimmed idle
-    // (ONNX Runtime's CPU arena is released after runs, --cpu-arena shrink), and the first frames
-    // grow the working set of computing frames in flight, which is not frames held ahead
+    // the baseline is taken once ten frames are answered: the first frames grow the working set of
+    // computing frames in flight, which is not frames held ahead
     let (mut received, mut max_ahead, mut rss_start, mut rss_max) = (0usize, 0usize, 0, 0);
     while let Some(m) = out.message().await.unwrap() {
         assert!(matches!(
