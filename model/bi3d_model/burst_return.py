@@ -98,14 +98,23 @@ def carry_aggregated(baseline: Path, bundle: Path) -> dict | None:
     request gets by default. Its parameters were tuned on the baseline's confidences (`tune-sgm` can
     tune them again for the new weights). -> the spec carried, or None where the baseline has none."""
     from .export import set_aggregated
-    from .manifest import read_manifest
+    from .manifest import read_manifest, write_manifest
 
-    spec = dict(read_manifest(baseline)["heads"].get("aggregated") or {})
+    heads = read_manifest(baseline)["heads"]
+    spec = dict(heads.get("aggregated") or {})
     if not spec:
         return None
     modes, chosen = spec.pop("default_modes", []), spec.pop("chosen", "")
+    spec.pop("uncertainty_scale", None)
     set_aggregated(bundle, spec, modes, chosen)
-    return read_manifest(bundle)["heads"]["aggregated"]
+    # each head's sigma scale too (fit-uncertainty's, on the baseline's confidences), so sigma means
+    # what it meant
+    m = read_manifest(bundle)
+    for name, head in heads.items():
+        if "uncertainty_scale" in head and name in m["heads"]:
+            m["heads"][name]["uncertainty_scale"] = head["uncertainty_scale"]
+    write_manifest(bundle, m)
+    return m["heads"]["aggregated"]
 
 
 def ship(bundle: Path, state: Path, run: Path, bundle_dest: Path, checkpoint_dest: Path) -> None:
