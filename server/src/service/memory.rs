@@ -40,6 +40,29 @@ fn mib(kib: u64) -> f64 {
     kib as f64 / 1024.0
 }
 
+/// `kib` permits of a budget's 1 KiB permits, as `admit` says: a request is refused at once when
+/// they are not free (`held(free permits)` says why), a stream frame waits for them (the caller
+/// bounds the wait by its deadline).
+async fn acquire(
+    permits: &Arc<Semaphore>,
+    kib: u64,
+    admit: Admit,
+    held: impl FnOnce(u64) -> ServiceError,
+) -> Result<OwnedSemaphorePermit, ServiceError> {
+    let n = kib as u32;
+    match admit {
+        Admit::Refuse => permits
+            .clone()
+            .try_acquire_many_owned(n)
+            .map_err(|_| held(permits.available_permits() as u64)),
+        Admit::StreamFrame => permits
+            .clone()
+            .acquire_many_owned(n)
+            .await
+            .map_err(|_| ServiceError::Unavailable("the server is shutting down".into())),
+    }
+}
+
 impl MemoryBudget {
     /// None when `bytes` is 0 (no budget). `reserved`: the gauge of bytes reserved.
     pub(super) fn new(bytes: u64, reserved: Gauge) -> Option<MemoryBudget> {
@@ -78,29 +101,16 @@ impl MemoryBudget {
                 budget_mib: mib(budget_kib),
             });
         }
-        let n = kib as u32;
-        let permit = match admit {
-            Admit::Refuse => self
-                .permits
-                .clone()
-                .try_acquire_many_owned(n)
-                .map_err(|_| {
-                    let free = self.permits.available_permits() as u64;
-                    ServiceError::Overloaded(format!(
-                        "requests in flight hold {:.1} of the {:.1} MiB stage-tensor budget \
-                     (--device-memory-budget-mb) and this one needs {:.1}",
-                        mib(budget_kib - free.min(budget_kib)),
-                        mib(budget_kib),
-                        mib(kib)
-                    ))
-                })?,
-            Admit::StreamFrame => self
-                .permits
-                .clone()
-                .acquire_many_owned(n)
-                .await
-                .map_err(|_| ServiceError::Unavailable("the server is shutting down".into()))?,
-        };
+        let permit = acquire(&self.permits, kib, admit, |free| {
+            ServiceError::Overloaded(format!(
+                "requests in flight hold {:.1} of the {:.1} MiB stage-tensor budget \
+                 (--device-memory-budget-mb) and this one needs {:.1}",
+                mib(budget_kib - free.min(budget_kib)),
+                mib(budget_kib),
+                mib(kib)
+            ))
+        })
+        .await?;
         let bytes = (kib << 10) as i64;
         self.reserved.inc_by(bytes);
         Ok(MemoryHold {
@@ -301,32 +311,18 @@ impl HostBudget {
                     budget_mib: (self.budget >> 20) as f64,
                 });
             }
-            let n = kib as u32;
-            let permit = match admit {
-                Admit::Refuse => self
-                    .permits
-                    .clone()
-                    .try_acquire_many_owned(n)
-                    .map_err(|_| {
-                        self.refusals[1].inc();
-                        let free = (self.permits.available_permits() as u64).min(capacity);
-                        ServiceError::Overloaded(format!(
-                            "requests in flight hold {:.0} of the {:.0} MiB of host memory the budget \
-                             (--memory-budget-mb) leaves for requests, and this one is predicted to need {:.0}",
-                            mib(capacity - free),
-                            mib(capacity),
-                            mib(kib)
-                        ))
-                    })?,
-                Admit::StreamFrame => self
-                    .permits
-                    .clone()
-                    .acquire_many_owned(n)
-                    .await
-                    .map_err(|_| {
-                        ServiceError::Unavailable("the server is shutting down".into())
-                    })?,
-            };
+            let permit = acquire(&self.permits, kib, admit, |free| {
+                self.refusals[1].inc();
+                let free = free.min(capacity);
+                ServiceError::Overloaded(format!(
+                    "requests in flight hold {:.0} of the {:.0} MiB of host memory the budget \
+                     (--memory-budget-mb) leaves for requests, and this one is predicted to need {:.0}",
+                    mib(capacity - free),
+                    mib(capacity),
+                    mib(kib)
+                ))
+            })
+            .await?;
             hold._permit = Some(permit);
             hold.bytes = (kib << 10) as i64;
             self.reserved.inc_by(hold.bytes);
