@@ -246,10 +246,10 @@ impl Service {
             min_width: pad.min_width,
             max_input: limits.max_input,
         };
-        let summary = summary::model_summary(&engine, &capabilities, &limits);
-        let card = std::fs::read_to_string(engine.bundle.dir.join(summary::CARD))
+        let card: Option<Arc<str>> = std::fs::read_to_string(engine.bundle.dir.join(summary::CARD))
             .ok()
             .map(Arc::from);
+        let summary = summary::model_summary(&engine, &capabilities, &limits, card.is_some());
         let reserved = metrics.device_memory(limits.device_memory_budget);
         let (host_reserved, host_refusals) = metrics.host_memory(limits.memory_budget);
         Service {

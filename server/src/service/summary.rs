@@ -36,6 +36,7 @@ pub(super) fn model_summary(
     engine: &Engine,
     capabilities: &Capabilities,
     limits: &ServiceLimits,
+    has_card: bool,
 ) -> ModelSummary {
     let m = &engine.bundle.manifest;
     ModelSummary {
@@ -55,12 +56,7 @@ pub(super) fn model_summary(
         stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),
         onnxruntime: crate::engine::runtime::library_version(),
         provenance: m.provenance.clone(),
-        card: engine
-            .bundle
-            .dir
-            .join(CARD)
-            .is_file()
-            .then(|| "/v1/model/card".to_string()),
+        card: has_card.then(|| "/v1/model/card".to_string()),
         limits: Limits {
             max_pixels: limits.max_pixels,
             max_body_bytes: limits.max_body_bytes as u64,
