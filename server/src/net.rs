@@ -226,23 +226,18 @@ pub struct ConnInfo {
     pub requests: Requests,
 }
 
-/// A service whose requests are marked in progress on their connection ([`Requests::begin`]) from
-/// the call to the end of the answer's body: the connection's requests given here (HTTP: one
-/// `Track` per connection), else the [`ConnInfo`] in the request's extensions (gRPC).
+/// A gRPC service whose requests are marked in progress on their connection ([`Requests::begin`])
+/// from the call to the end of the answer's body, through the [`ConnInfo`] tonic puts in each
+/// request's extensions.
 #[derive(Clone)]
 pub struct Track<S> {
     inner: S,
-    requests: Option<Requests>,
 }
 
 impl<S> Track<S> {
-    pub fn new(inner: S, requests: Option<Requests>) -> Track<S> {
-        Track { inner, requests }
-    }
-
     /// A layer that tracks each request through the [`ConnInfo`] of its extensions.
     pub fn layer() -> tower::layer::LayerFn<fn(S) -> Track<S>> {
-        tower::layer::layer_fn(|inner| Track::new(inner, None))
+        tower::layer::layer_fn(|inner| Track { inner })
     }
 }
 
@@ -253,32 +248,71 @@ where
 {
     type Response = http::Response<Tracked<RB>>;
     type Error = S::Error;
-    type Future =
-        Pin<Box<dyn std::future::Future<Output = Result<Self::Response, S::Error>> + Send>>;
+    type Future = TrackedAnswer<RB, S::Error>;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
         self.inner.poll_ready(cx)
     }
 
     fn call(&mut self, req: http::Request<B>) -> Self::Future {
-        let request = self
-            .requests
-            .clone()
-            .or_else(|| {
-                req.extensions()
-                    .get::<ConnInfo>()
-                    .map(|c| c.requests.clone())
-            })
-            .map(|r| r.begin_version(req.version()));
-        let answer = self.inner.call(req);
-        Box::pin(async move {
-            let response = answer.await?;
-            Ok(response.map(|body| Tracked {
-                body,
-                _request: request,
-            }))
-        })
+        let request = req
+            .extensions()
+            .get::<ConnInfo>()
+            .map(|c| c.requests.begin_version(req.version()));
+        tracked(self.inner.call(req), request)
     }
+}
+
+/// A connection's HTTP service (hyper's), whose requests are marked in progress on the connection
+/// ([`Requests::begin`]) the moment hyper hands them over, to the end of the answer's body.
+///
+/// That moment matters for [`Conn`]'s hold-back of an HTTP/1.1 client's end of input: hyper reads
+/// on after a request's body (to notice a client that goes), and a tower service adapted to hyper
+/// is only called when its answer is first polled, after that read. A client that sent its whole
+/// request and half-closed at once would have its end of input seen outside any request, and its
+/// connection closed unanswered.
+pub struct Begin<S> {
+    inner: S,
+    requests: Requests,
+}
+
+impl<S> Begin<S> {
+    pub fn new(inner: S, requests: Requests) -> Begin<S> {
+        Begin { inner, requests }
+    }
+}
+
+impl<S, B, RB> hyper::service::Service<http::Request<B>> for Begin<S>
+where
+    S: hyper::service::Service<http::Request<B>, Response = http::Response<RB>>,
+    S::Future: Send + 'static,
+{
+    type Response = http::Response<Tracked<RB>>;
+    type Error = S::Error;
+    type Future = TrackedAnswer<RB, S::Error>;
+
+    fn call(&self, req: http::Request<B>) -> Self::Future {
+        let request = self.requests.begin_version(req.version());
+        tracked(self.inner.call(req), Some(request))
+    }
+}
+
+/// An answer to come, its body [`Tracked`].
+type TrackedAnswer<RB, E> =
+    Pin<Box<dyn std::future::Future<Output = Result<http::Response<Tracked<RB>>, E>> + Send>>;
+
+/// An answer whose body keeps `request` in progress until it is done with.
+fn tracked<F, RB, E>(answer: F, request: Option<InProgress>) -> TrackedAnswer<RB, E>
+where
+    F: std::future::Future<Output = Result<http::Response<RB>, E>> + Send + 'static,
+{
+    Box::pin(async move {
+        let response = answer.await?;
+        Ok(response.map(|body| Tracked {
+            body,
+            _request: request,
+        }))
+    })
 }
 
 /// An answer's body, its request in progress until the body is done with.
@@ -718,6 +752,49 @@ mod tests {
                 assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
                 drop(request);
             }
+        }
+    }
+
+    /// A client that sends its whole request and half-closes at once, before the server reads a
+    /// byte, is answered: the request is in progress from the moment hyper has its head, before
+    /// hyper reads on past the body and finds the end of input.
+    #[tokio::test]
+    async fn a_request_sent_whole_with_the_end_of_input_is_answered() {
+        use hyper_util::service::TowerToHyperService;
+        let router = axum::Router::new().route(
+            "/echo",
+            axum::routing::post(|body: String| async move {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                body
+            }),
+        );
+        for _ in 0..5 {
+            let (conn, mut client) = pair().await;
+            client
+                .write_all(b"POST /echo HTTP/1.1\r\nhost: x\r\ncontent-length: 5\r\n\r\nhello")
+                .await
+                .unwrap();
+            client.shutdown().await.unwrap();
+            // everything, the end of input too, is waiting before the server's first read
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            let service = Begin::new(TowerToHyperService::new(router.clone()), conn.requests());
+            let serving = tokio::spawn(
+                hyper_util::server::conn::auto::Builder::new(hyper_util::rt::TokioExecutor::new())
+                    .serve_connection(hyper_util::rt::TokioIo::new(conn), service)
+                    .into_owned(),
+            );
+            let mut answer = Vec::new();
+            tokio::time::timeout(Duration::from_secs(5), client.read_to_end(&mut answer))
+                .await
+                .expect("the answer, then the server's close")
+                .unwrap_or_default();
+            let answer = String::from_utf8_lossy(&answer);
+            let answer = answer
+                .strip_prefix("HTTP/1.1 100 Continue\r\n\r\n")
+                .unwrap_or_else(|| panic!("no interim answer first: {answer:?}"));
+            assert!(answer.starts_with("HTTP/1.1 200"), "{answer:?}");
+            assert!(answer.ends_with("hello"), "{answer:?}");
+            let _ = serving.await;
         }
     }
 

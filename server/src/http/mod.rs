@@ -76,7 +76,7 @@ pub async fn serve(
             _ = stop.cancelled() => break,
         };
         let requests = conn.requests();
-        let service = TowerToHyperService::new(net::Track::new(router.clone(), Some(requests)));
+        let service = net::Begin::new(TowerToHyperService::new(router.clone()), requests);
         // the connection (and its place among max_connections) is dropped when hyper is done with it
         let conn = builder
             .serve_connection_with_upgrades(TokioIo::new(conn), service)
