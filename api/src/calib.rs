@@ -10,8 +10,16 @@
 //!   (cx − cx′)/Tx], so baseline = 1/Q[3][2] and doffs = Q[3][3]/Q[3][2]. Tx is in the units of the
 //!   calibration target: metres expected.
 //!
+//!   The same file may hold the raw cameras (`stereoRectify`'s inputs and outputs M1 D1 M2 D2 R1 R2
+//!   P1 P2; K1/K2 for M1/M2): then the pair can be rectified by the server ([`read`]), and the
+//!   calibration is the rectified projections' (Q is not needed).
+//! - **ROS `camera_info` YAML**, one per camera ([`camera_info`]; camera_calibration_parsers'
+//!   format: `image_width`, `image_height`, `camera_matrix`, `distortion_model`,
+//!   `distortion_coefficients`, `rectification_matrix`, `projection_matrix`).
+//!
 //! Every failure is `bad_calibration` naming the line or field.
 
+use crate::cameras::{Camera, DistortionModel, StereoCameras};
 use crate::{Calibration, RequestError};
 
 fn bad(msg: String) -> RequestError {
@@ -53,16 +61,35 @@ impl CalibFormat {
     }
 }
 
+/// A calibration file as read: the rectified pair's calibration, and the raw cameras when the file
+/// describes them (OpenCV's stereoRectify matrices).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibFile {
+    pub calibration: Calibration,
+    pub cameras: Option<StereoCameras>,
+}
+
 /// Reads a calibration file (UTF-8 text).
 pub fn parse(bytes: &[u8]) -> Result<Calibration, RequestError> {
+    read(bytes).map(|f| f.calibration)
+}
+
+/// Reads a calibration file (UTF-8 text), with the raw cameras where it has them.
+pub fn read(bytes: &[u8]) -> Result<CalibFile, RequestError> {
     let text = std::str::from_utf8(bytes)
         .map_err(|_| bad("the calibration file is not UTF-8 text".into()))?;
     let format = CalibFormat::detect(text).ok_or_else(|| {
-        bad("the calibration file is none of: Middlebury calib.txt (cam0=…), KITTI calib_cam_to_cam.txt (P_rect_02/P_rect_03), OpenCV FileStorage YAML/XML with a Q matrix".into())
+        bad("the calibration file is none of: Middlebury calib.txt (cam0=…), KITTI calib_cam_to_cam.txt (P_rect_02/P_rect_03), OpenCV FileStorage YAML/XML with a Q matrix or the stereoRectify matrices (M1 D1 M2 D2 R1 R2 P1 P2)".into())
     })?;
+    let plain = |c: Result<Calibration, RequestError>| {
+        c.map(|calibration| CalibFile {
+            calibration,
+            cameras: None,
+        })
+    };
     let c = match format {
-        CalibFormat::Middlebury => middlebury(text),
-        CalibFormat::Kitti => kitti(text),
+        CalibFormat::Middlebury => plain(middlebury(text)),
+        CalibFormat::Kitti => plain(kitti(text)),
         CalibFormat::OpencvYaml => opencv(text, yaml_matrix, yaml_size),
         CalibFormat::OpencvXml => opencv(text, xml_matrix, xml_size),
     };
@@ -70,6 +97,46 @@ pub fn parse(bytes: &[u8]) -> Result<Calibration, RequestError> {
         RequestError::Calibration(m) => bad(format!("{}: {m}", format.as_str())),
         other => other,
     })
+}
+
+/// Reads one camera's ROS `camera_info` YAML (`which` names it in errors: "calib_left").
+pub fn camera_info(which: &str, bytes: &[u8]) -> Result<Camera, RequestError> {
+    let in_file = |m: String| bad(format!("{which} (ROS camera_info YAML): {m}"));
+    let text = std::str::from_utf8(bytes).map_err(|_| in_file("not UTF-8 text".into()))?;
+    let scalar = |k: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{k}:")).map(str::trim))
+            .map(|v| v.trim_matches(|c| c == '"' || c == '\''))
+    };
+    let dimension = |k: &str| -> Result<u32, RequestError> {
+        let v = scalar(k).ok_or_else(|| in_file(format!("no {k}")))?;
+        v.parse()
+            .map_err(|_| in_file(format!("{k}: {v:?} is not a whole number")))
+    };
+    let size = (dimension("image_width")?, dimension("image_height")?);
+    let matrix = |k: &str, shape: Option<(usize, usize)>| -> Result<Vec<f64>, RequestError> {
+        let (rows, cols, data) = yaml_matrix(text, k)
+            .map_err(|e| in_file(e.to_string()))?
+            .ok_or_else(|| in_file(format!("no {k}")))?;
+        if rows * cols != data.len() || shape.is_some_and(|s| s != (rows, cols)) {
+            return Err(in_file(format!(
+                "{k} is {rows}x{cols} with {} values{}",
+                data.len(),
+                shape.map_or(String::new(), |(r, c)| format!("; it must be {r}x{c}"))
+            )));
+        }
+        Ok(data)
+    };
+    let k = matrix("camera_matrix", Some((3, 3)))?;
+    let d = matrix("distortion_coefficients", None)?;
+    let r = matrix("rectification_matrix", Some((3, 3)))?;
+    let p = matrix("projection_matrix", Some((3, 4)))?;
+    let model = match scalar("distortion_model") {
+        Some(m) => DistortionModel::parse(m, &d),
+        None => DistortionModel::from_count(d.len()),
+    }
+    .map_err(|e| in_file(e.to_string()))?;
+    Camera::new(which, size, model, &d, &k, &r, &p)
 }
 
 fn numbers(what: &str, s: &str) -> Result<Vec<f64>, RequestError> {
@@ -184,7 +251,72 @@ fn kitti(text: &str) -> Result<Calibration, RequestError> {
 type MatrixReader = fn(&str, &str) -> Result<Option<(usize, usize, Vec<f64>)>, RequestError>;
 type SizeReader = fn(&str) -> Result<Option<(u32, u32)>, RequestError>;
 
-fn opencv(text: &str, matrix: MatrixReader, size: SizeReader) -> Result<Calibration, RequestError> {
+/// The raw cameras of an OpenCV file (M1 D1 M2 D2 R1 R2 P1 P2), None when it has none of them.
+fn opencv_cameras(
+    text: &str,
+    matrix: MatrixReader,
+    size: SizeReader,
+) -> Result<Option<StereoCameras>, RequestError> {
+    let names = [
+        ["M1", "K1"],
+        ["D1", "D1"],
+        ["R1", "R1"],
+        ["P1", "P1"],
+        ["M2", "K2"],
+        ["D2", "D2"],
+        ["R2", "R2"],
+        ["P2", "P2"],
+    ];
+    let mut found = Vec::new();
+    for [name, or] in names {
+        let m = match matrix(text, name)? {
+            Some(m) => Some(m),
+            None => matrix(text, or)?,
+        };
+        found.push((name, m));
+    }
+    if found.iter().all(|(_, m)| m.is_none()) {
+        return Ok(None);
+    }
+    let missing: Vec<&str> = found
+        .iter()
+        .filter(|(_, m)| m.is_none())
+        .map(|(n, _)| *n)
+        .collect();
+    if !missing.is_empty() {
+        return Err(bad(format!(
+            "the raw cameras need M1 D1 R1 P1 M2 D2 R2 P2; missing {}",
+            missing.join(" ")
+        )));
+    }
+    let size = size(text)?.unwrap_or((0, 0));
+    let values: Vec<Vec<f64>> = found
+        .into_iter()
+        .map(|(_, m)| m.expect("all found").2)
+        .collect();
+    let camera = |which: &str, at: usize| {
+        let d = &values[at + 1];
+        let model = DistortionModel::from_count(d.len())?;
+        Camera::new(
+            which,
+            size,
+            model,
+            d,
+            &values[at],
+            &values[at + 2],
+            &values[at + 3],
+        )
+    };
+    StereoCameras::new(camera("camera 1", 0)?, camera("camera 2", 4)?).map(Some)
+}
+
+fn opencv(text: &str, matrix: MatrixReader, size: SizeReader) -> Result<CalibFile, RequestError> {
+    if let Some(cameras) = opencv_cameras(text, matrix, size)? {
+        return Ok(CalibFile {
+            calibration: cameras.calibration()?,
+            cameras: Some(cameras),
+        });
+    }
     let (rows, cols, q) = matrix(text, "Q")?.ok_or_else(|| bad("no Q matrix".into()))?;
     if (rows, cols) != (4, 4) || q.len() != 16 {
         return Err(bad(format!(
@@ -212,7 +344,10 @@ fn opencv(text: &str, matrix: MatrixReader, size: SizeReader) -> Result<Calibrat
     let (cx, cy, f) = (-at(0, 3), -at(1, 3), at(2, 3));
     let baseline = 1.0 / at(3, 2);
     let doffs = at(3, 3) / at(3, 2);
-    Calibration::full(f, baseline, Some(cx), Some(cy), doffs, size(text)?)
+    Ok(CalibFile {
+        calibration: Calibration::full(f, baseline, Some(cx), Some(cy), doffs, size(text)?)?,
+        cameras: None,
+    })
 }
 
 /// The body of `name: !!opencv-matrix` in FileStorage YAML: rows, cols, data.
@@ -430,5 +565,105 @@ P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.2
             assert!(e.to_string().contains(want), "{want}: {e}");
         }
         assert!(parse(&[0xff, 0xfe]).is_err());
+    }
+
+    /// One camera's `camera_info` YAML as camera_calibration_parsers writes it.
+    pub(crate) fn camera_info_yaml(tx: f64) -> String {
+        format!(
+            "image_width: 640\nimage_height: 480\ncamera_name: narrow_stereo/left\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [430.2, 0, 311.7, 0, 430.9, 242.1,\n    0, 0, 1]\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [-0.363, 0.1121, 0.0011, -0.0004, 0]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [0.9999, 0.0012, -0.0131, -0.0012, 1, 0.0003, 0.0131, -0.0003, 0.9999]\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: [404.1, 0, 320.2, {tx}, 0, 404.1, 240.5, 0, 0, 0, 1, 0]\n"
+        )
+    }
+
+    #[test]
+    fn reads_ros_camera_info_and_opencv_stereo_cameras() {
+        let left = camera_info("calib_left", camera_info_yaml(0.0).as_bytes()).unwrap();
+        let right = camera_info("calib_right", camera_info_yaml(-48.492).as_bytes()).unwrap();
+        assert_eq!(
+            (left.width, left.height, left.model),
+            (640, 480, DistortionModel::PlumbBob)
+        );
+        assert_eq!(
+            (left.k[0], left.k[8], left.d[0], left.p[2]),
+            (430.2, 1.0, -0.363, 320.2)
+        );
+        let rig = StereoCameras::new(left, right).unwrap();
+        let c = rig.calibration().unwrap();
+        assert_eq!(
+            (c.focal_px, c.cx, c.cy, c.doffs),
+            (404.1, Some(320.2), Some(240.5), 0.0)
+        );
+        assert!((c.baseline_m - 0.12).abs() < 1e-9, "{}", c.baseline_m);
+
+        // OpenCV: stereo_calib's intrinsics and extrinsics in one file, 8 coefficients: rational
+        let m = |name: &str, r: usize, c: usize, data: &str| {
+            format!("{name}: !!opencv-matrix\n   rows: {r}\n   cols: {c}\n   dt: d\n   data: [ {data} ]\n")
+        };
+        let k = "700., 0., 320., 0., 700., 240., 0., 0., 1.";
+        let d = "0.01, -0.02, 0., 0., 0., 0.001, 0., 0.";
+        let i = "1., 0., 0., 0., 1., 0., 0., 0., 1.";
+        let file = [
+            "%YAML:1.0\n---\nimageSize: [ 640, 480 ]\n".to_string(),
+            m("M1", 3, 3, k),
+            m("D1", 1, 8, d),
+            m("M2", 3, 3, k),
+            m("D2", 1, 8, d),
+            m("R1", 3, 3, i),
+            m("R2", 3, 3, i),
+            m(
+                "P1",
+                3,
+                4,
+                "690., 0., 318., 0., 0., 690., 241., 0., 0., 0., 1., 0.",
+            ),
+            m(
+                "P2",
+                3,
+                4,
+                "690., 0., 318., -69., 0., 690., 241., 0., 0., 0., 1., 0.",
+            ),
+        ]
+        .concat();
+        let f = read(file.as_bytes()).unwrap();
+        let cams = f.cameras.unwrap();
+        assert_eq!(cams.left.model, DistortionModel::RationalPolynomial);
+        assert_eq!(cams.size(), Some((640, 480)));
+        assert_eq!(f.calibration.focal_px, 690.0);
+        assert!((f.calibration.baseline_m - 0.1).abs() < 1e-12);
+        // a file with some of the matrices names the rest
+        let e = read(file.replace("P2:", "X2:").as_bytes()).unwrap_err();
+        assert!(e.to_string().contains("missing P2"), "{e}");
+        // a Q-only file has no cameras
+        assert!(read(yaml(Q).as_bytes()).unwrap().cameras.is_none());
+
+        for (bad, want) in [
+            (
+                camera_info_yaml(0.0).replace("image_width: 640\n", ""),
+                "no image_width",
+            ),
+            (
+                camera_info_yaml(0.0)
+                    .replace("distortion_model: plumb_bob", "distortion_model: fov"),
+                "\"fov\" is not",
+            ),
+            (
+                camera_info_yaml(0.0).replace("  rows: 3\n  cols: 4", "  rows: 3\n  cols: 3"),
+                "projection_matrix is 3x3 with 12 values",
+            ),
+            (
+                camera_info_yaml(0.0).replace("\n    0, 0, 1]", "\n    0, 0]"),
+                "camera_matrix is 3x3 with 8",
+            ),
+        ] {
+            let e = camera_info("calib_left", bad.as_bytes()).unwrap_err();
+            assert!(
+                e.to_string().contains("calib_left") && e.to_string().contains(want),
+                "{want}: {e}"
+            );
+        }
+        let swapped = StereoCameras::new(
+            camera_info("calib_left", camera_info_yaml(-48.492).as_bytes()).unwrap(),
+            camera_info("calib_right", camera_info_yaml(0.0).as_bytes()).unwrap(),
+        );
+        assert!(swapped.unwrap_err().to_string().contains("swapped"));
     }
 }

@@ -121,6 +121,10 @@ pub struct CalibrationSummary {
     pub cx: f64,
     pub cy: f64,
     pub doffs: f64,
+    /// The raw pair was rectified (`rectify=true`): this is the rectified left camera's calibration,
+    /// and every map is in that camera.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub rectified: bool,
 }
 
 /// What a latency budget did to a request.

@@ -88,6 +88,8 @@ pub struct DepthRequest {
     /// binary, quantized: run on the pair upsampled (`upscale=`; the factor is chosen once the
     /// image's size is known, [`Upscale::factor`]).
     pub upscale: Upscale,
+    /// Rectify the raw pair with these cameras before it runs (`rectify=true`).
+    pub rectify: Option<std::sync::Arc<crate::cameras::StereoCameras>>,
 }
 
 impl DepthRequest {

@@ -33,6 +33,12 @@ pub struct DepthParams {
     /// A calibration read from a standard file (the HTTP `calib` part, gRPC `calibration.file`):
     /// instead of focal_px, baseline_m, cx, cy and doffs.
     pub calibration_file: Option<Calibration>,
+    /// The rig's raw cameras, from the transport (HTTP `calib_left`/`calib_right` parts or a `calib`
+    /// file with stereoRectify's matrices; gRPC `calibration.left_camera`/`right_camera` or `file`):
+    /// their rectified projections are the calibration, and `rectify` resamples the pair with them.
+    pub cameras: Option<std::sync::Arc<crate::cameras::StereoCameras>>,
+    /// Rectify the raw pair with `cameras` before it runs.
+    pub rectify: bool,
     pub timeout_ms: Option<u64>,
     /// quantized, selective, full: `monotone` (default) or `paper`
     pub cdf: Option<String>,
@@ -63,6 +69,8 @@ pub enum ParamKind {
     Integer,
     /// Comma-separated numbers, no empty entries.
     List,
+    /// `true` or `false` (also `1` or `0`).
+    Boolean,
     /// A word from a fixed set (the modes, formats, heads ...) or, for `upscale`, a word or a factor.
     Word,
 }
@@ -100,6 +108,7 @@ pub const PARAMETERS: &[Parameter] = {
         param("cx", Number, "Calibration: the principal point's x, px (default: the image centre)."),
         param("cy", Number, "Calibration: the principal point's y, px (default: the image centre)."),
         param("doffs", Number, "Calibration: the disparity offset, px (default 0)."),
+        param("rectify", Boolean, "Rectify the raw pair with both cameras' calibration (calib_left and calib_right parts, or a calib file with stereoRectify's matrices) before it runs; the answer is in the rectified left camera."),
         param("timeout_ms", Integer, "The request's deadline, ms (default: the server's --default-timeout-ms; 504 past it)."),
         param("cdf", Word, "quantized, selective, full: monotone (default) or paper."),
         param("budget_ms", Number, "A latency budget, ms from the images' arrival: the planes are thinned to fit it."),
@@ -197,6 +206,19 @@ impl DepthParams {
                         })?)
                 }
                 "baseline_m" => p.baseline_m = Some(parse_f64(name, v)?),
+                "rectify" => {
+                    p.rectify = match v.trim() {
+                        "true" | "1" => true,
+                        "false" | "0" => false,
+                        _ => {
+                            return Err(RequestError::BadParameter {
+                                name: name.into(),
+                                expected: "true or false",
+                                value: v.to_string(),
+                            })
+                        }
+                    }
+                }
                 "cx" => p.cx = Some(parse_f64(name, v)?),
                 "cy" => p.cy = Some(parse_f64(name, v)?),
                 "doffs" => p.doffs = Some(parse_f64(name, v)?),

@@ -4,7 +4,9 @@
 use super::*;
 
 impl DepthParams {
-    fn calibration(&self) -> Result<Option<Calibration>, RequestError> {
+    /// The calibration the parameters give: the fields, a file, or the raw cameras' rectified
+    /// projections (one of the three).
+    pub fn calibration(&self) -> Result<Option<Calibration>, RequestError> {
         let given = [
             ("focal_px", self.focal_px.is_some()),
             ("baseline_m", self.baseline_m.is_some()),
@@ -17,6 +19,12 @@ impl DepthParams {
                 return Err(RequestError::Conflict("calib", name));
             }
             return Ok(Some(file));
+        }
+        if let Some(cameras) = &self.cameras {
+            if let Some((name, _)) = given.iter().find(|(_, g)| *g) {
+                return Err(RequestError::Conflict("calib_left/calib_right", name));
+            }
+            return cameras.calibration().map(Some);
         }
         match (self.focal_px, self.baseline_m) {
             (Some(f), Some(b)) => {
@@ -44,6 +52,19 @@ impl DepthParams {
         }
     }
 
+    /// The cameras to rectify the pair with, when `rectify` asks for it.
+    pub fn rectification(
+        &self,
+    ) -> Result<Option<std::sync::Arc<crate::cameras::StereoCameras>>, RequestError> {
+        match (self.rectify, &self.cameras) {
+            (false, _) => Ok(None),
+            (true, Some(c)) => Ok(Some(c.clone())),
+            (true, None) => Err(RequestError::Calibration(
+                "rectify needs both raw cameras' calibration: calib_left and calib_right parts (ROS camera_info YAML), or a calib file with OpenCV's stereoRectify matrices (M1 D1 M2 D2 R1 R2 P1 P2); gRPC: calibration.left_camera and right_camera".into(),
+            )),
+        }
+    }
+
     fn need_calibration(cal: Option<Calibration>, what: &str) -> Result<Calibration, RequestError> {
         cal.ok_or_else(|| {
             RequestError::Calibration(format!(
@@ -59,6 +80,7 @@ impl DepthParams {
         let (mode, rules) = self.mode(caps)?;
         let (format, encoding) = self.format(mode)?;
         let cal = self.calibration()?;
+        let rectify = self.rectification()?;
         self.check_calibration_needs(cal, format, encoding)?;
         // a point cloud may be cut at a depth (selective: its range does that)
         let cloud = format == OutputFormat::Ply && mode != Mode::Selective;
@@ -119,6 +141,7 @@ impl DepthParams {
             cloud_max_depth_m,
             point_cloud: self.point_cloud,
             upscale,
+            rectify,
         })
     }
 
