@@ -14,6 +14,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
+use bi3d_api::proto as pb;
 use common::{dev_pair, max_abs_diff, read_npy, repo, Server};
 use serde_json::Value;
 
@@ -635,4 +636,222 @@ async fn cut_short_runs_leave_valid_files_that_resume_completes() {
     assert_eq!(count(&log, "/bi3d/diagnostics"), frames);
     assert_eq!(count(&log, "/bi3d/depth"), frames - 1);
     assert_no_duplicates(&log);
+}
+
+/// A multipart upload of the raw pictures make_logs.py wrote, with the parts `extra` names
+/// (form part, file in `dir`).
+fn raw_form(dir: &Path, extra: &[(&str, &str)]) -> reqwest::multipart::Form {
+    let mut form = common::upload_form(&dir.join("raw_left.png"), &dir.join("raw_right.png"));
+    for (part, file) in extra {
+        form = form.part(
+            part.to_string(),
+            reqwest::multipart::Part::bytes(std::fs::read(dir.join(file)).unwrap())
+                .file_name(file.to_string()),
+        );
+    }
+    form
+}
+
+/// A raw camera's `camera_info` YAML as the gRPC message.
+fn camera_message(dir: &Path, file: &str) -> pb::CameraInfo {
+    let c = bi3d_api::calib::camera_info(file, &std::fs::read(dir.join(file)).unwrap()).unwrap();
+    pb::CameraInfo {
+        width: c.width,
+        height: c.height,
+        distortion_model: c.model.as_str().into(),
+        d: c.d[..5].to_vec(),
+        k: c.k.to_vec(),
+        r: c.r.to_vec(),
+        p: c.p.to_vec(),
+    }
+}
+
+/// The server rectifies raw pairs itself (`rectify=true`) with the cameras' ROS camera_info YAMLs
+/// (written by ruamel.yaml in camera_calibration_parsers' layout) over HTTP, and with the cameras as
+/// `CameraInfo` messages over gRPC: depth in the rectified left camera, close to the answer for the
+/// rectified pair (the bounds of the log tool's own rectification, which uses the same maps), the
+/// maps built once for the calibration, and wrong uses refused with the reason.
+#[tokio::test(flavor = "multi_thread")]
+async fn raw_pairs_sent_with_their_cameras_are_rectified_by_the_server() {
+    let py = python();
+    let dir = scratch("rectify");
+    let calib = make_logs(&py, &dir);
+    let server = Server::start(&[]);
+    let http = reqwest::Client::new();
+    let cameras = [
+        ("calib_left", "raw_left.yaml"),
+        ("calib_right", "raw_right.yaml"),
+    ];
+    let post = |query: &str, form: reqwest::multipart::Form| {
+        http.post(format!("{}/depth?{query}", server.http))
+            .multipart(form)
+            .send()
+    };
+
+    let r = post(
+        "mode=full&format=depth&rectify=true",
+        raw_form(&dir, &cameras),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200);
+    let rectified = read_npy(&r.bytes().await.unwrap()).0;
+    let reference = http_npy(&server, "mode=full&format=depth", &calib).await;
+    // the raw pictures estimated as they are, with the rectified calibration: what rectify avoids
+    let q = format!(
+        "mode=full&format=depth&focal_px={}&baseline_m={}&cx={}&cy={}",
+        calib["focal_px"], calib["baseline_m"], calib["cx"], calib["cy"]
+    );
+    let r = post(&q, raw_form(&dir, &[])).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let unrectified = read_npy(&r.bytes().await.unwrap()).0;
+
+    let (gt, h, w) = common::dev_gt(PAIR);
+    let inner = |i: usize| {
+        let (y, x) = (i / w, i % w);
+        y >= h / 10 && y < h * 9 / 10 && x >= w / 10 && x < w * 9 / 10
+    };
+    let fb = (calib["focal_px"].as_f64().unwrap() * calib["baseline_m"].as_f64().unwrap()) as f32;
+    let epe = |depth: &[f32]| {
+        let e: Vec<f32> = (0..depth.len())
+            .filter(|&i| inner(i) && gt[i].is_finite() && depth[i].is_finite())
+            .map(|i| (fb / depth[i] - gt[i]).abs())
+            .collect();
+        e.iter().sum::<f32>() / e.len() as f32
+    };
+    let mut rel: Vec<f32> = (0..rectified.len())
+        .filter(|&i| inner(i) && rectified[i].is_finite() && reference[i].is_finite())
+        .map(|i| (rectified[i] - reference[i]).abs() / reference[i])
+        .collect();
+    rel.sort_by(f32::total_cmp);
+    let median = rel[rel.len() / 2];
+    let within = rel.iter().filter(|&&v| v <= 0.05).count() as f32 / rel.len() as f32;
+    let (e_rect, e_ref, e_raw) = (epe(&rectified), epe(&reference), epe(&unrectified));
+    println!(
+        "rectified by the server: median relative depth difference {:.2} %, {:.1} % within 5 %; EPE {e_rect:.3} px vs {e_ref:.3} px on the rectified pair, {e_raw:.2} px unrectified",
+        median * 100.0,
+        within * 100.0
+    );
+    assert!(median < 0.01 && within > 0.95, "{median} {within}");
+    assert!(e_rect < e_ref + 0.1, "{e_rect} vs {e_ref}");
+    assert!(e_raw > 4.0 * e_rect, "{e_raw} vs {e_rect}");
+
+    // the summary says so and gives the rectified left camera's calibration
+    let r = post(
+        "mode=full&format=json&rectify=true",
+        raw_form(&dir, &cameras),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200);
+    let s: Value = r.json().await.unwrap();
+    let c = &s["calibration"];
+    assert_eq!(c["rectified"], true, "{s}");
+    for k in ["focal_px", "baseline_m", "cx", "cy"] {
+        assert!(
+            (c[k].as_f64().unwrap() - calib[k].as_f64().unwrap()).abs() < 1e-9,
+            "{k}: {c}"
+        );
+    }
+    // the same cameras as the first request: one pair of maps built
+    let m = common::metrics(&server).await;
+    assert_eq!(common::metric(&m, "bi3d_rectified_pairs_total", &[]), 2.0);
+    assert_eq!(
+        common::metric(&m, "bi3d_rectify_maps_built_total", &[]),
+        1.0
+    );
+    assert_eq!(
+        common::metric(&m, "bi3d_rectify_cache_bytes", &[]),
+        (2 * w * h * 8) as f64
+    );
+
+    // gRPC: the cameras as CameraInfo messages, the same depth
+    let mut c = bi3d_server::grpc::DepthClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let image = |file: &str| {
+        Some(pb::Image {
+            data: Some(pb::image::Data::Encoded(
+                std::fs::read(dir.join(file)).unwrap(),
+            )),
+        })
+    };
+    let resp = c
+        .estimate(pb::EstimateRequest {
+            left: image("raw_left.png"),
+            right: image("raw_right.png"),
+            params: Some(pb::DepthParams {
+                mode: pb::Mode::Full as i32,
+                rectify: true,
+                calibration: Some(pb::Calibration {
+                    left_camera: Some(camera_message(&dir, "raw_left.yaml")),
+                    right_camera: Some(camera_message(&dir, "raw_right.yaml")),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(resp.rectified);
+    let depth = bi3d_server::grpc::convert::read_f32(resp.depth_m.as_ref().unwrap());
+    assert!(max_abs_diff(&depth, &rectified) < 1e-4);
+
+    // wrong uses say why
+    for (query, parts, status, code, needle) in [
+        (
+            "mode=full&rectify=true",
+            &[][..],
+            400,
+            "bad_calibration",
+            "calib_left and calib_right",
+        ),
+        (
+            "mode=full&rectify=true",
+            &cameras[..1],
+            400,
+            "bad_calibration",
+            "send both calib_left and calib_right",
+        ),
+        (
+            "mode=full&rectify=maybe",
+            &cameras[..],
+            400,
+            "bad_parameter",
+            "true or false",
+        ),
+        (
+            "mode=full&rectify=true&focal_px=500&baseline_m=0.1",
+            &cameras[..],
+            400,
+            "conflicting_parameters",
+            "focal_px",
+        ),
+    ] {
+        let r = post(query, raw_form(&dir, parts)).await.unwrap();
+        assert_eq!(r.status(), status, "{query}");
+        let e: Value = r.json().await.unwrap();
+        assert_eq!(e["error"]["code"], code, "{query}: {e}");
+        assert!(
+            e["error"]["message"].as_str().unwrap().contains(needle),
+            "{query}: {e}"
+        );
+    }
+    // pictures of another size than the cameras'
+    let (l, r) = common::dev_pair("middlebury2001_venus");
+    let mut form = common::upload_form(&l, &r);
+    for (part, file) in cameras {
+        form = form.part(
+            part,
+            reqwest::multipart::Part::bytes(std::fs::read(dir.join(file)).unwrap()),
+        );
+    }
+    let r = post("mode=full&rectify=true", form).await.unwrap();
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["error"]["message"].as_str().unwrap().contains("384x288"),
+        "{e}"
+    );
 }

@@ -566,7 +566,7 @@ async fn calibration_files_describe_the_same_rig() {
         cx: Some(CX),
         cy: Some(CY),
         doffs: Some(DOFFS),
-        file: Vec::new(),
+        ..Default::default()
     };
     let file = |f: &str| pb::Calibration {
         file: f.as_bytes().to_vec(),

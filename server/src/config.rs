@@ -164,6 +164,12 @@ pub struct Config {
     #[arg(long, env = "BI3D_MAX_PIXELS", value_parser = clap::value_parser!(u64).range(1..), default_value_t = 4096 * 2160)]
     pub max_pixels: u64,
 
+    /// Memory the rectification maps of recent calibrations may hold, MB (`rectify=true`: each
+    /// calibration and size has two maps of 8 bytes a pixel; one larger than this is built for its
+    /// pair and not kept).
+    #[arg(long, env = "BI3D_RECTIFY_CACHE_MB", default_value_t = 256)]
+    pub rectify_cache_mb: usize,
+
     /// Open connections at most, per listener (HTTP and gRPC); a listener stops accepting while this
     /// many are open.
     #[arg(long, env = "BI3D_MAX_CONNECTIONS", value_parser = positive(), default_value_t = 512)]

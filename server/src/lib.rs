@@ -122,6 +122,7 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
             device_memory_budget: config.device_memory_budget_mb << 20,
             memory_budget,
             memory_budget_rule,
+            rectify_cache_bytes: config.rectify_cache_mb << 20,
         },
     )))
 }

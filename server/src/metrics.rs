@@ -48,6 +48,9 @@ pub mod names {
     pub const HOST_MEMORY_BUDGET: &str = "bi3d_host_memory_budget";
     pub const HOST_MEMORY_RESERVED: &str = "bi3d_host_memory_reserved";
     pub const HOST_MEMORY_REFUSALS: &str = "bi3d_host_memory_refusals";
+    pub const RECTIFIED_PAIRS: &str = "bi3d_rectified_pairs";
+    pub const RECTIFY_MAPS_BUILT: &str = "bi3d_rectify_maps_built";
+    pub const RECTIFY_CACHE: &str = "bi3d_rectify_cache";
 
     /// The series names as they appear on /metrics (with suffixes), for dashboards, alerts and tests.
     pub const EXPORTED: &[&str] = &[
@@ -86,6 +89,9 @@ pub mod names {
         "bi3d_host_memory_budget_bytes",
         "bi3d_host_memory_reserved_bytes",
         "bi3d_host_memory_refusals_total",
+        "bi3d_rectified_pairs_total",
+        "bi3d_rectify_maps_built_total",
+        "bi3d_rectify_cache_bytes",
     ];
 }
 
@@ -251,6 +257,9 @@ pub struct Metrics {
     host_budget: Gauge,
     host_reserved: Gauge,
     host_refusals: Family<ReasonLabels, Counter>,
+    rectified: Counter,
+    rectify_built: Counter,
+    rectify_cache: Gauge,
 }
 
 impl Default for Metrics {
@@ -299,6 +308,9 @@ impl Metrics {
             host_budget: Gauge::default(),
             host_reserved: Gauge::default(),
             host_refusals: Family::default(),
+            rectified: Counter::default(),
+            rectify_built: Counter::default(),
+            rectify_cache: Gauge::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -469,6 +481,22 @@ impl Metrics {
             CONNECTION_TIMEOUTS,
             "Connections closed before they were useful: nothing sent (handshake), no request (header), none since the last answer (idle)",
             m.connection_timeouts.clone(),
+        );
+        r.register(
+            RECTIFIED_PAIRS,
+            "Raw pairs rectified with their cameras' calibration (rectify=true)",
+            m.rectified.clone(),
+        );
+        r.register(
+            RECTIFY_MAPS_BUILT,
+            "Rectification map pairs built (a calibration and size not in the cache)",
+            m.rectify_built.clone(),
+        );
+        r.register_with_unit(
+            RECTIFY_CACHE,
+            "Memory the cached rectification maps hold (--rectify-cache-mb at most)",
+            Unit::Bytes,
+            m.rectify_cache.clone(),
         );
         r.register_with_unit(
             HOST_MEMORY_BUDGET,
@@ -668,6 +696,15 @@ impl Metrics {
                 .get_or_create_owned(&ReasonLabels { reason })
         });
         (self.host_reserved.clone(), refusals)
+    }
+
+    /// A pair was rectified: its maps built (or taken from the cache, which now holds `cache_bytes`).
+    pub fn rectified(&self, built: bool, cache_bytes: usize) {
+        self.rectified.inc();
+        if built {
+            self.rectify_built.inc();
+        }
+        self.rectify_cache.set(cache_bytes as i64);
     }
 
     /// A listener's open-connections gauge and its timeout counters (`net::Expiry` order).

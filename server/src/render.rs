@@ -36,6 +36,7 @@ impl Rig {
             cx: self.cx,
             cy: self.cy,
             doffs: self.cal.doffs,
+            rectified: false,
         }
     }
 

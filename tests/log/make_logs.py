@@ -15,6 +15,9 @@ Writes, all at 10 Hz from stamp 1700000000 s, each frame of the same pair, with 
 - raw.mcap (mcap-ros2-support): the pair as raw cameras would have taken it, made with a known
   calibration: each side's raw camera (K_raw, plumb_bob D, a small rotation R into the rectified
   frame) sampled from the rectified picture, with that CameraInfo (D, K, R and the rectified P).
+  The raw pictures also as raw_{left,right}.png, and each raw camera's calibration as a ROS
+  camera_info YAML (raw_{left,right}.yaml, camera_calibration_parsers' layout, written by
+  ruamel.yaml), for the server's own rectification (rectify=true).
 - calib.json: the calibration, and every frame's stamp and frame id as written.
 
 Message definitions come from rosbags' ROS 2 Humble type store, not from the tool under test.
@@ -76,6 +79,30 @@ def distorted(rect: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray, f: 
            + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
     out[~inside] = 0
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def write_camera_info_yaml(path: Path, name: str, w: int, h: int, k, d, r, p) -> None:
+    """One camera's calibration in the layout ROS's camera_calibration_parsers writes (and
+    camera_info_manager reads): rows, cols and a flow list of data for every matrix."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.comments import CommentedSeq
+
+    def matrix(rows: int, cols: int, values) -> dict:
+        data = CommentedSeq(float(v) for v in np.asarray(values, dtype=float).ravel())
+        data.fa.set_flow_style()
+        return {"rows": rows, "cols": cols, "data": data}
+
+    yaml = YAML()
+    yaml.default_flow_style = False
+    with open(path, "w") as f:
+        yaml.dump({
+            "image_width": w, "image_height": h, "camera_name": name,
+            "camera_matrix": matrix(3, 3, k),
+            "distortion_model": "plumb_bob",
+            "distortion_coefficients": matrix(1, len(d), d),
+            "rectification_matrix": matrix(3, 3, r),
+            "projection_matrix": matrix(3, 4, p),
+        }, f)
 
 
 def main() -> None:
@@ -203,6 +230,8 @@ def main() -> None:
             k, d, r = raw_cams[side]
             raw_px = distorted(px, k, np.array(d), r, F, cx, cy)
             Image.fromarray(raw_px).save(out / f"raw_{side}.png")
+            write_camera_info_yaml(out / f"raw_{side}.yaml", f"stereo/{side}", w, h, k, d, r,
+                                   [F, 0, cx, tx, 0, F, cy, 0, 0, 0, 1.0, 0])
             for i in range(2):
                 t = ns(i)
                 cam = info(i, fid, tx)

@@ -1,8 +1,9 @@
 //! Between the protobuf messages and the service's types.
 
+use bi3d_api::cameras::{Camera, DistortionModel, StereoCameras};
 use bi3d_api::proto as pb;
 use bi3d_api::response::StageTimings;
-use bi3d_api::{Calibration, DepthParams, Mode, RequestError};
+use bi3d_api::{DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{
     decode_encoded, decode_raw, same_size, DecodeError, RawFormat, RgbImage, SizeLimit,
@@ -64,44 +65,80 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         point_cloud: p.point_cloud,
         ..Default::default()
     };
+    d.rectify = p.rectify;
     if let Some(c) = &p.calibration {
-        if c.file.is_empty() {
+        if let Some(cameras) = typed_cameras(c)? {
+            d.cameras = Some(std::sync::Arc::new(cameras));
+        } else if c.file.is_empty() {
             d.focal_px = Some(c.focal_px);
             d.baseline_m = Some(c.baseline_m);
             d.cx = c.cx;
             d.cy = c.cy;
             d.doffs = c.doffs;
         } else {
-            d.calibration_file = Some(calibration(c)?);
+            let file = calibration_file(c)?;
+            d.calibration_file = Some(file.calibration);
+            d.cameras = file.cameras.map(std::sync::Arc::new);
         }
     }
     Ok(d)
 }
 
-/// A `Calibration` message: its fields, or the standard file it carries (not both).
-pub fn calibration(c: &pb::Calibration) -> Result<Calibration, RequestError> {
-    if c.file.is_empty() {
-        return Calibration::full(
-            c.focal_px,
-            c.baseline_m,
-            c.cx,
-            c.cy,
-            c.doffs.unwrap_or(0.0),
-            None,
-        );
-    }
-    if c.focal_px != 0.0
+/// Whether a `Calibration` message has any of its number fields set.
+fn has_fields(c: &pb::Calibration) -> bool {
+    c.focal_px != 0.0
         || c.baseline_m != 0.0
         || c.cx.is_some()
         || c.cy.is_some()
         || c.doffs.is_some()
-    {
+}
+
+/// The raw cameras of a `Calibration` message's camera fields (both or neither), with nothing
+/// else beside them.
+fn typed_cameras(c: &pb::Calibration) -> Result<Option<StereoCameras>, RequestError> {
+    let cameras = match (&c.left_camera, &c.right_camera) {
+        (None, None) => return Ok(None),
+        (Some(l), Some(r)) => StereoCameras::new(
+            camera("calibration.left_camera", l)?,
+            camera("calibration.right_camera", r)?,
+        )?,
+        (Some(_), None) | (None, Some(_)) => {
+            return Err(RequestError::Calibration(
+                "give both calibration.left_camera and calibration.right_camera, or neither".into(),
+            ))
+        }
+    };
+    if has_fields(c) {
+        return Err(RequestError::Conflict(
+            "calibration.left_camera/right_camera",
+            "calibration.focal_px/baseline_m/cx/cy/doffs",
+        ));
+    }
+    if !c.file.is_empty() {
+        return Err(RequestError::Conflict(
+            "calibration.left_camera/right_camera",
+            "calibration.file",
+        ));
+    }
+    Ok(Some(cameras))
+}
+
+/// A `CameraInfo` message as a camera.
+fn camera(which: &str, c: &pb::CameraInfo) -> Result<Camera, RequestError> {
+    let model = DistortionModel::parse(&c.distortion_model, &c.d)
+        .map_err(|e| RequestError::Calibration(format!("{which}: {e}")))?;
+    Camera::new(which, (c.width, c.height), model, &c.d, &c.k, &c.r, &c.p)
+}
+
+/// The standard file a `Calibration` message carries, read, with no number field beside it.
+fn calibration_file(c: &pb::Calibration) -> Result<bi3d_api::calib::CalibFile, RequestError> {
+    if has_fields(c) {
         return Err(RequestError::Conflict(
             "calibration.file",
             "calibration.focal_px/baseline_m/cx/cy/doffs",
         ));
     }
-    bi3d_api::calib::parse(&c.file)
+    bi3d_api::calib::read(&c.file)
 }
 
 /// The HTTP `format` of an `output` encoding.
@@ -243,6 +280,7 @@ pub fn response(answer: &Answer) -> pb::EstimateResponse {
             })
             .collect(),
         model: summary.model.clone(),
+        rectified: answer.ran.rectify().is_some(),
         budget: summary.budget.as_ref().map(|b| pb::Budget {
             budget_ms: b.budget_ms,
             predicted_ms: b.predicted_ms,

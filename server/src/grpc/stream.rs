@@ -62,10 +62,8 @@ fn invalid(e: impl std::fmt::Display) -> Status {
 /// translates.
 fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Result<Plan, Status> {
     let params = cfg.params.clone().unwrap_or_default();
-    let calibration = match &params.calibration {
-        Some(c) => Some(convert::calibration(c).map_err(invalid)?),
-        None => None,
-    };
+    let translated = convert::params(&params).map_err(invalid)?;
+    let calibration = translated.calibration().map_err(invalid)?;
     let inflight = match cfg.max_inflight {
         0 => limits.default_inflight,
         n if n as usize > limits.max_inflight => {
@@ -95,17 +93,16 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         Some(a) => {
             let policy =
                 adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
+            let rectify = translated.rectification().map_err(invalid)?;
             service
-                .adaptive_frames(policy, calibration, frame_budget_ms)
+                .adaptive_frames(policy, calibration, frame_budget_ms, rectify)
                 .map_err(invalid)?
         }
-        None => convert::params(&params)
-            .map(|p| DepthParams {
-                budget_ms: p.budget_ms.or(frame_budget_ms),
-                ..p
+        None => service
+            .fixed_frames(&DepthParams {
+                budget_ms: translated.budget_ms.or(frame_budget_ms),
+                ..translated
             })
-            .map_err(ServiceError::from)
-            .and_then(|p| service.fixed_frames(&p))
             .map_err(invalid)?,
     };
     Ok(Plan {

@@ -204,6 +204,9 @@ struct Upload {
     left: Bytes,
     right: Bytes,
     calib: Option<Bytes>,
+    /// The raw cameras' ROS camera_info YAMLs.
+    calib_left: Option<Bytes>,
+    calib_right: Option<Bytes>,
 }
 
 /// The largest calibration file read (the standard ones are a few KB).
@@ -224,6 +227,7 @@ async fn read_upload(
         });
     };
     let (mut left, mut right, mut calib) = (None, None, None);
+    let (mut calib_left, mut calib_right) = (None, None);
     loop {
         let field = match mp.next_field().await {
             Ok(Some(f)) => f,
@@ -235,11 +239,13 @@ async fn read_upload(
             "left" => &mut left,
             "right" => &mut right,
             "calib" => &mut calib,
+            "calib_left" => &mut calib_left,
+            "calib_right" => &mut calib_right,
             other => {
                 return Err(ServiceError::Upload {
                     code: "unexpected_part",
                     message: format!(
-                        "unexpected form part {other:?}; send the parts left and right (and optionally calib, a calibration file)"
+                        "unexpected form part {other:?}; send the parts left and right (and optionally calib, a calibration file, or calib_left and calib_right, the cameras' ROS camera_info YAMLs)"
                     ),
                 })
             }
@@ -251,10 +257,10 @@ async fn read_upload(
             });
         }
         let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
-        if name == "calib" && bytes.len() > MAX_CALIB_BYTES {
+        if name.starts_with("calib") && bytes.len() > MAX_CALIB_BYTES {
             return Err(ServiceError::Request(bi3d_api::RequestError::Calibration(
                 format!(
-                    "the calib part is {} bytes; a calibration file is at most {MAX_CALIB_BYTES}",
+                    "the {name} part is {} bytes; a calibration file is at most {MAX_CALIB_BYTES}",
                     bytes.len()
                 ),
             )));
@@ -262,7 +268,13 @@ async fn read_upload(
         *slot = Some(bytes);
     }
     match (left, right) {
-        (Some(left), Some(right)) => Ok(Upload { left, right, calib }),
+        (Some(left), Some(right)) => Ok(Upload {
+            left,
+            right,
+            calib,
+            calib_left,
+            calib_right,
+        }),
         (l, _) => Err(ServiceError::Upload {
             code: "missing_part",
             message: format!(
@@ -368,13 +380,36 @@ async fn depth(
     }
 }
 
-/// The parameters with the upload's `calib` part read into them (a calibration file).
+/// The parameters with the upload's calibration parts read into them: a `calib` file (and the raw
+/// cameras where it has them), or the cameras' `calib_left` and `calib_right` camera_info YAMLs.
 fn with_calibration_file(
     mut params: DepthParams,
     upload: &Upload,
 ) -> Result<DepthParams, ServiceError> {
-    if let Some(file) = &upload.calib {
-        params.calibration_file = Some(bi3d_api::calib::parse(file)?);
+    use bi3d_api::{calib, cameras::StereoCameras, RequestError};
+    match (&upload.calib, &upload.calib_left, &upload.calib_right) {
+        (None, None, None) => {}
+        (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
+            return Err(RequestError::Conflict("calib", "calib_left/calib_right").into())
+        }
+        (Some(file), None, None) => {
+            let file = calib::read(file)?;
+            params.calibration_file = Some(file.calibration);
+            params.cameras = file.cameras.map(Arc::new);
+        }
+        (None, Some(left), Some(right)) => {
+            params.cameras = Some(Arc::new(StereoCameras::new(
+                calib::camera_info("calib_left", left)?,
+                calib::camera_info("calib_right", right)?,
+            )?));
+        }
+        (None, _, _) => {
+            return Err(RequestError::Calibration(
+                "send both calib_left and calib_right (each camera's camera_info YAML), or neither"
+                    .into(),
+            )
+            .into())
+        }
     }
     Ok(params)
 }

@@ -198,6 +198,7 @@ fn query_schema(kind: ParamKind, name: &str) -> Schema {
             .schema_type(Type::Integer)
             .minimum(Some(0))
             .into(),
+        (ParamKind::Boolean, _) => ObjectBuilder::new().schema_type(Type::Boolean).into(),
         (ParamKind::List, _) => ObjectBuilder::new()
             .schema_type(Type::String)
             .pattern(Some(r"^[^,]+(,[^,]+)*$"))
@@ -306,9 +307,25 @@ fn depth_operation() -> utoipa::openapi::path::Operation {
             ObjectBuilder::new()
                 .schema_type(Type::String)
                 .description(Some(
-                    "Optional: the rig's calibration file (Middlebury calib.txt, KITTI calib_cam_to_cam \
-                     or a ROS camera_info YAML) instead of the calibration parameters.",
+                    "Optional: the rig's calibration file (Middlebury calib.txt, KITTI calib_cam_to_cam, \
+                     OpenCV FileStorage YAML/XML with Q or with stereoRectify's M1 D1 M2 D2 R1 R2 P1 P2) \
+                     instead of the calibration parameters.",
                 )),
+        )
+        .property(
+            "calib_left",
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .description(Some(
+                    "Optional, with calib_right: the left camera's ROS camera_info YAML. Its rectified \
+                     projection gives the calibration; with rectify=true the raw pair is rectified.",
+                )),
+        )
+        .property(
+            "calib_right",
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .description(Some("Optional, with calib_left: the right camera's ROS camera_info YAML.")),
         );
     op = op.request_body(Some(
         RequestBodyBuilder::new()

@@ -211,6 +211,7 @@ impl Service {
             rig,
             cloud_max_depth_m,
         });
+        let rectified = work.rectify().is_some();
         let model = self.summary.name.clone();
         let max_disp = self.summary.max_disparity_px;
         let timings = stage_timings(decode, &result);
@@ -219,6 +220,9 @@ impl Service {
                 render::summarize(&result, &model, calibration, rig.as_ref(), timings);
             summary.cdf = cdf;
             summary.head = head;
+            if let Some(c) = summary.calibration.as_mut() {
+                c.rectified = rectified;
+            }
             let colours =
                 matches!(encoding, Some(Encoding::FenceOverlay | Encoding::Ply)) || want_cloud;
             let rgb8 = if colours { left.to_rgb8() } else { Vec::new() };

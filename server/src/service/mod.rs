@@ -30,12 +30,14 @@ use bi3d_api::{DepthParams, DepthRequest, DepthSummary, ModelSummary};
 
 use crate::budget::CostModel;
 use crate::codec::decode::{RgbImage, SizeLimit};
+use crate::codec::rectify::Rectifier;
 use crate::depth::adaptive::FenceReport;
 use crate::depth::DepthResult;
 use crate::engine::Engine;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::render::{self, Rendered, Rig};
+use bi3d_api::cameras::StereoCameras;
 
 pub use admission::{Admit, StreamSlot};
 pub use stream::StreamFrames;
@@ -130,6 +132,8 @@ pub struct Service {
     pub capabilities: Capabilities,
     /// The latency budget's cost model (learned from every answered request).
     pub cost: Arc<CostModel>,
+    /// Rectifies raw pairs (`rectify=true`), keeping their maps.
+    rectifier: Arc<Rectifier>,
 }
 
 /// Admission limits of the service.
@@ -151,6 +155,8 @@ pub struct ServiceLimits {
     /// Bytes the server's resident set may reach (0: no budget), and the rule that set it.
     pub memory_budget: u64,
     pub memory_budget_rule: String,
+    /// Bytes the cached rectification maps may hold.
+    pub rectify_cache_bytes: usize,
 }
 
 /// A request handed over by its transport ([`Service::begin`]): its outcome is recorded once,
@@ -193,7 +199,12 @@ impl Pending<'_> {
             Ok(slot) => self.guard.slot = Some(slot),
             Err(e) => return Err(self.guard.failed(e)),
         }
-        let pair = match decode_pair(decode).await {
+        let rectify = work.rectify().map(|cameras| Rectify {
+            cameras,
+            rectifier: service.rectifier.clone(),
+            metrics: service.metrics.clone(),
+        });
+        let pair = match decode_pair(decode, rectify).await {
             Ok(p) => p,
             Err(e) => return Err(self.guard.failed(e)),
         };
@@ -216,15 +227,31 @@ impl Pending<'_> {
     }
 }
 
-/// Decodes a pair on the blocking pool (image decoding is CPU work) and times it.
-async fn decode_pair<F>(decode: F) -> Result<Pair, ServiceError>
+/// A raw pair's rectification, as the work asks for it.
+struct Rectify {
+    cameras: Arc<StereoCameras>,
+    rectifier: Arc<Rectifier>,
+    metrics: Arc<Metrics>,
+}
+
+/// Decodes a pair on the blocking pool (image decoding is CPU work), rectifies it when asked, and
+/// times both (the decode stage).
+async fn decode_pair<F>(decode: F, rectify: Option<Rectify>) -> Result<Pair, ServiceError>
 where
     F: FnOnce() -> Result<(RgbImage, RgbImage), ServiceError> + Send + 'static,
 {
     let t = Instant::now();
-    let (left, right) = tokio::task::spawn_blocking(decode)
-        .await
-        .map_err(|e| ServiceError::Internal(format!("decoding failed: {e}")))??;
+    let (left, right) = tokio::task::spawn_blocking(move || {
+        let (left, right) = decode()?;
+        let Some(r) = rectify else {
+            return Ok((left, right));
+        };
+        let (left, right, built) = r.rectifier.rectify(&r.cameras, left, right)?;
+        r.metrics.rectified(built, r.rectifier.state().bytes);
+        Ok::<_, ServiceError>((left, right))
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(format!("decoding failed: {e}")))??;
     Ok(Pair {
         left,
         right,
@@ -277,6 +304,7 @@ impl Service {
             card,
             capabilities,
             cost: Arc::new(CostModel::default()),
+            rectifier: Arc::new(Rectifier::new(limits.rectify_cache_bytes)),
         }
     }
 

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use bi3d_api::cameras::StereoCameras;
 use bi3d_api::{Calibration, DepthParams, DepthRequest};
 
 use super::{Service, Work};
@@ -17,6 +18,8 @@ pub enum StreamFrames {
         calibration: Option<Calibration>,
         /// Every frame's budget, ms.
         budget_ms: Option<f64>,
+        /// The cameras to rectify every frame's raw pair with, if asked.
+        rectify: Option<Arc<StereoCameras>>,
     },
 }
 
@@ -30,10 +33,12 @@ impl StreamFrames {
                 controller,
                 calibration,
                 budget_ms,
+                rectify,
             } => Work::Adaptive {
                 plan: controller.plan(),
                 calibration: *calibration,
                 budget_ms: *budget_ms,
+                rectify: rectify.clone(),
             },
         }
     }
@@ -60,6 +65,7 @@ impl Service {
         policy: AdaptivePolicy,
         calibration: Option<Calibration>,
         budget_ms: Option<f64>,
+        rectify: Option<Arc<StereoCameras>>,
     ) -> Result<StreamFrames, ServiceError> {
         let rules = self.capabilities.continuous.ok_or_else(|| {
             bi3d_api::RequestError::Planes(
@@ -71,6 +77,7 @@ impl Service {
             controller: Box::new(controller),
             calibration,
             budget_ms,
+            rectify,
         })
     }
 }

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use bi3d_api::cameras::StereoCameras;
 use bi3d_api::request::Capabilities;
 use bi3d_api::{Calibration, DepthRequest, PlaneRange};
 
@@ -24,6 +25,8 @@ pub enum Work {
         calibration: Option<Calibration>,
         /// The stream's frame budget, ms: the range keeps its span and coarsens its step to fit.
         budget_ms: Option<f64>,
+        /// The stream's cameras, when its frames are raw pairs to rectify.
+        rectify: Option<Arc<StereoCameras>>,
     },
 }
 
@@ -72,6 +75,14 @@ impl Work {
         match self {
             Work::Depth(r) => r.calibration,
             Work::Adaptive { calibration, .. } => *calibration,
+        }
+    }
+
+    /// The cameras to rectify the raw pair with, if asked.
+    pub fn rectify(&self) -> Option<Arc<StereoCameras>> {
+        match self {
+            Work::Depth(r) => r.rectify.clone(),
+            Work::Adaptive { rectify, .. } => rectify.clone(),
         }
     }
 
@@ -127,6 +138,7 @@ impl Work {
                 plan,
                 calibration,
                 budget_ms,
+                rectify,
             } => {
                 let ranges = match (&caps.continuous, caps.coarser_steps) {
                     (Some(rules), true) => rules.step_ladder(range_of(plan)),
@@ -143,6 +155,7 @@ impl Work {
                         },
                         calibration: *calibration,
                         budget_ms: *budget_ms,
+                        rectify: rectify.clone(),
                     })
                     .collect()
             }

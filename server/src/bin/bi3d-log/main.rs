@@ -324,6 +324,8 @@ fn calibration_from(left: &CameraInfo, right: &CameraInfo) -> Option<pb::Calibra
         cy: Some(left.p[6]),
         doffs: (doffs.abs() > 1e-9).then_some(doffs),
         file: Vec::new(),
+        left_camera: None,
+        right_camera: None,
     })
 }
 

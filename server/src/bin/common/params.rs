@@ -50,6 +50,8 @@ pub fn depth_params(q: &str, output: pb::OutputEncoding) -> anyhow::Result<pb::D
                 cy: p.cy,
                 doffs: p.doffs,
                 file: Vec::new(),
+                left_camera: None,
+                right_camera: None,
             }),
             _ => None,
         },
@@ -57,6 +59,7 @@ pub fn depth_params(q: &str, output: pb::OutputEncoding) -> anyhow::Result<pb::D
         timeout_ms: p.timeout_ms.unwrap_or(0),
         budget_ms: p.budget_ms,
         point_cloud: false,
+        rectify: p.rectify,
     })
 }
 
