@@ -352,7 +352,7 @@ async fn recorded_logs_in_depth_topics_out() {
         );
     }
 
-    // PNG CompressedImages, binary mode: the mask and the confidence
+    // PNG CompressedImages in lz4 chunks, binary mode: the mask and the confidence
     let out = dir.join("binary.mcap");
     let o = tool(
         &server,

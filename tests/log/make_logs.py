@@ -9,7 +9,7 @@ Writes, all at 10 Hz from stamp 1700000000 s, each frame of the same pair, with 
   and sensor_msgs/CameraInfo on /stereo/{left,right}/camera_info; FRAMES pairs, then a left picture
   without its right (unpaired), then a pair whose left declares one row more than its data (the
   service refuses it), then one more good pair.
-- compressed.mcap (mcap-ros2-support): sensor_msgs/CompressedImage png of the pair's files.
+- compressed.mcap (mcap-ros2-support, lz4 chunks): sensor_msgs/CompressedImage png of the pair's files.
 - foxglove.mcap (mcap-protobuf-support): foxglove.CompressedImage png + foxglove.CameraCalibration.
 - bag/ (rosbags, rosbag2 with MCAP storage, metadata.yaml): sensor_msgs/Image bgr8 + CameraInfo.
 - raw.mcap (mcap-ros2-support): the pair as raw cameras would have taken it, made with a known
@@ -169,8 +169,10 @@ def main() -> None:
         wr.finish()
 
     # compressed.mcap: the pair's PNG files as sensor_msgs/CompressedImage
+    from mcap.writer import CompressionType
+
     with open(out / "compressed.mcap", "wb") as f:
-        wr = Ros2Writer(f)
+        wr = Ros2Writer(f, compression=CompressionType.LZ4)
         s_c = wr.register_msgdef("sensor_msgs/msg/CompressedImage", msgdef("sensor_msgs/msg/CompressedImage"))
         s_info = wr.register_msgdef("sensor_msgs/msg/CameraInfo", msgdef("sensor_msgs/msg/CameraInfo"))
         for i in range(2):

@@ -449,7 +449,7 @@ impl Iterator for LogMessages {
                     let what = match e {
                         mcap::McapError::UnexpectedEof => "truncated: the file ends inside a record or a chunk, or before its footer".to_string(),
                         mcap::McapError::UnsupportedCompression(c) => format!(
-                            "chunks compressed with {c:?}, which this build does not read (zstd or uncompressed; Foxglove's mcap CLI, `mcap compress`, rewrites a file with zstd)"
+                            "chunks compressed with {c:?}, which this build does not read (zstd, lz4 or uncompressed; Foxglove's mcap CLI, `mcap compress`, rewrites a file with zstd)"
                         ),
                         other => format!("corrupt: {other}"),
                     };
