@@ -798,6 +798,66 @@ async fn raw_pairs_sent_with_their_cameras_are_rectified_by_the_server() {
     let depth = bi3d_server::grpc::convert::read_f32(resp.depth_m.as_ref().unwrap());
     assert!(max_abs_diff(&depth, &rectified) < 1e-4);
 
+    // an adaptive stream of raw frames, its cameras given once in its config: every frame rectified
+    let cameras_msg = pb::Calibration {
+        left_camera: Some(camera_message(&dir, "raw_left.yaml")),
+        right_camera: Some(camera_message(&dir, "raw_right.yaml")),
+        ..Default::default()
+    };
+    let mut msgs = vec![pb::StreamRequest {
+        message: Some(pb::stream_request::Message::Config(pb::StreamConfig {
+            params: Some(pb::DepthParams {
+                rectify: true,
+                calibration: Some(cameras_msg),
+                ..Default::default()
+            }),
+            max_inflight: 1,
+            adaptive: Some(pb::AdaptiveConfig {
+                near_min: Some(24.0),
+                near_max: Some(48.0),
+                fence: Some(9.0),
+                plane_budget: 9,
+                trigger_fraction: 0.03,
+                hold_frames: 2,
+                release_fraction: 0.01,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })),
+    }];
+    for sequence in 0..2 {
+        msgs.push(pb::StreamRequest {
+            message: Some(pb::stream_request::Message::Frame(pb::Frame {
+                sequence,
+                timestamp_ns: sequence as i64,
+                left: image("raw_left.png"),
+                right: image("raw_right.png"),
+            })),
+        });
+    }
+    let mut out = c
+        .stream_estimate(futures::stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut answered = 0;
+    while let Some(m) = out.message().await.unwrap() {
+        match m.result {
+            Some(pb::stream_response::Result::Depth(d)) => {
+                assert!(d.rectified && d.adaptive.is_some(), "frame {}", m.sequence);
+                answered += 1;
+            }
+            other => panic!("frame {} failed: {other:?}", m.sequence),
+        }
+    }
+    assert_eq!(answered, 2);
+    let m = common::metrics(&server).await;
+    assert_eq!(common::metric(&m, "bi3d_rectified_pairs_total", &[]), 5.0);
+    assert_eq!(
+        common::metric(&m, "bi3d_rectify_maps_built_total", &[]),
+        1.0
+    );
+
     // wrong uses say why
     for (query, parts, status, code, needle) in [
         (

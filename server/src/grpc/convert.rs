@@ -65,6 +65,19 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
         point_cloud: p.point_cloud,
         ..Default::default()
     };
+    with_calibration(&mut d, p)?;
+    Ok(d)
+}
+
+/// Only the calibration and rectification of `p` (adaptive streams: the mode is the stream's own).
+pub fn calibration_params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
+    let mut d = DepthParams::default();
+    with_calibration(&mut d, p)?;
+    Ok(d)
+}
+
+/// `p`'s calibration (fields, a file or the raw cameras) and `rectify`, into `d`.
+fn with_calibration(d: &mut DepthParams, p: &pb::DepthParams) -> Result<(), RequestError> {
     d.rectify = p.rectify;
     if let Some(c) = &p.calibration {
         if let Some(cameras) = typed_cameras(c)? {
@@ -81,7 +94,7 @@ pub fn params(p: &pb::DepthParams) -> Result<DepthParams, RequestError> {
             d.cameras = file.cameras.map(std::sync::Arc::new);
         }
     }
-    Ok(d)
+    Ok(())
 }
 
 /// Whether a `Calibration` message has any of its number fields set.

@@ -62,8 +62,8 @@ fn invalid(e: impl std::fmt::Display) -> Status {
 /// translates.
 fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Result<Plan, Status> {
     let params = cfg.params.clone().unwrap_or_default();
-    let translated = convert::params(&params).map_err(invalid)?;
-    let calibration = translated.calibration().map_err(invalid)?;
+    let cameras = convert::calibration_params(&params).map_err(invalid)?;
+    let calibration = cameras.calibration().map_err(invalid)?;
     let inflight = match cfg.max_inflight {
         0 => limits.default_inflight,
         n if n as usize > limits.max_inflight => {
@@ -93,16 +93,18 @@ fn plan(service: &Service, cfg: &pb::StreamConfig, limits: StreamLimits) -> Resu
         Some(a) => {
             let policy =
                 adaptive::policy(a, &service.capabilities, calibration).map_err(invalid)?;
-            let rectify = translated.rectification().map_err(invalid)?;
+            let rectify = cameras.rectification().map_err(invalid)?;
             service
                 .adaptive_frames(policy, calibration, frame_budget_ms, rectify)
                 .map_err(invalid)?
         }
-        None => service
-            .fixed_frames(&DepthParams {
-                budget_ms: translated.budget_ms.or(frame_budget_ms),
-                ..translated
+        None => convert::params(&params)
+            .map(|p| DepthParams {
+                budget_ms: p.budget_ms.or(frame_budget_ms),
+                ..p
             })
+            .map_err(ServiceError::from)
+            .and_then(|p| service.fixed_frames(&p))
             .map_err(invalid)?,
     };
     Ok(Plan {
