@@ -598,10 +598,13 @@ async fn run(a: Args) -> anyhow::Result<()> {
     );
     let (mut answered, mut refused, mut interrupts) = (0u64, 0u64, 0u32);
     let mut write_error: Option<anyhow::Error> = None;
+    // one registration for the whole run: it keeps a Ctrl-C that comes while an answer is being
+    // written (a `ctrl_c()` made afresh each time round the loop would miss it)
+    let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
     while let Some(stream) = responses.as_mut() {
         let r = tokio::select! {
             r = stream.message() => r,
-            _ = tokio::signal::ctrl_c(), if interrupts < 2 => {
+            _ = sigint.recv(), if interrupts < 2 => {
                 interrupts += 1;
                 stop.store(true, Ordering::Relaxed);
                 if interrupts == 1 {
