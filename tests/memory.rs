@@ -97,12 +97,19 @@ impl RssSampler {
     }
 }
 
+/// One test at a time: each loads its server with the largest requests this machine takes, and a
+/// second such server beside it on the same cores turns the first one's answers into timeouts
+/// (CI: 7 of 8 1080p requests 504 while the 4K full-mode test ran) and its RSS figures into the sum
+/// of both.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 async fn limits(server: &Server) -> serde_json::Value {
     get_json(&format!("{}/v1/model", server.http)).await["limits"].clone()
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn full_mode_at_the_largest_size_is_refused_at_once_or_answered_within_the_budget() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let server = Server::start(&[]);
     let l = limits(&server).await;
     let budget = l["memory_budget_bytes"].as_u64().unwrap();
@@ -180,6 +187,7 @@ async fn full_mode_at_the_largest_size_is_refused_at_once_or_answered_within_the
 
 #[tokio::test(flavor = "multi_thread")]
 async fn eight_concurrent_1080p_requests_stay_within_the_budget_and_memory_comes_back() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let server = Server::start(&[]);
     let budget = limits(&server).await["memory_budget_bytes"]
         .as_u64()
@@ -240,6 +248,7 @@ async fn eight_concurrent_1080p_requests_stay_within_the_budget_and_memory_comes
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_small_budget_answers_what_fits_and_refuses_the_rest_with_429() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let budget_mb = 4000;
     let server = Server::start(&["--memory-budget-mb", &budget_mb.to_string()]);
     let l = limits(&server).await;
