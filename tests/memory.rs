@@ -219,7 +219,8 @@ async fn eight_concurrent_1080p_requests_stay_within_the_budget_and_memory_comes
     }
     let took = t.elapsed();
     let peak_kb = sampler.finish();
-    // what goes back: ONNX Runtime's arena is shrunk and the allocator trimmed once idle
+    // what goes back: tensors of 1 MiB and more are returned to the kernel when freed (malloc's
+    // tunables, ONNX Runtime's arena off) and the heaps trimmed once idle
     tokio::time::sleep(Duration::from_secs(2)).await;
     let after_kb = server.rss_kb();
     println!(
@@ -236,9 +237,9 @@ async fn eight_concurrent_1080p_requests_stay_within_the_budget_and_memory_comes
         "most of the 8 are answered on their first try: {first:?}"
     );
     assert!(peak_kb << 10 <= budget, "peak over the budget");
-    // at least three quarters of what the load took is given back
+    // the resident set comes back to within 20 % of its idle figure
     assert!(
-        after_kb.saturating_sub(idle_kb) * 4 <= peak_kb.saturating_sub(idle_kb),
+        after_kb * 5 <= idle_kb * 6,
         "RSS after the load {} MB, idle {} MB, peak {} MB",
         after_kb >> 10,
         idle_kb >> 10,
@@ -302,4 +303,71 @@ async fn a_small_budget_answers_what_fits_and_refuses_the_rest_with_429() {
         metric(&m, "bi3d_host_memory_budget_bytes", &[]),
         (budget_mb << 20) as f64
     );
+}
+
+/// The start-up log's `host allocators` line.
+fn allocators_line(server: &Server) -> String {
+    server
+        .log()
+        .lines()
+        .find(|l| l.contains("host allocators"))
+        .unwrap_or_else(|| panic!("no host allocators line in:\n{}", server.log()))
+        .to_string()
+}
+
+fn environ(pid: u32) -> String {
+    std::fs::read(format!("/proc/{pid}/environ"))
+        .map(|b| String::from_utf8_lossy(&b).replace('\0', "\n"))
+        .unwrap_or_default()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn malloc_is_tuned_by_re_executing_the_server_and_an_operators_tunables_are_kept() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let huge = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled")
+        .is_ok_and(|t| !t.contains("[never]"));
+    // the default: the same process (its pid is the one started) runs with malloc's tunables
+    let server = Server::start(&[]);
+    let line = allocators_line(&server);
+    assert!(
+        line.contains("malloc=GLIBC_TUNABLES=glibc.malloc.hugetlb=1:"),
+        "{line}"
+    );
+    // (/proc's copy of the environment is the one the process was executed with, which glibc's
+    // reading of the tunables cuts short after the first: its own copy is whole)
+    let env = environ(server.pid());
+    assert!(env.lines().any(|l| l == "BI3D_MALLOC_TUNED=1"), "{env}");
+    assert!(
+        env.contains("GLIBC_TUNABLES=glibc.malloc.hugetlb=1"),
+        "{env}"
+    );
+    let arena = if huge {
+        "cpu_arena=Off"
+    } else {
+        "cpu_arena=Shrink"
+    };
+    assert!(line.contains(arena), "{line}");
+    assert_eq!(
+        http_status(&format!("{}/healthz", server.http)).unwrap(),
+        200
+    );
+    drop(server);
+    // an operator's own malloc tunables are kept, and the arena then shrinks
+    let server = Server::start_env(&[], &[("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")]);
+    let line = allocators_line(&server);
+    assert!(
+        line.contains("GLIBC_TUNABLES=glibc.malloc.arena_max=2 (as given)"),
+        "{line}"
+    );
+    assert!(line.contains("cpu_arena=Shrink"), "{line}");
+    assert!(!environ(server.pid()).contains("hugetlb"));
+    drop(server);
+    // turned off: glibc's defaults, and the arena shrinks
+    let server = Server::start(&["--malloc-tuning", "false"]);
+    let line = allocators_line(&server);
+    assert!(
+        line.contains("glibc's defaults (--malloc-tuning false)"),
+        "{line}"
+    );
+    assert!(line.contains("cpu_arena=Shrink"), "{line}");
 }

@@ -230,12 +230,21 @@ pub struct Config {
     #[arg(long, env = "BI3D_MEMORY_BUDGET_MB")]
     pub memory_budget_mb: Option<u64>,
 
-    /// ONNX Runtime's CPU memory arena: `shrink` frees its unused regions after every run, so a
-    /// large request's memory goes back to the allocator (and, trimmed when the server goes idle,
-    /// to the kernel); `keep` holds each session's largest run for good (8 concurrent 1080p requests
-    /// left 9.2 GB resident); `off` allocates every tensor afresh (twice the latency at 1080p).
-    #[arg(long, env = "BI3D_CPU_ARENA", value_enum, default_value = "shrink")]
+    /// ONNX Runtime's CPU memory arena: `off` allocates every tensor from malloc (with
+    /// `--malloc-tuning on`, large ones in huge pages, returned to the kernel when freed); `shrink`
+    /// frees its unused regions after every run (a region a small lasting block sits in stays);
+    /// `keep` holds each session's largest run for good (8 concurrent 1080p requests left 9.2 GB
+    /// resident); `auto` is `off` where malloc is tuned and the kernel gives huge pages on request,
+    /// else `shrink`.
+    #[arg(long, env = "BI3D_CPU_ARENA", value_enum, default_value = "auto")]
     pub cpu_arena: CpuArena,
+
+    /// glibc's malloc tuned for large tensors (`true`): the server re-executes itself at start-up
+    /// with `GLIBC_TUNABLES` set so that blocks of 1 MiB and more are mapped with transparent huge
+    /// pages and go back to the kernel when freed, and heaps are trimmed beyond 4 MiB. A
+    /// `GLIBC_TUNABLES` that already sets malloc's tunables is kept as it is.
+    #[arg(long, env = "BI3D_MALLOC_TUNING", default_value_t = true, action = clap::ArgAction::Set)]
+    pub malloc_tuning: bool,
 
     /// Default per-request deadline in milliseconds when the client sets none (0: none).
     #[arg(long, env = "BI3D_DEFAULT_TIMEOUT_MS", default_value_t = 60_000)]
@@ -331,6 +340,21 @@ pub struct Config {
 }
 
 impl Config {
+    /// `--cpu-arena` with `auto` resolved, and why: `off` where malloc runs tuned (see
+    /// `memory::MALLOC_TUNABLES`) and the kernel gives huge pages on request, else `shrink`.
+    pub fn cpu_arena(&self) -> (CpuArena, &'static str) {
+        match self.cpu_arena {
+            CpuArena::Auto if !crate::memory::malloc_tuning().tuned() => {
+                (CpuArena::Shrink, "auto: malloc is not tuned")
+            }
+            CpuArena::Auto if !crate::memory::huge_pages_on_request() => {
+                (CpuArena::Shrink, "auto: no transparent huge pages")
+            }
+            CpuArena::Auto => (CpuArena::Off, "auto: malloc tuned, huge pages on request"),
+            a => (a, "--cpu-arena"),
+        }
+    }
+
     /// The padded input size TensorRT's profiles cover (`--trt-max-size`, padded like a request),
     /// (height, width).
     pub fn trt_max_input(&self, bundle: &Bundle) -> anyhow::Result<(u32, u32)> {
@@ -408,7 +432,7 @@ impl Config {
             cudnn_conv_search: c.cudnn_conv_search,
             gpu_mem_limit: c.gpu_mem_limit_mb << 20,
             device_resident: c.stage_io.resolve(c.execution_provider),
-            cpu_arena: c.cpu_arena,
+            cpu_arena: self.cpu_arena().0,
         })
     }
 

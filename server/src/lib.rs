@@ -61,9 +61,16 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     )?;
     let lib = runtime::locate_library(config.ort_lib.as_deref(), provider)?;
     let env = runtime::init_environment(&lib, config.intra_threads)?;
-    if config.cpu_arena == runtime::CpuArena::Shrink {
+    let (arena, why) = config.cpu_arena();
+    if arena == runtime::CpuArena::Shrink {
         runtime::register_cpu_arena(&env)?;
     }
+    tracing::info!(
+        malloc = %memory::malloc_tuning(),
+        cpu_arena = ?arena,
+        rule = why,
+        "host allocators"
+    );
     let version = runtime::library_version();
     tracing::info!(
         library = %lib.display(),

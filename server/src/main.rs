@@ -2,6 +2,8 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     let config = bi3d_server::config::Config::parse();
+    // first, before any thread exists: it may execute the server again with malloc's tunables
+    bi3d_server::memory::tune_malloc(config.malloc_tuning);
     // before any thread exists (the runtime and ONNX Runtime start below)
     bi3d_server::disable_ort_telemetry();
     bi3d_server::telemetry::init(config.log_format, &config.log);

@@ -119,6 +119,102 @@ pub fn trim() {
     tracing::debug!(ms = t.elapsed().as_secs_f64() * 1e3, "malloc_trim");
 }
 
+/// What glibc's malloc is told at start-up (`--malloc-tuning true`): blocks of 1 MiB and more are
+/// mapped on their own (so freed, they go back to the kernel at once) with transparent huge pages
+/// (`hugetlb=1`: a 1080p request's gigabyte of tensors faults in 2 MiB pages, not 4 KiB ones), and
+/// a heap's free top is trimmed beyond 4 MiB. glibc's defaults raise both thresholds as large blocks
+/// are freed, so each thread's heap kept tens of MB after a large request and one of 8 concurrent
+/// 1080p requests left 0.4-0.5 GB resident; with these and ONNX Runtime's arena off the resident set
+/// comes back to its idle figure and a lone 1080p binary request took 1.2-1.7 s against 1.9-2.6 s
+/// (AMD EPYC, 2 cores, one sitting).
+pub const MALLOC_TUNABLES: &str =
+    "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576:glibc.malloc.trim_threshold=4194304";
+
+/// Set in the environment of the process [`tune_malloc`] re-executes, so it does not again.
+const TUNED_MARK: &str = "BI3D_MALLOC_TUNED";
+
+/// How glibc's malloc runs in this process.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MallocTuning {
+    /// With [`MALLOC_TUNABLES`] (the process was re-executed with them).
+    Tuned,
+    /// `GLIBC_TUNABLES` already set malloc's tunables: they are left as they are.
+    Operator(String),
+    /// As glibc's defaults have it (`--malloc-tuning false`, another C library, or the re-exec failed).
+    Default(String),
+}
+
+impl MallocTuning {
+    /// Whether large blocks go back to the kernel when freed and fault in huge pages.
+    pub fn tuned(&self) -> bool {
+        matches!(self, MallocTuning::Tuned)
+    }
+}
+
+impl std::fmt::Display for MallocTuning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            MallocTuning::Tuned => write!(f, "GLIBC_TUNABLES={MALLOC_TUNABLES}"),
+            MallocTuning::Operator(t) => write!(f, "GLIBC_TUNABLES={t} (as given)"),
+            MallocTuning::Default(why) => write!(f, "glibc's defaults ({why})"),
+        }
+    }
+}
+
+/// With `on`, makes this process run with [`MALLOC_TUNABLES`]: glibc reads them only as a program
+/// starts, so the server executes itself again with them in its environment (same pid, arguments
+/// and descriptors). Call it first in `main`, before any thread exists. Returns only when no re-exec
+/// was needed or it failed; an operator's own `GLIBC_TUNABLES` with malloc tunables is kept.
+pub fn tune_malloc(on: bool) -> &'static MallocTuning {
+    TUNING.get_or_init(|| tuning(on))
+}
+
+/// What [`tune_malloc`] found (glibc's defaults where it was not called: tests, tools).
+pub fn malloc_tuning() -> &'static MallocTuning {
+    TUNING.get_or_init(|| MallocTuning::Default("not set up".into()))
+}
+
+static TUNING: std::sync::OnceLock<MallocTuning> = std::sync::OnceLock::new();
+
+fn tuning(on: bool) -> MallocTuning {
+    let given = std::env::var("GLIBC_TUNABLES").unwrap_or_default();
+    if std::env::var_os(TUNED_MARK).is_some() && given.contains(MALLOC_TUNABLES) {
+        return MallocTuning::Tuned;
+    }
+    if given.contains("glibc.malloc.") {
+        return MallocTuning::Operator(given);
+    }
+    if !on {
+        return MallocTuning::Default("--malloc-tuning false".into());
+    }
+    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
+        return MallocTuning::Default("not glibc".into());
+    }
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => return MallocTuning::Default(format!("cannot find the executable: {e}")),
+    };
+    let tunables = if given.is_empty() {
+        MALLOC_TUNABLES.to_string()
+    } else {
+        format!("{given}:{MALLOC_TUNABLES}")
+    };
+    use std::os::unix::process::CommandExt;
+    let err = std::process::Command::new(exe)
+        .args(std::env::args_os().skip(1))
+        .env("GLIBC_TUNABLES", tunables)
+        .env(TUNED_MARK, "1")
+        .exec();
+    MallocTuning::Default(format!("re-executing with GLIBC_TUNABLES failed: {err}"))
+}
+
+/// Whether the kernel gives transparent huge pages to memory that asks for them
+/// (`/sys/kernel/mm/transparent_hugepage/enabled` is `[always]` or `[madvise]`).
+pub fn huge_pages_on_request() -> bool {
+    std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled")
+        .is_ok_and(|t| !t.contains("[never]"))
+}
+
 /// Weight of a new measurement in a decreasing peak; a larger peak is taken at once.
 const ALPHA: f64 = 0.25;
 

@@ -259,12 +259,18 @@ pub struct SessionConfig {
 /// ONNX Runtime's CPU memory arena (`--cpu-arena`). Measured on 1080p binary requests (AMD EPYC,
 /// 2 cores shared with other builds, CPU provider, servers alternated in one sitting): `keep` holds
 /// each session's largest run for the server's life (idle 1.2 GB after warm-up, 9.2 GB resident
-/// after 8 concurrent requests) and answered in 1.5-2.2 s; `off` allocates every intermediate
-/// tensor afresh, gives nearly everything back (0.2 GB after one request) and took 3.8-4.0 s;
-/// `shrink` reuses memory within a run, releases the arena's free regions after it and, swept when
-/// the server goes idle, leaves 0.19 GB after one request and 0.6-0.7 GB after 8, in 2.3-2.9 s.
+/// after 8 concurrent requests) and answered in 1.5-2.2 s; `shrink` reuses memory within a run and
+/// releases the arena's free regions after it, but a region that a small long-lived block lands in
+/// stays (0.1-0.5 GB resident after 8 concurrent requests, 1.9-2.6 s a request); `off` with glibc's
+/// defaults faults every tensor in 4 KiB pages (3.3-3.9 s), and with the server's malloc tunables
+/// (huge pages, large blocks returned when freed) took 1.2-1.7 s and came back to its idle 0.06 GB
+/// after 8 concurrent requests, their peak 5.1 GB against shrink's 5.3-6.9 GB.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum CpuArena {
+    /// `off` where malloc runs with the server's tunables and the kernel gives huge pages on
+    /// request (large tensors then come from the kernel and go back to it, faster than an arena
+    /// shrunk after each run), else `shrink`.
+    Auto,
     /// One arena for all sessions, grown by what is asked, its free regions released at the end
     /// of every run (`memory.enable_memory_arena_shrinkage`) and when the server goes idle.
     Shrink,
