@@ -9,6 +9,7 @@ use std::time::Instant;
 use bi3d_api::{DepthParams, OutputFormat};
 use bi3d_server::codec::decode::decode_encoded;
 use bi3d_server::config::Config;
+use bi3d_server::engine::peak::Operands;
 use bi3d_server::metrics::Metrics;
 use bi3d_server::service::{Admit, Call, Output, Transport, Work};
 use clap::Parser;
@@ -37,10 +38,13 @@ struct Args {
     /// ONNX Runtime library (default: as the server finds it for the provider).
     #[arg(long)]
     ort_lib: Option<PathBuf>,
-    /// The peak the per-plane throughput is measured against, GFLOP/s (default: this machine's
-    /// measured matrix-product peak for the precision, 330 f32 / 2000 bf16 on 2 cores with AMX).
+    /// The peak the stages' throughput is measured against, GFLOP/s (default: this machine's
+    /// matrix-product peak at the precision the graphs run in, measured in the same sitting).
     #[arg(long)]
     peak_gflops: Option<f64>,
+    /// Side of the square products the peaks are measured with.
+    #[arg(long, default_value_t = 1024)]
+    peak_size: usize,
     /// Also time full mode (65 planes and the continuous head; slow on a CPU).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     full: bool,
@@ -61,7 +65,44 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The CPU's model and the flags that decide which kernels run, from /proc/cpuinfo.
+fn machine() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let flags: Vec<String> = field("flags")
+        .unwrap_or_default()
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    let has = |f: &str| flags.iter().any(|x| x == f);
+    let list: Vec<String> = [
+        ("avx2", "AVX2"),
+        ("avx512f", "AVX-512"),
+        ("avx512_bf16", "AVX512-BF16"),
+        ("avx512_vnni", "AVX512-VNNI"),
+        ("avx_vnni", "AVX-VNNI"),
+        ("amx_bf16", "AMX-BF16"),
+        ("amx_int8", "AMX-INT8"),
+    ]
+    .iter()
+    .map(|(f, name)| format!("{name} {}", if has(f) { "yes" } else { "no" }))
+    .collect();
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!(
+        "{} ({cpus} CPUs for this process): {}",
+        field("model name").unwrap_or_else(|| "unknown CPU".into()),
+        list.join(", ")
+    )
+}
+
 fn main() -> anyhow::Result<()> {
+    // as the server runs: malloc's tunables (this re-executes the bench once) and the arena they pick
+    bi3d_server::memory::tune_malloc(true);
     bi3d_server::disable_ort_telemetry();
     let a = Args::parse();
     let mut argv = vec![
@@ -94,6 +135,21 @@ fn main() -> anyhow::Result<()> {
     // in-process: the requests go through the service's pipeline (unwarmed: the first run of each
     // mode is not counted)
     service.set_ready(true);
+    println!("machine: {}", machine());
+    // this machine's own peaks, in this sitting: the float product at the graphs' precision on
+    // their provider, and int8 on ONNX Runtime's CPU kernels
+    let engine = service.engine();
+    let float_peak = engine.matmul_peak(Operands::Float, a.peak_size, 10)?;
+    let int8_peak = engine.matmul_peak(Operands::Int8, a.peak_size, 10)?;
+    for p in [&float_peak, &int8_peak] {
+        println!(
+            "matmul peak: {:>5} on {:<8} {n}x{n}x{n}, fastest of 10: {:.0} GFLOP/s",
+            p.precision,
+            p.provider,
+            p.gops,
+            n = p.n
+        );
+    }
     let left_bytes = std::fs::read(a.pair.join("left.png"))?;
     let right_bytes = std::fs::read(a.pair.join("right.png"))?;
     let limit = service.size_limit;
@@ -254,18 +310,28 @@ fn main() -> anyhow::Result<()> {
         let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);
         let plane_macs = seg * fh * (fw + shift) + refine * hp as f64 * wp as f64;
         let gflops = 2.0 * plane_macs / (b * 1e-3) / 1e9;
-        let peak = a
-            .peak_gflops
-            .unwrap_or(match service.summary.inference_precision.as_str() {
-                "bf16" => 2000.0,
-                _ => 330.0,
-            });
+        let peak = a.peak_gflops.unwrap_or(float_peak.gops);
         println!(
-            "per plane: {:.2} GFLOP (SegNet + SegRefine at {hp}x{wp}) in {b:.1} ms = {gflops:.0} GFLOP/s, {:.0} % of the {peak:.0} GFLOP/s {} peak",
+            "per plane: {:.2} GFLOP (SegNet + SegRefine at {hp}x{wp}) in {b:.1} ms = {gflops:.0} GFLOP/s, {:.0} % of this machine's {peak:.0} GFLOP/s {} peak",
             2.0 * plane_macs / 1e9,
             100.0 * gflops / peak,
-            service.summary.inference_precision
+            float_peak.precision
         );
+        // FeatNet on both views and FeatNetHR on the left one; the stage's time also holds the
+        // per-pair matching cost, which is no matrix product
+        if let (Some(feat), Some((_, _, binary))) =
+            (macs["featnet_per_pixel"].as_f64(), rows.first())
+        {
+            let hr = macs["featnethr_per_pixel"].as_f64().unwrap_or(0.0);
+            let feat_macs = (2.0 * feat + hr) * hp as f64 * wp as f64;
+            let feat_gflops = 2.0 * feat_macs / (binary.featnet * 1e-3) / 1e9;
+            println!(
+                "FeatNet stage: {:.2} GFLOP (both views' features, the guide) in {:.1} ms = {feat_gflops:.0} GFLOP/s, {:.0} % of the {peak:.0} GFLOP/s peak (the time holds the matching cost too)",
+                2.0 * feat_macs / 1e9,
+                binary.featnet,
+                100.0 * feat_gflops / peak,
+            );
+        }
     }
     drop(service);
     Ok(())

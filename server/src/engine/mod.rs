@@ -2,6 +2,7 @@
 //! tensors, graphs and sessions, never HTTP or gRPC.
 
 pub mod bundle;
+pub mod peak;
 pub mod profiles;
 pub mod resident;
 pub mod runtime;
@@ -68,6 +69,9 @@ pub struct Engine {
     segnet_chunk: usize,
     /// `--cpu-arena shrink`: shrinks the environment's CPU arena when the server goes idle.
     sweeper: Option<runtime::ArenaSweeper>,
+    /// The environment and session options the graphs were loaded with (for [`Engine::matmul_peak`]).
+    env: ort::environment::Environment,
+    sessions: runtime::SessionConfig,
 }
 
 /// The SegNet logits of a range's uniform planes, for the continuous head.

@@ -317,6 +317,8 @@ impl Engine {
             sweeper: (sessions.cpu_arena == runtime::CpuArena::Shrink)
                 .then(|| runtime::ArenaSweeper::new(env, sessions))
                 .transpose()?,
+            env: env.clone(),
+            sessions: sessions.clone(),
         })
     }
 }

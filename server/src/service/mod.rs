@@ -345,6 +345,11 @@ impl Service {
         &self.engine.bundle
     }
 
+    /// The engine the requests run on (benchmarks measure its machine's peaks through it).
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
     pub fn is_ready(&self) -> bool {
         self.admission.is_ready()
     }
