@@ -234,18 +234,6 @@ impl Camera {
         inverse3(&[p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]])
             .expect("checked by Camera::new")
     }
-
-    /// The rectified camera: K the projection's 3x3, no distortion, R the identity, P as given.
-    pub fn rectified(&self) -> Camera {
-        let p = self.p;
-        Camera {
-            model: DistortionModel::PlumbBob,
-            d: [0.0; 8],
-            k: [p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]],
-            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            ..self.clone()
-        }
-    }
 }
 
 /// Both cameras of a rig, checked to rectify into a horizontal pair: the rectified projections share
@@ -383,8 +371,6 @@ mod tests {
         // pixel (31, 23) is the ray (-0.01, -0.01, 1); rotated back by R^T: x/z = (-0.01 c - s) / (c - 0.01 s)
         let want = (-0.01 * c - s) / (c - 0.01 * s);
         assert!((x - (50.0 * want + 31.5)).abs() < 1e-9, "{x}");
-        let r = cam.rectified();
-        assert_eq!((r.k[0], r.k[2], r.d, r.r), (50.0, 31.5, [0.0; 8], I));
     }
 
     #[test]
