@@ -178,26 +178,13 @@ static TUNING: std::sync::OnceLock<MallocTuning> = std::sync::OnceLock::new();
 
 fn tuning(on: bool) -> MallocTuning {
     let given = std::env::var("GLIBC_TUNABLES").unwrap_or_default();
-    if std::env::var_os(TUNED_MARK).is_some() && given.contains(MALLOC_TUNABLES) {
-        return MallocTuning::Tuned;
-    }
-    if given.contains("glibc.malloc.") {
-        return MallocTuning::Operator(given);
-    }
-    if !on {
-        return MallocTuning::Default("--malloc-tuning false".into());
-    }
-    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
-        return MallocTuning::Default("not glibc".into());
-    }
+    let tunables = match decide(&given, std::env::var_os(TUNED_MARK).is_some(), on) {
+        Ok(done) => return done,
+        Err(tunables) => tunables,
+    };
     let exe = match std::env::current_exe() {
         Ok(e) => e,
         Err(e) => return MallocTuning::Default(format!("cannot find the executable: {e}")),
-    };
-    let tunables = if given.is_empty() {
-        MALLOC_TUNABLES.to_string()
-    } else {
-        format!("{given}:{MALLOC_TUNABLES}")
     };
     use std::os::unix::process::CommandExt;
     let err = std::process::Command::new(exe)
@@ -206,6 +193,34 @@ fn tuning(on: bool) -> MallocTuning {
         .env(TUNED_MARK, "1")
         .exec();
     MallocTuning::Default(format!("re-executing with GLIBC_TUNABLES failed: {err}"))
+}
+
+/// What the process's `GLIBC_TUNABLES` (`given`), whether it is the re-executed one (`marked`) and
+/// `--malloc-tuning` (`on`) make of it: how malloc runs, or `Err` with the `GLIBC_TUNABLES` to
+/// execute the server again with. A re-executed process never executes again, whatever reached it.
+fn decide(given: &str, marked: bool, on: bool) -> Result<MallocTuning, String> {
+    if marked && given.contains(MALLOC_TUNABLES) {
+        return Ok(MallocTuning::Tuned);
+    }
+    if given.contains("glibc.malloc.") {
+        return Ok(MallocTuning::Operator(given.to_string()));
+    }
+    if marked {
+        return Ok(MallocTuning::Default(
+            "executed again with GLIBC_TUNABLES, which did not reach it".into(),
+        ));
+    }
+    if !on {
+        return Ok(MallocTuning::Default("--malloc-tuning false".into()));
+    }
+    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
+        return Ok(MallocTuning::Default("not glibc".into()));
+    }
+    Err(if given.is_empty() {
+        MALLOC_TUNABLES.to_string()
+    } else {
+        format!("{given}:{MALLOC_TUNABLES}")
+    })
 }
 
 /// Whether the kernel gives transparent huge pages to memory that asks for them
@@ -396,6 +411,31 @@ fn fit(peaks: &BTreeMap<u32, Peak>) -> Option<(f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn malloc_is_tuned_once_and_an_operators_tunables_are_kept() {
+        let ours = MALLOC_TUNABLES.to_string();
+        assert_eq!(decide("", false, true), Err(ours.clone()));
+        assert_eq!(
+            decide("glibc.rtld.nns=2", false, true),
+            Err(format!("glibc.rtld.nns=2:{ours}"))
+        );
+        assert_eq!(decide(&ours, true, true), Ok(MallocTuning::Tuned));
+        assert_eq!(
+            decide("glibc.malloc.arena_max=2", false, true),
+            Ok(MallocTuning::Operator("glibc.malloc.arena_max=2".into()))
+        );
+        assert!(matches!(
+            decide("", false, false),
+            Ok(MallocTuning::Default(_))
+        ));
+        // re-executed, but the tunables did not arrive (a secure-execution start drops them):
+        // not executed a second time
+        assert!(matches!(
+            decide("", true, true),
+            Ok(MallocTuning::Default(_))
+        ));
+    }
 
     #[test]
     fn the_limit_is_the_cgroups_when_it_is_below_the_machines() {
