@@ -10,6 +10,7 @@ use bi3d_api::{DepthParams, OutputFormat};
 use bi3d_server::codec::decode::decode_encoded;
 use bi3d_server::config::Config;
 use bi3d_server::engine::peak::Operands;
+use bi3d_server::engine::runtime;
 use bi3d_server::metrics::Metrics;
 use bi3d_server::service::{Admit, Call, Output, Transport, Work};
 use clap::Parser;
@@ -74,12 +75,8 @@ fn machine() -> String {
             .and_then(|l| l.split_once(':'))
             .map(|(_, v)| v.trim().to_string())
     };
-    let flags: Vec<String> = field("flags")
-        .unwrap_or_default()
-        .split_whitespace()
-        .map(str::to_string)
-        .collect();
-    let has = |f: &str| flags.iter().any(|x| x == f);
+    let flags: Vec<&str> = runtime::cpu_flags(&info).collect();
+    let has = |f: &str| flags.contains(&f);
     let list: Vec<String> = [
         ("avx2", "AVX2"),
         ("avx512f", "AVX-512"),

@@ -167,13 +167,17 @@ pub fn cpu_has_bf16() -> bool {
 }
 
 fn cpu_flags_have_bf16(cpuinfo: &str) -> bool {
+    cpu_flags(cpuinfo).any(|f| f == "amx_bf16" || f == "avx512_bf16")
+}
+
+/// The first CPU's flags in `/proc/cpuinfo`'s text (`avx2`, `avx512_bf16`, `amx_int8`, ...).
+pub fn cpu_flags(cpuinfo: &str) -> impl Iterator<Item = &str> {
     cpuinfo
         .lines()
         .find(|l| l.starts_with("flags"))
-        .is_some_and(|l| {
-            l.split_whitespace()
-                .any(|f| f == "amx_bf16" || f == "avx512_bf16")
-        })
+        .and_then(|l| l.split_once(':'))
+        .map_or("", |(_, v)| v)
+        .split_whitespace()
 }
 
 /// The precision in effect for a provider and what was asked: `auto` is bf16 only for OpenVINO on
