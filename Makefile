@@ -69,7 +69,7 @@ $(ORT_OV_LIB):
 ## The model package's virtualenv (torch from PyPI is large: installed once, reused).
 model-env: $(VENV)/.installed
 $(VENV)/.installed: model/requirements.txt model/pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip --version >/dev/null 2>&1 || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r model/requirements.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps -e model
 	touch $@
@@ -92,7 +92,7 @@ rust-test: $(ORT_LIB) $(ORT_OV_LIB) model-env log-env openapi-env
 DOCS_VENV := .cache/docs-venv
 docs-env: $(DOCS_VENV)/.installed
 $(DOCS_VENV)/.installed: tests/docs/requirements.txt
-	test -x $(DOCS_VENV)/bin/python || $(PYTHON) -m venv $(DOCS_VENV)
+	$(DOCS_VENV)/bin/python -m pip --version >/dev/null 2>&1 || $(PYTHON) -m venv $(DOCS_VENV)
 	$(DOCS_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/docs/requirements.txt
 	touch $@
 
@@ -109,7 +109,7 @@ docs-test: $(ORT_LIB) docs-env
 OPENAPI_VENV := .cache/openapi-venv
 openapi-env: $(OPENAPI_VENV)/.installed
 $(OPENAPI_VENV)/.installed: tests/openapi/requirements.txt
-	test -x $(OPENAPI_VENV)/bin/python || $(PYTHON) -m venv $(OPENAPI_VENV)
+	$(OPENAPI_VENV)/bin/python -m pip --version >/dev/null 2>&1 || $(PYTHON) -m venv $(OPENAPI_VENV)
 	$(OPENAPI_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/openapi/requirements.txt
 	touch $@
 
