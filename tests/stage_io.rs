@@ -40,7 +40,9 @@ async fn post_json(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
-    let host = Server::start(&[]);
+    // both with the matching cost from the graph: the device path computes it where the features
+    // are, and the host path would otherwise use the server's kernel (compared below)
+    let host = Server::start(&["--pair-cost", "graph"]);
     // SegNet runs of at most 4 planes: a 7-plane selective range and the full range reach the
     // continuous head as rows of several SegNet outputs, assembled on the device
     let device = Server::start(&["--stage-io", "device", "--segnet-max-batch", "4"]);
@@ -152,4 +154,99 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
     );
     let (status, _) = post_json(&server.http, "mode=full", "middlebury2001_tsukuba").await;
     assert_eq!(status, 200);
+}
+
+#[test]
+fn the_matching_cost_kernel_equals_the_pair_graph_within_1e_4() {
+    // in-process, as bi3d-bench runs it: the server's kernel against the shipped bundle's paircost
+    // graph on ONNX Runtime's CPU provider, on the same features, at tsukuba's and a KITTI frame's
+    // feature sizes and at the smallest input (32 columns: most disparities have no match at all)
+    use clap::Parser;
+    let config = bi3d_server::config::Config::parse_from([
+        "bi3d-server".into(),
+        "--warmup".into(),
+        "none".into(),
+        "--model".into(),
+        model_dir().into_os_string(),
+        "--ort-lib".into(),
+        ort_lib().into_os_string(),
+    ] as [std::ffi::OsString; 7]);
+    let service = bi3d_server::build_service(
+        &config,
+        std::sync::Arc::new(bi3d_server::metrics::Metrics::new()),
+    )
+    .unwrap();
+    let engine = service.engine();
+    assert_eq!(
+        engine.pair_cost.as_str(),
+        "kernel",
+        "--pair-cost auto on the host path"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model_dir().join("manifest.json")).unwrap())
+            .unwrap();
+    let channels = manifest["graphs"]["paircost"]["outputs"][0]["shape"][1]
+        .as_u64()
+        .unwrap();
+    for (h, w) in [(96, 128), (128, 416), (32, 32)] {
+        let c = engine
+            .pair_cost_check(h, w, 1)
+            .unwrap()
+            .expect("the bundle names a kernel");
+        assert_eq!(c.channels as u64, channels);
+        assert!(
+            c.max_abs_diff <= 1e-4,
+            "{h}x{w}: the kernel's cost differs from the graph's by {}",
+            c.max_abs_diff
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_which_ran() {
+    let kernel = Server::start(&["--pair-cost", "kernel"]);
+    let graph = Server::start(&["--pair-cost", "graph"]);
+    for (server, by) in [(&kernel, "kernel"), (&graph, "graph")] {
+        let v = get_json(&format!("{}/v1/model", server.http)).await;
+        assert_eq!(v["pair_cost"], by, "/v1/model");
+        let said = format!("pair_cost=\"{by}\"");
+        assert!(
+            server.log().contains(&said),
+            "the start-up log does not say who computes the matching cost ({by}):\n{}",
+            server.log()
+        );
+    }
+    for pair in ["middlebury2001_tsukuba", "middlebury2001_venus"] {
+        let (l, r) = dev_pair(pair);
+        for q in QUERIES {
+            let a = depth_npy(&kernel, q, &l, &r).await;
+            let b = depth_npy(&graph, q, &l, &r).await;
+            assert_eq!(a.len(), b.len(), "{pair} {q}");
+            let d = max_abs_diff(&a, &b);
+            let mean = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs() as f64)
+                .sum::<f64>()
+                / a.len() as f64;
+            // the cost differs in float rounding (≈ 1e-7): confidences and the monotone head by
+            // about as much, quantized labels not at all; the aggregated head's per-pixel minimum
+            // over planes may pick a neighbouring sub-pixel value where two costs nearly tie
+            // (measured: max 0.015 px, mean 2e-6 px)
+            let (max, mean_max) = match q {
+                q if q.contains("quantized") => (0.0, 0.0),
+                q if q.contains("selective") || q == "mode=full" => (0.05, 1e-4),
+                _ => (1e-4, 1e-5),
+            };
+            assert!(
+                d <= max && mean <= mean_max,
+                "{pair} {q}: the kernel's answer differs from the graph's by up to {d} (mean {mean})"
+            );
+        }
+    }
+    let err = start_up_error(&["--pair-cost", "kernel", "--stage-io", "device"]);
+    assert!(
+        err.contains("--pair-cost kernel cannot apply") && err.contains("--stage-io device"),
+        "{err}"
+    );
 }

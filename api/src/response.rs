@@ -239,6 +239,10 @@ pub struct ModelSummary {
     /// only what the answer needs is copied back) or "host".
     #[serde(default)]
     pub stage_io: String,
+    /// Who computes the per-pair matching cost: "kernel" (the server's own, on host memory),
+    /// "graph" (the bundle's graph on the provider) or "none" (the bundle has none).
+    #[serde(default)]
+    pub pair_cost: String,
     /// The ONNX Runtime library's version.
     pub onnxruntime: String,
     pub provenance: serde_json::Value,

@@ -129,13 +129,16 @@ def _export_pair_cost(path: Path, cost: PairCostGraph, c: int, h: int, w: int) -
     """The per-pair matching cost graph (left_features, right_features) -> pair_cost [R, D, h, w]. The
     server runs it in the FeatNet stage right after FeatNet, once per pair; it is a graph of its own so
     that a provider can run it where it is fastest (OpenVINO's CPU plugin moves these reshapes and
-    transposes at half the speed of ONNX Runtime's kernels, so the server keeps it on the latter)."""
+    transposes at half the speed of ONNX Runtime's kernels, so the server keeps it on the latter), and
+    its `kernel` entry says what it computes, so a server on host memory computes it with its own
+    kernel instead."""
     axes = {"left_features": {0: "R", 2: "h", 3: "w"}, "right_features": {0: "R", 2: "h", 3: "w"}, "pair_cost": {0: "R", 2: "h", 3: "w"}}
     info = _export(
         cost, (torch.randn(2, c, h, w), torch.randn(2, c, h, w)), path, ["left_features", "right_features"], ["pair_cost"], axes,
         fixed={"pair_cost": {1: cost.d_hi - cost.d_lo + 1}},
     )
     info["stage"] = "featnet"
+    info["kernel"] = cost.kernel()
     return info
 
 

@@ -84,6 +84,7 @@ def plane_sweep_canvas(
 
 
 COST_BLOCK = 32  # feature columns per matrix product in `matching_cost`; feature widths are multiples of 32
+COST_EPS = 1e-6  # added to each feature vector's norm in `matching_cost`
 
 
 def matching_cost(left_features: torch.Tensor, right_features: torch.Tensor, d_lo: int, d_hi: int) -> torch.Tensor:
@@ -95,7 +96,7 @@ def matching_cost(left_features: torch.Tensor, right_features: torch.Tensor, d_l
     overlapping right windows are concatenated block slices, and the diagonals d come out of the products
     by the skew of a reshape (row x of a [B, win] block read with stride win + 1).
     """
-    eps = 1e-6
+    eps = COST_EPS
     r, c, h, w = left_features.shape
     nd = d_hi - d_lo + 1
     b = COST_BLOCK
@@ -123,7 +124,8 @@ def matching_cost(left_features: torch.Tensor, right_features: torch.Tensor, d_l
 
 class PairCostGraph(nn.Module):
     """(left_features, right_features) -> pair_cost [R, D, h, w]: what SegNet's matching cues need of a
-    pair, computed once per pair. Merged into the FeatNet graph at export."""
+    pair, computed once per pair, in the FeatNet stage. Its manifest entry also says what it computes
+    (`kernel`), so a server with a kernel for it may compute the same cost itself."""
 
     def __init__(self, segnet: SegNet2D, max_shift: int) -> None:
         super().__init__()
@@ -131,6 +133,11 @@ class PairCostGraph(nn.Module):
 
     def forward(self, left_features, right_features):
         return matching_cost(left_features, right_features, self.d_lo, self.d_hi)
+
+    def kernel(self) -> dict:
+        """The manifest's `kernel` entry: `cosine_cost` of output `pair_cost`, channel j at disparity
+        d = d_hi - j (feature columns), each feature vector divided by its norm + eps."""
+        return {"op": "cosine_cost", "output": "pair_cost", "d_lo": self.d_lo, "d_hi": self.d_hi, "eps": COST_EPS}
 
 
 class SegNetGraph(nn.Module):

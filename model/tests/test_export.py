@@ -47,6 +47,8 @@ def test_manifest_describes_graphs(small_bundle):
     assert [i["name"] for i in cost["inputs"]] == ["left_features", "right_features"]
     # the matching cost holds every disparity a plane 0..64 meets at the cue offsets -64..64 columns
     assert [o["name"] for o in cost["outputs"]] == ["pair_cost"] and cost["outputs"][0]["shape"] == ["R", 193, "h", "w"]
+    # what it computes, for a server with its own kernel: channel j at disparity d_hi - j
+    assert cost["kernel"] == {"op": "cosine_cost", "output": "pair_cost", "d_lo": -64, "d_hi": 128, "eps": 1e-6}
     for t in m["trunks"].values():
         assert t["pair_graph"] == "paircost" and t["pair_inputs"] == ["pair_cost"]
     assert m["graphs"]["regnet"]["outputs"][0]["shape"] == ["R", 1, "H", "W"]

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
+use crate::engine::cost::PairCost;
 use crate::engine::profiles::ShapeLimits;
 use crate::engine::resident::StageIo;
 use crate::engine::runtime::{CpuArena, SessionConfig};
@@ -154,6 +155,13 @@ pub struct Config {
     /// on CUDA and TensorRT.
     #[arg(long, env = "BI3D_STAGE_IO", value_enum, default_value = "auto")]
     pub stage_io: StageIo,
+
+    /// Who computes the per-pair matching cost: `kernel`, the server's own (SIMD over feature rows,
+    /// on host memory), `graph`, the bundle's `paircost` graph on ONNX Runtime; `auto`: the kernel
+    /// where stage tensors stay in host memory and the bundle says what its graph computes, else
+    /// the graph (a device-resident run computes it where the features are).
+    #[arg(long, env = "BI3D_PAIR_COST", value_enum, default_value = "auto")]
+    pub pair_cost: PairCost,
 
     /// Threads of ONNX Runtime's intra-op pool, shared by all sessions (0: one per core).
     #[arg(long, env = "BI3D_INTRA_THREADS", default_value_t = 0)]
@@ -433,6 +441,12 @@ impl Config {
             gpu_mem_limit: c.gpu_mem_limit_mb << 20,
             device_resident: c.stage_io.resolve(c.execution_provider),
             cpu_arena: self.cpu_arena().0,
+            pair_cost: c.pair_cost,
+            kernel_threads: if c.intra_threads == 0 {
+                cores
+            } else {
+                c.intra_threads
+            },
         })
     }
 

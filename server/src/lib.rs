@@ -92,18 +92,28 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         metrics.clone(),
     )?;
     metrics.model_info(&name, provider.as_str(), precision.as_str(), &version);
+    let pair_cost = engine.pair_cost;
     let exceptions = match provider {
         ExecutionProvider::Openvino => {
-            " (the matching cost and the continuous head on ONNX Runtime's CPU kernels in f32)"
+            " (the continuous head on ONNX Runtime's CPU kernels in f32)"
         }
         _ => "",
+    };
+    let cost_by = match pair_cost {
+        engine::PairCostBy::Kernel => "the matching cost is the server's own kernel; ",
+        engine::PairCostBy::Graph if provider == ExecutionProvider::Openvino => {
+            "the matching cost is its graph on ONNX Runtime's CPU kernels in f32; "
+        }
+        engine::PairCostBy::Graph => "the matching cost is its graph; ",
+        engine::PairCostBy::None => "",
     };
     let stage_io = engine::resident::StageIo::as_str(sessions.device_resident);
     tracing::info!(
         provider = provider.as_str(),
         precision = precision.as_str(),
         stage_io,
-        "the graphs run on the {} provider in {}{exceptions}; stage tensors stay in {} memory",
+        pair_cost = pair_cost.as_str(),
+        "the graphs run on the {} provider in {}{exceptions}; {cost_by}stage tensors stay in {} memory",
         provider.as_str(),
         precision.as_str(),
         stage_io

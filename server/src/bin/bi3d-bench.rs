@@ -49,6 +49,9 @@ struct Args {
     /// Also time full mode (65 planes and the continuous head; slow on a CPU).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     full: bool,
+    /// Who computes the per-pair matching cost in the timed modes (auto, kernel, graph).
+    #[arg(long, default_value = "auto")]
+    pair_cost: String,
 }
 
 #[derive(Default, Clone, Copy)]
@@ -119,6 +122,8 @@ fn main() -> anyhow::Result<()> {
         a.intra_threads.to_string(),
         "--max-batch-wait-us".into(),
         "0".into(),
+        "--pair-cost".into(),
+        a.pair_cost.clone(),
     ]);
     if let Some(m) = &a.model {
         argv.extend(["--model".into(), m.display().to_string()]);
@@ -152,6 +157,25 @@ fn main() -> anyhow::Result<()> {
     let limit = service.size_limit;
     let left = decode_encoded(&left_bytes, "left", limit)?;
     let (w, h) = (left.width, left.height);
+    // the per-pair matching cost at this frame's feature size: the bundle's graph on ONNX
+    // Runtime's CPU kernels against the server's kernel, on the same features
+    let (hp, wp) = service.bundle().padded_size(h, w);
+    let stride = service.bundle().manifest.feature_stride;
+    let (fh, fw) = ((hp / stride) as usize, (wp / stride) as usize);
+    if let Some(c) = engine.pair_cost_check(fh, fw, 10)? {
+        println!(
+            "matching cost {:?} -> {} channels, median of 10: graph (ONNX Runtime CPU, f32) {:.1} ms, kernel ({}, {} threads) {:.1} ms = {:.1}x, max |difference| {:.1e}; the timed modes use the {}",
+            c.features,
+            c.channels,
+            c.graph_ms,
+            bi3d_server::engine::cost::simd(),
+            engine.kernel_threads(),
+            c.kernel_ms,
+            c.graph_ms / c.kernel_ms,
+            c.max_abs_diff,
+            engine.pair_cost.as_str()
+        );
+    }
     let mut modes: Vec<(String, DepthParams)> = vec![(
         "binary".into(),
         DepthParams {
@@ -301,7 +325,6 @@ fn main() -> anyhow::Result<()> {
         macs["segnet_per_canvas_pixel"].as_f64(),
         macs["segrefine_per_pixel"].as_f64(),
     ) {
-        let (hp, wp) = service.bundle().padded_size(h, w);
         let stride = manifest["feature_stride"].as_f64().unwrap_or(1.0);
         let shift = manifest["max_shift"].as_f64().unwrap_or(0.0);
         let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);

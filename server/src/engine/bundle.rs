@@ -95,6 +95,10 @@ pub struct GraphSpec {
     pub outputs: Vec<TensorSpec>,
     #[serde(default)]
     pub stage: String,
+    /// What the graph computes, for a server that has a kernel for it (a per-pair graph's matching
+    /// cost: [`super::cost::KernelSpec`]); the graph itself runs where none applies.
+    #[serde(default)]
+    pub kernel: Option<super::cost::KernelSpec>,
 }
 
 impl GraphSpec {
@@ -364,6 +368,27 @@ impl Bundle {
             if let Some(pg) = &t.pair_graph {
                 let p = graph(pg, &format!("trunk {tname}"))?;
                 need(p, pg, &["left_features", "right_features"], &[])?;
+                if let Some(k) = &p.kernel {
+                    let kernel = super::cost::CosineCost::from_spec(k)
+                        .map_err(|e| bad(d, format!("graph {pg}: {e}")))?;
+                    let channels = p
+                        .outputs
+                        .iter()
+                        .find(|o| o.name == k.output)
+                        .and_then(|o| o.shape.get(1))
+                        .and_then(|v| v.as_u64());
+                    if let Some(kernel) = kernel {
+                        if channels != Some(kernel.channels() as u64) {
+                            return Err(bad(
+                                d,
+                                format!(
+                                    "graph {pg}: kernel {} of d {}..{} gives {} channels, output {:?} has {channels:?}",
+                                    k.op, kernel.d_lo, kernel.d_hi, kernel.channels(), k.output
+                                ),
+                            ));
+                        }
+                    }
+                }
                 for name in &t.pair_inputs {
                     need(p, pg, &[], &[name])?;
                     need(s, &t.segnet, &[name], &[])?;

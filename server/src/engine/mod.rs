@@ -2,6 +2,7 @@
 //! tensors, graphs and sessions, never HTTP or gRPC.
 
 pub mod bundle;
+pub mod cost;
 pub mod peak;
 pub mod profiles;
 pub mod resident;
@@ -72,6 +73,29 @@ pub struct Engine {
     /// The environment and session options the graphs were loaded with (for [`Engine::matmul_peak`]).
     env: ort::environment::Environment,
     sessions: runtime::SessionConfig,
+    /// Who computes the per-pair matching cost (`--pair-cost`, resolved).
+    pub pair_cost: PairCostBy,
+}
+
+/// Who computes the per-pair matching cost, resolved for the bundle (`/v1/model` `pair_cost`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairCostBy {
+    /// The server's kernel ([`cost::CosineCost`]).
+    Kernel,
+    /// The bundle's pair graph, on ONNX Runtime.
+    Graph,
+    /// The bundle has no per-pair graph.
+    None,
+}
+
+impl PairCostBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PairCostBy::Kernel => "kernel",
+            PairCostBy::Graph => "graph",
+            PairCostBy::None => "none",
+        }
+    }
 }
 
 /// The SegNet logits of a range's uniform planes, for the continuous head.

@@ -258,6 +258,11 @@ pub struct SessionConfig {
     pub device_resident: bool,
     /// What ONNX Runtime's CPU memory arena keeps between runs (`--cpu-arena`).
     pub cpu_arena: CpuArena,
+    /// Who computes the per-pair matching cost, as asked (`--pair-cost`; resolved per bundle when
+    /// the engine starts).
+    pub pair_cost: super::cost::PairCost,
+    /// Threads the server's own kernels spread over (the intra-op pool's size).
+    pub kernel_threads: usize,
 }
 
 /// ONNX Runtime's CPU memory arena (`--cpu-arena`). Measured on 1080p binary requests (AMD EPYC,

@@ -82,6 +82,49 @@ impl Graphs {
         }
     }
 
+    /// Each FeatNet graph's matching-cost kernel, where the server computes the per-pair cost
+    /// itself instead of running the pair graph (`--pair-cost`, resolved): the pair graph says what
+    /// it computes (its manifest `kernel`), that is all SegNet takes of it, and the stage tensors
+    /// are handed on in host memory.
+    fn pair_kernels(
+        &self,
+        bundle: &Bundle,
+        sessions: &runtime::SessionConfig,
+    ) -> Result<Vec<Option<cost::CosineCost>>, EngineError> {
+        let mut kernels = Vec::new();
+        for (pg, outputs) in self.pair_graph.iter().zip(&self.pair_outputs) {
+            let Some(pg) = pg else {
+                kernels.push(None);
+                continue;
+            };
+            let spec = bundle.manifest.graphs[pg].kernel.as_ref();
+            let kernel = spec
+                .filter(|k| outputs.len() == 1 && outputs[0].0 == k.output)
+                .and_then(|k| cost::CosineCost::from_spec(k).ok().flatten());
+            let why_not = match (kernel, sessions.device_resident) {
+                (None, _) => Some(format!(
+                    "graph {pg} names no matching-cost kernel this server has for what SegNet takes of it"
+                )),
+                (Some(_), true) => Some(
+                    "stage tensors stay in device memory (--stage-io device), where the graph computes the cost"
+                        .to_string(),
+                ),
+                (Some(_), false) => None,
+            };
+            kernels.push(match (sessions.pair_cost, why_not) {
+                (cost::PairCost::Graph, _) => None,
+                (cost::PairCost::Auto, Some(_)) => None,
+                (cost::PairCost::Kernel, Some(why)) => {
+                    return Err(EngineError::Runtime(format!(
+                        "--pair-cost kernel cannot apply: {why}"
+                    )))
+                }
+                (_, None) => kernel,
+            });
+        }
+        Ok(kernels)
+    }
+
     fn index(graphs: &[String]) -> BTreeMap<String, usize> {
         graphs
             .iter()
@@ -149,6 +192,8 @@ struct Builder<'a> {
     bundle: &'a Bundle,
     graphs: &'a Graphs,
     configs: &'a Configs,
+    /// Per FeatNet graph: the matching-cost kernel that replaces its pair graph.
+    pair_kernels: &'a [Option<cost::CosineCost>],
 }
 
 impl Builder<'_> {
@@ -189,12 +234,16 @@ impl Builder<'_> {
             pair_sessions: g
                 .pair_graph
                 .iter()
-                .map(|p| {
+                .zip(self.pair_kernels)
+                .map(|(p, kernel)| {
                     p.as_deref()
+                        .filter(|_| kernel.is_none())
                         .map(|p| self.session(p, &self.configs.memory_bound))
                         .transpose()
                 })
                 .collect::<Result<_, _>>()?,
+            pair_kernels: self.pair_kernels.to_vec(),
+            kernel_threads: self.configs.main.kernel_threads,
             sessions: g
                 .featnet
                 .iter()
@@ -266,11 +315,13 @@ impl Engine {
     ) -> Result<Engine, EngineError> {
         let graphs = Graphs::of(&bundle);
         let configs = Configs::for_bundle(sessions, &bundle);
+        let pair_kernels = graphs.pair_kernels(&bundle, sessions)?;
         let builder = Builder {
             env,
             bundle: &bundle,
             graphs: &graphs,
             configs: &configs,
+            pair_kernels: &pair_kernels,
         };
         let (mut feat, mut seg, mut reg) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..batching.sessions_per_stage {
@@ -319,6 +370,14 @@ impl Engine {
                 .transpose()?,
             env: env.clone(),
             sessions: sessions.clone(),
+            pair_cost: match (
+                pair_kernels.iter().any(Option::is_some),
+                graphs.pair_graph.iter().any(Option::is_some),
+            ) {
+                (true, _) => PairCostBy::Kernel,
+                (false, true) => PairCostBy::Graph,
+                (false, false) => PairCostBy::None,
+            },
         })
     }
 }

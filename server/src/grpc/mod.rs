@@ -125,6 +125,7 @@ impl Depth for DepthService {
             execution_provider: s.execution_provider.clone(),
             inference_precision: s.inference_precision.clone(),
             stage_io: s.stage_io.clone(),
+            pair_cost: s.pair_cost.clone(),
             server_version: env!("CARGO_PKG_VERSION").to_string(),
             card_url: s.card.clone().unwrap_or_default(),
             limits: Some(pb::ModelLimits {

@@ -2,6 +2,7 @@
 //! (and left guide).
 
 use super::*;
+use crate::engine::cost::CosineCost;
 
 /// FeatNet for one pair, on graph `graph` (batches with pairs of the same graph and size).
 pub struct FeatInput {
@@ -33,6 +34,10 @@ pub struct FeatRunner {
     /// SegNet takes, with their channel counts.
     pub pair_sessions: Vec<Option<Session>>,
     pub pair_outputs: Vec<Vec<(String, usize)>>,
+    /// Per graph: the server's matching-cost kernel, where it replaces the pair graph (host
+    /// hand-off only; its one output is `pair_outputs`' one), and the threads it spreads over.
+    pub pair_kernels: Vec<Option<CosineCost>>,
+    pub kernel_threads: usize,
     /// Every run's options (`--cpu-arena shrink`: the CPU arena shrunk at its end).
     pub run_options: RunOptions,
 }
@@ -66,7 +71,34 @@ impl FeatRunner {
             ], &self.run_options)
             .map_err(ort_error)?;
         let mut pairs: Vec<Vec<PairInput>> = (0..r).map(|_| Vec::new()).collect();
-        if let Some(pair_session) = self.pair_sessions[graph].as_mut() {
+        if let Some(kernel) = &self.pair_kernels[graph] {
+            let feature = |name: &str| {
+                outputs[name]
+                    .try_extract_tensor::<f32>()
+                    .map(|(_, v)| v)
+                    .map_err(ort_error)
+            };
+            let cost = kernel.compute(
+                feature("left_features")?,
+                feature("right_features")?,
+                [r, c, h, w],
+                self.kernel_threads,
+            );
+            let (name, pc) = &self.pair_outputs[graph][0];
+            let value = Tensor::from_array(([r, *pc, h, w], cost))
+                .map_err(ort_error)?
+                .into_dyn();
+            for (slot, data) in pairs
+                .iter_mut()
+                .zip(Slab::split_value(value, name, r, pc * h * w)?)
+            {
+                slot.push(PairInput {
+                    name: name.clone(),
+                    channels: *pc,
+                    data,
+                });
+            }
+        } else if let Some(pair_session) = self.pair_sessions[graph].as_mut() {
             let lf = outputs["left_features"]
                 .try_extract_tensor::<f32>()
                 .map_err(ort_error)?
