@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use bi3d_api::{DepthParams, OutputFormat};
-use bi3d_server::codec::decode::decode_encoded;
+use bi3d_server::codec::decode::{both_views, decode_encoded};
 use bi3d_server::config::Config;
 use bi3d_server::engine::peak::Operands;
 use bi3d_server::engine::runtime;
@@ -249,10 +249,10 @@ fn main() -> anyhow::Result<()> {
                     service
                         .begin(call, request.mode().as_str())
                         .run(work, move || {
-                            Ok((
-                                decode_encoded(&l, "left", limit)?,
-                                decode_encoded(&r, "right", limit)?,
-                            ))
+                            both_views(
+                                || Ok(decode_encoded(&l, "left", limit)?),
+                                || Ok(decode_encoded(&r, "right", limit)?),
+                            )
                         }),
                 )
                 .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;

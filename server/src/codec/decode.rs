@@ -163,6 +163,30 @@ pub fn same_size(left: RgbImage, right: RgbImage) -> Result<(RgbImage, RgbImage)
     Ok((left, right))
 }
 
+/// Both views of a pair, decoded at once: the right one on a thread of its own while this thread
+/// decodes the left (a KITTI-size PNG pair: 6.6-8.8 ms one after the other), then checked to be of
+/// the same size. A left view that fails is the error reported, as when they ran in turn.
+pub fn both_views<E>(
+    left: impl FnOnce() -> Result<RgbImage, E> + Send,
+    right: impl FnOnce() -> Result<RgbImage, E> + Send,
+) -> Result<(RgbImage, RgbImage), E>
+where
+    E: From<DecodeError> + Send,
+{
+    let (l, r) = std::thread::scope(|s| {
+        let r = s.spawn(right);
+        let l = left();
+        (l, r.join())
+    });
+    let r = match r {
+        Ok(r) => r,
+        // a decoder's panic stays the panic it was, on this thread
+        Err(panic) => std::panic::resume_unwind(panic),
+    };
+    let (l, r) = (l?, r?);
+    Ok(same_size(l, r)?)
+}
+
 /// Raw pixel layouts a gRPC client may send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RawFormat {
@@ -511,6 +535,37 @@ mod tests {
         let rgba = ImageBuffer::<Rgba<u8>, _>::from_fn(2, 2, |_, _| Rgba([255, 0, 51, 7]));
         let img = decode_encoded(&png(rgba), "right", SizeLimit::unpadded(100)).unwrap();
         assert_eq!(&img.pixels[..3], &[1.0, 0.0, 0.2]);
+    }
+
+    #[test]
+    fn both_views_decode_together_and_report_the_left_failure_first() {
+        let limit = SizeLimit::unpadded(1 << 20);
+        let a = png(ImageBuffer::<Luma<u8>, _>::from_fn(6, 4, |x, _| {
+            Luma([x as u8])
+        }));
+        let b = png(ImageBuffer::<Luma<u8>, _>::from_fn(6, 4, |_, y| {
+            Luma([y as u8])
+        }));
+        let (l, r) = both_views(
+            || decode_encoded(&a, "left", limit),
+            || decode_encoded(&b, "right", limit),
+        )
+        .unwrap();
+        assert_eq!((l.width, l.height, r.width, r.height), (6, 4, 6, 4));
+        assert_eq!((l.pixels[3], r.pixels[3 * 6]), (1.0 / 255.0, 1.0 / 255.0));
+        let e = both_views(
+            || decode_encoded(b"nope", "left", limit),
+            || decode_encoded(b"nope", "right", limit),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("left"), "{e}");
+        let small = png(ImageBuffer::<Luma<u8>, _>::from_fn(3, 4, |_, _| Luma([0])));
+        let e = both_views(
+            || decode_encoded(&a, "left", limit),
+            || decode_encoded(&small, "right", limit),
+        )
+        .unwrap_err();
+        assert_eq!(e.code(), "size_mismatch");
     }
 
     #[test]

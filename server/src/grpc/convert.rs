@@ -6,7 +6,7 @@ use bi3d_api::response::StageTimings;
 use bi3d_api::{DepthParams, Mode, RequestError};
 
 use crate::codec::decode::{
-    decode_encoded, decode_raw, same_size, DecodeError, RawFormat, RgbImage, SizeLimit,
+    both_views, decode_encoded, decode_raw, DecodeError, RawFormat, RgbImage, SizeLimit,
 };
 use crate::depth::uncertainty::sigma_metres;
 use crate::depth::DepthMap;
@@ -229,9 +229,10 @@ pub fn pair(
     right: Option<&pb::Image>,
     limit: SizeLimit,
 ) -> Result<(RgbImage, RgbImage), ServiceError> {
-    let l = image(left, "left", limit)?;
-    let r = image(right, "right", limit)?;
-    Ok(same_size(l, r)?)
+    both_views(
+        || image(left, "left", limit),
+        || image(right, "right", limit),
+    )
 }
 
 fn f32_array(h: usize, w: usize, v: &[f32]) -> pb::Array {

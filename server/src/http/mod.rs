@@ -20,7 +20,7 @@ use bytes::Bytes;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
-use crate::codec::decode::{decode_encoded, same_size, RgbImage, SizeLimit};
+use crate::codec::decode::{both_views, decode_encoded, RgbImage, SizeLimit};
 use crate::config::HttpOptions;
 use crate::error::{error_response, ServiceError};
 use crate::metrics::Metrics;
@@ -415,9 +415,10 @@ fn with_calibration_file(
 }
 
 fn decode_upload(upload: &Upload, size: SizeLimit) -> Result<(RgbImage, RgbImage), ServiceError> {
-    let left = decode_encoded(&upload.left, "left", size)?;
-    let right = decode_encoded(&upload.right, "right", size)?;
-    Ok(same_size(left, right)?)
+    both_views(
+        || Ok::<_, ServiceError>(decode_encoded(&upload.left, "left", size)?),
+        || Ok(decode_encoded(&upload.right, "right", size)?),
+    )
 }
 
 /// Reads and discards what is left of a rejected upload (at most the body limit, for at most a few
