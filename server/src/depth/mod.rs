@@ -86,12 +86,18 @@ fn prepare(engine: &Engine, left: &RgbImage, right: &RgbImage) -> (PairTensor, C
         left.width,
         bundle.padded_size(left.height, left.width),
     );
+    // both views at once (a KITTI-size pair: 2.8 M values), the right one on a scoped thread
+    let (left, right) = std::thread::scope(|s| {
+        let r = s.spawn(|| to_network_input(right, spec, &crop));
+        let l = to_network_input(left, spec, &crop);
+        (l, r.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+    });
     let pair = PairTensor {
         height: crop.padded_height,
         width: crop.padded_width,
         pad_left: crop.left,
-        left: to_network_input(left, spec, &crop),
-        right: to_network_input(right, spec, &crop),
+        left,
+        right,
     };
     (pair, crop)
 }
