@@ -173,16 +173,7 @@ pub fn both_views<E>(
 where
     E: From<DecodeError> + Send,
 {
-    let (l, r) = std::thread::scope(|s| {
-        let r = s.spawn(right);
-        let l = left();
-        (l, r.join())
-    });
-    let r = match r {
-        Ok(r) => r,
-        // a decoder's panic stays the panic it was, on this thread
-        Err(panic) => std::panic::resume_unwind(panic),
-    };
+    let (l, r) = super::both(left, right);
     let (l, r) = (l?, r?);
     Ok(same_size(l, r)?)
 }

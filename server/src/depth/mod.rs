@@ -86,12 +86,11 @@ fn prepare(engine: &Engine, left: &RgbImage, right: &RgbImage) -> (PairTensor, C
         left.width,
         bundle.padded_size(left.height, left.width),
     );
-    // both views at once (a KITTI-size pair: 2.8 M values), the right one on a scoped thread
-    let (left, right) = std::thread::scope(|s| {
-        let r = s.spawn(|| to_network_input(right, spec, &crop));
-        let l = to_network_input(left, spec, &crop);
-        (l, r.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-    });
+    // both views at once (a KITTI-size pair: 2.8 M values)
+    let (left, right) = crate::codec::both(
+        || to_network_input(left, spec, &crop),
+        || to_network_input(right, spec, &crop),
+    );
     let pair = PairTensor {
         height: crop.padded_height,
         width: crop.padded_width,

@@ -179,25 +179,43 @@ fn normalise<'a>(row: impl Fn(usize) -> &'a [f32], dst: &mut [f32], norm: &mut [
     }
 }
 
+/// The instruction sets the kernel is compiled for, best first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+enum Isa {
+    Avx512,
+    Avx2Fma,
+    /// NEON on aarch64 (fused multiply-add is in its base set), a multiply and an add elsewhere.
+    Base,
+}
+
+/// The best of [`Isa`] this CPU has (the standard library caches what it detects).
+fn isa() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("fma") {
+            return Isa::Avx512;
+        }
+        if has!("avx2") && has!("fma") {
+            return Isa::Avx2Fma;
+        }
+    }
+    Isa::Base
+}
+
 /// The D output rows of one feature row from its normalised left and right rows (`[c, w]` each):
 /// `outs[j][x] = Σ_ch ln[ch][x] · rn[ch][x - d]`, `d = d_hi - j`, for the columns with a match.
 fn cost_rows(ln: &[f32], rn: &[f32], c: usize, w: usize, d_hi: i64, outs: &mut [&mut [f32]]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has the features the function is compiled for (checked just above).
-            return unsafe { cost_rows_avx512(ln, rn, c, w, d_hi, outs) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { cost_rows_avx2(ln, rn, c, w, d_hi, outs) };
-        }
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has the features the function is compiled for (isa() checked them).
+        Isa::Avx512 => unsafe { cost_rows_avx512(ln, rn, c, w, d_hi, outs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Isa::Avx2Fma => unsafe { cost_rows_avx2(ln, rn, c, w, d_hi, outs) },
+        _ => cost_rows_body::<{ cfg!(target_arch = "aarch64") }>(ln, rn, c, w, d_hi, outs),
     }
-    // aarch64 has fused multiply-add in its base instruction set; elsewhere a multiply and an add
-    cost_rows_body::<{ cfg!(target_arch = "aarch64") }>(ln, rn, c, w, d_hi, outs)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -277,22 +295,11 @@ fn cost_rows_body<const FMA: bool>(
 
 /// Which instruction-set variant of the kernel this CPU runs.
 pub fn simd() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "AVX-512";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "AVX2 + FMA";
-        }
-    }
-    if cfg!(target_arch = "aarch64") {
-        "NEON"
-    } else {
-        "portable"
+    match isa() {
+        Isa::Avx512 => "AVX-512",
+        Isa::Avx2Fma => "AVX2 + FMA",
+        Isa::Base if cfg!(target_arch = "aarch64") => "NEON",
+        Isa::Base => "portable",
     }
 }
 
