@@ -78,12 +78,15 @@ impl FeatRunner {
                     .map(|(_, v)| v)
                     .map_err(ort_error)
             };
-            let cost = kernel.compute(
-                feature("left_features")?,
-                feature("right_features")?,
-                [r, c, h, w],
-                self.kernel_threads,
-            );
+            let (lf, rf) = (feature("left_features")?, feature("right_features")?);
+            if lf.len() != r * c * h * w || rf.len() != lf.len() {
+                return Err(StageError::Runtime(format!(
+                    "featnet gave {} and {} feature values, the matching cost expects {r}x{c}x{h}x{w}",
+                    lf.len(),
+                    rf.len()
+                )));
+            }
+            let cost = kernel.compute(lf, rf, [r, c, h, w], self.kernel_threads);
             let (name, pc) = &self.pair_outputs[graph][0];
             let value = Tensor::from_array(([r, *pc, h, w], cost))
                 .map_err(ort_error)?
