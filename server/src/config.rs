@@ -420,14 +420,16 @@ impl Config {
     ) -> anyhow::Result<SessionConfig> {
         let c = self;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // the intra-op pool's size: OpenVINO's own threads and the server's kernels take as many
+        let threads = if c.intra_threads == 0 {
+            cores
+        } else {
+            c.intra_threads
+        };
         Ok(SessionConfig {
             provider: c.execution_provider,
             precision,
-            openvino_threads: if c.intra_threads == 0 {
-                cores
-            } else {
-                c.intra_threads
-            },
+            openvino_threads: threads,
             openvino_streams: c.openvino_streams,
             device_id: c.device_id,
             disallow_cpu_fallback: c.disallow_cpu_fallback,
@@ -442,11 +444,7 @@ impl Config {
             device_resident: c.stage_io.resolve(c.execution_provider),
             cpu_arena: self.cpu_arena().0,
             pair_cost: c.pair_cost,
-            kernel_threads: if c.intra_threads == 0 {
-                cores
-            } else {
-                c.intra_threads
-            },
+            kernel_threads: threads,
         })
     }
 
