@@ -95,26 +95,12 @@ impl CosineCost {
         [r, c, h, w]: [usize; 4],
         threads: usize,
     ) -> Vec<f32> {
-        let mut out = vec![0f32; r * self.channels() * h * w];
-        self.compute_into(left, right, [r, c, h, w], threads, &mut out);
-        out
-    }
-
-    /// [`CosineCost::compute`] into `out` (`[r, D, h, w]`; every value is written).
-    pub fn compute_into(
-        &self,
-        left: &[f32],
-        right: &[f32],
-        [r, c, h, w]: [usize; 4],
-        threads: usize,
-        out: &mut [f32],
-    ) {
         assert_eq!(left.len(), r * c * h * w, "left features");
         assert_eq!(right.len(), r * c * h * w, "right features");
         let nd = self.channels();
-        assert_eq!(out.len(), r * nd * h * w, "cost");
+        let mut out = vec![0f32; r * nd * h * w];
         if out.is_empty() {
-            return;
+            return out;
         }
         // each feature row (pair i, row y) owns its D output rows, one in each channel's plane
         let mut rows: Vec<Vec<&mut [f32]>> = (0..r * h).map(|_| Vec::with_capacity(nd)).collect();
@@ -151,6 +137,7 @@ impl CosineCost {
                 work(0, chunk);
             }
         });
+        out
     }
 }
 
