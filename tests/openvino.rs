@@ -85,12 +85,7 @@ async fn bf16_agrees_with_f32_on_the_dev_pairs() {
         if pair.starts_with("middlebury") {
             let a = depth_npy(&f32_server, "mode=full", &l, &r).await;
             let b = depth_npy(&bf16, "mode=full", &l, &r).await;
-            let mean = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs() as f64)
-                .sum::<f64>()
-                / a.len() as f64;
+            let mean = mean_abs_diff(&a, &b);
             println!("{pair} full: mean |bf16 - f32| = {mean:.4} px");
             assert!(
                 mean <= 0.1,

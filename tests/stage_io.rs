@@ -223,12 +223,7 @@ async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_whic
             let b = depth_npy(&graph, q, &l, &r).await;
             assert_eq!(a.len(), b.len(), "{pair} {q}");
             let d = max_abs_diff(&a, &b);
-            let mean = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs() as f64)
-                .sum::<f64>()
-                / a.len() as f64;
+            let mean = mean_abs_diff(&a, &b);
             // the cost differs in float rounding (≈ 1e-7): confidences and the monotone head by
             // about as much, quantized labels not at all; the aggregated head's per-pixel minimum
             // over planes may pick a neighbouring sub-pixel value where two costs nearly tie

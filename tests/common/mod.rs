@@ -284,6 +284,16 @@ pub fn python_infer(left: &Path, right: &Path, args: &[&str]) -> Vec<f32> {
     v
 }
 
+/// Mean of |a - b| over two answers of the same size.
+pub fn mean_abs_diff(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .sum::<f64>()
+        / a.len() as f64
+}
+
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter()
