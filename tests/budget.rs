@@ -72,6 +72,25 @@ async fn cost_line(server: &Server, head: &str) -> (f64, f64) {
     cost_line_at(server, head, [288, 384]).await
 }
 
+/// A budget midway, in planes, between a plan of `lo` planes and one of `hi` on a cost line with the
+/// server's margin: far enough from both that the machine's noise (which moves the line and the
+/// margin between answers) cannot make it too small for `lo` planes or large enough for `hi`.
+fn budget_between((fixed, per_plane): (f64, f64), margin: f64, lo: f64, hi: f64) -> f64 {
+    assert!(margin > 0.0, "budget margin {margin}");
+    (margin * (fixed + per_plane * (lo + hi) / 2.0)).round()
+}
+
+/// The budget margin `/v1/model` reports.
+async fn budget_margin(server: &Server) -> f64 {
+    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    m["budget_margin"].as_f64().unwrap()
+}
+
 /// The same at another padded size.
 async fn cost_line_at(server: &Server, head: &str, padded: [u32; 2]) -> (f64, f64) {
     let e = cost_entry(server, head, padded)
@@ -196,8 +215,9 @@ async fn budgets_over_http() {
     }
 
     // full depth under a tight budget: a coarser step over the same range
-    let (cfixed, cper) = cost_line(&server, "continuous").await;
-    let budget = (cfixed + cper * 20.0).round();
+    // (65 planes at full depth's 3 px step, 2 the fewest a coarser step keeps)
+    let line = cost_line(&server, "continuous").await;
+    let budget = budget_between(line, budget_margin(&server).await, 2.0, 65.0);
     let full = post(
         &c,
         &server,
@@ -474,21 +494,21 @@ async fn budgets_over_grpc() {
         .await
         .unwrap()
         .max_decoding_message_size(64 << 20);
-    let model = c
-        .get_model(pb::GetModelRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let line = |head: &str| {
+    // GetModel's continuous cost line at the test pair's padded size, and the budget margin
+    let continuous = |mut c: DepthClient<tonic::transport::Channel>| async move {
+        let model = c
+            .get_model(pb::GetModelRequest {})
+            .await
+            .unwrap()
+            .into_inner();
         let e = model
             .cost_model
             .iter()
-            .find(|e| e.head == head && (e.padded_height, e.padded_width) == (288, 384))
-            .unwrap_or_else(|| panic!("GetModel has no {head} cost model: {model:?}"));
+            .find(|e| e.head == "continuous" && (e.padded_height, e.padded_width) == (288, 384))
+            .unwrap_or_else(|| panic!("GetModel has no continuous cost model: {model:?}"));
         assert!(e.samples >= 2 && e.per_plane_ms > 0.0);
-        (e.fixed_ms, e.per_plane_ms)
+        ((e.fixed_ms, e.per_plane_ms), model.budget_margin)
     };
-    let (cfixed, cper) = line("continuous");
     let (l, r) = pair();
     let req = |p: pb::DepthParams| pb::EstimateRequest {
         left: image(l.clone()),
@@ -531,7 +551,9 @@ async fn budgets_over_grpc() {
     }
 
     // a fixed stream with a per-frame budget: every frame full depth at a coarser step
-    let budget = (cfixed + cper * 20.0).round();
+    // (65 planes at full depth's 3 px step, 2 the fewest a coarser step keeps)
+    let (cline, margin) = continuous(c.clone()).await;
+    let budget = budget_between(cline, margin, 2.0, 65.0);
     let full = pb::DepthParams {
         mode: pb::Mode::Full as i32,
         ..Default::default()
@@ -595,7 +617,14 @@ async fn budgets_over_grpc() {
     let plain = run_adaptive(None).await;
     let wide = plain.adaptive.unwrap().range.unwrap();
     assert_eq!(wide.step_px, 3);
-    let budgeted = run_adaptive(Some((cfixed + cper * 8.0).round())).await;
+    let (cline, margin) = continuous(c.clone()).await;
+    let budgeted = run_adaptive(Some(budget_between(
+        cline,
+        margin,
+        2.0,
+        plain.planes_px.len() as f64,
+    )))
+    .await;
     let r = budgeted.adaptive.unwrap().range.unwrap();
     assert!(r.step_px > 3, "{r:?}");
     assert!(

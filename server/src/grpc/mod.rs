@@ -155,6 +155,8 @@ impl Depth for DepthService {
                     samples: c.samples,
                 })
                 .collect(),
+            queue_factor: s.queue_factor,
+            budget_margin: s.budget_margin,
         }))
     }
 }
