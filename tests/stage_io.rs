@@ -40,9 +40,10 @@ async fn post_json(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
-    // both with the matching cost from the graph: the device path computes it where the features
-    // are, and the host path would otherwise use the server's kernel (compared below)
-    let host = Server::start(&["--pair-cost", "graph"]);
+    // both with the matching cost and SegRefine from their graphs: the device path computes them
+    // where the features are, and the host path would otherwise use the server's kernels (compared
+    // below)
+    let host = Server::start(&["--pair-cost", "graph", "--segrefine", "graph"]);
     // SegNet runs of at most 4 planes: a 7-plane selective range and the full range reach the
     // continuous head as rows of several SegNet outputs, assembled on the device
     let device = Server::start(&["--stage-io", "device", "--segnet-max-batch", "4"]);
@@ -157,10 +158,11 @@ async fn the_memory_budget_refuses_what_does_not_fit_and_frees_what_requests_hel
 }
 
 #[test]
-fn the_matching_cost_kernel_equals_the_pair_graph_within_1e_4() {
-    // in-process, as bi3d-bench runs it: the server's kernel against the shipped bundle's paircost
-    // graph on ONNX Runtime's CPU provider, on the same features, at tsukuba's and a KITTI frame's
-    // feature sizes and at the smallest input (32 columns: most disparities have no match at all)
+fn the_kernels_equal_their_graphs_within_1e_4() {
+    // in-process, as bi3d-bench runs them: the server's kernels against the shipped bundle's
+    // paircost and segrefine graphs on ONNX Runtime's CPU provider, on the same inputs, at
+    // tsukuba's and a KITTI frame's feature sizes and at the smallest input (32 columns: most
+    // disparities have no match at all; the guided filter's grid is 24x24)
     use clap::Parser;
     let config = bi3d_server::config::Config::parse_from([
         "bi3d-server".into(),
@@ -200,21 +202,39 @@ fn the_matching_cost_kernel_equals_the_pair_graph_within_1e_4() {
             c.max_abs_diff
         );
     }
+    assert_eq!(engine.segrefine.as_str(), "kernel", "--segrefine auto");
+    for (planes, h, w) in [(1, 96, 128), (3, 128, 416), (2, 32, 32)] {
+        let c = engine
+            .refine_check(planes, h, w, 1)
+            .unwrap()
+            .expect("the bundle names a SegRefine kernel");
+        assert_eq!(c.planes, [planes, h * 3, w * 3]);
+        // the guided filter's 3x3 solve divides by a determinant of variances ~1e-3: its rounding
+        // is larger than the convolutions' (measured 8e-6 max, 3e-7 mean at KITTI size)
+        assert!(
+            c.max_abs_diff <= 1e-4 && c.mean_abs_diff <= 1e-6,
+            "{planes}x{h}x{w}: the SegRefine kernel differs from the graph by {} (mean {})",
+            c.max_abs_diff,
+            c.mean_abs_diff
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_which_ran() {
-    let kernel = Server::start(&["--pair-cost", "kernel"]);
-    let graph = Server::start(&["--pair-cost", "graph"]);
+    let kernel = Server::start(&["--pair-cost", "kernel", "--segrefine", "kernel"]);
+    let graph = Server::start(&["--pair-cost", "graph", "--segrefine", "graph"]);
     for (server, by) in [(&kernel, "kernel"), (&graph, "graph")] {
         let v = get_json(&format!("{}/v1/model", server.http)).await;
-        assert_eq!(v["pair_cost"], by, "/v1/model");
-        let said = format!("pair_cost=\"{by}\"");
-        assert!(
-            server.log().contains(&said),
-            "the start-up log does not say who computes the matching cost ({by}):\n{}",
-            server.log()
-        );
+        for field in ["pair_cost", "segrefine"] {
+            assert_eq!(v[field], by, "/v1/model {field}");
+            let said = format!("{field}=\"{by}\"");
+            assert!(
+                server.log().contains(&said),
+                "the start-up log does not say who computes {field} ({by}):\n{}",
+                server.log()
+            );
+        }
     }
     for pair in ["middlebury2001_tsukuba", "middlebury2001_venus"] {
         let (l, r) = dev_pair(pair);
@@ -224,7 +244,8 @@ async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_whic
             assert_eq!(a.len(), b.len(), "{pair} {q}");
             let d = max_abs_diff(&a, &b);
             let mean = mean_abs_diff(&a, &b);
-            // the cost differs in float rounding (≈ 1e-7): confidences and the monotone head by
+            // the cost differs in float rounding (≈ 1e-7) and SegRefine's guided filter a little
+            // more (its 3x3 solve: up to 3e-5 on these pairs): confidences and the monotone head by
             // about as much, quantized labels not at all; the aggregated head's per-pixel minimum
             // over planes may pick a neighbouring sub-pixel value where two costs nearly tie
             // (measured: max 0.015 px, mean 2e-6 px)
@@ -239,9 +260,12 @@ async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_whic
             );
         }
     }
-    let err = start_up_error(&["--pair-cost", "kernel", "--stage-io", "device"]);
-    assert!(
-        err.contains("--pair-cost kernel cannot apply") && err.contains("--stage-io device"),
-        "{err}"
-    );
+    for flag in ["--pair-cost", "--segrefine"] {
+        let err = start_up_error(&[flag, "kernel", "--stage-io", "device"]);
+        assert!(
+            err.contains(&format!("{flag} kernel cannot apply"))
+                && err.contains("--stage-io device"),
+            "{err}"
+        );
+    }
 }

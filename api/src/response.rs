@@ -243,6 +243,10 @@ pub struct ModelSummary {
     /// "graph" (the bundle's graph on the provider) or "none" (the bundle has none).
     #[serde(default)]
     pub pair_cost: String,
+    /// Who computes the binary head's SegRefine: "kernel" (the server's own, on host memory),
+    /// "graph" (the bundle's graph) or "none" (the bundle has no binary head).
+    #[serde(default)]
+    pub segrefine: String,
     /// The ONNX Runtime library's version.
     pub onnxruntime: String,
     pub provenance: serde_json::Value,

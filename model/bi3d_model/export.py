@@ -237,8 +237,9 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             "plane_request": {0: "P"},
             "confidence": {0: "P", 2: "H", 3: "W"},
         }
+        refine = SegRefineGraph(b.refinenet, gf)
         graphs["segrefine"] = _export(
-            SegRefineGraph(b.refinenet, gf),
+            refine,
             (torch.randn(3, 1, h, w), torch.randn(2, cfg.guide_channels + (IMAGE_GUIDE_CHANNELS if gf else 0), hh, ww), torch.tensor([0, 1, 1])),
             out / "segrefine.onnx",
             ["logits", "left_guide", "plane_request"],
@@ -247,6 +248,8 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
             fixed={"confidence": {1: 1}},
         )
         graphs["segrefine"]["stage"] = "segrefine"
+        # what it computes, for a server that runs it with its own kernel
+        graphs["segrefine"]["kernel"] = refine.kernel()
         heads["binary"] = {
             "trunk": "binary",
             "graph": "segrefine",

@@ -222,6 +222,29 @@ class SegRefineGraph(nn.Module):
         conf = torch.sigmoid(self.segrefine(torch.cat([up, guide[:, :-n]], 1)))
         return self.guided_filter(conf, guide[:, -n:])
 
+    def kernel(self) -> dict:
+        """The manifest's `kernel` entry: `segrefine` of output `confidence`, what a server's own kernel
+        needs to compute this graph: the two 3x3 convolutions' weights ([out, in, 3, 3], in that order),
+        the first's leaky slope, and how many of the guide's last channels are the colour image of the
+        head's guided filter (its radius, eps and subsample are the head's `guided_filter`)."""
+        conv1, act = self.segrefine.conv1[0][0], self.segrefine.conv1[0][1]
+        classif1 = self.segrefine.classif1
+
+        def conv(c: nn.Conv2d) -> dict:
+            d = {"shape": list(c.weight.shape), "weight": [float(v) for v in c.weight.detach().flatten()]}
+            if c.bias is not None:
+                d["bias"] = [float(v) for v in c.bias.detach()]
+            return d
+
+        return {
+            "op": "segrefine",
+            "output": "confidence",
+            "conv1": conv(conv1),
+            "slope": float(act.negative_slope),
+            "classif1": conv(classif1),
+            "image_channels": IMAGE_GUIDE_CHANNELS if self.guided_filter is not None else 0,
+        }
+
 
 def running_min(x: torch.Tensor, max_len: int) -> torch.Tensor:
     """Prefix minimum along dim 1 (exact: a log-step scan of element-wise minima, ONNX-exportable with a

@@ -49,6 +49,22 @@ def test_manifest_describes_graphs(small_bundle):
     assert [o["name"] for o in cost["outputs"]] == ["pair_cost"] and cost["outputs"][0]["shape"] == ["R", 193, "h", "w"]
     # what it computes, for a server with its own kernel: channel j at disparity d_hi - j
     assert cost["kernel"] == {"op": "cosine_cost", "output": "pair_cost", "d_lo": -64, "d_hi": 128, "eps": 1e-6}
+    # SegRefine's kernel entry: its convolutions' weights exactly as the graph holds them
+    import onnx
+    from onnx import numpy_helper
+
+    refine = m["graphs"]["segrefine"]
+    k = refine["kernel"]
+    guided = "guided_filter" in m["heads"]["binary"]
+    assert (k["op"], k["output"], k["slope"], k["image_channels"]) == ("segrefine", "confidence", 0.1, 3 if guided else 0)
+    held = {i.name: numpy_helper.to_array(i) for i in onnx.load(small_bundle / refine["file"]).graph.initializer}
+    for name, key in (("conv1", "segrefine.conv1.0.0"), ("classif1", "segrefine.classif1")):
+        w = held[f"{key}.weight"]
+        assert k[name]["shape"] == list(w.shape)
+        assert np.array_equal(np.array(k[name]["weight"], np.float32), w.flatten())
+        assert ("bias" in k[name]) == (f"{key}.bias" in held)
+    assert k["conv1"]["shape"][1] == 1 + refine["inputs"][1]["shape"][1] - k["image_channels"]
+    assert np.array_equal(np.array(k["conv1"]["bias"], np.float32), held["segrefine.conv1.0.0.bias"])
     for t in m["trunks"].values():
         assert t["pair_graph"] == "paircost" and t["pair_inputs"] == ["pair_cost"]
     assert m["graphs"]["regnet"]["outputs"][0]["shape"] == ["R", 1, "H", "W"]

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
-use crate::engine::cost::PairCost;
+use crate::engine::cost::KernelUse;
 use crate::engine::profiles::ShapeLimits;
 use crate::engine::resident::StageIo;
 use crate::engine::runtime::{CpuArena, SessionConfig};
@@ -161,7 +161,15 @@ pub struct Config {
     /// where stage tensors stay in host memory and the bundle says what its graph computes, else
     /// the graph (a device-resident run computes it where the features are).
     #[arg(long, env = "BI3D_PAIR_COST", value_enum, default_value = "auto")]
-    pub pair_cost: PairCost,
+    pub pair_cost: KernelUse,
+
+    /// Who computes the binary head's SegRefine (the logit up-sampled, two 3x3 convolutions with the
+    /// left guide, the guided filter): `kernel`, the server's own (rows over threads, the image's
+    /// window statistics once per pair, on host memory), `graph`, the bundle's graph on ONNX
+    /// Runtime; `auto`: the kernel where stage tensors stay in host memory and the bundle says what
+    /// its graph computes, else the graph.
+    #[arg(long, env = "BI3D_SEGREFINE", value_enum, default_value = "auto")]
+    pub segrefine: KernelUse,
 
     /// Threads of ONNX Runtime's intra-op pool, shared by all sessions (0: one per core).
     #[arg(long, env = "BI3D_INTRA_THREADS", default_value_t = 0)]
@@ -444,6 +452,7 @@ impl Config {
             device_resident: c.stage_io.resolve(c.execution_provider),
             cpu_arena: self.cpu_arena().0,
             pair_cost: c.pair_cost,
+            segrefine: c.segrefine,
             kernel_threads: threads,
         })
     }

@@ -100,12 +100,17 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         _ => "",
     };
     let cost_by = match pair_cost {
-        engine::PairCostBy::Kernel => "the matching cost is the server's own kernel; ",
-        engine::PairCostBy::Graph if provider == ExecutionProvider::Openvino => {
+        engine::ComputedBy::Kernel => "the matching cost is the server's own kernel; ",
+        engine::ComputedBy::Graph if provider == ExecutionProvider::Openvino => {
             "the matching cost is its graph on ONNX Runtime's CPU kernels in f32; "
         }
-        engine::PairCostBy::Graph => "the matching cost is its graph; ",
-        engine::PairCostBy::None => "",
+        engine::ComputedBy::Graph => "the matching cost is its graph; ",
+        engine::ComputedBy::None => "",
+    };
+    let refine_by = match engine.segrefine {
+        engine::ComputedBy::Kernel => "SegRefine is the server's own kernel; ",
+        engine::ComputedBy::Graph => "SegRefine is its graph; ",
+        engine::ComputedBy::None => "",
     };
     let stage_io = engine::resident::StageIo::as_str(sessions.device_resident);
     tracing::info!(
@@ -113,7 +118,8 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         precision = precision.as_str(),
         stage_io,
         pair_cost = pair_cost.as_str(),
-        "the graphs run on the {} provider in {}{exceptions}; {cost_by}stage tensors stay in {} memory",
+        segrefine = engine.segrefine.as_str(),
+        "the graphs run on the {} provider in {}{exceptions}; {cost_by}{refine_by}stage tensors stay in {} memory",
         provider.as_str(),
         precision.as_str(),
         stage_io

@@ -52,6 +52,9 @@ struct Args {
     /// Who computes the per-pair matching cost in the timed modes (auto, kernel, graph).
     #[arg(long, default_value = "auto")]
     pair_cost: String,
+    /// Who computes the binary head's SegRefine in the timed modes (auto, kernel, graph).
+    #[arg(long, default_value = "auto")]
+    segrefine: String,
 }
 
 #[derive(Default, Clone, Copy)]
@@ -124,6 +127,8 @@ fn main() -> anyhow::Result<()> {
         "0".into(),
         "--pair-cost".into(),
         a.pair_cost.clone(),
+        "--segrefine".into(),
+        a.segrefine.clone(),
     ]);
     if let Some(m) = &a.model {
         argv.extend(["--model".into(), m.display().to_string()]);
@@ -175,6 +180,23 @@ fn main() -> anyhow::Result<()> {
             c.max_abs_diff,
             engine.pair_cost.as_str()
         );
+    }
+    // SegRefine at this frame's size: the bundle's graph as the engine would run it, and the kernel
+    for planes in [1, 8] {
+        if let Some(c) = engine.refine_check(planes, fh, fw, 10)? {
+            println!(
+                "segrefine {:?} from {fh}x{fw} logits, median of 10: graph (f32) {:.1} ms, kernel ({}, {} threads) {:.1} ms = {:.1}x, max |difference| {:.1e} (mean {:.1e}); the timed modes use the {}",
+                c.planes,
+                c.graph_ms,
+                bi3d_server::engine::cost::simd(),
+                engine.kernel_threads(),
+                c.kernel_ms,
+                c.graph_ms / c.kernel_ms,
+                c.max_abs_diff,
+                c.mean_abs_diff,
+                engine.segrefine.as_str()
+            );
+        }
     }
     let mut modes: Vec<(String, DepthParams)> = vec![(
         "binary".into(),

@@ -418,12 +418,34 @@ impl Bundle {
                 &[],
                 &["left_guide"],
             )?;
+            let refine = graph(&h.graph, "binary head")?;
             need(
-                graph(&h.graph, "binary head")?,
+                refine,
                 &h.graph,
                 &["logits", "left_guide", "plane_request"],
                 &["confidence"],
             )?;
+            if let Some(k) = &refine.kernel {
+                let kernel = super::refine::RefineKernel::from_spec(k, h.guided_filter.as_ref())
+                    .map_err(|e| bad(d, format!("graph {}: {e}", h.graph)))?;
+                let guide = refine
+                    .inputs
+                    .iter()
+                    .find(|i| i.name == "left_guide")
+                    .and_then(|i| i.shape.get(1))
+                    .and_then(|v| v.as_u64());
+                if let Some(kernel) = kernel {
+                    if k.output != "confidence" || guide != Some(kernel.guide_channels() as u64) {
+                        return Err(bad(
+                            d,
+                            format!(
+                                "graph {}: kernel {} takes {} guide channels to output {:?}, the graph takes {guide:?} to \"confidence\"",
+                                h.graph, k.op, kernel.guide_channels(), k.output
+                            ),
+                        ));
+                    }
+                }
+            }
         }
         if let Some(h) = &m.heads.continuous {
             if !m.trunks.contains_key(&h.trunk) {
@@ -668,6 +690,21 @@ mod tests {
             e.contains("trunk binary") && e.contains("plane_pad_left"),
             "{e}"
         );
+        m["trunks"]["binary"]["left_border"] = serde_json::json!({"margin": 32});
+        // a SegRefine kernel whose convolution does not match its weights, or its graph's guide
+        let weights = m["graphs"]["segrefine"]["kernel"]["conv1"]["weight"].clone();
+        m["graphs"]["segrefine"]["kernel"]["conv1"]["weight"] = serde_json::json!([0.5]);
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("segrefine conv1") && e.contains("1 weights"),
+            "{e}"
+        );
+        m["graphs"]["segrefine"]["kernel"]["conv1"]["weight"] = weights;
+        m["graphs"]["segrefine"]["inputs"][1]["shape"][1] = serde_json::json!(8);
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("takes 7 guide channels"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

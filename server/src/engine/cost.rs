@@ -12,11 +12,12 @@
 
 use serde::Deserialize;
 
-/// Who computes the per-pair matching cost (`--pair-cost`).
+/// Who computes a graph the server has a kernel for: the per-pair matching cost (`--pair-cost`) and
+/// the binary head's SegRefine (`--segrefine`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum PairCost {
-    /// The kernel where stage tensors are handed on in host memory and the bundle's per-pair
-    /// graph says it computes a cost this server has a kernel for; the graph otherwise.
+pub enum KernelUse {
+    /// The kernel where stage tensors are handed on in host memory and the bundle's graph says it
+    /// computes what this server has a kernel for; the graph otherwise.
     Auto,
     /// The server's kernel (a start-up error where it cannot apply).
     Kernel,
@@ -24,18 +25,18 @@ pub enum PairCost {
     Graph,
 }
 
-impl PairCost {
+impl KernelUse {
     pub fn as_str(self) -> &'static str {
         match self {
-            PairCost::Auto => "auto",
-            PairCost::Kernel => "kernel",
-            PairCost::Graph => "graph",
+            KernelUse::Auto => "auto",
+            KernelUse::Kernel => "kernel",
+            KernelUse::Graph => "graph",
         }
     }
 }
 
 /// What a per-pair graph computes, as its manifest entry's `kernel` says (bundle format 2).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 pub struct KernelSpec {
     /// `cosine_cost` is the one this server knows; a graph naming another keeps running as a graph.
     pub op: String,
@@ -47,6 +48,16 @@ pub struct KernelSpec {
     pub d_hi: Option<i64>,
     #[serde(default)]
     pub eps: Option<f64>,
+    /// `segrefine`: its two 3x3 convolutions, the first's leaky slope, and how many of the guide's
+    /// last channels are the guided filter's colour image ([`super::refine::RefineKernel`]).
+    #[serde(default)]
+    pub conv1: Option<super::refine::ConvSpec>,
+    #[serde(default)]
+    pub classif1: Option<super::refine::ConvSpec>,
+    #[serde(default)]
+    pub slope: Option<f64>,
+    #[serde(default)]
+    pub image_channels: Option<usize>,
 }
 
 /// The cosine matching cost `[R, D, h, w]` of left and right features `[R, C, h, w]`: channel `j`
@@ -169,7 +180,7 @@ fn normalise<'a>(row: impl Fn(usize) -> &'a [f32], dst: &mut [f32], norm: &mut [
 /// The instruction sets the kernel is compiled for, best first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-enum Isa {
+pub(super) enum Isa {
     Avx512,
     Avx2Fma,
     /// NEON on aarch64 (fused multiply-add is in its base set), a multiply and an add elsewhere.
@@ -177,7 +188,7 @@ enum Isa {
 }
 
 /// The best of [`Isa`] this CPU has (the standard library caches what it detects).
-fn isa() -> Isa {
+pub(super) fn isa() -> Isa {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::is_x86_feature_detected as has;
@@ -483,6 +494,7 @@ mod tests {
             d_lo,
             d_hi,
             eps,
+            ..Default::default()
         };
         let k = CosineCost::from_spec(&spec("cosine_cost", Some(-64), Some(128), Some(1e-6)))
             .unwrap()

@@ -5,6 +5,7 @@ pub mod bundle;
 pub mod cost;
 pub mod peak;
 pub mod profiles;
+pub mod refine;
 pub mod resident;
 pub mod runtime;
 pub mod stages;
@@ -25,7 +26,8 @@ use crate::batch::{JobTiming, Policy, Stage, StageError};
 use crate::metrics::Metrics;
 use bi3d_api::request::Cdf;
 use stages::{
-    FeatInput, FeatJob, FeatRunner, RegInput, RegJob, RegRunner, SegInput, SegJob, SegRunner,
+    FeatInput, FeatJob, FeatRunner, Refiner, RegInput, RegJob, RegRunner, SegInput, SegJob,
+    SegRunner,
 };
 
 #[derive(Debug, Error)]
@@ -74,26 +76,28 @@ pub struct Engine {
     env: ort::environment::Environment,
     sessions: runtime::SessionConfig,
     /// Who computes the per-pair matching cost (`--pair-cost`, resolved).
-    pub pair_cost: PairCostBy,
+    pub pair_cost: ComputedBy,
+    /// Who computes the binary head's SegRefine (`--segrefine`, resolved).
+    pub segrefine: ComputedBy,
 }
 
-/// Who computes the per-pair matching cost, resolved for the bundle (`/v1/model` `pair_cost`).
+/// Who computes a graph's work, resolved for the bundle (`/v1/model` `pair_cost`, `segrefine`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PairCostBy {
-    /// The server's kernel ([`cost::CosineCost`]).
+pub enum ComputedBy {
+    /// The server's kernel ([`cost::CosineCost`], [`refine::RefineKernel`]).
     Kernel,
-    /// The bundle's pair graph, on ONNX Runtime.
+    /// The bundle's graph, on ONNX Runtime.
     Graph,
-    /// The bundle has no per-pair graph.
+    /// The bundle has no such graph.
     None,
 }
 
-impl PairCostBy {
+impl ComputedBy {
     pub fn as_str(self) -> &'static str {
         match self {
-            PairCostBy::Kernel => "kernel",
-            PairCostBy::Graph => "graph",
-            PairCostBy::None => "none",
+            ComputedBy::Kernel => "kernel",
+            ComputedBy::Graph => "graph",
+            ComputedBy::None => "none",
         }
     }
 }

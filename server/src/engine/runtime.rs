@@ -260,7 +260,9 @@ pub struct SessionConfig {
     pub cpu_arena: CpuArena,
     /// Who computes the per-pair matching cost, as asked (`--pair-cost`; resolved per bundle when
     /// the engine starts).
-    pub pair_cost: super::cost::PairCost,
+    pub pair_cost: super::cost::KernelUse,
+    /// Who computes the binary head's SegRefine, as asked (`--segrefine`).
+    pub segrefine: super::cost::KernelUse,
     /// Threads the server's own kernels spread over (the intra-op pool's size).
     pub kernel_threads: usize,
 }

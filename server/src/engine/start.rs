@@ -101,28 +101,48 @@ impl Graphs {
             let kernel = spec
                 .filter(|k| outputs.len() == 1 && outputs[0].0 == k.output)
                 .and_then(|k| cost::CosineCost::from_spec(k).ok().flatten());
-            let why_not = match (kernel, sessions.device_resident) {
-                (None, _) => Some(format!(
-                    "graph {pg} names no matching-cost kernel this server has for what SegNet takes of it"
-                )),
-                (Some(_), true) => Some(
-                    "stage tensors stay in device memory (--stage-io device), where the graph computes the cost"
-                        .to_string(),
-                ),
-                (Some(_), false) => None,
-            };
-            kernels.push(match (sessions.pair_cost, why_not) {
-                (cost::PairCost::Graph, _) => None,
-                (cost::PairCost::Auto, Some(_)) => None,
-                (cost::PairCost::Kernel, Some(why)) => {
-                    return Err(EngineError::Runtime(format!(
-                        "--pair-cost kernel cannot apply: {why}"
-                    )))
-                }
-                (_, None) => kernel,
-            });
+            kernels.push(choose(
+                "--pair-cost",
+                sessions.pair_cost,
+                kernel,
+                sessions.device_resident,
+                || format!("graph {pg} names no matching-cost kernel this server has for what SegNet takes of it"),
+            )?);
         }
         Ok(kernels)
+    }
+
+    /// The binary head's SegRefine kernel, where the server computes it instead of running its
+    /// graph (`--segrefine`, resolved): the graph says what it computes (its manifest `kernel`, with
+    /// the head's guided filter; checked when the bundle loaded) and the stage tensors are handed
+    /// on in host memory.
+    fn refine_kernel(
+        bundle: &Bundle,
+        sessions: &runtime::SessionConfig,
+    ) -> Result<Option<refine::RefineKernel>, EngineError> {
+        let Some(head) = &bundle.manifest.heads.binary else {
+            return Ok(None);
+        };
+        let kernel = bundle.manifest.graphs[&head.graph]
+            .kernel
+            .as_ref()
+            .and_then(|k| {
+                refine::RefineKernel::from_spec(k, head.guided_filter.as_ref())
+                    .ok()
+                    .flatten()
+            });
+        choose(
+            "--segrefine",
+            sessions.segrefine,
+            kernel,
+            sessions.device_resident,
+            || {
+                format!(
+                    "graph {} names no SegRefine kernel this server has",
+                    head.graph
+                )
+            },
+        )
     }
 
     fn index(graphs: &[String]) -> BTreeMap<String, usize> {
@@ -132,6 +152,33 @@ impl Graphs {
             .enumerate()
             .map(|(i, g)| (g, i))
             .collect()
+    }
+}
+
+/// Whether a graph's kernel runs (`flag`'s choice `choice`): `kernel` is what the graph says it
+/// computes where this server has a kernel for it (`none`: why not); a kernel serves the host stage
+/// hand-off only. `kernel` asked where it cannot apply is an error that says why.
+fn choose<K>(
+    flag: &str,
+    choice: cost::KernelUse,
+    kernel: Option<K>,
+    device_resident: bool,
+    none: impl FnOnce() -> String,
+) -> Result<Option<K>, EngineError> {
+    let why_not = match (&kernel, device_resident) {
+        (None, _) => Some(none()),
+        (Some(_), true) => Some(
+            "stage tensors stay in device memory (--stage-io device), where the graph computes it"
+                .to_string(),
+        ),
+        (Some(_), false) => None,
+    };
+    match (choice, why_not) {
+        (cost::KernelUse::Graph, _) | (cost::KernelUse::Auto, Some(_)) => Ok(None),
+        (cost::KernelUse::Kernel, Some(why)) => Err(EngineError::Runtime(format!(
+            "{flag} kernel cannot apply: {why}"
+        ))),
+        (_, None) => Ok(kernel),
     }
 }
 
@@ -194,6 +241,8 @@ struct Builder<'a> {
     configs: &'a Configs,
     /// Per FeatNet graph: the matching-cost kernel that replaces its pair graph.
     pair_kernels: &'a [Option<cost::CosineCost>],
+    /// The kernel that replaces the binary head's SegRefine graph.
+    refine_kernel: Option<&'a refine::RefineKernel>,
 }
 
 impl Builder<'_> {
@@ -268,8 +317,11 @@ impl Builder<'_> {
         for g in &self.graphs.segnet {
             segnet.push(self.session(g, &self.configs.main)?);
             segrefine.push(match binary {
-                Some((trunk_segnet, refine)) if trunk_segnet == g => {
-                    Some(self.session(refine, &self.configs.refine)?)
+                Some((trunk_segnet, graph)) if trunk_segnet == g => {
+                    Some(match self.refine_kernel {
+                        Some(k) => Refiner::Kernel(k.clone()),
+                        None => Refiner::Graph(self.session(graph, &self.configs.refine)?),
+                    })
                 }
                 _ => None,
             });
@@ -279,6 +331,7 @@ impl Builder<'_> {
             io: self.io()?,
             segnet,
             segrefine,
+            kernel_threads: self.configs.main.kernel_threads,
             pad_input: self.graphs.pad_input.clone(),
         })
     }
@@ -316,12 +369,14 @@ impl Engine {
         let graphs = Graphs::of(&bundle);
         let configs = Configs::for_bundle(sessions, &bundle);
         let pair_kernels = graphs.pair_kernels(&bundle, sessions)?;
+        let refine_kernel = Graphs::refine_kernel(&bundle, sessions)?;
         let builder = Builder {
             env,
             bundle: &bundle,
             graphs: &graphs,
             configs: &configs,
             pair_kernels: &pair_kernels,
+            refine_kernel: refine_kernel.as_ref(),
         };
         let (mut feat, mut seg, mut reg) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..batching.sessions_per_stage {
@@ -354,6 +409,11 @@ impl Engine {
                 metrics.clone(),
             )
         });
+        let segrefine = match (&refine_kernel, &bundle.manifest.heads.binary) {
+            (Some(_), _) => ComputedBy::Kernel,
+            (None, Some(_)) => ComputedBy::Graph,
+            (None, None) => ComputedBy::None,
+        };
         Ok(Engine {
             featnet_index: Graphs::index(&graphs.featnet),
             segnet_index: Graphs::index(&graphs.segnet),
@@ -374,10 +434,11 @@ impl Engine {
                 pair_kernels.iter().any(Option::is_some),
                 graphs.pair_graph.iter().any(Option::is_some),
             ) {
-                (true, _) => PairCostBy::Kernel,
-                (false, true) => PairCostBy::Graph,
-                (false, false) => PairCostBy::None,
+                (true, _) => ComputedBy::Kernel,
+                (false, true) => ComputedBy::Graph,
+                (false, false) => ComputedBy::None,
             },
+            segrefine,
         })
     }
 }

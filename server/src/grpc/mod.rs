@@ -126,6 +126,7 @@ impl Depth for DepthService {
             inference_precision: s.inference_precision.clone(),
             stage_io: s.stage_io.clone(),
             pair_cost: s.pair_cost.clone(),
+            segrefine: s.segrefine.clone(),
             server_version: env!("CARGO_PKG_VERSION").to_string(),
             card_url: s.card.clone().unwrap_or_default(),
             limits: Some(pb::ModelLimits {

@@ -97,12 +97,20 @@ pub struct SegRunner {
     /// Device-resident hand-off (declared first: dropped before the sessions).
     pub io: Option<DeviceIo>,
     pub segnet: Vec<Session>,
-    /// SegRefine session for graphs whose trunk feeds the binary head.
-    pub segrefine: Vec<Option<Session>>,
+    /// SegRefine for graphs whose trunk feeds the binary head.
+    pub segrefine: Vec<Option<Refiner>>,
+    /// Threads the server's own kernels spread over.
+    pub kernel_threads: usize,
     /// Per SegNet graph: whether it takes `plane_pad_left` (its trunk has a `left_border`).
     pub pad_input: Vec<bool>,
     /// Every run's options (`--cpu-arena shrink`: the CPU arena shrunk at its end).
     pub run_options: RunOptions,
+}
+
+/// Who computes SegRefine: the bundle's graph, or the server's kernel (host stage hand-off only).
+pub enum Refiner {
+    Graph(Session),
+    Kernel(crate::engine::refine::RefineKernel),
 }
 
 /// One tensor of the distinct feature sets of a batch, concatenated; borrowed when there is one set
@@ -301,7 +309,7 @@ impl SegRunner {
         // SegRefine for the jobs that want binary confidences, packed by `pack`.
         let mut refined: Option<Vec<f32>> = None;
         if !pack.refine_sets.is_empty() {
-            let Some(session) = self.segrefine[graph].as_mut() else {
+            let Some(refiner) = self.segrefine[graph].as_mut() else {
                 return Err(StageError::Runtime(
                     "this trunk has no SegRefine graph".into(),
                 ));
@@ -324,14 +332,28 @@ impl SegRunner {
                 }
             }
             let pr = pack.refine_request.len();
-            let outputs = session
-                .run_with_options(ort::inputs![
-                    "logits" => TensorRef::from_array_view(([pr, 1, h, w], &sel_logits[..])).map_err(ort_error)?,
-                    "left_guide" => TensorRef::from_array_view(([pack.refine_sets.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
-                    "plane_request" => TensorRef::from_array_view(([pr], &pack.refine_request[..])).map_err(ort_error)?,
-                ], &self.run_options)
-                .map_err(ort_error)?;
-            refined = Some(confidence(&outputs["confidence"], pr * hh * ww)?);
+            refined = Some(match refiner {
+                Refiner::Kernel(kernel) => kernel
+                    .compute(
+                        &sel_logits,
+                        (h, w),
+                        &guide,
+                        (hh, ww),
+                        &pack.refine_request,
+                        self.kernel_threads,
+                    )
+                    .map_err(StageError::Runtime)?,
+                Refiner::Graph(session) => {
+                    let outputs = session
+                        .run_with_options(ort::inputs![
+                            "logits" => TensorRef::from_array_view(([pr, 1, h, w], &sel_logits[..])).map_err(ort_error)?,
+                            "left_guide" => TensorRef::from_array_view(([pack.refine_sets.len(), g, hh, ww], &guide[..])).map_err(ort_error)?,
+                            "plane_request" => TensorRef::from_array_view(([pr], &pack.refine_request[..])).map_err(ort_error)?,
+                        ], &self.run_options)
+                        .map_err(ort_error)?;
+                    confidence(&outputs["confidence"], pr * hh * ww)?
+                }
+            });
         }
         Ok(answers(&pack, refined.as_deref(), hh * ww, |start, n| {
             Planes {
@@ -398,9 +420,10 @@ impl SegRunner {
         let logits = Arc::new(logits);
         let mut refined: Option<Vec<f32>> = None;
         if !pack.refine_sets.is_empty() {
-            let Some(session) = self.segrefine[graph].as_mut() else {
+            let Some(Refiner::Graph(session)) = self.segrefine[graph].as_mut() else {
                 return Err(StageError::Runtime(
-                    "this trunk has no SegRefine graph".into(),
+                    "this trunk has no SegRefine graph (a device-resident run has no kernel)"
+                        .into(),
                 ));
             };
             let selected: Vec<Rows> = pack
