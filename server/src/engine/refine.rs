@@ -419,8 +419,41 @@ impl Stats {
     }
 }
 
+/// The filter grid's passes ([`pool`], [`boxed`]) in the instruction-set variant this CPU has.
+macro_rules! dispatched {
+    ($name:ident, $body:ident, $avx512:ident, $avx2:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $name($($arg: $ty),*) -> Vec<f32> {
+            match isa() {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has the features the function is compiled for (isa() checked them).
+                Isa::Avx512 => unsafe { $avx512($($arg),*) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                Isa::Avx2Fma => unsafe { $avx2($($arg),*) },
+                _ => $body($($arg),*),
+            }
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,fma")]
+        fn $avx512($($arg: $ty),*) -> Vec<f32> {
+            $body($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $avx2($($arg: $ty),*) -> Vec<f32> {
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatched!(pool, pool_body, pool_avx512, pool_avx2, (x: &[f32], size: (usize, usize), s: usize));
+dispatched!(boxed, boxed_body, boxed_avx512, boxed_avx2, (x: &[f32], size: (usize, usize), r: usize));
+
 /// Means of `s x s` blocks of `x` `[H, W]` (the rows and columns past the last whole block dropped).
-fn pool(x: &[f32], (hh, ww): (usize, usize), s: usize) -> Vec<f32> {
+#[inline(always)]
+fn pool_body(x: &[f32], (hh, ww): (usize, usize), s: usize) -> Vec<f32> {
     let (hs, ws) = (hh / s, ww / s);
     let mut out = vec![0f32; hs * ws];
     let inv = 1.0 / (s * s) as f32;
@@ -441,7 +474,8 @@ fn pool(x: &[f32], (hh, ww): (usize, usize), s: usize) -> Vec<f32> {
 
 /// The mean over the `(2r+1)^2` window of `x` `[h, w]`, clipped at the borders: along rows, then
 /// along columns, each dividing by the values it had (as `AveragePool` without padding counted).
-fn boxed(x: &[f32], (h, w): (usize, usize), r: usize) -> Vec<f32> {
+#[inline(always)]
+fn boxed_body(x: &[f32], (h, w): (usize, usize), r: usize) -> Vec<f32> {
     let mut across = vec![0f32; h * w];
     for (dst, src) in across.chunks_mut(w).zip(x.chunks(w)) {
         for k in 0..=2 * r {
@@ -704,105 +738,13 @@ impl<'a> RowCache<'a> {
     }
 }
 
-/// Input rows a block-wise convolution row holds at most (input channels x 3).
-const MAX_TAP_ROWS: usize = 48;
-
 /// Output row `y` of a 3x3 convolution with zero padding into `out` `[cout][W]`; `input(ci, yy)`
-/// is input channel `ci`'s row `yy`. The columns are computed in blocks whose sums over every
-/// input row and tap stay in registers, each input value loaded once per tap for all outputs
-/// (the shipped network's 4 and 1 outputs; other counts take [`conv_row_passes`]).
+/// is input channel `ci`'s row `yy`: for each output, input row and tap, one pass of fused
+/// multiply-adds over the row (held in cache). Blocks of columns with their sums held in
+/// registers measured slower here: the compiler kept the sums of 4 outputs x 64 columns on the
+/// stack.
 #[inline(always)]
 fn conv_row<'a, const FMA: bool>(
-    conv: &Conv,
-    input: impl Fn(usize, usize) -> &'a [f32],
-    y: usize,
-    height: usize,
-    ww: usize,
-    out: &mut [f32],
-) {
-    if conv.cin * 3 > MAX_TAP_ROWS {
-        return conv_row_passes::<FMA>(conv, input, y, height, ww, out);
-    }
-    let mut rows: [Option<&[f32]>; MAX_TAP_ROWS] = [None; MAX_TAP_ROWS];
-    for ci in 0..conv.cin {
-        for ky in 0..3 {
-            rows[ci * 3 + ky] = (y + ky)
-                .checked_sub(1)
-                .filter(|&yy| yy < height)
-                .map(|yy| input(ci, yy));
-        }
-    }
-    let rows = &rows[..conv.cin * 3];
-    match conv.cout {
-        1 => conv_row_blocks::<1, 64, FMA>(conv, rows, ww, out),
-        2 => conv_row_blocks::<2, 32, FMA>(conv, rows, ww, out),
-        4 => conv_row_blocks::<4, 32, FMA>(conv, rows, ww, out),
-        _ => conv_row_passes::<FMA>(conv, input, y, height, ww, out),
-    }
-}
-
-/// [`conv_row`] for `O` outputs in blocks of `B` columns; `rows[ci * 3 + ky]`: input channel
-/// `ci`'s row at `y + ky - 1` (None: outside, zero). The first and last columns, where a tap falls
-/// outside the row, are summed one at a time.
-#[inline(always)]
-fn conv_row_blocks<const O: usize, const B: usize, const FMA: bool>(
-    conv: &Conv,
-    rows: &[Option<&[f32]>],
-    ww: usize,
-    out: &mut [f32],
-) {
-    let fma = FMA || cfg!(target_arch = "aarch64");
-    let madd = |k: f32, v: f32, d: f32| if fma { k.mul_add(v, d) } else { d + k * v };
-    let cin = conv.cin;
-    // blocks cover columns 1..end, each reading columns x0 - 1 ..= x0 + B
-    let end = if ww >= B + 2 { 1 + (ww - 2) / B * B } else { 1 };
-    let mut x0 = 1;
-    while x0 < end {
-        let mut acc = [[0f32; B]; O];
-        for (o, a) in acc.iter_mut().enumerate() {
-            *a = [conv.bias[o]; B];
-        }
-        for (t, src) in rows.iter().enumerate() {
-            let Some(src) = src else { continue };
-            let (ci, ky) = (t / 3, t % 3);
-            let l: &[f32; B] = src[x0 - 1..][..B].try_into().expect("B values");
-            let m: &[f32; B] = src[x0..][..B].try_into().expect("B values");
-            let r: &[f32; B] = src[x0 + 1..][..B].try_into().expect("B values");
-            for (o, a) in acc.iter_mut().enumerate() {
-                let k = &conv.weight[((o * cin + ci) * 3 + ky) * 3..][..3];
-                for i in 0..B {
-                    a[i] = madd(k[0], l[i], a[i]);
-                    a[i] = madd(k[1], m[i], a[i]);
-                    a[i] = madd(k[2], r[i], a[i]);
-                }
-            }
-        }
-        for (o, a) in acc.iter().enumerate() {
-            out[o * ww + x0..][..B].copy_from_slice(a);
-        }
-        x0 += B;
-    }
-    for x in std::iter::once(0).chain(end.max(1)..ww) {
-        for o in 0..O {
-            let mut a = conv.bias[o];
-            for (t, src) in rows.iter().enumerate() {
-                let Some(src) = src else { continue };
-                let (ci, ky) = (t / 3, t % 3);
-                let k = &conv.weight[((o * cin + ci) * 3 + ky) * 3..][..3];
-                for (kx, k) in k.iter().enumerate() {
-                    if let Some(v) = (x + kx).checked_sub(1).and_then(|xx| src.get(xx)) {
-                        a = madd(*k, *v, a);
-                    }
-                }
-            }
-            out[o * ww + x] = a;
-        }
-    }
-}
-
-/// [`conv_row`] one input row and tap at a time over the whole row (any output count).
-#[inline(always)]
-fn conv_row_passes<'a, const FMA: bool>(
     conv: &Conv,
     input: impl Fn(usize, usize) -> &'a [f32],
     y: usize,
