@@ -647,8 +647,11 @@ fn band_body<const FMA: bool>(op: &Op<'_>, y0: usize, dst: &mut [f32]) {
                     ww,
                     out,
                 );
+                // the logit clamped as ONNX Runtime's logistic kernel clamps it: the confidence
+                // stays a normal float (1.5e-8 at least), never a subnormal that would slow
+                // every later pass over it
                 for v in out.iter_mut() {
-                    *v = 1.0 / (1.0 + exp(-*v));
+                    *v = 1.0 / (1.0 + exp(-v.clamp(-SIGMOID_RANGE, SIGMOID_RANGE)));
                 }
             }
         }
@@ -777,6 +780,9 @@ fn conv_row<'a, const FMA: bool>(
         }
     }
 }
+
+/// The logit range the sigmoid is computed over (ONNX Runtime's logistic kernel's).
+const SIGMOID_RANGE: f32 = 18.0;
 
 /// `e^x` to about 2e-7 relative, in arithmetic a loop vectorises (the standard library's is a call
 /// per value): `x = n ln 2 + f` with `|f| <= ln 2 / 2`, `e^f` by its Taylor polynomial of degree 7,
