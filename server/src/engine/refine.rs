@@ -207,11 +207,11 @@ impl RefineKernel {
         let mut out = vec![0f32; p * full];
         let rows = Rows {
             threads: threads.max(1),
-            isa: isa(),
         };
         let mut stats: Vec<Option<Stats>> = (0..sets).map(|_| None).collect();
         let up = Resample::new((h, w), (hh, ww));
-        let mut scratch = Scratch::default();
+        // the confidence before the filter, reused over the planes
+        let mut conf = Vec::new();
         for (k, &set) in request.iter().enumerate() {
             let set = set as usize;
             let guide = &guide[set * g * full..(set + 1) * g * full];
@@ -224,7 +224,7 @@ impl RefineKernel {
                 guide,
                 stats[set].as_ref(),
                 &mut out[k * full..(k + 1) * full],
-                &mut scratch,
+                &mut conf,
                 &rows,
             );
         }
@@ -240,7 +240,7 @@ impl RefineKernel {
         guide: &[f32],
         stats: Option<&Stats>,
         out: &mut [f32],
-        scratch: &mut Scratch,
+        conf: &mut Vec<f32>,
         rows: &Rows,
     ) {
         let (hh, ww) = up.to;
@@ -261,9 +261,9 @@ impl RefineKernel {
             classify(out);
             return;
         };
-        scratch.conf.resize(full, 0.0);
-        classify(&mut scratch.conf);
-        let ab = stats.coefficients(f, &scratch.conf);
+        conf.resize(full, 0.0);
+        classify(conf);
+        let ab = stats.coefficients(f, conf);
         let image = &guide[(self.guide_channels() - 3) * full..];
         rows.run(
             out,
@@ -275,12 +275,6 @@ impl RefineKernel {
             },
         );
     }
-}
-
-/// Per-plane buffers, reused over a run's planes.
-#[derive(Default)]
-struct Scratch {
-    conf: Vec<f32>,
 }
 
 /// Bilinear resampling from `from` to `to` (`(rows, cols)`) on half-pixel centres, as ONNX's
@@ -419,10 +413,14 @@ impl Stats {
     }
 }
 
-/// The filter grid's passes ([`pool`], [`boxed`]) in the instruction-set variant this CPU has.
+/// `fn name(args) -> ret` that runs the instruction-set variant this CPU has: `fma` (an
+/// `#[inline(always)]` body) compiled for AVX-512 and for AVX2 + FMA as the functions `avx512` and
+/// `avx2`, `base` elsewhere.
 macro_rules! dispatched {
-    ($name:ident, $body:ident, $avx512:ident, $avx2:ident, ($($arg:ident: $ty:ty),*)) => {
-        fn $name($($arg: $ty),*) -> Vec<f32> {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) -> $ret:ty =
+        $fma:expr, $base:expr; $avx512:ident, $avx2:ident) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) -> $ret {
             match isa() {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: the CPU has the features the function is compiled for (isa() checked them).
@@ -430,26 +428,34 @@ macro_rules! dispatched {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: as above.
                 Isa::Avx2Fma => unsafe { $avx2($($arg),*) },
-                _ => $body($($arg),*),
+                _ => $base($($arg),*),
             }
         }
 
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx512f,fma")]
-        fn $avx512($($arg: $ty),*) -> Vec<f32> {
-            $body($($arg),*)
+        fn $avx512($($arg: $ty),*) -> $ret {
+            $fma($($arg),*)
         }
 
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx2,fma")]
-        fn $avx2($($arg: $ty),*) -> Vec<f32> {
-            $body($($arg),*)
+        fn $avx2($($arg: $ty),*) -> $ret {
+            $fma($($arg),*)
         }
     };
 }
 
-dispatched!(pool, pool_body, pool_avx512, pool_avx2, (x: &[f32], size: (usize, usize), s: usize));
-dispatched!(boxed, boxed_body, boxed_avx512, boxed_avx2, (x: &[f32], size: (usize, usize), r: usize));
+dispatched!(
+    /// [`pool_body`] in this CPU's variant.
+    fn pool(x: &[f32], size: (usize, usize), s: usize) -> Vec<f32> =
+        pool_body, pool_body; pool_avx512, pool_avx2
+);
+dispatched!(
+    /// [`boxed_body`] in this CPU's variant.
+    fn boxed(x: &[f32], size: (usize, usize), r: usize) -> Vec<f32> =
+        boxed_body, boxed_body; boxed_avx512, boxed_avx2
+);
 
 /// Means of `s x s` blocks of `x` `[H, W]` (the rows and columns past the last whole block dropped).
 #[inline(always)]
@@ -539,7 +545,6 @@ enum Op<'a> {
 /// has.
 struct Rows {
     threads: usize,
-    isa: Isa,
 }
 
 impl Rows {
@@ -548,43 +553,24 @@ impl Rows {
         let n = dst.len() / row;
         let threads = self.threads.clamp(1, n.max(1));
         let per = n.div_ceil(threads);
-        let isa = self.isa;
         std::thread::scope(|s| {
             let mut bands = dst.chunks_mut(per * row).enumerate();
             let first = bands.next();
             for (t, band) in bands {
-                s.spawn(move || band_rows(isa, op, t * per, band));
+                s.spawn(move || band_rows(op, t * per, band));
             }
             if let Some((_, band)) = first {
-                band_rows(isa, op, 0, band);
+                band_rows(op, 0, band);
             }
         });
     }
 }
 
-fn band_rows(isa: Isa, op: &Op<'_>, y0: usize, dst: &mut [f32]) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has the features the function is compiled for (isa() checked them).
-        Isa::Avx512 => unsafe { band_avx512(op, y0, dst) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above.
-        Isa::Avx2Fma => unsafe { band_avx2(op, y0, dst) },
-        _ => band_body::<false>(op, y0, dst),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-fn band_avx512(op: &Op<'_>, y0: usize, dst: &mut [f32]) {
-    band_body::<true>(op, y0, dst)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn band_avx2(op: &Op<'_>, y0: usize, dst: &mut [f32]) {
-    band_body::<true>(op, y0, dst)
-}
+dispatched!(
+    /// A band of output rows from row `y0` by `op`.
+    fn band_rows(op: &Op<'_>, y0: usize, dst: &mut [f32]) -> () =
+        band_body::<true>, band_body::<false>; band_avx512, band_avx2
+);
 
 /// A band of output rows from row `y0`, inlined into each instruction-set variant (`FMA`: fused
 /// multiply-adds, which the variants' features make single instructions; NEON has them too).
@@ -837,7 +823,7 @@ impl super::Engine {
         w: usize,
         runs: usize,
     ) -> Result<Option<RefineCheck>, super::EngineError> {
-        use super::runtime::{self, ExecutionProvider, InferencePrecision, SessionConfig};
+        use super::runtime::{self, SessionConfig};
         use ort::value::TensorRef;
         let m = &self.bundle.manifest;
         let Some(head) = &m.heads.binary else {
@@ -852,15 +838,11 @@ impl super::Engine {
             return Ok(None);
         };
         let e = |x: ort::Error| super::EngineError::Runtime(format!("segrefine check: {x}"));
-        // the graph as the engine runs it: in f32, and with OpenVINO on ONNX Runtime's CPU kernels
+        // the graph with the settings the engine runs it with (with OpenVINO: ONNX Runtime's CPU
+        // kernels in f32), on host memory
         let cfg = SessionConfig {
-            provider: match self.sessions.provider {
-                ExecutionProvider::Openvino => ExecutionProvider::Cpu,
-                p => p,
-            },
-            precision: InferencePrecision::F32,
             device_resident: false,
-            ..self.sessions.clone()
+            ..super::start::Configs::for_bundle(&self.sessions, &self.bundle).refine
         };
         let mut session =
             runtime::build_session(&self.env, &self.bundle.graph_path(&head.graph), spec, &cfg)?;

@@ -183,17 +183,17 @@ fn choose<K>(
 }
 
 /// The session settings of each kind of graph.
-struct Configs {
+pub(super) struct Configs {
     /// FeatNet and SegNet: the provider and precision asked.
     main: runtime::SessionConfig,
     /// The memory-bound graphs (the matching cost, the continuous head, the paper head).
     memory_bound: runtime::SessionConfig,
     /// SegRefine.
-    refine: runtime::SessionConfig,
+    pub(super) refine: runtime::SessionConfig,
 }
 
 impl Configs {
-    fn for_bundle(sessions: &runtime::SessionConfig, bundle: &Bundle) -> Configs {
+    pub(super) fn for_bundle(sessions: &runtime::SessionConfig, bundle: &Bundle) -> Configs {
         // OpenVINO's CPU plugin runs memory-bound graphs slower than ONNX Runtime's own kernels: the
         // matching cost's reshapes and transposes (90 vs 42 ms at 1248x384) and the continuous head's
         // full-resolution volume (65 planes: 883 vs 550 ms), so with OpenVINO those graphs stay on
