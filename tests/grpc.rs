@@ -251,12 +251,7 @@ async fn unary_estimate_matches_http_for_every_mode() {
     let full = m.formats.iter().find(|f| f.mode == "full").unwrap();
     assert!(full.formats.iter().any(|f| f == "uncertainty"), "{full:?}");
     // the budget's margin and queue factor, as /v1/model has them
-    let http: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let http = get_json(&format!("{}/v1/model", server.http)).await;
     assert!(m.budget_margin > 0.0, "{m:?}");
     assert_eq!(Some(m.budget_margin), http["budget_margin"].as_f64());
     assert_eq!(Some(m.queue_factor), http["queue_factor"].as_f64());

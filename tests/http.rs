@@ -886,23 +886,13 @@ async fn image_variants_and_operational_endpoints() {
             assert!(max_abs_diff(&v, &base) < 1e-3, "{name}");
         }
     }
-    let health: serde_json::Value = reqwest::get(format!("{}/healthz", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let health = get_json(&format!("{}/healthz", server.http)).await;
     assert_eq!(health["status"], "alive");
     let ready = reqwest::get(format!("{}/readyz", server.http))
         .await
         .unwrap();
     assert_eq!(ready.status(), 200);
-    let model: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = get_json(&format!("{}/v1/model", server.http)).await;
     assert_eq!(model["name"], "bi3d-small-synth");
     assert_eq!(model["execution_provider"], "cpu");
     assert_eq!(

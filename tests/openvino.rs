@@ -38,12 +38,7 @@ fn openvino_server(precision: &str) -> Server {
 async fn bf16_agrees_with_f32_on_the_dev_pairs() {
     let f32_server = Server::start(&[]);
     let bf16 = openvino_server("bf16");
-    let model: serde_json::Value = reqwest::get(format!("{}/v1/model", bf16.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = get_json(&format!("{}/v1/model", bf16.http)).await;
     assert_eq!(model["execution_provider"], "openvino");
     assert_eq!(model["inference_precision"], "bf16");
     assert_eq!(model["onnxruntime"], "1.24.1");
