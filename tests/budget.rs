@@ -82,12 +82,7 @@ fn budget_between((fixed, per_plane): (f64, f64), margin: f64, lo: f64, hi: f64)
 
 /// The budget margin `/v1/model` reports.
 async fn budget_margin(server: &Server) -> f64 {
-    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let m = get_json(&format!("{}/v1/model", server.http)).await;
     m["budget_margin"].as_f64().unwrap()
 }
 
@@ -106,12 +101,7 @@ async fn cost_line_at(server: &Server, head: &str, padded: [u32; 2]) -> (f64, f6
 
 /// The cost model's entry for a padded size and head, as `/v1/model` reports it (None: not measured).
 async fn cost_entry(server: &Server, head: &str, padded: [u32; 2]) -> Option<serde_json::Value> {
-    let m: serde_json::Value = reqwest::get(format!("{}/v1/model", server.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let m = get_json(&format!("{}/v1/model", server.http)).await;
     m["cost_model"]
         .as_array()
         .unwrap()
@@ -458,6 +448,19 @@ async fn a_busy_server_grants_fewer_planes() {
     );
 }
 
+/// How often a budgeted stream is run before its refusals count. Its budget sits midway between the
+/// cheapest plan and the full one on the cost line read just before, but every frame teaches the
+/// model as it runs (a plane count it had not measured moves the line, the margin follows the
+/// overruns, the decode is charged to the budget too), and where a plane costs little beside the
+/// fixed work (a fast machine) that can lift the cheapest plan over the budget: a frame refused as
+/// `budget_too_small` is then the model moving, not a fault, and the stream runs again on the line as
+/// it stands after.
+const TRIES: usize = 3;
+
+fn refused_for_budget(m: &pb::StreamResponse) -> bool {
+    matches!(&m.result, Some(pb::stream_response::Result::Error(e)) if e.code == "budget_too_small")
+}
+
 fn image(bytes: Vec<u8>) -> Option<pb::Image> {
     Some(pb::Image {
         data: Some(pb::image::Data::Encoded(bytes)),
@@ -552,37 +555,44 @@ async fn budgets_over_grpc() {
 
     // a fixed stream with a per-frame budget: every frame full depth at a coarser step
     // (65 planes at full depth's 3 px step, 2 the fewest a coarser step keeps)
-    let (cline, margin) = continuous(c.clone()).await;
-    let budget = budget_between(cline, margin, 2.0, 65.0);
     let full = pb::DepthParams {
         mode: pb::Mode::Full as i32,
         ..Default::default()
     };
-    let mut msgs = vec![stream_config(pb::StreamConfig {
-        params: Some(full.clone()),
-        max_inflight: 1,
-        frame_budget_ms: Some(budget),
-        ..Default::default()
-    })];
-    msgs.extend((0..3).map(frame));
-    let mut out = c
-        .stream_estimate(futures::stream::iter(msgs))
-        .await
-        .unwrap()
-        .into_inner();
-    let mut n = 0;
-    while let Some(m) = out.next().await {
-        let m = m.unwrap();
-        let Some(pb::stream_response::Result::Depth(d)) = m.result else {
-            panic!("frame {} failed: {:?}", m.sequence, m.result);
-        };
-        let b = d.budget.expect("a budget report per frame");
-        assert_eq!(b.budget_ms, budget);
-        assert!(b.planes_used < 65 && b.step_px > 3, "{b:?}");
-        assert_eq!(d.range.unwrap().step_px, b.step_px);
-        n += 1;
+    for attempt in 1..=TRIES {
+        let (cline, margin) = continuous(c.clone()).await;
+        let budget = budget_between(cline, margin, 2.0, 65.0);
+        let mut msgs = vec![stream_config(pb::StreamConfig {
+            params: Some(full.clone()),
+            max_inflight: 1,
+            frame_budget_ms: Some(budget),
+            ..Default::default()
+        })];
+        msgs.extend((0..3).map(frame));
+        let out: Vec<pb::StreamResponse> = c
+            .stream_estimate(futures::stream::iter(msgs))
+            .await
+            .unwrap()
+            .into_inner()
+            .map(|m| m.unwrap())
+            .collect()
+            .await;
+        if attempt < TRIES && out.iter().any(refused_for_budget) {
+            eprintln!("try {attempt}: the cost line moved under the stream: {out:?}");
+            continue;
+        }
+        assert_eq!(out.len(), 3);
+        for m in out {
+            let Some(pb::stream_response::Result::Depth(d)) = m.result else {
+                panic!("frame {} failed: {:?}", m.sequence, m.result);
+            };
+            let b = d.budget.expect("a budget report per frame");
+            assert_eq!(b.budget_ms, budget);
+            assert!(b.planes_used < 65 && b.step_px > 3, "{b:?}");
+            assert_eq!(d.range.unwrap().step_px, b.step_px);
+        }
+        break;
     }
-    assert_eq!(n, 3);
 
     // an adaptive stream: the range keeps its span, its step grows to fit the frame budget
     let adaptive = pb::AdaptiveConfig {
@@ -607,31 +617,39 @@ async fn budgets_over_grpc() {
                 .await
                 .unwrap()
                 .into_inner();
-            let m = out.next().await.unwrap().unwrap();
-            let Some(pb::stream_response::Result::Depth(d)) = m.result else {
-                panic!("adaptive frame failed: {:?}", m.result);
-            };
-            d
+            out.next().await.unwrap().unwrap()
         }
     };
-    let plain = run_adaptive(None).await;
+    let depth = |m: pb::StreamResponse| match m.result {
+        Some(pb::stream_response::Result::Depth(d)) => d,
+        other => panic!("adaptive frame failed: {other:?}"),
+    };
+    let plain = depth(run_adaptive(None).await);
     let wide = plain.adaptive.unwrap().range.unwrap();
     assert_eq!(wide.step_px, 3);
-    let (cline, margin) = continuous(c.clone()).await;
-    let budgeted = run_adaptive(Some(budget_between(
-        cline,
-        margin,
-        2.0,
-        plain.planes_px.len() as f64,
-    )))
-    .await;
-    let r = budgeted.adaptive.unwrap().range.unwrap();
-    assert!(r.step_px > 3, "{r:?}");
-    assert!(
-        r.min_px <= wide.min_px && r.max_px == wide.max_px,
-        "{r:?} vs {wide:?}"
-    );
-    assert!(budgeted.budget.unwrap().planes_used < plain.planes_px.len() as u32);
+    for attempt in 1..=TRIES {
+        let (cline, margin) = continuous(c.clone()).await;
+        let m = run_adaptive(Some(budget_between(
+            cline,
+            margin,
+            2.0,
+            plain.planes_px.len() as f64,
+        )))
+        .await;
+        if attempt < TRIES && refused_for_budget(&m) {
+            eprintln!("try {attempt}: the cost line moved under the stream: {m:?}");
+            continue;
+        }
+        let budgeted = depth(m);
+        let r = budgeted.adaptive.unwrap().range.unwrap();
+        assert!(r.step_px > 3, "{r:?}");
+        assert!(
+            r.min_px <= wide.min_px && r.max_px == wide.max_px,
+            "{r:?} vs {wide:?}"
+        );
+        assert!(budgeted.budget.unwrap().planes_used < plain.planes_px.len() as u32);
+        break;
+    }
 
     // a budget given twice is a bad config
     let msgs = vec![stream_config(pb::StreamConfig {
