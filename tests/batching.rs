@@ -25,6 +25,23 @@ async fn concurrent_clients_get_exactly_their_solo_results_and_batches_form() {
         ("mode=quantized&planes=6,12,18", "middlebury2001_tsukuba"),
         ("mode=selective&min=3&max=21", "middlebury2001_tsukuba"),
     ];
+    // alone on the server, a request's jobs do not wait out the window at FeatNet and SegNet
+    // (80 ms of the 40 ms window twice): nothing else could join their batches
+    for _ in 0..3 {
+        let r = reqwest::Client::new()
+            .post(format!("{}/depth?{}&format=npy", server.http, queries[1].0))
+            .multipart(form(queries[1].1))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let queued: f64 = r.headers()["x-bi3d-queue-ms"]
+            .to_str()
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(queued < 30.0, "a lone request queued {queued} ms");
+    }
     // 8 clients at once, two of each kind
     let (seg, feat) = burst_matches_solo(&server, &queries, 8).await;
     assert!(

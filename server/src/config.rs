@@ -279,7 +279,8 @@ pub struct Config {
     #[arg(long, env = "BI3D_REGNET_MAX_BATCH", value_parser = positive(), default_value_t = 2)]
     pub regnet_max_batch: usize,
 
-    /// How long a batch waits for more work after its first item, microseconds (0: run at once).
+    /// How long a batch waits for more work after its first item, microseconds, while another request
+    /// is admitted that could bring some (a lone request runs at once; 0: never wait).
     #[arg(long, env = "BI3D_MAX_BATCH_WAIT_US", default_value_t = 2000)]
     pub max_batch_wait_us: u64,
 

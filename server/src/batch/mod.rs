@@ -3,7 +3,7 @@
 
 pub mod queue;
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -14,6 +14,33 @@ use queue::{BatchQueue, Decision};
 pub use queue::{Dropped, Job, Policy, QueueFull, Queued};
 
 use crate::metrics::Metrics;
+
+/// The requests the service holds admitted, from admission to answer (each holds an [`Entered`]).
+/// A stage holds a batch open for more work only while another request is admitted that could
+/// bring some: a lone request's jobs run at once instead of waiting out `max_wait` at every stage.
+#[derive(Debug, Clone, Default)]
+pub struct Admitted(Arc<AtomicUsize>);
+
+/// One admitted request, counted in [`Admitted`] until dropped.
+#[derive(Debug)]
+pub struct Entered(Arc<AtomicUsize>);
+
+impl Admitted {
+    pub fn enter(&self) -> Entered {
+        self.0.fetch_add(1, Ordering::AcqRel);
+        Entered(self.0.clone())
+    }
+
+    pub fn count(&self) -> usize {
+        self.0.load(Ordering::Acquire)
+    }
+}
+
+impl Drop for Entered {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
 
 /// Why a stage did not produce a result for a job.
 #[derive(Debug, Clone, Error, PartialEq)]
@@ -59,6 +86,7 @@ struct Shared<J: Job> {
     queue: Mutex<BatchQueue<J>>,
     wake: Condvar,
     closing: AtomicBool,
+    admitted: Admitted,
 }
 
 /// One stage: its queue and its workers.
@@ -86,12 +114,14 @@ impl<J: Job + Reject + Send + 'static> Stage<J> {
         name: &'static str,
         policy: Policy,
         runners: Vec<R>,
+        admitted: Admitted,
         metrics: Arc<Metrics>,
     ) -> Stage<J> {
         let shared = Arc::new(Shared {
             queue: Mutex::new(BatchQueue::new(policy)),
             wake: Condvar::new(),
             closing: AtomicBool::new(false),
+            admitted,
         });
         let mut workers = Vec::new();
         for (i, runner) in runners.into_iter().enumerate() {
@@ -177,7 +207,9 @@ fn worker<R: Runner>(
                 job.job.reject(err);
             });
             let closing = shared.closing.load(Ordering::Acquire);
-            match q.next_batch(now, closing) {
+            // no other admitted request could join the batch: waiting only delays this one
+            let alone = shared.admitted.count() <= 1;
+            match q.next_batch(now, closing || alone) {
                 Decision::Run(b) => break Some(b),
                 Decision::WaitUntil(at) => {
                     let wait = at.saturating_duration_since(now);

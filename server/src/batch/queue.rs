@@ -3,7 +3,7 @@
 //!
 //! A batch is the oldest waiting job plus every later job with the same key (same padded resolution
 //! and graph), in arrival order, up to `max_cost` (images or planes). It closes when it is full, or
-//! when `max_wait` has passed since its *first* job arrived. Jobs whose client went away, or whose
+//! when `max_wait` has passed since its *first* job arrived, or at once where nothing could join it. Jobs whose client went away, or whose
 //! deadline passed, are taken out before they cost compute.
 
 use std::collections::VecDeque;
@@ -126,8 +126,9 @@ impl<J: Job> BatchQueue<J> {
         self.items = kept;
     }
 
-    /// The batching decision at `now`; `closing` runs whatever is there without waiting (shutdown).
-    pub fn next_batch(&mut self, now: Instant, closing: bool) -> Decision<J> {
+    /// The batching decision at `now`; `run_now` runs whatever is there without waiting (shutdown,
+    /// or no other request that could bring more work).
+    pub fn next_batch(&mut self, now: Instant, run_now: bool) -> Decision<J> {
         let Some(first) = self.items.front() else {
             return Decision::Idle;
         };
@@ -156,7 +157,7 @@ impl<J: Job> BatchQueue<J> {
         }
         let full = total >= max || blocked;
         let due = opened + self.policy.max_wait;
-        if !(full || closing || now >= due) {
+        if !(full || run_now || now >= due) {
             return Decision::WaitUntil(due);
         }
         let mut batch = Vec::with_capacity(picked.len());

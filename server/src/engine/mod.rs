@@ -22,7 +22,7 @@ pub use bundle::Bundle;
 pub use runtime::{ExecutionProvider, InferencePrecision};
 pub use stages::{ContinuousOutput, Features, PairTensor, PlaneOutput, Planes};
 
-use crate::batch::{JobTiming, Policy, Stage, StageError};
+use crate::batch::{Admitted, JobTiming, Policy, Stage, StageError};
 use crate::metrics::Metrics;
 use bi3d_api::request::Cdf;
 use stages::{
@@ -66,6 +66,8 @@ pub struct Engine {
     featnet: Stage<FeatJob>,
     segnet: Stage<SegJob>,
     regnet: Option<Stage<RegJob>>,
+    /// The service's admitted requests, which the stages read to decide whether a batch waits for more.
+    pub admitted: Admitted,
     /// graph name -> index into the featnet / segnet session lists
     featnet_index: BTreeMap<String, usize>,
     segnet_index: BTreeMap<String, usize>,

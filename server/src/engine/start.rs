@@ -389,16 +389,19 @@ impl Engine {
             max_wait: batching.max_wait,
             capacity: batching.queue_capacity,
         };
+        let admitted = Admitted::default();
         let featnet = Stage::start(
             "featnet",
             policy(batching.featnet_max_batch),
             feat,
+            admitted.clone(),
             metrics.clone(),
         );
         let segnet = Stage::start(
             "segnet",
             policy(batching.segnet_max_batch),
             seg,
+            admitted.clone(),
             metrics.clone(),
         );
         let regnet = (!reg.is_empty()).then(|| {
@@ -406,6 +409,7 @@ impl Engine {
                 "regnet",
                 policy(batching.regnet_max_batch),
                 reg,
+                admitted.clone(),
                 metrics.clone(),
             )
         });
@@ -424,6 +428,7 @@ impl Engine {
             featnet,
             segnet,
             regnet,
+            admitted,
             segnet_chunk: batching.segnet_max_batch,
             sweeper: (sessions.cpu_arena == runtime::CpuArena::Shrink)
                 .then(|| runtime::ArenaSweeper::new(env, sessions))

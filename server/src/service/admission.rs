@@ -9,6 +9,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::Transport;
+use crate::batch::{Admitted, Entered};
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 
@@ -29,12 +30,15 @@ pub(super) struct Admission {
     max_inflight: usize,
     stream_frames: Arc<Semaphore>,
     streams: Arc<Semaphore>,
+    /// The count the engine's stages batch by.
+    admitted: Admitted,
     metrics: Arc<Metrics>,
 }
 
-/// Holds one admitted request's slot and its in-flight gauge.
+/// Holds one admitted request's slot, its in-flight gauge and its place in the stages' count.
 pub(super) struct Slot {
     _permit: OwnedSemaphorePermit,
+    _entered: Entered,
     gauge: Gauge,
 }
 
@@ -53,6 +57,7 @@ impl Admission {
         max_inflight: usize,
         stream_frame_slots: usize,
         max_streams: usize,
+        admitted: Admitted,
         metrics: Arc<Metrics>,
     ) -> Admission {
         Admission {
@@ -61,6 +66,7 @@ impl Admission {
             max_inflight,
             stream_frames: Arc::new(Semaphore::new(stream_frame_slots)),
             streams: Arc::new(Semaphore::new(max_streams)),
+            admitted,
             metrics,
         }
     }
@@ -103,6 +109,7 @@ impl Admission {
         gauge.inc();
         Ok(Slot {
             _permit: permit,
+            _entered: self.admitted.enter(),
             gauge,
         })
     }

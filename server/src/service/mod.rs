@@ -284,6 +284,7 @@ impl Service {
                 limits.max_inflight,
                 limits.stream_frame_slots,
                 limits.max_streams,
+                engine.admitted.clone(),
                 metrics.clone(),
             ),
             memory: MemoryBudget::new(limits.device_memory_budget, reserved),

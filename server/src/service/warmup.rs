@@ -54,9 +54,12 @@ impl Service {
                     ..Default::default()
                 }));
             }
+            // counted as admitted, so that the stages batch them as they would requests
             let run = |q: DepthParams| {
                 let img = img.clone();
+                let entered = self.engine.admitted.enter();
                 async move {
+                    let _entered = entered;
                     let work = Work::Depth(self.validate(&q)?);
                     let pair = Pair {
                         left: img.clone(),
