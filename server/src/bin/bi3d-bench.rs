@@ -146,9 +146,16 @@ fn main() -> anyhow::Result<()> {
     // this machine's own peaks, in this sitting: the float product at the graphs' precision on
     // their provider, and int8 on ONNX Runtime's CPU kernels
     let engine = service.engine();
-    let float_peak = engine.matmul_peak(Operands::Float, a.peak_size, 10)?;
+    let provider_peak = engine.matmul_peak(Operands::Float, a.peak_size, 10)?;
+    // in f32 on another provider, ONNX Runtime's own CPU product too: the faster is the machine's
+    let cpu_peak = (provider_peak.precision == "f32" && provider_peak.provider != "cpu")
+        .then(|| engine.matmul_peak(Operands::FloatOnCpu, a.peak_size, 10))
+        .transpose()?;
     let int8_peak = engine.matmul_peak(Operands::Int8, a.peak_size, 10)?;
-    for p in [&float_peak, &int8_peak] {
+    for p in std::iter::once(&provider_peak)
+        .chain(&cpu_peak)
+        .chain([&int8_peak])
+    {
         println!(
             "matmul peak: {:>5} on {:<8} {n}x{n}x{n}, fastest of 10: {:.0} GFLOP/s",
             p.precision,
@@ -157,6 +164,10 @@ fn main() -> anyhow::Result<()> {
             n = p.n
         );
     }
+    let float_peak = match cpu_peak {
+        Some(c) if c.gops > provider_peak.gops => c,
+        _ => provider_peak,
+    };
     let left_bytes = std::fs::read(a.pair.join("left.png"))?;
     let right_bytes = std::fs::read(a.pair.join("right.png"))?;
     let limit = service.size_limit;

@@ -2,8 +2,10 @@
 //! bundle's graphs run on, so a stage's throughput can be judged as a share of what the cores reach
 //! at its precision (`bi3d-bench`). One square product, built in memory: `MatMul` in f32 on the
 //! engine's provider (OpenVINO with its bf16 hint computes it in bf16 where the CPU has bf16
-//! arithmetic), and `MatMulInteger` (u8 x i8 -> i32) on ONNX Runtime's CPU kernels, which use VNNI or
-//! AMX-int8 where the CPU has them.
+//! arithmetic) and on ONNX Runtime's CPU kernels (OpenVINO's f32 product of two runtime inputs
+//! measured a third of MLAS's on an AVX2 CPU, below what its own convolutions reach: the f32 peak is
+//! the faster of the two), and `MatMulInteger` (u8 x i8 -> i32) on ONNX Runtime's CPU kernels, which
+//! use VNNI or AMX-int8 where the CPU has them.
 
 use std::time::Instant;
 
@@ -18,6 +20,8 @@ use super::{Engine, EngineError};
 pub enum Operands {
     /// `MatMul` of f32 tensors on the engine's provider and precision.
     Float,
+    /// `MatMul` of f32 tensors on ONNX Runtime's CPU kernels (MLAS).
+    FloatOnCpu,
     /// `MatMulInteger` of u8 and i8 tensors on ONNX Runtime's CPU provider.
     Int8,
 }
@@ -55,6 +59,14 @@ impl Engine {
                 let ty = TensorElementType::Float32;
                 (self.sessions.clone(), ty, ty, "MatMul", precision)
             }
+            Operands::FloatOnCpu => {
+                let ty = TensorElementType::Float32;
+                let cfg = SessionConfig {
+                    provider: ExecutionProvider::Cpu,
+                    ..self.sessions.clone()
+                };
+                (cfg, ty, ty, "MatMul", "f32")
+            }
             Operands::Int8 => (
                 SessionConfig {
                     provider: ExecutionProvider::Cpu,
@@ -72,7 +84,7 @@ impl Engine {
             dimension_symbols: SymbolicDimensions::empty(2),
         };
         let out_ty = match operands {
-            Operands::Float => TensorElementType::Float32,
+            Operands::Float | Operands::FloatOnCpu => TensorElementType::Float32,
             Operands::Int8 => TensorElementType::Int32,
         };
         let mut graph = Graph::new().map_err(e)?;
@@ -97,7 +109,7 @@ impl Engine {
         for i in 0..runs + 2 {
             // fresh inputs each run, out of the timing: a provider may not cache on their address
             let inputs = match operands {
-                Operands::Float => {
+                Operands::Float | Operands::FloatOnCpu => {
                     let v: Vec<f32> = (0..n * n).map(|k| ((k % 7) as f32 - 3.0) * 0.25).collect();
                     ort::inputs![
                         "a" => Tensor::from_array((shape, v.clone())).map_err(e)?,
