@@ -18,55 +18,78 @@ use super::input::Crop;
 /// S_{N+1} = 0 (d = max), and that bin's midpoint disparity. With `Cdf::Monotone` S is first made
 /// non-increasing over the planes (S_i = min(S_i, S_{i-1})), so every bin mass is >= 0.
 pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32], cdf: Cdf) -> (Vec<u8>, Vec<f32>) {
+    match cdf {
+        Cdf::Paper => argmax_bins(conf, planes, midpoints),
+        Cdf::Monotone => {
+            let px = conf.len() / planes.max(1);
+            argmax_bins(&running_min(conf, planes, px), planes, midpoints)
+        }
+    }
+}
+
+/// [`quantize`]'s argmax over S as given (made monotone by the caller, or the paper's). Plane after
+/// plane over every pixel, so that each pass reads two planes' rows in order: bin k's mass is
+/// (1 - S_{k+1}) - (1 - S_k), in that order, and the first maximum wins (numpy argmax).
+pub fn argmax_bins(conf: &[f32], planes: usize, midpoints: &[f32]) -> (Vec<u8>, Vec<f32>) {
     assert_eq!(midpoints.len(), planes + 1, "one midpoint per bin");
     let px = conf.len() / planes.max(1);
-    let monotone;
-    let conf = match cdf {
-        Cdf::Paper => conf,
-        Cdf::Monotone => {
-            monotone = running_min(conf, planes, px);
-            &monotone[..]
-        }
-    };
-    let mut labels = Vec::with_capacity(px);
-    let mut disp = Vec::with_capacity(px);
-    for p in 0..px {
-        // cdf_k = 1 - s_k; bin k has mass cdf_{k+1} - cdf_k; the first maximum wins (numpy argmax).
-        let s = |k: usize| -> f32 {
-            if k == 0 {
-                1.0
-            } else if k == planes + 1 {
-                0.0
-            } else {
-                conf[(k - 1) * px + p]
-            }
-        };
-        let mut best = 0usize;
-        let mut best_mass = f32::NEG_INFINITY;
-        for k in 0..=planes {
-            let mass = (1.0 - s(k + 1)) - (1.0 - s(k));
-            if mass > best_mass {
-                best_mass = mass;
-                best = k;
+    let plane = |k: usize| &conf[k * px..(k + 1) * px];
+    let mut best = vec![0u8; px];
+    let mut best_mass = vec![f32::NEG_INFINITY; px];
+    // one pass per bin; `s_k` and `s_k1` are S_k and S_{k+1} of a pixel
+    fn pass(
+        best: &mut [u8],
+        best_mass: &mut [f32],
+        k: u8,
+        s_k: impl Fn(usize) -> f32,
+        s_k1: impl Fn(usize) -> f32,
+    ) {
+        for (p, (b, m)) in best.iter_mut().zip(best_mass.iter_mut()).enumerate() {
+            let mass = (1.0 - s_k1(p)) - (1.0 - s_k(p));
+            if mass > *m {
+                *m = mass;
+                *b = k;
             }
         }
-        labels.push(best as u8);
-        disp.push(midpoints[best]);
     }
-    (labels, disp)
+    for k in 0..=planes {
+        let (m, b) = (&mut best_mass[..], &mut best[..]);
+        match (k, k == planes) {
+            (0, true) => pass(b, m, 0, |_| 1.0, |_| 0.0),
+            (0, false) => {
+                let hi = plane(0);
+                pass(b, m, 0, |_| 1.0, |p| hi[p])
+            }
+            (_, true) => {
+                let lo = plane(k - 1);
+                pass(b, m, k as u8, |p| lo[p], |_| 0.0)
+            }
+            _ => {
+                let (lo, hi) = (plane(k - 1), plane(k));
+                pass(b, m, k as u8, |p| lo[p], |p| hi[p])
+            }
+        }
+    }
+    let disp = best.iter().map(|&b| midpoints[b as usize]).collect();
+    (best, disp)
 }
 
 /// `[N, P]` -> each plane's confidence no larger than any nearer plane's (exact: min only picks).
 pub fn running_min(conf: &[f32], planes: usize, px: usize) -> Vec<f32> {
     let mut out = conf.to_vec();
+    make_monotone(&mut out, planes, px);
+    out
+}
+
+/// [`running_min`] in place.
+pub fn make_monotone(conf: &mut [f32], planes: usize, px: usize) {
     for k in 1..planes {
-        let (prev, cur) = out.split_at_mut(k * px);
+        let (prev, cur) = conf.split_at_mut(k * px);
         let prev = &prev[(k - 1) * px..];
         for (c, p) in cur[..px].iter_mut().zip(prev) {
             *c = c.min(*p);
         }
     }
-    out
 }
 
 /// Planes `[N]` of padded size cropped to the image and made non-increasing in one pass: plane `i`'s
@@ -112,6 +135,37 @@ pub fn range_labels(cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bins_plane_after_plane_are_the_per_pixel_argmax() {
+        // 7 planes over 500 pixels of quarter steps (so masses tie) and a NaN: each pixel's first
+        // largest mass, computed pixel by pixel as the reference does
+        let (planes, px) = (7, 500);
+        let conf: Vec<f32> = (0..planes * px)
+            .map(|i| match (i * 7919) % 13 {
+                12 => f32::NAN,
+                v => (v % 5) as f32 * 0.25,
+            })
+            .collect();
+        let mids: Vec<f32> = (0..=planes).map(|k| k as f32 * 3.0).collect();
+        let (labels, disp) = argmax_bins(&conf, planes, &mids);
+        for p in 0..px {
+            let s = |k: usize| match k {
+                0 => 1.0,
+                k if k == planes + 1 => 0.0,
+                k => conf[(k - 1) * px + p],
+            };
+            let (mut best, mut best_mass) = (0, f32::NEG_INFINITY);
+            for k in 0..=planes {
+                let mass = (1.0 - s(k + 1)) - (1.0 - s(k));
+                if mass > best_mass {
+                    (best, best_mass) = (k, mass);
+                }
+            }
+            assert_eq!(labels[p] as usize, best, "pixel {p}");
+            assert_eq!(disp[p], mids[best]);
+        }
+    }
 
     #[test]
     fn cdf_bins_by_hand() {

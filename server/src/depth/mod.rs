@@ -199,11 +199,23 @@ pub async fn estimate(
         }
         PlanePlan::Quantized { planes_px } => {
             let conf = plane_out.host()?;
-            let cropped: Vec<f32> = (0..n)
-                .flat_map(|i| at_input(&conf[i * hw..(i + 1) * hw]))
-                .collect();
+            // the planes at the input size, one after the other
+            let crops = || {
+                let mut v = Vec::with_capacity(n * px);
+                for i in 0..n {
+                    v.extend_from_slice(&at_input(&conf[i * hw..(i + 1) * hw]));
+                }
+                v
+            };
             let mids = bin_midpoints(planes_px, max);
-            let monotone = heads::running_min(&cropped, n, px);
+            // cropped and made monotone in one pass where no down-sampling comes between
+            let monotone = if upscale == 1 {
+                heads::monotone_crop(conf, n, &crop)
+            } else {
+                let mut m = crops();
+                heads::make_monotone(&mut m, n, px);
+                m
+            };
             let (mut levels, mut disparity, head) = if request.head == DepthHead::Sgm {
                 let (agg, _) =
                     aggregated(engine, monotone.clone(), planes_px, &mids, left, None, true)
@@ -212,7 +224,10 @@ pub async fn estimate(
                 let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
                 (levels, disparity, "aggregated")
             } else {
-                let (l, d) = heads::quantize(&cropped, n, &mids, request.cdf);
+                let (l, d) = match request.cdf {
+                    Cdf::Monotone => heads::argmax_bins(&monotone, n, &mids),
+                    Cdf::Paper => heads::argmax_bins(&crops(), n, &mids),
+                };
                 (l, d, "binary")
             };
             let (scale, calibrated) = bundle.uncertainty_scale(head);
