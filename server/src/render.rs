@@ -338,9 +338,9 @@ fn robust_range(d: &[f32]) -> [f32; 2] {
     if v.is_empty() {
         return [0.0, 1.0];
     }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let at = |q: f32| v[((v.len() - 1) as f32 * q) as usize];
-    let (lo, hi) = (at(0.01), at(0.99));
+    let last = v.len() - 1;
+    let at = |q: f32| (last as f32 * q) as usize;
+    let [lo, hi] = order_stats(&mut v, [at(0.01), at(0.99)]);
     [lo.min(hi - 1.0).max(0.0), hi.max(lo + 1.0)]
 }
 
@@ -395,12 +395,11 @@ pub fn summarize(
                 });
             }
             let mut valid: Vec<f32> = d.iter().copied().filter(|v| v.is_finite()).collect();
-            valid.sort_by(|a, b| a.total_cmp(b));
-            if !valid.is_empty() {
+            if let Some([min, median, max]) = min_median_max(&mut valid) {
                 disparity = Some(DisparityStats {
-                    min_px: valid[0] as f64,
-                    median_px: valid[valid.len() / 2] as f64,
-                    max_px: valid[valid.len() - 1] as f64,
+                    min_px: min as f64,
+                    median_px: median as f64,
+                    max_px: max as f64,
                     valid_fraction: fraction(valid.len(), total),
                 });
             }
@@ -479,8 +478,9 @@ fn uncertainty_summary(
     if v.is_empty() {
         return None;
     }
-    v.sort_by(f32::total_cmp);
-    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64;
+    let last = v.len() - 1;
+    let at = |q: f64| (last as f64 * q).round() as usize;
+    let [p10, p50, p90] = order_stats(&mut v, [at(0.1), at(0.5), at(0.9)]).map(f64::from);
     let p50_m = match (&result.map, rig) {
         (
             DepthMap::Quantized { disparity, .. } | DepthMap::Continuous { disparity, .. },
@@ -492,15 +492,15 @@ fn uncertainty_summary(
                 .zip(disparity)
                 .filter_map(|(&s, &d)| sigma_metres(s, d, &r.cal))
                 .collect();
-            m.sort_by(f32::total_cmp);
-            m.get(m.len() / 2).map(|&x| x as f64)
+            let mid = m.len() / 2;
+            (!m.is_empty()).then(|| order_stats(&mut m, [mid])[0] as f64)
         }
         _ => None,
     };
     Some(bi3d_api::response::UncertaintySummary {
-        p10_px: at(0.1),
-        p50_px: at(0.5),
-        p90_px: at(0.9),
+        p10_px: p10,
+        p50_px: p50,
+        p90_px: p90,
         p50_m,
         bound_px: u.kept.and_then(|k| k.bound_px).map(|b| b as f64),
         density: u.kept.map_or(1.0, |k| k.density),
@@ -510,21 +510,62 @@ fn uncertainty_summary(
 
 fn depth_stats(depth: &[f32], total: usize) -> Option<DepthStats> {
     let mut v: Vec<f32> = depth.iter().copied().filter(|z| z.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
+    let [min, median, max] = min_median_max(&mut v)?;
     Some(DepthStats {
-        min_m: v[0] as f64,
-        median_m: v[v.len() / 2] as f64,
-        max_m: v[v.len() - 1] as f64,
+        min_m: min as f64,
+        median_m: median as f64,
+        max_m: max as f64,
         valid_fraction: fraction(v.len(), total),
     })
+}
+
+/// The values a sort of `v` in total order would put at the ascending positions `at`, in linear
+/// time: each selection partitions only what lies right of the one before (sorting every pixel's σ
+/// held a KITTI-size quantized answer's encode at 29-38 ms on a 2-core AVX2 EPYC, 11-15 ms with
+/// this). `v` is reordered.
+fn order_stats<const K: usize>(v: &mut [f32], at: [usize; K]) -> [f32; K] {
+    let mut lo = 0;
+    at.map(|i| {
+        assert!(i >= lo && i < v.len(), "positions ascend within the slice");
+        let x = *v[lo..].select_nth_unstable_by(i - lo, f32::total_cmp).1;
+        lo = i;
+        x
+    })
+}
+
+/// Minimum, median (the upper one of an even count) and maximum; None when empty.
+fn min_median_max(v: &mut [f32]) -> Option<[f32; 3]> {
+    let n = v.len();
+    (n > 0).then(|| order_stats(v, [0, n / 2, n - 1]))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn order_statistics_are_a_sorts_values() {
+        // duplicates, negative zero and a spread of magnitudes; every position and some triples
+        let v: Vec<f32> = (0..301)
+            .map(|i| match i % 17 {
+                0 => -0.0,
+                1 => 0.0,
+                k => ((i * 7919) % 101) as f32 * if k % 2 == 0 { 1.0 } else { -0.5 },
+            })
+            .collect();
+        let mut sorted = v.clone();
+        sorted.sort_by(f32::total_cmp);
+        for (i, want) in sorted.iter().enumerate() {
+            let got = order_stats(&mut v.clone(), [i]);
+            assert_eq!(got[0].to_bits(), want.to_bits(), "position {i}");
+        }
+        for at in [[0, 150, 300], [3, 3, 299], [10, 200, 201]] {
+            let got = order_stats(&mut v.clone(), at);
+            assert_eq!(got, at.map(|i| sorted[i]), "{at:?}");
+        }
+        assert_eq!(min_median_max(&mut []), None);
+        assert_eq!(min_median_max(&mut [2.0, 1.0]), Some([1.0, 2.0, 2.0]));
+    }
     use crate::depth::Timings;
     use bi3d_api::request::ENCODINGS;
 
