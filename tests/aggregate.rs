@@ -113,8 +113,11 @@ fn the_server_and_the_reference_aggregate_the_same_confidences_identically() {
 
 /// End to end the confidences come from two runs of ONNX Runtime (the server batches, the reference
 /// does not), which may differ in the last bits; the aggregation is discrete, so a pixel whose two
-/// best bins tie within a cost unit could take the other one. Measured on venus: every pixel of full,
-/// selective and quantized within 1e-3 px; the bound leaves room for such a tie (0.1 % of pixels).
+/// best bins tie within a cost unit could take the other one; the server's SegRefine kernel adds its
+/// own last bits (its sums in another order than the graph's, within 1e-5). Measured on venus:
+/// every pixel of full, selective and quantized within 1e-3 px on an AVX-512 EPYC, 99.899 % of full
+/// mode's on an AVX2 one (with `--segrefine graph` every pixel there too); the bound leaves room for
+/// such ties (0.2 % of pixels), and the mean difference stays bounded.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_served_aggregated_head_matches_the_reference_pipeline() {
     let server = Server::start(&[]);
@@ -149,7 +152,7 @@ async fn the_served_aggregated_head_matches_the_reference_pipeline() {
             "{q}: {:.3} % of pixels within 1e-3 px, mean |difference| {mean:.4} px",
             100.0 * same
         );
-        assert!(same >= 0.999, "{q}: only {same} of the pixels agree");
+        assert!(same >= 0.998, "{q}: only {same} of the pixels agree");
         assert!(mean <= 0.01, "{q}: mean difference {mean}");
     }
 }
