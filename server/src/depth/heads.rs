@@ -9,25 +9,12 @@ pub const LABEL_CLOSER: u8 = 2;
 /// Quantized: a level an uncertainty bound made invalid.
 pub const LEVEL_INVALID: u8 = 255;
 
-use bi3d_api::request::Cdf;
-
 use super::input::Crop;
 
 /// Quantized depth (paper eqs. 5-6): confidences `[N, P]` of "closer than d_i" for N ascending planes
 /// over P pixels -> per pixel the argmax bin of the CDF F = 1 - S with S_0 = 1 (d = 0) and
-/// S_{N+1} = 0 (d = max), and that bin's midpoint disparity. With `Cdf::Monotone` S is first made
-/// non-increasing over the planes (S_i = min(S_i, S_{i-1})), so every bin mass is >= 0.
-pub fn quantize(conf: &[f32], planes: usize, midpoints: &[f32], cdf: Cdf) -> (Vec<u8>, Vec<f32>) {
-    match cdf {
-        Cdf::Paper => argmax_bins(conf, planes, midpoints),
-        Cdf::Monotone => {
-            let px = conf.len() / planes.max(1);
-            argmax_bins(&running_min(conf, planes, px), planes, midpoints)
-        }
-    }
-}
-
-/// [`quantize`]'s argmax over S as given (made monotone by the caller, or the paper's). Plane after
+/// S_{N+1} = 0 (d = max), and that bin's midpoint disparity, over S as given: the paper's, or made
+/// non-increasing over the planes first ([`running_min`]; `Cdf::Monotone`), so every bin mass is >= 0. Plane after
 /// plane over every pixel, so that each pass reads two planes' rows in order: bin k's mass is
 /// (1 - S_{k+1}) - (1 - S_k), in that order, and the first maximum wins (numpy argmax).
 pub fn argmax_bins(conf: &[f32], planes: usize, midpoints: &[f32]) -> (Vec<u8>, Vec<f32>) {
@@ -135,6 +122,18 @@ pub fn range_labels(cmin: &[f32], cmax: &[f32]) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bi3d_api::request::Cdf;
+
+    /// [`argmax_bins`] by the CDF a request names, as the served quantized head computes it.
+    fn quantize(conf: &[f32], planes: usize, midpoints: &[f32], cdf: Cdf) -> (Vec<u8>, Vec<f32>) {
+        match cdf {
+            Cdf::Paper => argmax_bins(conf, planes, midpoints),
+            Cdf::Monotone => {
+                let px = conf.len() / planes.max(1);
+                argmax_bins(&running_min(conf, planes, px), planes, midpoints)
+            }
+        }
+    }
 
     #[test]
     fn the_bins_plane_after_plane_are_the_per_pixel_argmax() {
