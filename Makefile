@@ -31,14 +31,10 @@ run: $(RUN_LIB)
 	ORT_DYLIB_PATH=$(CURDIR)/$(RUN_LIB) ./target/release/bi3d-server --model $(MODEL) --execution-provider $(EP) $(ARGS)
 
 ## Every test: Rust unit + end-to-end, the model package (pytest), deployment checks.
+## Each step says how long it took (the CI budget is read from these lines).
 test: $(ORT_LIB) $(ORT_OV_LIB) model-env
-	$(MAKE) lint
-	$(MAKE) rust-test
-	$(MAKE) model-test
-	$(MAKE) ui-test
-	$(MAKE) docs-test
-	$(MAKE) gpu-check-dry
-	$(MAKE) deploy-check
+	@for t in lint rust-test model-test ui-test docs-test gpu-check-dry deploy-check; do \
+	  s=$$(date +%s); $(MAKE) $$t || exit $$?; echo "make test: $$t took $$(( $$(date +%s) - s )) s"; done
 
 ## ONNX Runtime's shared library, unpacked from the onnxruntime==$(ORT_VERSION) wheel on PyPI.
 ort: $(ORT_LIB)
@@ -307,8 +303,10 @@ gpu-pieces:
 fmt:
 	$(CARGO) fmt --all
 
+## In the release profile: its build scripts and proc macros are the ones the release build compiles
+## (check mode in the dev profile built them a second time, with the dev profile's opt-level 2).
 clippy:
-	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
 
 ## The fuzz targets (image decoding, query parsing, protobuf conversion, multipart uploads against the
 ## binary) for FUZZ_SECS seconds each (default 150: 10 minutes in all); `make test` runs them 4 s each.

@@ -461,22 +461,6 @@ fn within(of: &[bool], near: &[bool], w: usize, h: usize, tol: usize) -> f64 {
     fraction((0..w * h).filter(|&i| of[i]).map(|i| hit(i / w, i % w)))
 }
 
-/// EPE and D1 (%) of a disparity map against ground truth (NaN: none) in [0, max], as the
-/// evaluation computes them: a missing prediction counts as an error of `max`.
-fn epe_d1(pred: &[f32], gt: &[f32], max: f32) -> (f64, f64) {
-    let (mut n, mut epe, mut d1) = (0usize, 0f64, 0usize);
-    for (&p, &g) in pred.iter().zip(gt) {
-        if !(g.is_finite() && (0.0..=max).contains(&g)) {
-            continue;
-        }
-        n += 1;
-        let e = if p.is_finite() { (p - g).abs() } else { max };
-        epe += e as f64;
-        d1 += usize::from(e > 3.0 && e > 0.05 * g);
-    }
-    (epe / n as f64, 100.0 * d1 as f64 / n as f64)
-}
-
 /// Issue 35: full depth from the aggregated head (semi-global aggregation over the binary head's plane
 /// confidences, the bundle's default) against the learned head on the three dev pairs. Measured: mean
 /// EPE 2.6 against 3.75 px, D1 6.3 against 14.8 % (README model card); a broken aggregation (no

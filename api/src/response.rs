@@ -233,8 +233,12 @@ pub struct ModelSummary {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aggregated: Option<crate::aggregate::Aggregation>,
     pub execution_provider: String,
-    /// Arithmetic precision in effect: "f32" or "bf16".
+    /// Arithmetic precision in effect: "f32", "bf16" or "int8" (the bundle's int8 SegNet).
     pub inference_precision: String,
+    /// Why that precision: the flag as given, or what `auto` read of this CPU (and, where the bundle
+    /// has int8 graphs, why auto left them off).
+    #[serde(default)]
+    pub inference_precision_rule: String,
     /// Where stage tensors live between stages: "device" (kept where the provider computed them;
     /// only what the answer needs is copied back) or "host".
     #[serde(default)]

@@ -375,6 +375,17 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--left-border", metavar="PX|none", help="SegNet's left-border margin (default: as the bundle has it)")
     s.set_defaults(func=cmd_upgrade)
 
+    s = sub.add_parser("quantize", help="give a bundle int8 planes: SegNet quantized statically, calibrated on generated scenes")
+    s.add_argument("--bundle", required=True)
+    s.add_argument("--scenes", type=int, default=12, help="generated calibration scenes (training seed range)")
+    s.add_argument("--seed", type=int, default=500_000, help="first calibration seed")
+    s.add_argument("--planes", type=int, default=4, help="random planes per calibration scene")
+    s.add_argument("--keep-float-first", type=int, default=1, help="SegNet's first convolutions kept float (the cue layer)")
+    s.add_argument("--keep-float-last", type=int, default=1, help="SegNet's last convolutions kept float (the logits)")
+    s.add_argument("--guard-held-out", type=int, default=4, help="held-out generated scenes the accuracy guard reads")
+    s.add_argument("--guard-pairs", nargs="*", default=[], help="folders of pairs (left.png, right.png, disp.npy) it also reads")
+    s.set_defaults(func=lambda a: __import__("bi3d_model.quantize", fromlist=["main_quantize"]).main_quantize(a))
+
     s = sub.add_parser("aggregated", help="give a bundle the aggregated head (head=sgm) with these parameters, or none")
     s.add_argument("--bundle", required=True)
     s.add_argument("--params", required=True, help="a JSON object (or a file with one) of SgmParams, or none")

@@ -86,9 +86,17 @@ class Result:
 
 
 class Bundle:
-    def __init__(self, bundle_dir: str | os.PathLike, threads: int | None = None) -> None:
+    def __init__(self, bundle_dir: str | os.PathLike, threads: int | None = None, precision: str = "f32") -> None:
+        """`precision="int8"`: the trunks run the bundle's int8 graphs (`precisions.int8.graphs`)."""
         self.dir = Path(bundle_dir)
         self.manifest: dict[str, Any] = read_manifest(self.dir)
+        if precision != "f32":
+            swap = self.manifest.get("precisions", {}).get(precision, {}).get("graphs")
+            if not swap:
+                raise ValueError(f"{bundle_dir}: the bundle has no {precision} graphs")
+            for t in self.manifest["trunks"].values():
+                for k in ("featnet", "segnet"):
+                    t[k] = swap.get(t[k], t[k])
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = threads

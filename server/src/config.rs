@@ -87,7 +87,8 @@ pub struct Config {
     pub execution_provider: ExecutionProvider,
 
     /// Precision: auto picks bf16 for OpenVINO on CPUs with AMX / AVX512-BF16 and f32 everywhere
-    /// else; bf16 needs --execution-provider openvino.
+    /// else; bf16 needs --execution-provider openvino; int8 runs the bundle's int8 SegNet (OpenVINO
+    /// or the CPU provider).
     #[arg(
         long,
         env = "BI3D_INFERENCE_PRECISION",
@@ -425,6 +426,7 @@ impl Config {
     pub fn session_options(
         &self,
         precision: InferencePrecision,
+        precision_reason: &str,
         bundle: &Bundle,
     ) -> anyhow::Result<SessionConfig> {
         let c = self;
@@ -438,6 +440,7 @@ impl Config {
         Ok(SessionConfig {
             provider: c.execution_provider,
             precision,
+            precision_reason: precision_reason.to_string(),
             openvino_threads: threads,
             openvino_streams: c.openvino_streams,
             device_id: c.device_id,
@@ -631,12 +634,14 @@ mod tests {
         assert_eq!(l.segnet_max_batch, 16);
         let h = b.manifest.heads.continuous.as_ref().unwrap();
         assert_eq!(l.max_range_planes, h.max_disparity / h.plane_step + 1);
-        let s = c.session_options(InferencePrecision::F32, &b).unwrap();
+        let s = c
+            .session_options(InferencePrecision::F32, "test", &b)
+            .unwrap();
         assert_eq!(s.trt_shapes, Some(l));
         assert_eq!(s.cudnn_conv_search, CudnnConvSearch::Heuristic);
         // other providers build no profiles
         let cpu = config(&[])
-            .session_options(InferencePrecision::F32, &b)
+            .session_options(InferencePrecision::F32, "test", &b)
             .unwrap();
         assert!(cpu.trt_shapes.is_none());
     }

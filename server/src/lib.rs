@@ -54,11 +54,16 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
     let dir = config.model_dir()?;
     let bundle = Bundle::load(&dir)?;
     let provider = config.execution_provider;
-    let precision = runtime::resolve_precision(
+    let (precision, precision_reason) = runtime::resolve_precision(
         provider,
         config.inference_precision,
-        runtime::cpu_has_bf16(),
+        runtime::CpuClass::detect(),
+        bundle.has_precision("int8"),
     )?;
+    let bundle = match precision {
+        runtime::InferencePrecision::Int8 => bundle.at_precision("int8")?,
+        _ => bundle,
+    };
     let lib = runtime::locate_library(config.ort_lib.as_deref(), provider)?;
     let env = runtime::init_environment(&lib, config.intra_threads)?;
     let (arena, why) = config.cpu_arena();
@@ -77,10 +82,11 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         version = %version,
         provider = provider.as_str(),
         precision = precision.as_str(),
+        precision_rule = %precision_reason,
         "ONNX Runtime loaded"
     );
     let name = bundle.manifest.name.clone();
-    let sessions = config.session_options(precision, &bundle)?;
+    let sessions = config.session_options(precision, &precision_reason, &bundle)?;
     if provider == ExecutionProvider::Tensorrt {
         seed_trt_cache(config)?;
     }

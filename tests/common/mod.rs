@@ -284,6 +284,22 @@ pub fn python_infer(left: &Path, right: &Path, args: &[&str]) -> Vec<f32> {
     v
 }
 
+/// EPE and D1 (%) of a disparity map against ground truth (NaN: none) in [0, max], as the
+/// evaluation computes them: a missing prediction counts as an error of `max`.
+pub fn epe_d1(pred: &[f32], gt: &[f32], max: f32) -> (f64, f64) {
+    let (mut n, mut epe, mut d1) = (0usize, 0f64, 0usize);
+    for (&p, &g) in pred.iter().zip(gt) {
+        if !(g.is_finite() && (0.0..=max).contains(&g)) {
+            continue;
+        }
+        n += 1;
+        let e = if p.is_finite() { (p - g).abs() } else { max };
+        epe += e as f64;
+        d1 += usize::from(e > 3.0 && e > 0.05 * g);
+    }
+    (epe / n as f64, 100.0 * d1 as f64 / n as f64)
+}
+
 /// Mean of |a - b| over two answers of the same size.
 pub fn mean_abs_diff(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());

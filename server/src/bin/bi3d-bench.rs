@@ -33,7 +33,7 @@ struct Args {
     /// Execution provider (cpu, openvino, cuda, tensorrt).
     #[arg(long, default_value = "cpu")]
     execution_provider: String,
-    /// Inference precision (auto, bf16, f32).
+    /// Inference precision (auto, bf16, f32, int8).
     #[arg(long, default_value = "auto")]
     inference_precision: String,
     /// ONNX Runtime library (default: as the server finds it for the provider).
@@ -363,12 +363,18 @@ fn main() -> anyhow::Result<()> {
         let (fh, fw) = (hp as f64 / stride, wp as f64 / stride);
         let plane_macs = seg * fh * (fw + shift) + refine * hp as f64 * wp as f64;
         let gflops = 2.0 * plane_macs / (b * 1e-3) / 1e9;
-        let peak = a.peak_gflops.unwrap_or(float_peak.gops);
+        // int8 planes (SegNet's convolutions) are judged against the int8 product's peak
+        let plane_peak = if service.summary.inference_precision == "int8" {
+            &int8_peak
+        } else {
+            &float_peak
+        };
+        let peak = a.peak_gflops.unwrap_or(plane_peak.gops);
         println!(
             "per plane: {:.2} GFLOP (SegNet + SegRefine at {hp}x{wp}) in {b:.1} ms = {gflops:.0} GFLOP/s, {:.0} % of this machine's {peak:.0} GFLOP/s {} peak",
             2.0 * plane_macs / 1e9,
             100.0 * gflops / peak,
-            float_peak.precision
+            plane_peak.precision
         );
         // FeatNet on both views and FeatNetHR on the left one; the stage's time also holds the
         // per-pair matching cost, which is no matrix product

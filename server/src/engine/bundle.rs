@@ -42,6 +42,23 @@ pub struct Manifest {
     pub provenance: serde_json::Value,
     #[serde(default)]
     pub metrics: serde_json::Value,
+    /// Graphs that stand in for float ones at another precision (`"int8"`: quantized SegNet), with
+    /// how they were made and how far they move the answers.
+    #[serde(default)]
+    pub precisions: BTreeMap<String, PrecisionSpec>,
+}
+
+/// A precision's stand-in graphs: each trunk graph named in `graphs` (float name -> stand-in name)
+/// runs as its stand-in, which takes and gives the same tensors.
+#[derive(Debug, Clone, Deserialize)]
+pub struct PrecisionSpec {
+    pub graphs: BTreeMap<String, String>,
+    /// How the stand-ins were made (tool, data, what stayed float): shown, not read.
+    #[serde(default)]
+    pub calibration: serde_json::Value,
+    /// How far they moved the answers when they were made: shown, not read.
+    #[serde(default)]
+    pub guard: serde_json::Value,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -309,6 +326,36 @@ impl Bundle {
             }
             Ok(())
         };
+        for (pname, p) in &m.precisions {
+            for (from, to) in &p.graphs {
+                let what = format!("precisions.{pname}");
+                let (a, b) = (graph(from, &what)?, graph(to, &what)?);
+                if !m
+                    .trunks
+                    .values()
+                    .any(|t| &t.featnet == from || &t.segnet == from)
+                {
+                    return Err(bad(
+                        d,
+                        format!("{what}: {from} is no trunk's FeatNet or SegNet"),
+                    ));
+                }
+                let names = |ts: &[TensorSpec]| {
+                    ts.iter()
+                        .map(|t| (t.name.clone(), t.dtype.clone()))
+                        .collect::<Vec<_>>()
+                };
+                if names(&a.inputs) != names(&b.inputs)
+                    || names(&a.outputs) != names(&b.outputs)
+                    || a.stage != b.stage
+                {
+                    return Err(bad(
+                        d,
+                        format!("{what}: graph {to} does not take and give what {from} does"),
+                    ));
+                }
+            }
+        }
         for (tname, t) in &m.trunks {
             let f = graph(&t.featnet, &format!("trunk {tname}"))?;
             need(
@@ -600,6 +647,38 @@ impl Bundle {
             .and_then(|o| o.shape.get(1))
             .and_then(|v| v.as_u64())
             .unwrap_or(0) as usize
+    }
+
+    /// Whether the bundle carries stand-in graphs for `precision` ("int8").
+    pub fn has_precision(&self, precision: &str) -> bool {
+        self.manifest
+            .precisions
+            .get(precision)
+            .is_some_and(|p| !p.graphs.is_empty())
+    }
+
+    /// This bundle with its trunks running `precision`'s stand-in graphs (validated at load to take
+    /// and give what the float ones do).
+    pub fn at_precision(mut self, precision: &str) -> Result<Bundle, EngineError> {
+        let swap = match self.manifest.precisions.get(precision) {
+            Some(p) if !p.graphs.is_empty() => p.graphs.clone(),
+            _ => {
+                return Err(bad(
+                    &self.dir,
+                    format!(
+                        "the bundle has no {precision} graphs (manifest precisions.{precision})"
+                    ),
+                ))
+            }
+        };
+        for t in self.manifest.trunks.values_mut() {
+            for g in [&mut t.featnet, &mut t.segnet] {
+                if let Some(to) = swap.get(g.as_str()) {
+                    *g = to.clone();
+                }
+            }
+        }
+        Ok(self)
     }
 
     pub fn graph_path(&self, name: &str) -> PathBuf {

@@ -352,6 +352,11 @@ impl Engine {
     }
 
     /// Whether the binary and continuous heads share one FeatNet graph (so one FeatNet run serves both).
+    /// Why the graphs run at their precision (`--inference-precision` as given, or auto's rule).
+    pub fn precision_rule(&self) -> &str {
+        &self.sessions.precision_reason
+    }
+
     pub fn same_trunk_features(&self) -> bool {
         let m = &self.bundle.manifest;
         match (&m.heads.binary, &m.heads.continuous) {

@@ -39,12 +39,16 @@ impl ExecutionProvider {
 /// The precision the graphs run in (`--inference-precision`; `auto`: bf16 where the CPU has it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum InferencePrecision {
-    /// bf16 with OpenVINO where the CPU has AMX or AVX512-BF16, f32 otherwise (and on every other provider).
+    /// bf16 with OpenVINO where the CPU has AMX or AVX512-BF16, f32 otherwise (and on every other
+    /// provider); never int8, which no CPU class measured so far runs enough faster.
     Auto,
     /// bf16 matrix arithmetic (OpenVINO only): 2-4x faster planes, logits within a few hundredths.
     Bf16,
     /// Full f32.
     F32,
+    /// The bundle's int8 graphs (SegNet quantized statically, `precisions.int8`), the rest in f32
+    /// (OpenVINO or ONNX Runtime's CPU provider).
+    Int8,
 }
 
 impl InferencePrecision {
@@ -53,6 +57,7 @@ impl InferencePrecision {
             InferencePrecision::Auto => "auto",
             InferencePrecision::Bf16 => "bf16",
             InferencePrecision::F32 => "f32",
+            InferencePrecision::Int8 => "int8",
         }
     }
 }
@@ -160,12 +165,6 @@ pub fn library_version() -> String {
         .unwrap_or_else(|| "unknown".to_string())
 }
 
-/// Whether this CPU does bf16 matrix arithmetic in hardware (AMX-BF16 or AVX512-BF16), read from
-/// the kernel's CPU flags.
-pub fn cpu_has_bf16() -> bool {
-    cpu_flags_have_bf16(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
-}
-
 fn cpu_flags_have_bf16(cpuinfo: &str) -> bool {
     cpu_flags(cpuinfo).any(|f| f == "amx_bf16" || f == "avx512_bf16")
 }
@@ -180,23 +179,86 @@ pub fn cpu_flags(cpuinfo: &str) -> impl Iterator<Item = &str> {
         .split_whitespace()
 }
 
-/// The precision in effect for a provider and what was asked: `auto` is bf16 only for OpenVINO on
-/// a CPU with bf16 hardware; an explicit bf16 on another provider is an error, not a silent f32.
+/// What `auto` knows of int8 on each CPU class, measured (docs/benchmarks.md): why it does not pick it.
+fn int8_on(flags: &CpuClass) -> &'static str {
+    if flags.amx_int8 {
+        "int8 (AMX-INT8) is not measured on this CPU class yet: --inference-precision int8 runs the bundle's int8 planes"
+    } else if flags.vnni {
+        "int8 planes ran no faster than bf16 on an AVX512-VNNI CPU"
+    } else {
+        "int8 planes ran 1.0-1.2x f32 on an AVX2 CPU without VNNI, not worth their changed decisions"
+    }
+}
+
+/// The CPU features that pick a precision, read from `/proc/cpuinfo`'s flags.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CpuClass {
+    /// AMX-BF16 or AVX512-BF16.
+    pub bf16: bool,
+    /// AVX512-VNNI or AVX-VNNI.
+    pub vnni: bool,
+    pub amx_int8: bool,
+}
+
+impl CpuClass {
+    pub fn detect() -> CpuClass {
+        CpuClass::from_cpuinfo(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
+    }
+
+    pub fn from_cpuinfo(cpuinfo: &str) -> CpuClass {
+        let has = |f: &str| cpu_flags(cpuinfo).any(|x| x == f);
+        CpuClass {
+            bf16: cpu_flags_have_bf16(cpuinfo),
+            vnni: has("avx512_vnni") || has("avx_vnni"),
+            amx_int8: has("amx_int8"),
+        }
+    }
+}
+
+/// The precision in effect for a provider, what was asked, the CPU and whether the bundle has int8
+/// graphs, and why (for the start-up log and `/v1/model`): `auto` is bf16 only for OpenVINO on a
+/// CPU with bf16 hardware; an explicit bf16 or int8 where it cannot run is an error, not a silent f32.
 pub fn resolve_precision(
     provider: ExecutionProvider,
     asked: InferencePrecision,
-    has_bf16: bool,
-) -> Result<InferencePrecision, EngineError> {
+    cpu: CpuClass,
+    bundle_int8: bool,
+) -> Result<(InferencePrecision, String), EngineError> {
+    use InferencePrecision::*;
+    let int8_note = if bundle_int8 {
+        format!("; {}", int8_on(&cpu))
+    } else {
+        String::new()
+    };
     match (provider, asked) {
-        (ExecutionProvider::Openvino, InferencePrecision::Auto) => Ok(if has_bf16 {
-            InferencePrecision::Bf16
-        } else {
-            InferencePrecision::F32
-        }),
-        (_, InferencePrecision::Auto) => Ok(InferencePrecision::F32),
-        (ExecutionProvider::Openvino, p) => Ok(p),
-        (_, InferencePrecision::F32) => Ok(InferencePrecision::F32),
-        (p, InferencePrecision::Bf16) => Err(EngineError::Runtime(format!(
+        (ExecutionProvider::Openvino, Auto) if cpu.bf16 => Ok((
+            Bf16,
+            format!("auto: bf16, the CPU has AMX-BF16 or AVX512-BF16{int8_note}"),
+        )),
+        (ExecutionProvider::Openvino, Auto) => Ok((
+            F32,
+            format!("auto: f32, the CPU has no bf16 arithmetic{int8_note}"),
+        )),
+        (_, Auto) => Ok((
+            F32,
+            format!("auto: f32, the {} provider computes in f32", provider.as_str()),
+        )),
+        (ExecutionProvider::Openvino | ExecutionProvider::Cpu, Int8) if !bundle_int8 => {
+            Err(EngineError::Runtime(
+                "--inference-precision int8 needs a bundle with int8 graphs (manifest precisions.int8; `bi3d_model quantize` makes them)".into(),
+            ))
+        }
+        (ExecutionProvider::Openvino | ExecutionProvider::Cpu, Int8) => Ok((
+            Int8,
+            "--inference-precision int8: the bundle's int8 SegNet, the rest in f32".into(),
+        )),
+        (p, Int8) => Err(EngineError::Runtime(format!(
+            "--inference-precision int8 needs --execution-provider openvino or cpu (the {} provider does not run the int8 graphs' kernels)",
+            p.as_str()
+        ))),
+        (ExecutionProvider::Openvino, p) => Ok((p, format!("--inference-precision {}", p.as_str()))),
+        (_, F32) => Ok((F32, "--inference-precision f32".into())),
+        (p, Bf16) => Err(EngineError::Runtime(format!(
             "--inference-precision bf16 needs --execution-provider openvino (the {} provider computes in f32)",
             p.as_str()
         ))),
@@ -241,6 +303,8 @@ pub struct SessionConfig {
     pub provider: ExecutionProvider,
     /// The precision in effect (resolved, never `Auto`).
     pub precision: InferencePrecision,
+    /// Why that precision (the start-up log and `/v1/model`).
+    pub precision_reason: String,
     /// OpenVINO: its own threads per session, and streams (0: its default).
     pub openvino_threads: usize,
     pub openvino_streams: u8,
@@ -587,13 +651,51 @@ mod tests {
     fn precision_auto_is_bf16_only_for_openvino_on_bf16_hardware() {
         use ExecutionProvider::*;
         use InferencePrecision::*;
-        assert_eq!(resolve_precision(Openvino, Auto, true).unwrap(), Bf16);
-        assert_eq!(resolve_precision(Openvino, Auto, false).unwrap(), F32);
-        assert_eq!(resolve_precision(Cpu, Auto, true).unwrap(), F32);
-        assert_eq!(resolve_precision(Openvino, F32, true).unwrap(), F32);
-        assert_eq!(resolve_precision(Openvino, Bf16, false).unwrap(), Bf16);
-        let e = resolve_precision(Cpu, Bf16, true).unwrap_err().to_string();
+        let bf16 = CpuClass {
+            bf16: true,
+            vnni: true,
+            amx_int8: false,
+        };
+        let avx2 = CpuClass::default();
+        let p = |pr, asked, cpu, int8| resolve_precision(pr, asked, cpu, int8).unwrap().0;
+        assert_eq!(p(Openvino, Auto, bf16, false), Bf16);
+        assert_eq!(p(Openvino, Auto, avx2, false), F32);
+        assert_eq!(p(Cpu, Auto, bf16, false), F32);
+        assert_eq!(p(Openvino, F32, bf16, false), F32);
+        assert_eq!(p(Openvino, Bf16, avx2, false), Bf16);
+        let e = resolve_precision(Cpu, Bf16, bf16, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("needs --execution-provider openvino"), "{e}");
+        // auto never picks int8, and says why where the bundle has it
+        for cpu in [bf16, avx2] {
+            assert_ne!(p(Openvino, Auto, cpu, true), Int8);
+        }
+        let (_, why) = resolve_precision(Openvino, Auto, avx2, true).unwrap();
+        assert!(why.contains("AVX2") && why.contains("int8"), "{why}");
+        // int8 where it runs, and only with the bundle's int8 graphs
+        assert_eq!(p(Openvino, Int8, avx2, true), Int8);
+        assert_eq!(p(Cpu, Int8, avx2, true), Int8);
+        let e = resolve_precision(Cpu, Int8, avx2, false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("int8 graphs"), "{e}");
+        let e = resolve_precision(Cuda, Int8, avx2, true)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("openvino or cpu"), "{e}");
+    }
+
+    #[test]
+    fn int8_hardware_is_read_from_the_cpu_flags() {
+        let c = CpuClass::from_cpuinfo("flags : fpu avx2 avx512f avx512_vnni avx512_bf16\n");
+        assert!(c.bf16 && c.vnni && !c.amx_int8);
+        let c = CpuClass::from_cpuinfo("flags : fpu avx2 avx_vnni amx_int8 amx_bf16\n");
+        assert!(c.bf16 && c.vnni && c.amx_int8);
+        assert_eq!(
+            CpuClass::from_cpuinfo("flags : fpu avx2 fma\n"),
+            CpuClass::default()
+        );
     }
 
     #[test]

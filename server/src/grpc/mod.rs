@@ -124,6 +124,7 @@ impl Depth for DepthService {
             shared_trunk: s.shared_trunk,
             execution_provider: s.execution_provider.clone(),
             inference_precision: s.inference_precision.clone(),
+            inference_precision_rule: s.inference_precision_rule.clone(),
             stage_io: s.stage_io.clone(),
             pair_cost: s.pair_cost.clone(),
             segrefine: s.segrefine.clone(),

@@ -53,6 +53,7 @@ pub(super) fn model_summary(
         aggregated: capabilities.aggregation,
         execution_provider: engine.provider.as_str().to_string(),
         inference_precision: engine.precision.as_str().to_string(),
+        inference_precision_rule: engine.precision_rule().to_string(),
         stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),
         pair_cost: engine.pair_cost.as_str().to_string(),
         segrefine: engine.segrefine.as_str().to_string(),

@@ -1,0 +1,205 @@
+"""int8 planes: SegNet quantized statically (QDQ) and calibrated on generated scenes only.
+
+`quantize_bundle` writes `segnet.int8.onnx` beside the float graph and names it in the manifest:
+
+    graphs.segnet_int8        the quantized graph (same inputs and outputs as `segnet`)
+    precisions.int8.graphs    {"segnet": "segnet_int8"}: what a server running int8 swaps in
+    precisions.int8.calibration / .guard   how it was calibrated, and how far it moved the answers
+
+Convolutions and transposed convolutions get int8 weights (per output channel) and uint8
+activations (per tensor, MinMax with a moving average over the calibration batches). The first
+convolution, which reads the matching cues, and the last one, which writes the logits, stay in float:
+quantizing them is where the decisions moved (binary decisions at 65 planes agreed with f32 on
+99.37 % of the dev pairs' and held-out scenes' pixels with every convolution int8, 99.86 % with
+those two kept float). The calibration data are generated scenes from the training seed range; the
+guard reads held-out generated scenes and, when given, folders of pairs (the dev pairs are monitored,
+never calibrated on)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .manifest import read_manifest, write_manifest
+
+# generated scenes of the training seed range (train.VALIDATION_SEED and up are held out)
+CALIBRATION_SEED = 500_000
+INT8_GRAPH = "segnet_int8"
+
+
+def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, planes: int) -> list[dict[str, np.ndarray]]:
+    from .synth import SceneGenerator
+
+    gen = SceneGenerator(height, width, bundle.max_disparity)
+    rng = np.random.default_rng(seed)
+    top = bundle.max_disparity // bundle.stride
+    feeds = []
+    for i in range(scenes):
+        s = gen.sample(seed + i)
+        p = bundle.prepare(s["left"].astype(np.float32), s["right"].astype(np.float32))
+        trunk = bundle.manifest["heads"]["binary"]["trunk"]
+        f = bundle.features(trunk, p)
+        shifts = np.sort(rng.choice(np.arange(0, top + 1), planes, replace=False)).astype(np.int64)
+        feed = {
+            "left_features": f["left_features"],
+            "right_features": f["right_features"],
+            "plane_request": np.zeros(planes, np.int64),
+            "plane_shift": shifts,
+            "plane_pad_left": np.full(planes, p.pad_left, np.int64),
+        }
+        for name in bundle.manifest["trunks"][trunk].get("pair_inputs", []):
+            feed[name] = f[name]
+        feeds.append(feed)
+    return feeds
+
+
+def quantize_bundle(
+    bundle_dir: str | os.PathLike,
+    scenes: int = 12,
+    seed: int = CALIBRATION_SEED,
+    height: int = 288,
+    width: int = 384,
+    planes: int = 4,
+    keep_float_first: int = 1,
+    keep_float_last: int = 1,
+) -> dict[str, Any]:
+    """Quantizes the bundle's SegNet in place (see the module doc); returns the `precisions.int8` entry."""
+    import onnx
+    import onnxruntime
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    from .pipeline import Bundle
+
+    d = Path(bundle_dir)
+    m = read_manifest(d)
+    trunk = m["trunks"][m["heads"]["binary"]["trunk"]]
+    seg = trunk["segnet"]
+    if any(t["segnet"] != seg for t in m["trunks"].values()):
+        raise ValueError("the trunks run different SegNets; quantize_bundle handles one shared SegNet")
+    b = Bundle(d, threads=os.cpu_count())
+    feeds = _segnet_feeds(b, scenes, seed, height, width, planes)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    src = d / m["graphs"][seg]["file"]
+    dst = d / (src.stem + ".int8.onnx")
+    convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
+    kept = convs[:keep_float_first] + (convs[len(convs) - keep_float_last :] if keep_float_last else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / dst.name
+        quantize_static(
+            str(src),
+            str(out),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv", "ConvTranspose"],
+            nodes_to_exclude=kept,
+            calibrate_method=CalibrationMethod.MinMax,
+            extra_options={"CalibMovingAverage": True},
+        )
+        shutil.move(str(out), dst)
+    data = dst.read_bytes()
+    g = dict(m["graphs"][seg])
+    g.update(file=dst.name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data), precision="int8")
+    g.pop("kernel", None)
+    m["graphs"][INT8_GRAPH] = g
+    entry = {
+        "graphs": {seg: INT8_GRAPH},
+        "calibration": {
+            "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__}), QDQ",
+            "weights": "int8, per output channel (symmetric)",
+            "activations": "uint8, per tensor, MinMax with a moving average over the batches",
+            "ops": ["Conv", "ConvTranspose"],
+            "kept_float": kept,
+            "quantized_ops": len(convs) - len(kept),
+            "data": (
+                f"generated scenes only (bi3d_model.synth, training seed range {seed}..{seed + scenes - 1}, "
+                f"{height}x{width}), {planes} random planes each; no real frame"
+            ),
+        },
+    }
+    m.setdefault("precisions", {})["int8"] = entry
+    write_manifest(d, m)
+    return entry
+
+
+def guard(
+    bundle_dir: str | os.PathLike,
+    pairs: list[str | os.PathLike] = (),
+    held_out: int = 4,
+    height: int = 288,
+    width: int = 384,
+    max_full_pixels: int = 200_000,
+) -> dict[str, Any]:
+    """How far int8 moves the answers: binary decisions at every plane of the binary head's step
+    agreeing with f32, and full-mode EPE against ground truth (pairs up to `max_full_pixels`: the
+    reference pipeline runs a full map's planes at once) on held-out generated scenes and `pairs`
+    (folders with left.png, right.png and disp.npy). Written into `precisions.int8.guard`."""
+    from .evaluate import disparity_metrics
+    from .pipeline import Bundle, load_image
+    from .synth import SceneGenerator
+    from .train import VALIDATION_SEED
+
+    d = Path(bundle_dir)
+    f32 = Bundle(d, threads=os.cpu_count())
+    i8 = Bundle(d, threads=os.cpu_count(), precision="int8")
+    head = f32.manifest["heads"]["binary"]
+    step = int(head["plane_step"])
+    planes = list(range(int(head["min_disparity"]), int(head["max_disparity"]) + 1, step))
+    todo: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
+    for p in pairs:
+        p = Path(p)
+        todo.append((p.name, load_image(p / "left.png"), load_image(p / "right.png"), np.load(p / "disp.npy")))
+    gen = SceneGenerator(height, width, f32.max_disparity)
+    for i in range(held_out):
+        s = gen.sample(VALIDATION_SEED + i)
+        todo.append((f"held-out {VALIDATION_SEED + i}", s["left"].astype(np.float32), s["right"].astype(np.float32), s["disparity"]))
+    per: dict[str, Any] = {}
+    agree = total = 0
+    for name, left, right, gt in todo:
+        a = f32.binary_confidence(f32.prepare(left, right), planes) >= 0.5
+        b = i8.binary_confidence(i8.prepare(left, right), planes) >= 0.5
+        same = int((a == b).sum())
+        agree += same
+        total += a.size
+        row: dict[str, Any] = {"binary_agree_pct": round(100.0 * same / a.size, 3)}
+        if left.shape[0] * left.shape[1] <= max_full_pixels:
+            e0 = disparity_metrics(f32.infer("full", left, right).disparity, gt, f32.max_disparity)["epe"]
+            e1 = disparity_metrics(i8.infer("full", left, right).disparity, gt, f32.max_disparity)["epe"]
+            row.update(full_epe_f32=round(e0, 4), full_epe_int8=round(e1, 4), full_epe_change=round(e1 - e0, 4))
+        per[name] = row
+    result = {
+        "planes": len(planes),
+        "binary_agree_pct": round(100.0 * agree / max(total, 1), 3),
+        "max_full_epe_change": max((abs(r["full_epe_change"]) for r in per.values() if "full_epe_change" in r), default=None),
+        "pairs": per,
+        "run_on": "ONNX Runtime's CPU provider (the reference pipeline)",
+    }
+    m = read_manifest(d)
+    m["precisions"]["int8"]["guard"] = result
+    write_manifest(d, m)
+    return result
+
+
+def main_quantize(a) -> int:
+    entry = quantize_bundle(a.bundle, scenes=a.scenes, seed=a.seed, planes=a.planes,
+                           keep_float_first=a.keep_float_first, keep_float_last=a.keep_float_last)
+    print(json.dumps({"bundle": a.bundle, "int8": entry["calibration"]}, indent=2))
+    if a.guard_held_out or a.guard_pairs:
+        print(json.dumps(guard(a.bundle, a.guard_pairs, held_out=a.guard_held_out), indent=2))
+    return 0
