@@ -1,0 +1,40 @@
+"""bi3d_model quantize: the int8 SegNet it writes, what the manifest says of it, and that it runs."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from bi3d_model.manifest import read_manifest
+from bi3d_model.pipeline import Bundle
+from bi3d_model.quantize import INT8_GRAPH, quantize_bundle
+from bi3d_model.synth import SceneGenerator
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "bi3d-small-synth"
+
+
+def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
+    b = tmp_path / "b"
+    shutil.copytree(SHIPPED, b)
+    entry = quantize_bundle(b, scenes=2, height=96, width=192, planes=2)
+    m = read_manifest(b)
+    seg = m["trunks"]["binary"]["segnet"]
+    assert entry["graphs"] == {seg: INT8_GRAPH} and m["precisions"]["int8"] == entry
+    g, f = m["graphs"][INT8_GRAPH], m["graphs"][seg]
+    assert (b / g["file"]).is_file() and g["bytes"] == (b / g["file"]).stat().st_size
+    assert [i["name"] for i in g["inputs"]] == [i["name"] for i in f["inputs"]] and g["outputs"] == f["outputs"]
+    # generated scenes only, and the cue-reading and logit-writing convolutions float
+    assert "generated scenes only" in entry["calibration"]["data"]
+    assert entry["calibration"]["kept_float"] == ["/conv1/conv1.0/Conv", "/last_conv/Conv"]
+    # the int8 graph is smaller and answers close to the float one on a held-out scene
+    assert g["bytes"] < f["bytes"] / 2
+    s = SceneGenerator(96, 192, 192).sample(1_000_000_123)
+    l, r = s["left"].astype(np.float32), s["right"].astype(np.float32)
+    f32, i8 = Bundle(b, threads=2), Bundle(b, threads=2, precision="int8")
+    assert i8.manifest["trunks"]["binary"]["segnet"] == INT8_GRAPH
+    planes = [6, 24, 48]
+    a = f32.binary_confidence(f32.prepare(l, r), planes) >= 0.5
+    c = i8.binary_confidence(i8.prepare(l, r), planes) >= 0.5
+    assert (a == c).mean() >= 0.98
