@@ -389,6 +389,8 @@ def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:
     wanted = set(model.state_dict())
     state: dict[str, torch.Tensor] = {}
     for g in m["graphs"].values():
+        if "precision" in g:  # a quantized stand-in (bi3d_model.quantize): the float graph has the weights
+            continue
         for init in onnx.load(str(d / g["file"])).graph.initializer:
             if init.name in wanted:
                 state[init.name] = torch.from_numpy(numpy_helper.to_array(init).copy())

@@ -38,3 +38,11 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     a = f32.binary_confidence(f32.prepare(l, r), planes) >= 0.5
     c = i8.binary_confidence(i8.prepare(l, r), planes) >= 0.5
     assert (a == c).mean() >= 0.98
+
+
+def test_a_quantized_bundle_still_gives_back_its_float_weights():
+    from bi3d_model.export import joint_from_bundle
+
+    # the shipped bundle carries the int8 SegNet; its float weights come from the float graphs only
+    assert "segnet_int8" in read_manifest(SHIPPED)["graphs"]
+    joint_from_bundle(SHIPPED)  # strict: a missing or extra tensor raises

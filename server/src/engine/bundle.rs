@@ -784,6 +784,30 @@ mod tests {
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("takes 7 guide channels"), "{e}");
+        m["graphs"]["segrefine"]["inputs"][1]["shape"][1] = serde_json::json!(7);
+        // an int8 stand-in that does not give what its float graph gives, or stands in for no trunk's
+        m["graphs"]["segnet_int8"]["outputs"][0]["name"] = serde_json::json!("scores");
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("precisions.int8") && e.contains("does not take and give"),
+            "{e}"
+        );
+        m["graphs"]["segnet_int8"]["outputs"][0]["name"] = serde_json::json!("logits");
+        m["precisions"]["int8"]["graphs"] = serde_json::json!({"regnet": "segnet_int8"});
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("no trunk's FeatNet or SegNet"), "{e}");
+        m["precisions"]["int8"]["graphs"] = serde_json::json!({"segnet": "segnet_int8"});
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let b = Bundle::load(&dir).unwrap();
+        assert!(b.has_precision("int8") && !b.has_precision("fp8"));
+        let b = b.at_precision("int8").unwrap();
+        assert!(b
+            .manifest
+            .trunks
+            .values()
+            .all(|t| t.segnet == "segnet_int8"));
         std::fs::remove_dir_all(&dir).ok();
     }
 }
