@@ -36,6 +36,13 @@ fn openvino_server(precision: &str) -> Server {
     ])
 }
 
+/// (dev pair, fences in px): the median ground-truth plane and one either side.
+const DEV_FENCES: [(&str, [u32; 3]); 3] = [
+    ("middlebury2001_tsukuba", [6, 9, 12]),
+    ("middlebury2001_venus", [6, 9, 15]),
+    ("flyingthings3d_TRAIN_A_0000_0006", [12, 27, 60]),
+];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bf16_agrees_with_f32_on_the_dev_pairs() {
     let f32_server = Server::start(&[]);
@@ -53,31 +60,17 @@ async fn bf16_agrees_with_f32_on_the_dev_pairs() {
         ),
         1.0
     );
-    // (pair, fences in px): the median ground-truth plane and one either side
-    let pairs = [
-        ("middlebury2001_tsukuba", [6, 9, 12]),
-        ("middlebury2001_venus", [6, 9, 15]),
-        ("flyingthings3d_TRAIN_A_0000_0006", [12, 27, 60]),
-    ];
     let (mut agree, mut total) = (0usize, 0usize);
-    for (pair, fences) in pairs {
+    for (pair, fences) in DEV_FENCES {
         let (l, r) = dev_pair(pair);
         for d in fences {
-            let q = format!("mode=binary&disparity={d}");
-            let a = depth_npy(&f32_server, &q, &l, &r).await;
-            let b = depth_npy(&bf16, &q, &l, &r).await;
-            assert_eq!(a.len(), b.len());
-            let same = a
-                .iter()
-                .zip(&b)
-                .filter(|(x, y)| (**x >= 0.5) == (**y >= 0.5))
-                .count();
+            let (same, n) = binary_agreement(&f32_server, &bf16, &l, &r, &[d]).await;
             println!(
                 "{pair} binary {d} px: decisions agree on {:.3} %",
-                100.0 * same as f64 / a.len() as f64
+                100.0 * same as f64 / n as f64
             );
             agree += same;
-            total += a.len();
+            total += n;
         }
         if pair.starts_with("middlebury") {
             let a = depth_npy(&f32_server, "mode=full", &l, &r).await;
@@ -262,12 +255,12 @@ async fn int8_planes_agree_with_f32_on_the_dev_pairs_and_held_out_scenes() {
         // each set's EPE (its pairs' mean) is the guard; a pair's own moves by up to ~0.2 px either
         // way (the aggregated head's winning plane flips where two planes' costs nearly tie), and
         // beyond that the graph is broken
-        let set = if held.contains(dir) {
-            &mut held_change
+        let (set, n) = if held.contains(dir) {
+            (&mut held_change, held.len())
         } else {
-            &mut dev_change
+            (&mut dev_change, pairs.len() - held.len())
         };
-        *set += (e1 - e0) / if held.contains(dir) { held.len() } else { 3 } as f64;
+        *set += (e1 - e0) / n as f64;
         assert!(
             (e1 - e0).abs() <= 0.25,
             "{name}: int8 moves full-mode EPE by {:.3} px",
@@ -302,11 +295,7 @@ async fn int8_on_openvino_agrees_with_f32() {
     assert_eq!(model["execution_provider"], "openvino");
     assert_eq!(model["inference_precision"], "int8");
     let (mut agree, mut total) = (0, 0);
-    for (pair, fences) in [
-        ("middlebury2001_tsukuba", [6, 9, 12]),
-        ("middlebury2001_venus", [6, 9, 15]),
-        ("flyingthings3d_TRAIN_A_0000_0006", [12, 27, 60]),
-    ] {
+    for (pair, fences) in DEV_FENCES {
         let (l, r) = dev_pair(pair);
         let (a, t) = binary_agreement(&f32_server, &int8, &l, &r, &fences).await;
         println!(
