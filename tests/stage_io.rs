@@ -40,10 +40,17 @@ async fn post_json(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
-    // both with the matching cost and SegRefine from their graphs: the device path computes them
-    // where the features are, and the host path would otherwise use the server's kernels (compared
-    // below)
-    let host = Server::start(&["--pair-cost", "graph", "--segrefine", "graph"]);
+    // the matching cost, SegRefine and SegNet's canvas from their graphs: the device path computes
+    // them where the features are, and the host path would otherwise use the server's kernels
+    // (compared below)
+    let host = Server::start(&[
+        "--pair-cost",
+        "graph",
+        "--segrefine",
+        "graph",
+        "--segnet-canvas",
+        "graph",
+    ]);
     // SegNet runs of at most 4 planes: a 7-plane selective range and the full range reach the
     // continuous head as rows of several SegNet outputs, assembled on the device
     let device = Server::start(&["--stage-io", "device", "--segnet-max-batch", "4"]);
@@ -202,6 +209,23 @@ fn the_kernels_equal_their_graphs_within_1e_4() {
             c.max_abs_diff
         );
     }
+    assert_eq!(
+        engine.segnet_canvas.as_str(),
+        "kernel",
+        "--segnet-canvas auto"
+    );
+    for (planes, h, w) in [(1, 96, 128), (3, 128, 416), (2, 32, 32)] {
+        let c = engine
+            .canvas_check(planes, h, w, 1)
+            .unwrap()
+            .expect("the bundle has a canvas graph whose canvas the server builds");
+        assert_eq!(c.canvas[0], planes);
+        assert!(
+            c.max_abs_diff <= 1e-4,
+            "{planes}x{h}x{w}: the canvas kernel with the canvas graph differs from SegNet's graph by {}",
+            c.max_abs_diff
+        );
+    }
     assert_eq!(engine.segrefine.as_str(), "kernel", "--segrefine auto");
     for (planes, h, w) in [(1, 96, 128), (3, 128, 416), (2, 32, 32)] {
         let c = engine
@@ -222,11 +246,25 @@ fn the_kernels_equal_their_graphs_within_1e_4() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_which_ran() {
-    let kernel = Server::start(&["--pair-cost", "kernel", "--segrefine", "kernel"]);
-    let graph = Server::start(&["--pair-cost", "graph", "--segrefine", "graph"]);
+    let kernel = Server::start(&[
+        "--pair-cost",
+        "kernel",
+        "--segrefine",
+        "kernel",
+        "--segnet-canvas",
+        "kernel",
+    ]);
+    let graph = Server::start(&[
+        "--pair-cost",
+        "graph",
+        "--segrefine",
+        "graph",
+        "--segnet-canvas",
+        "graph",
+    ]);
     for (server, by) in [(&kernel, "kernel"), (&graph, "graph")] {
         let v = get_json(&format!("{}/v1/model", server.http)).await;
-        for field in ["pair_cost", "segrefine"] {
+        for field in ["pair_cost", "segrefine", "segnet_canvas"] {
             assert_eq!(v[field], by, "/v1/model {field}");
             let said = format!("{field}=\"{by}\"");
             assert!(
@@ -244,7 +282,7 @@ async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_whic
             assert_eq!(a.len(), b.len(), "{pair} {q}");
             let d = max_abs_diff(&a, &b);
             let mean = mean_abs_diff(&a, &b);
-            // the cost differs in float rounding (≈ 1e-7) and SegRefine's guided filter a little
+            // the cost and the canvas differ in float rounding (≈ 1e-7) and SegRefine's guided filter a little
             // more (its 3x3 solve: up to 3e-5 on these pairs): confidences and the monotone head by
             // about as much, quantized labels not at all; the aggregated head's per-pixel minimum
             // over planes may pick a neighbouring sub-pixel value where two costs nearly tie
@@ -260,7 +298,7 @@ async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_whic
             );
         }
     }
-    for flag in ["--pair-cost", "--segrefine"] {
+    for flag in ["--pair-cost", "--segrefine", "--segnet-canvas"] {
         let err = start_up_error(&[flag, "kernel", "--stage-io", "device"]);
         assert!(
             err.contains(&format!("{flag} kernel cannot apply"))

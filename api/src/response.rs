@@ -251,6 +251,11 @@ pub struct ModelSummary {
     /// "graph" (the bundle's graph) or "none" (the bundle has no binary head).
     #[serde(default)]
     pub segrefine: String,
+    /// Who builds SegNet's input, the plane-sweep canvas and its matching cues: "kernel" (the
+    /// server's own, on host memory; the bundle's canvas graph runs the network), "graph" (the
+    /// bundle's SegNet graph) or "none" (the bundle has no canvas graph).
+    #[serde(default)]
+    pub segnet_canvas: String,
     /// The ONNX Runtime library's version.
     pub onnxruntime: String,
     pub provenance: serde_json::Value,

@@ -22,7 +22,7 @@ from .config import ModelConfig
 from .refine import GuidedFilter
 from .summary import macs_per_pixel
 from .manifest import FORMAT, FORMAT_VERSION, read_manifest, write_manifest  # noqa: F401 (re-exported)
-from .serving import IMAGE_GUIDE_CHANNELS, FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetGraph, SegRefineGraph
+from .serving import IMAGE_GUIDE_CHANNELS, FeatNetGraph, PairCostGraph, matching_cost, RegNet2DGraph, RegNet3DGraph, SegNetCanvasGraph, SegNetGraph, SegRefineGraph
 from .upscale import UpscaleRule
 
 OPSET = 17
@@ -170,6 +170,98 @@ def _export_segnet(graph: SegNetGraph, path: Path, c: int, h: int, w: int) -> di
     return info
 
 
+def _export_segnet_canvas(graph: SegNetGraph, path: Path, c: int, h: int, w: int) -> dict:
+    """Export the U-Net of a SegNet graph with matching cues on the canvas a server builds
+    (`SegNetCanvasGraph`), with the `kernel` entry that says what that canvas holds."""
+    feats, rfeats = torch.randn(2, c, h, w), torch.randn(2, c, h, w)
+    req, shift = torch.tensor([0, 1, 1], dtype=torch.int64), torch.tensor([0, 5, graph.max_shift], dtype=torch.int64)
+    with torch.no_grad():
+        canvas = graph.canvas(feats, rfeats, req, shift, matching_cost(feats, rfeats, graph.d_lo, graph.d_hi))
+    args: tuple = (canvas, shift)
+    names = ["canvas", "plane_shift"]
+    if graph.left_border is not None:
+        args = args + (torch.tensor([0, 7, 2], dtype=torch.int64),)
+        names.append("plane_pad_left")
+    axes = {
+        "canvas": {0: "P", 2: "h", 3: "w_canvas"},
+        "plane_shift": {0: "P"},
+        "plane_pad_left": {0: "P"},
+        "logits": {0: "P", 2: "h", 3: "w"},
+    }
+    info = _export(SegNetCanvasGraph(graph), args, path, names, ["logits"], axes, fixed={"logits": {1: 1}})
+    info["stage"] = "segnet"
+    info["kernel"] = graph.canvas_kernel()
+    return info
+
+
+def share_weights(bundle_dir: str | os.PathLike, names: list[str], weights: str) -> None:
+    """The graphs `names` of a bundle with their large tensors in one external-data file `weights`
+    beside them (ONNX external data, which ONNX Runtime reads relative to the graph's file): the first
+    graph's tensors are written there, and a later graph's tensor with the same bytes points at the
+    same place (SegNet and its canvas graph hold the same weights; the bundle carries them once). Each
+    graph's manifest entry gets `sha256`/`bytes` of its file again and `data`: {file, sha256, bytes}."""
+    import onnx
+    from onnx import numpy_helper
+    from onnx.external_data_helper import set_external_data
+
+    d = Path(bundle_dir)
+    m = read_manifest(d)
+    models = [onnx.load(str(d / m["graphs"][n]["file"])) for n in names]  # external data loaded too
+    blob = bytearray()
+    at: dict[bytes, tuple[int, int]] = {}
+    for model in models:
+        for t in model.graph.initializer:
+            raw = numpy_helper.to_array(t).tobytes()
+            if len(raw) < 1024:
+                continue
+            key = hashlib.sha256(raw).digest()
+            if key not in at:
+                blob += b"\0" * (-len(blob) % 64)  # aligned, as onnx's own writer aligns
+                at[key] = (len(blob), len(raw))
+                blob += raw
+            offset, length = at[key]
+            t.raw_data = raw
+            for field in ("float_data", "int32_data", "int64_data", "double_data"):
+                t.ClearField(field)
+            set_external_data(t, weights, offset=offset, length=length)
+            t.data_location = onnx.TensorProto.EXTERNAL
+            t.ClearField("raw_data")
+    (d / weights).write_bytes(bytes(blob))
+    data = {"file": weights, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)}
+    for n, model in zip(names, models):
+        path = d / m["graphs"][n]["file"]
+        onnx.save_model(model, str(path))
+        onnx.checker.check_model(str(path))
+        m["graphs"][n].update(sha256=hashlib.sha256(path.read_bytes()).hexdigest(), bytes=path.stat().st_size, data=data)
+    write_manifest(d, m)
+
+
+def add_segnet_canvas(bundle_dir: str | os.PathLike) -> dict[str, Any]:
+    """Gives a bundle whose SegNet gathers matching cues from the pair's cost the canvas graph
+    (`segnet_canvas.onnx`, `trunks.*.segnet_canvas`) from the weights it already holds
+    (`joint_from_bundle`); the other graphs stay as they are. Returns the graph's manifest entry."""
+    d = Path(bundle_dir)
+    m = read_manifest(d)
+    model = joint_from_bundle(d)
+    cfg = model.cfg
+    seg = {t["segnet"] for t in m["trunks"].values()}
+    if len(seg) != 1:
+        raise ValueError("the trunks run different SegNets; add_segnet_canvas handles one shared SegNet")
+    graph = SegNetGraph(model.segnet, cfg.max_shift, serving_additions(m)["left_border"], cfg.feature_stride)
+    if not graph.uses_cost:
+        raise ValueError("this bundle's SegNet computes no matching cues from a pair cost: it has no canvas to build")
+    hh, ww = _example(cfg)
+    s = cfg.feature_stride
+    name = "segnet_canvas"
+    info = _export_segnet_canvas(graph, d / f"{name}.onnx", cfg.feat_channels, hh // s, ww // s)
+    m["graphs"][name] = info
+    for t in m["trunks"].values():
+        t["segnet_canvas"] = name
+    write_manifest(d, m)
+    share_weights(d, [next(iter(seg)), name], "segnet.weights")
+    return read_manifest(d)["graphs"][name]
+
+
 def _example(cfg: ModelConfig) -> tuple[int, int]:
     """Smallest legal image size: export traces here and tests check other sizes."""
     m = cfg.min_input_size
@@ -180,7 +272,7 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
     cfg = spec.cfg
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("*.onnx"):
+    for old in [*out.glob("*.onnx"), *out.glob("*.weights")]:
         old.unlink()
     hh, ww = _example(cfg)
     s = cfg.feature_stride
@@ -215,8 +307,13 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
                 pname = f"paircost{suffix}"
                 graphs[pname] = _export_pair_cost(out / f"{pname}.onnx", PairCostGraph(segnet, cfg.max_shift), c, h, w)
             graphs[sname] = _export_segnet(seg_graph, out / f"{sname}.onnx", c, h, w)
+            if pair:
+                graphs[f"segnet_canvas{suffix}"] = _export_segnet_canvas(seg_graph, out / f"segnet_canvas{suffix}.onnx", c, h, w)
             trunk_pair[fname] = pair
         trunks[kind] = {"featnet": fname, "segnet": sname}
+        if trunk_pair[fname]:
+            # the same logits from a canvas the server builds (its kernel entry says what it holds)
+            trunks[kind]["segnet_canvas"] = f"segnet_canvas{suffix}"
         if trunk_pair[fname]:
             # the per-pair graph run after FeatNet, and its outputs SegNet takes (bundle format 2)
             trunks[kind]["pair_graph"] = f"paircost{suffix}"
@@ -369,7 +466,9 @@ def export_bundle(spec: BundleSpec, out_dir: str | os.PathLike, seed_note: str |
     if seed_note:
         manifest["provenance"]["seed"] = seed_note
     write_manifest(out, manifest)
-    return manifest
+    for t in {(t["segnet"], t["segnet_canvas"]) for t in trunks.values() if "segnet_canvas" in t}:
+        share_weights(out, list(t), f"{t[0]}.weights")  # SegNet's weights once for both graphs
+    return read_manifest(out)
 
 
 def joint_from_bundle(bundle_dir: str | os.PathLike) -> Bi3DJoint:

@@ -3,7 +3,9 @@
 `quantize_bundle` writes `segnet.int8.onnx` beside the float graph and names it in the manifest:
 
     graphs.segnet_int8        the quantized graph (same inputs and outputs as `segnet`)
-    precisions.int8.graphs    {"segnet": "segnet_int8"}: what a server running int8 swaps in
+    graphs.segnet_canvas_int8 the same for the trunk's canvas graph, where it has one
+    precisions.int8.graphs    {"segnet": "segnet_int8", "segnet_canvas": "segnet_canvas_int8"}: what
+                              a server running int8 swaps in
     precisions.int8.calibration / .guard   how it was calibrated, and how far it moved the answers
 
 Convolutions and transposed convolutions get int8 weights (per output channel) and uint8
@@ -32,6 +34,27 @@ from .manifest import read_manifest, write_manifest
 # generated scenes of the training seed range (train.VALIDATION_SEED and up are held out)
 CALIBRATION_SEED = 500_000
 INT8_GRAPH = "segnet_int8"
+INT8_CANVAS_GRAPH = "segnet_canvas_int8"
+
+
+def _canvas_feeds(d: Path, m: dict, canvas: str, feeds: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """SegNet's calibration feeds as its canvas graph takes them: the canvas the server's kernel builds
+    (`SegNetGraph.canvas`, from the bundle's weights) and, with a left border, the shifts and paddings."""
+    import torch
+
+    from .export import joint_from_bundle, serving_additions
+    from .serving import SegNetGraph
+
+    model = joint_from_bundle(d)
+    graph = SegNetGraph(model.segnet, model.cfg.max_shift, serving_additions(m)["left_border"], model.cfg.feature_stride)
+    takes = {i["name"] for i in m["graphs"][canvas]["inputs"]}
+    out = []
+    with torch.no_grad():
+        for f in feeds:
+            t = {k: torch.from_numpy(v) for k, v in f.items()}
+            c = graph.canvas(t["left_features"], t["right_features"], t["plane_request"], t["plane_shift"], t.get("pair_cost"))
+            out.append({"canvas": c.numpy(), **{k: f[k] for k in ("plane_shift", "plane_pad_left") if k in takes}})
+    return out
 
 
 def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, planes: int) -> list[dict[str, np.ndarray]]:
@@ -70,7 +93,9 @@ def quantize_bundle(
     keep_float_first: int = 1,
     keep_float_last: int = 1,
 ) -> dict[str, Any]:
-    """Quantizes the bundle's SegNet in place (see the module doc); returns the `precisions.int8` entry."""
+    """Quantizes the bundle's SegNet in place (see the module doc), and its canvas graph where the trunk
+    has one (the same network on the canvas a server builds; their int8 weights are held once, in
+    segnet.int8.weights); returns the `precisions.int8` entry."""
     import onnx
     import onnxruntime
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -86,47 +111,61 @@ def quantize_bundle(
     b = Bundle(d, threads=os.cpu_count())
     feeds = _segnet_feeds(b, scenes, seed, height, width, planes)
 
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.it = iter(feeds)
+    def quantize(name: str, graph_feeds: list[dict[str, np.ndarray]], to: str) -> list[str]:
+        """Graph `name` quantized on `graph_feeds` into graph `to` (file <stem>.int8.onnx); returns the
+        convolutions kept float and how many were quantized."""
+        src = d / m["graphs"][name]["file"]
+        dst = d / (src.stem + ".int8.onnx")
+        convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
+        kept = convs[:keep_float_first] + (convs[len(convs) - keep_float_last :] if keep_float_last else [])
 
-        def get_next(self):
-            return next(self.it, None)
+        class Reader(CalibrationDataReader):
+            def __init__(self) -> None:
+                self.it = iter(graph_feeds)
 
-    src = d / m["graphs"][seg]["file"]
-    dst = d / (src.stem + ".int8.onnx")
-    convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
-    kept = convs[:keep_float_first] + (convs[len(convs) - keep_float_last :] if keep_float_last else [])
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / dst.name
-        quantize_static(
-            str(src),
-            str(out),
-            Reader(),
-            quant_format=QuantFormat.QDQ,
-            per_channel=True,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            op_types_to_quantize=["Conv", "ConvTranspose"],
-            nodes_to_exclude=kept,
-            calibrate_method=CalibrationMethod.MinMax,
-            extra_options={"CalibMovingAverage": True},
-        )
-        shutil.move(str(out), dst)
-    data = dst.read_bytes()
-    g = dict(m["graphs"][seg])
-    g.update(file=dst.name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data), precision="int8")
-    g.pop("kernel", None)
-    m["graphs"][INT8_GRAPH] = g
+            def get_next(self):
+                return next(self.it, None)
+
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / dst.name
+            quantize_static(
+                str(src),
+                str(out),
+                Reader(),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                op_types_to_quantize=["Conv", "ConvTranspose"],
+                nodes_to_exclude=kept,
+                calibrate_method=CalibrationMethod.MinMax,
+                extra_options={"CalibMovingAverage": True},
+            )
+            shutil.move(str(out), dst)
+        data = dst.read_bytes()
+        g = dict(m["graphs"][name])
+        g.update(file=dst.name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data), precision="int8")
+        g.pop("data", None)
+        if name == seg:
+            g.pop("kernel", None)  # a canvas graph's kernel entry stays: its input is the same canvas
+        m["graphs"][to] = g
+        return kept, len(convs) - len(kept)
+
+    kept, quantized = quantize(seg, feeds, INT8_GRAPH)
+    swaps = {seg: INT8_GRAPH}
+    canvas = trunk.get("segnet_canvas")
+    if canvas:
+        swaps[canvas] = INT8_CANVAS_GRAPH
+        quantize(canvas, _canvas_feeds(d, m, canvas, feeds), INT8_CANVAS_GRAPH)
     entry = {
-        "graphs": {seg: INT8_GRAPH},
+        "graphs": swaps,
         "calibration": {
             "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__}), QDQ",
             "weights": "int8, per output channel (symmetric)",
             "activations": "uint8, per tensor, MinMax with a moving average over the batches",
             "ops": ["Conv", "ConvTranspose"],
             "kept_float": kept,
-            "quantized_ops": len(convs) - len(kept),
+            "quantized_ops": quantized,
             "data": (
                 f"generated scenes only (bi3d_model.synth, training seed range {seed}..{seed + scenes - 1}, "
                 f"{height}x{width}), {planes} random planes each; no real frame"
@@ -135,7 +174,11 @@ def quantize_bundle(
     }
     m.setdefault("precisions", {})["int8"] = entry
     write_manifest(d, m)
-    return entry
+    if canvas:
+        from .export import share_weights
+
+        share_weights(d, [INT8_GRAPH, INT8_CANVAS_GRAPH], "segnet.int8.weights")  # the same int8 weights once
+    return read_manifest(d)["precisions"]["int8"]
 
 
 def guard(

@@ -8,6 +8,9 @@ from torch import nn
 
 from .config import ModelConfig
 
+# added to the norms of the cosine cues and to the scale of the mean-absolute-difference cue
+CUE_EPS = 1e-6
+
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=True), nn.LeakyReLU(0.1, inplace=True))
@@ -69,7 +72,7 @@ class SegNet2D(nn.Module):
         c = self.feat_channels
         k = self.correlation
         left, right = x[:, :c], x[:, c:]
-        eps = 1e-6
+        eps = CUE_EPS
         width = x.shape[3]
         # Right features normalised once and padded once (zero columns stay zero, as if normalised after
         # padding) with room for the widest offset; every cue below is a slice of this one tensor.
@@ -120,7 +123,7 @@ class SegNet2D(nn.Module):
         c = self.feat_channels
         k = self.correlation
         left, right = x[:, :c], x[:, c:]
-        eps = 1e-6
+        eps = CUE_EPS
         diff = (left - right).abs().mean(1, keepdim=True)
         scale = left.abs().mean(1, keepdim=True) + right.abs().mean(1, keepdim=True) + eps
         cues = [cosine[:, : 2 * k + 1], diff / scale]

@@ -22,7 +22,7 @@ from .config import ModelConfig
 from .featnet import FeatNet, FeatNetHR
 from .refine import DispRefine, GuidedFilter, SegRefine
 from .regnet import RegNet3D
-from .segnet import SegNet2D
+from .segnet import CUE_EPS, SegNet2D
 
 
 # With a guided filter the left guide ends with the left image's colour: its last IMAGE_GUIDE_CHANNELS.
@@ -177,9 +177,15 @@ class SegNetGraph(nn.Module):
 
     def _logits(self, left_features, right_features, plane_request, plane_shift, pair_cost):
         w = left_features.shape[3]
+        return self.segnet._unet(self.canvas(left_features, right_features, plane_request, plane_shift, pair_cost))[..., :w]
+
+    def canvas(self, left_features, right_features, plane_request, plane_shift, pair_cost=None) -> torch.Tensor:
+        """What the U-Net reads: [P, 2C + cue channels, h, w + max_shift], the plane-sweep canvas and,
+        with matching cues, the cues gathered from `pair_cost` (`canvas_kernel` says what it holds)."""
         canvas = plane_sweep_canvas(left_features, right_features, plane_request, plane_shift, self.max_shift)
         if not self.uses_cost:
-            return self.segnet(canvas)[..., :w]
+            return canvas
+        w = left_features.shape[3]
         nd = self.d_hi - self.d_lo + 1
         _, _, h, _ = pair_cost.shape
         shift = plane_shift.clamp(0, self.max_shift)
@@ -187,8 +193,48 @@ class SegNetGraph(nn.Module):
         index = plane_request.unsqueeze(1) * nd + (self.d_hi - shift.unsqueeze(1) + self.offsets.unsqueeze(0))
         cosine = pair_cost.reshape(-1, h, w).index_select(0, index.reshape(-1)).reshape(index.shape[0], -1, h, w)
         cosine = F.pad(cosine, (0, self.max_shift))  # canvas columns beyond the left image: no match
-        cues = self.segnet.cues_from_cost(canvas, cosine)
-        return self.segnet.forward_cues(canvas, cues)[..., :w]
+        return torch.cat([canvas, self.segnet.cues_from_cost(canvas, cosine)], 1)
+
+    def canvas_kernel(self) -> dict:
+        """The manifest's `kernel` entry of the canvas graph (`SegNetCanvasGraph`): `plane_sweep_cues`
+        of its input `canvas`, what a server builds it from (the features, the pair's `pair_cost`, each
+        plane's request and shift). Channels, in order: the C left feature channels (zero beyond the
+        left image's w columns), the C right ones shifted right by the plane's shift (zero where no
+        column comes), the cosine cues at offsets[:local] (pair_cost channel d_hi - shift + o; zero
+        beyond w), mean|l - r| / (mean|l| + mean|r| + eps) over the two canvas halves, then per group
+        (a, b) the maximum of the cosine cues at offsets[a:b] (zero beyond w)."""
+        if not self.uses_cost:
+            raise ValueError("a SegNet without matching cues has no canvas kernel")
+        offsets, groups = self.segnet.cue_offsets()
+        return {
+            "op": "plane_sweep_cues",
+            "output": "canvas",
+            "max_shift": self.max_shift,
+            "d_lo": self.d_lo,
+            "d_hi": self.d_hi,
+            "eps": CUE_EPS,
+            "offsets": offsets,
+            "local": 2 * self.segnet.correlation + 1,
+            "groups": [list(g) for g in groups],
+        }
+
+
+class SegNetCanvasGraph(nn.Module):
+    """(canvas [P, Cin, h, w + max_shift] (+ plane_shift [P], plane_pad_left [P] with a left border)) ->
+    logits [P, 1, h, w]:
+    `SegNetGraph` after its canvas, for a server that builds the canvas itself (`canvas_kernel`); the
+    same weights and the same logits."""
+
+    def __init__(self, graph: SegNetGraph) -> None:
+        super().__init__()
+        self.graph = graph
+
+    def forward(self, canvas, plane_shift, *extra):
+        g = self.graph
+        logits = g.segnet._unet(canvas)[..., : canvas.shape[3] - g.max_shift]
+        if g.left_border is None:
+            return logits
+        return border_fill(logits, plane_shift.clamp(0, g.max_shift), extra[0], g.left_border, g.stride)
 
 
 def border_fill(logits: torch.Tensor, shift: torch.Tensor, pad_left: torch.Tensor, margin: int, stride: int) -> torch.Tensor:

@@ -125,6 +125,83 @@ def test_segnet_graph_matches_torch_and_reference_canvas(small_bundle, small_mod
     _check("segnet.logits vs reference canvas", got, ref)
 
 
+def _canvas_by_spec(k, lf, rf, cost, req, shift):
+    """The canvas as the manifest's plane_sweep_cues entry describes it, written out in numpy (what a
+    server's kernel computes from that description alone)."""
+    r, c, h, w = lf.shape
+    s = k["max_shift"]
+    out = np.zeros((len(req), 2 * c + k["local"] + 1 + len(k["groups"]), h, w + s), np.float32)
+    for p, (q, sh) in enumerate(zip(req, shift)):
+        sh = int(np.clip(sh, 0, s))
+        out[p, :c, :, :w] = lf[q]
+        out[p, c : 2 * c, :, sh : sh + w] = rf[q]
+        cue = lambda o: cost[q, k["d_hi"] - sh + o]  # noqa: E731
+        for i, o in enumerate(k["offsets"][: k["local"]]):
+            out[p, 2 * c + i, :, :w] = cue(o)
+        left, right = out[p, :c], out[p, c : 2 * c]
+        out[p, 2 * c + k["local"]] = np.abs(left - right).mean(0) / (np.abs(left).mean(0) + np.abs(right).mean(0) + k["eps"])
+        for g, (a, b) in enumerate(k["groups"]):
+            out[p, 2 * c + k["local"] + 1 + g, :, :w] = np.max([cue(o) for o in k["offsets"][a:b]], 0)
+    return out
+
+
+def test_segnet_canvas_graph_gives_segnet_logits_from_the_canvas_its_kernel_entry_describes(small_bundle, small_model, tmp_path):
+    from bi3d_model.export import read_manifest
+
+    m = read_manifest(small_bundle)
+    assert all(t["segnet_canvas"] == "segnet_canvas" for t in m["trunks"].values())
+    g = m["graphs"]["segnet_canvas"]
+    k = g["kernel"]
+    # without a left border the planes' shifts are all in the canvas
+    assert [i["name"] for i in g["inputs"]] == ["canvas"] and g["stage"] == "segnet"
+    assert g["inputs"][0]["shape"] == ["P", 2 * 16 + k["local"] + 1 + len(k["groups"]), "h", "w_canvas"]
+    assert (k["op"], k["output"], k["max_shift"], k["d_lo"], k["d_hi"]) == ("plane_sweep_cues", "canvas", 64, -64, 128)
+    # SegNet's weights are held once, in the file both graphs read
+    assert g["data"] == m["graphs"]["segnet"]["data"] and (small_bundle / g["data"]["file"]).stat().st_size == g["data"]["bytes"]
+    assert g["bytes"] < 100_000 and m["graphs"]["segnet"]["bytes"] < 100_000
+    torch.manual_seed(6)
+    lf, rf = torch.randn(2, 16, 96, 128), torch.randn(2, 16, 96, 128)
+    lf[:, :, :, :7] = 0  # feature vectors of zero (the cues' eps)
+    req, shift = np.array([0, 1, 1, 0, 1]), np.array([0, 3, 64, 17, 40])
+    with torch.no_grad():
+        cost = PairCostGraph(small_model.segnet, 64)(lf, rf).numpy()
+    feeds = {"left_features": lf.numpy(), "right_features": rf.numpy(), "plane_request": req, "plane_shift": shift, "pair_cost": cost}
+    want = _session(small_bundle / "segnet.onnx").run(None, feeds)[0]
+    canvas = _canvas_by_spec(k, lf.numpy(), rf.numpy(), cost, req, shift)
+    with torch.no_grad():
+        torch_canvas = SegNetGraph(small_model.segnet, 64).canvas(lf, rf, torch.from_numpy(req), torch.from_numpy(shift), torch.from_numpy(cost)).numpy()
+    _check("canvas by the kernel entry vs SegNetGraph.canvas", canvas, torch_canvas, 1e-6)
+    got = _session(small_bundle / "segnet_canvas.onnx").run(None, {"canvas": canvas})[0]
+    _check("segnet_canvas on the described canvas vs segnet", got, want)
+
+
+def test_add_segnet_canvas_gives_an_older_bundle_the_same_logits_with_its_weights_once(small_bundle, tmp_path):
+    import shutil
+
+    from bi3d_model.export import add_segnet_canvas, read_manifest, write_manifest
+
+    old = tmp_path / "old"
+    shutil.copytree(small_bundle, old)
+    m = read_manifest(old)
+    for t in m["trunks"].values():
+        del t["segnet_canvas"]
+    del m["graphs"]["segnet_canvas"]
+    write_manifest(old, m)
+    add_segnet_canvas(old)
+    m = read_manifest(old)
+    assert m["trunks"]["binary"]["segnet_canvas"] == "segnet_canvas"
+    assert m["graphs"]["segnet_canvas"]["data"]["file"] == "segnet.weights"
+    torch.manual_seed(7)
+    lf, rf = torch.randn(1, 16, 32, 96), torch.randn(1, 16, 32, 96)
+    req, shift = np.array([0, 0]), np.array([5, 60])
+    cost = matching_cost(lf, rf, -64, 128).numpy()
+    feeds = {"left_features": lf.numpy(), "right_features": rf.numpy(), "plane_request": req, "plane_shift": shift, "pair_cost": cost}
+    want = _session(small_bundle / "segnet.onnx").run(None, feeds)[0]
+    _check("segnet after add_segnet_canvas", _session(old / "segnet.onnx").run(None, feeds)[0], want, 0.0)
+    canvas = _canvas_by_spec(m["graphs"]["segnet_canvas"]["kernel"], lf.numpy(), rf.numpy(), cost, req, shift)
+    _check("its canvas graph", _session(old / "segnet_canvas.onnx").run(None, {"canvas": canvas})[0], want)
+
+
 def test_upgraded_format1_bundle_serves_the_same_numbers(tmp_path, small_model):
     """A format-1 bundle (cues computed per plane inside SegNet) upgraded to format 2 without its torch
     weights gives the same logits, from the same FeatNet graph plus the per-pair cost graph."""
@@ -376,6 +453,11 @@ def test_left_border_fills_each_plane_from_its_first_possible_match_and_survives
     assert np.array_equal(got[0], plain[0])  # shift 0: nothing to fill
     # shift 64, pad 7: columns from ceil((7 + 192 + 8) / 3) = 69 on are the network's
     assert np.array_equal(got[2, ..., 69:], plain[2, ..., 69:]) and not np.array_equal(got[2, ..., :69], plain[2, ..., :69])
+    # the canvas graph fills the same border from the canvas
+    canvas = _canvas_by_spec(m["graphs"]["segnet_canvas"]["kernel"], lf.numpy(), rf.numpy(), cost, req, shift)
+    assert [i["name"] for i in m["graphs"]["segnet_canvas"]["inputs"]] == ["canvas", "plane_shift", "plane_pad_left"]
+    from_canvas = _session(out / "segnet_canvas.onnx").run(None, {"canvas": canvas, "plane_shift": shift, "plane_pad_left": pad})[0]
+    _check("segnet_canvas with a left border", from_canvas, got)
     kept = upgrade_bundle(out, tmp_path / "kept")
     assert kept["trunks"]["binary"]["left_border"] == {"margin": 8}
     dropped = upgrade_bundle(out, tmp_path / "dropped", left_border=None)

@@ -9,7 +9,7 @@ import numpy as np
 
 from bi3d_model.manifest import read_manifest
 from bi3d_model.pipeline import Bundle
-from bi3d_model.quantize import INT8_GRAPH, quantize_bundle
+from bi3d_model.quantize import INT8_CANVAS_GRAPH, INT8_GRAPH, quantize_bundle
 from bi3d_model.synth import SceneGenerator
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "bi3d-small-synth"
@@ -21,7 +21,7 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     entry = quantize_bundle(b, scenes=2, height=96, width=192, planes=2)
     m = read_manifest(b)
     seg = m["trunks"]["binary"]["segnet"]
-    assert entry["graphs"] == {seg: INT8_GRAPH} and m["precisions"]["int8"] == entry
+    assert entry["graphs"] == {seg: INT8_GRAPH, "segnet_canvas": INT8_CANVAS_GRAPH} and m["precisions"]["int8"] == entry
     g, f = m["graphs"][INT8_GRAPH], m["graphs"][seg]
     assert (b / g["file"]).is_file() and g["bytes"] == (b / g["file"]).stat().st_size
     assert [i["name"] for i in g["inputs"]] == [i["name"] for i in f["inputs"]] and g["outputs"] == f["outputs"]
@@ -29,7 +29,12 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     assert "generated scenes only" in entry["calibration"]["data"]
     assert entry["calibration"]["kept_float"] == ["/conv1/conv1.0/Conv", "/last_conv/Conv"]
     # the int8 graph is smaller and answers close to the float one on a held-out scene
-    assert g["bytes"] < f["bytes"] / 2
+    size = lambda g: g["bytes"] + g.get("data", {}).get("bytes", 0)  # noqa: E731
+    assert size(g) < size(f) / 2
+    # the canvas graph's stand-in: the same tensors and canvas kernel, its int8 weights shared
+    c, fc = m["graphs"][INT8_CANVAS_GRAPH], m["graphs"]["segnet_canvas"]
+    assert c["inputs"] == fc["inputs"] and c["outputs"] == fc["outputs"] and c["kernel"] == fc["kernel"]
+    assert c["data"]["file"] == g["data"]["file"] == "segnet.int8.weights" and c["bytes"] < 200_000
     s = SceneGenerator(96, 192, 192).sample(1_000_000_123)
     l, r = s["left"].astype(np.float32), s["right"].astype(np.float32)
     f32, i8 = Bundle(b, threads=2), Bundle(b, threads=2, precision="int8")

@@ -172,6 +172,14 @@ pub struct Config {
     #[arg(long, env = "BI3D_SEGREFINE", value_enum, default_value = "auto")]
     pub segrefine: KernelUse,
 
+    /// Who builds SegNet's input (the plane-sweep canvas of both views' features and the matching
+    /// cues gathered from the pair's cost): `kernel`, the server's own (one pass per row, on host
+    /// memory), and the bundle's `segnet_canvas` graph runs the network on it; `graph`, the bundle's
+    /// `segnet` graph builds it itself; `auto`: the kernel where stage tensors stay in host memory
+    /// and the bundle has a canvas graph, else the graph.
+    #[arg(long, env = "BI3D_SEGNET_CANVAS", value_enum, default_value = "auto")]
+    pub segnet_canvas: KernelUse,
+
     /// Threads of ONNX Runtime's intra-op pool, shared by all sessions (0: one per core).
     #[arg(long, env = "BI3D_INTRA_THREADS", default_value_t = 0)]
     pub intra_threads: usize,
@@ -457,6 +465,7 @@ impl Config {
             cpu_arena: self.cpu_arena().0,
             pair_cost: c.pair_cost,
             segrefine: c.segrefine,
+            segnet_canvas: c.segnet_canvas,
             kernel_threads: threads,
         })
     }

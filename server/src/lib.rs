@@ -118,6 +118,11 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         engine::ComputedBy::Graph => "SegRefine is its graph; ",
         engine::ComputedBy::None => "",
     };
+    let canvas_by = match engine.segnet_canvas {
+        engine::ComputedBy::Kernel => "SegNet's canvas and cues are the server's own kernel; ",
+        engine::ComputedBy::Graph => "SegNet builds its canvas and cues in its graph; ",
+        engine::ComputedBy::None => "",
+    };
     let stage_io = engine::resident::StageIo::as_str(sessions.device_resident);
     tracing::info!(
         provider = provider.as_str(),
@@ -125,7 +130,8 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         stage_io,
         pair_cost = pair_cost.as_str(),
         segrefine = engine.segrefine.as_str(),
-        "the graphs run on the {} provider in {}{exceptions}; {cost_by}{refine_by}stage tensors stay in {} memory",
+        segnet_canvas = engine.segnet_canvas.as_str(),
+        "the graphs run on the {} provider in {}{exceptions}; {cost_by}{refine_by}{canvas_by}stage tensors stay in {} memory",
         provider.as_str(),
         precision.as_str(),
         stage_io

@@ -55,6 +55,9 @@ struct Args {
     /// Who computes the binary head's SegRefine in the timed modes (auto, kernel, graph).
     #[arg(long, default_value = "auto")]
     segrefine: String,
+    /// Who builds SegNet's canvas and cues in the timed modes (auto, kernel, graph).
+    #[arg(long, default_value = "auto")]
+    segnet_canvas: String,
 }
 
 #[derive(Default, Clone, Copy)]
@@ -129,6 +132,8 @@ fn main() -> anyhow::Result<()> {
         a.pair_cost.clone(),
         "--segrefine".into(),
         a.segrefine.clone(),
+        "--segnet-canvas".into(),
+        a.segnet_canvas.clone(),
     ]);
     if let Some(m) = &a.model {
         argv.extend(["--model".into(), m.display().to_string()]);
@@ -206,6 +211,24 @@ fn main() -> anyhow::Result<()> {
                 c.max_abs_diff,
                 c.mean_abs_diff,
                 engine.segrefine.as_str()
+            );
+        }
+    }
+    // SegNet's input at this frame's feature size: the segnet graph building it itself against the
+    // kernel and the canvas graph, on the engine's provider
+    for planes in [1, 8] {
+        if let Some(c) = engine.canvas_check(planes, fh, fw, 10)? {
+            println!(
+                "segnet canvas {:?}, median of 10 on {}: segnet graph (gathers + network) {:.1} ms, kernel ({} threads) {:.1} ms + canvas graph {:.1} ms = {:.2}x, max |difference| {:.1e}; the timed modes use the {}",
+                c.canvas,
+                engine.provider.as_str(),
+                c.segnet_ms,
+                engine.kernel_threads(),
+                c.kernel_ms,
+                c.canvas_graph_ms,
+                c.segnet_ms / (c.kernel_ms + c.canvas_graph_ms),
+                c.max_abs_diff,
+                engine.segnet_canvas.as_str()
             );
         }
     }

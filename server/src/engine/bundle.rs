@@ -141,6 +141,12 @@ pub struct TrunkSpec {
     /// column, and takes `plane_pad_left` `[P]` for it: the padding columns left of each plane's image.
     #[serde(default)]
     pub left_border: Option<LeftBorder>,
+    /// A graph that gives SegNet's logits from the canvas a server builds (its `kernel`:
+    /// `plane_sweep_cues`, [`super::canvas::CanvasKernel`]): `canvas` `[P, Cin, h, w + max_shift]`
+    /// (+ `plane_shift` and `plane_pad_left` with a left border) -> `logits`, the `segnet` graph's
+    /// network after its gathers.
+    #[serde(default)]
+    pub segnet_canvas: Option<String>,
 }
 
 /// A trunk's left border: the margin past a plane's first possible match, in input pixels (what the
@@ -330,14 +336,16 @@ impl Bundle {
             for (from, to) in &p.graphs {
                 let what = format!("precisions.{pname}");
                 let (a, b) = (graph(from, &what)?, graph(to, &what)?);
-                if !m
-                    .trunks
-                    .values()
-                    .any(|t| &t.featnet == from || &t.segnet == from)
-                {
+                if !m.trunks.values().any(|t| {
+                    &t.featnet == from
+                        || &t.segnet == from
+                        || t.segnet_canvas.as_ref() == Some(from)
+                }) {
                     return Err(bad(
                         d,
-                        format!("{what}: {from} is no trunk's FeatNet or SegNet"),
+                        format!(
+                            "{what}: {from} is no trunk's FeatNet, SegNet or SegNet canvas graph"
+                        ),
                     ));
                 }
                 let names = |ts: &[TensorSpec]| {
@@ -411,6 +419,61 @@ impl Bundle {
                     d,
                     format!("trunk {tname}: pair_graph and pair_inputs come together"),
                 ));
+            }
+            if let Some(cg) = &t.segnet_canvas {
+                let g = graph(cg, &format!("trunk {tname}"))?;
+                need(g, cg, &["canvas"], &["logits"])?;
+                let logits = g
+                    .outputs
+                    .iter()
+                    .find(|o| o.name == "logits")
+                    .expect("checked");
+                if logits.shape.len() != 4
+                    || logits.shape[1].as_u64() != Some(1)
+                    || g.stage != s.stage
+                {
+                    return Err(bad(
+                        d,
+                        format!("graph {cg}: a SegNet canvas graph gives logits [P, 1, h, w] in SegNet's stage, manifest says {:?} in stage {:?}", logits.shape, g.stage),
+                    ));
+                }
+                // the canvas graph reads the planes' shifts only to fill their left borders
+                if [g.has_input("plane_pad_left"), g.has_input("plane_shift")]
+                    != [t.left_border.is_some(); 2]
+                {
+                    return Err(bad(
+                        d,
+                        format!("trunk {tname}: a left_border and graph {cg}'s plane_shift and plane_pad_left inputs come together"),
+                    ));
+                }
+                if let Some(k) = &g.kernel {
+                    let kernel =
+                        super::canvas::CanvasKernel::from_spec(k, m.feature_channels as usize)
+                            .map_err(|e| bad(d, format!("graph {cg}: {e}")))?;
+                    if let Some(kernel) = kernel {
+                        let canvas = g
+                            .inputs
+                            .iter()
+                            .find(|i| i.name == "canvas")
+                            .expect("checked");
+                        let cost = match (&t.pair_graph, t.pair_inputs.as_slice()) {
+                            (Some(pg), [one]) => Some(self.pair_channels(pg, one)),
+                            _ => None,
+                        };
+                        if canvas.shape.get(1).and_then(|v| v.as_u64())
+                            != Some(kernel.channels() as u64)
+                            || cost != Some(kernel.cost_channels)
+                        {
+                            return Err(bad(
+                                d,
+                                format!(
+                                    "graph {cg}: kernel {} builds {} canvas channels from a cost of {}, the graph takes {:?} and the trunk's one pair input has {cost:?}",
+                                    k.op, kernel.channels(), kernel.cost_channels, canvas.shape
+                                ),
+                            ));
+                        }
+                    }
+                }
             }
             if let Some(pg) = &t.pair_graph {
                 let p = graph(pg, &format!("trunk {tname}"))?;
@@ -672,7 +735,19 @@ impl Bundle {
             }
         };
         for t in self.manifest.trunks.values_mut() {
-            for g in [&mut t.featnet, &mut t.segnet] {
+            // a canvas graph without a stand-in would run float weights: the stand-in SegNet
+            // (which builds its canvas itself) runs instead
+            if swap.contains_key(&t.segnet)
+                && t.segnet_canvas
+                    .as_ref()
+                    .is_some_and(|c| !swap.contains_key(c))
+            {
+                t.segnet_canvas = None;
+            }
+            for g in [&mut t.featnet, &mut t.segnet]
+                .into_iter()
+                .chain(t.segnet_canvas.as_mut())
+            {
                 if let Some(to) = swap.get(g.as_str()) {
                     *g = to.clone();
                 }
@@ -785,6 +860,37 @@ mod tests {
         let e = Bundle::load(&dir).unwrap_err().to_string();
         assert!(e.contains("takes 7 guide channels"), "{e}");
         m["graphs"]["segrefine"]["inputs"][1]["shape"][1] = serde_json::json!(7);
+        // a canvas graph that takes other channels than its kernel builds, a kernel that gathers
+        // outside the cost, a canvas graph without the border's inputs under a trunk with a border
+        let canvas = m["graphs"]["segnet_canvas"].clone();
+        m["graphs"]["segnet_canvas"]["inputs"][0]["shape"][1] = serde_json::json!(49);
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("graph segnet_canvas") && e.contains("builds 50 canvas channels"),
+            "{e}"
+        );
+        m["graphs"]["segnet_canvas"] = canvas.clone();
+        m["graphs"]["segnet_canvas"]["kernel"]["d_hi"] = serde_json::json!(127);
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(e.contains("reach outside the cost"), "{e}");
+        m["graphs"]["segnet_canvas"] = canvas.clone();
+        let canvas8 = m["graphs"]["segnet_canvas_int8"].clone();
+        for g in ["segnet_canvas", "segnet_canvas_int8"] {
+            m["graphs"][g]["inputs"]
+                .as_array_mut()
+                .unwrap()
+                .retain(|i| i["name"] == "canvas");
+        }
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let e = Bundle::load(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("trunk binary") && e.contains("plane_shift and plane_pad_left"),
+            "{e}"
+        );
+        m["graphs"]["segnet_canvas"] = canvas;
+        m["graphs"]["segnet_canvas_int8"] = canvas8;
         // an int8 stand-in that does not give what its float graph gives, or stands in for no trunk's
         m["graphs"]["segnet_int8"]["outputs"][0]["name"] = serde_json::json!("scores");
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
@@ -797,7 +903,11 @@ mod tests {
         m["precisions"]["int8"]["graphs"] = serde_json::json!({"regnet": "segnet_int8"});
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let e = Bundle::load(&dir).unwrap_err().to_string();
-        assert!(e.contains("no trunk's FeatNet or SegNet"), "{e}");
+        assert!(
+            e.contains("no trunk's FeatNet, SegNet or SegNet canvas graph"),
+            "{e}"
+        );
+        // a stand-in SegNet without one for the canvas graph: the stand-in builds its own canvas
         m["precisions"]["int8"]["graphs"] = serde_json::json!({"segnet": "segnet_int8"});
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let b = Bundle::load(&dir).unwrap();
@@ -807,7 +917,14 @@ mod tests {
             .manifest
             .trunks
             .values()
-            .all(|t| t.segnet == "segnet_int8"));
+            .all(|t| t.segnet == "segnet_int8" && t.segnet_canvas.is_none()));
+        // the shipped bundle's: both stand in
+        m["precisions"]["int8"]["graphs"] =
+            serde_json::json!({"segnet": "segnet_int8", "segnet_canvas": "segnet_canvas_int8"});
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        let b = Bundle::load(&dir).unwrap().at_precision("int8").unwrap();
+        assert!(b.manifest.trunks.values().all(|t| t.segnet == "segnet_int8"
+            && t.segnet_canvas.as_deref() == Some("segnet_canvas_int8")));
         std::fs::remove_dir_all(&dir).ok();
     }
 }

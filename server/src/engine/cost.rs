@@ -38,9 +38,10 @@ impl KernelUse {
 /// What a per-pair graph computes, as its manifest entry's `kernel` says (bundle format 2).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 pub struct KernelSpec {
-    /// `cosine_cost` is the one this server knows; a graph naming another keeps running as a graph.
+    /// `cosine_cost`, `segrefine` and `plane_sweep_cues` are the ones this server knows; a graph
+    /// naming another keeps running as a graph.
     pub op: String,
-    /// The graph output the kernel replaces.
+    /// The graph output the kernel replaces (`plane_sweep_cues`: the graph input it builds).
     pub output: String,
     #[serde(default)]
     pub d_lo: Option<i64>,
@@ -58,6 +59,17 @@ pub struct KernelSpec {
     pub slope: Option<f64>,
     #[serde(default)]
     pub image_channels: Option<usize>,
+    /// `plane_sweep_cues`: the planes' largest shift, the matching cues' offsets (columns), how
+    /// many of them are cues of their own, and the index ranges of the rest whose maximum is one
+    /// cue each ([`super::canvas::CanvasKernel`]).
+    #[serde(default)]
+    pub max_shift: Option<i64>,
+    #[serde(default)]
+    pub offsets: Option<Vec<i64>>,
+    #[serde(default)]
+    pub local: Option<usize>,
+    #[serde(default)]
+    pub groups: Option<Vec<[usize; 2]>>,
 }
 
 /// The cosine matching cost `[R, D, h, w]` of left and right features `[R, C, h, w]`: channel `j`
@@ -403,7 +415,7 @@ impl super::Engine {
 
 /// Deterministic features `[.., C, h, w]` (`plane`: h x w) in [-0.5, 0.5), the whole vector of
 /// every 97th pixel 0 (where the eps keeps the cost 0).
-fn pseudo_features(n: usize, plane: usize, seed: u32) -> Vec<f32> {
+pub(super) fn pseudo_features(n: usize, plane: usize, seed: u32) -> Vec<f32> {
     let mut s = seed;
     (0..n)
         .map(|k| {

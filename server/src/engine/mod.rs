@@ -2,6 +2,7 @@
 //! tensors, graphs and sessions, never HTTP or gRPC.
 
 pub mod bundle;
+pub mod canvas;
 pub mod cost;
 pub mod peak;
 pub mod profiles;
@@ -81,12 +82,16 @@ pub struct Engine {
     pub pair_cost: ComputedBy,
     /// Who computes the binary head's SegRefine (`--segrefine`, resolved).
     pub segrefine: ComputedBy,
+    /// Who builds SegNet's canvas and matching cues (`--segnet-canvas`, resolved).
+    pub segnet_canvas: ComputedBy,
 }
 
-/// Who computes a graph's work, resolved for the bundle (`/v1/model` `pair_cost`, `segrefine`).
+/// Who computes a graph's work, resolved for the bundle (`/v1/model` `pair_cost`, `segrefine`,
+/// `segnet_canvas`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ComputedBy {
-    /// The server's kernel ([`cost::CosineCost`], [`refine::RefineKernel`]).
+    /// The server's kernel ([`cost::CosineCost`], [`refine::RefineKernel`],
+    /// [`canvas::CanvasKernel`]).
     Kernel,
     /// The bundle's graph, on ONNX Runtime.
     Graph,

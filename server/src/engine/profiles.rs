@@ -7,7 +7,8 @@
 //!
 //! The manifest's symbols: `R` pairs (FeatNet, the pair cost, SegNet's features) or requests
 //! (RegNet), `P` planes of a SegNet batch, `N` planes of one continuous-head run, `H`×`W` the padded
-//! input, `h`×`w` the features (`H`/stride). A symbol the server does not know is an error naming it.
+//! input, `h`×`w` the features (`H`/stride), `w_canvas` SegNet's canvas (`w` + the canvas kernel's
+//! `max_shift`). A symbol the server does not know is an error naming it.
 
 use super::bundle::GraphSpec;
 
@@ -102,7 +103,17 @@ pub fn profile(graph: &GraphSpec, limits: &ShapeLimits) -> Result<Profile, Strin
                 continue; // static: TensorRT needs no profile for it
             }
             let dims = input
-                .dims(|s| dim(s, &graph.stage, c, limits).map(u64::from))
+                .dims(|s| match s {
+                    // SegNet's canvas: the features and max_shift more columns (its kernel's entry)
+                    "w_canvas" => {
+                        let extra = graph.kernel.as_ref().and_then(|k| k.max_shift);
+                        let extra = extra.and_then(|m| u32::try_from(m).ok()).ok_or_else(|| {
+                            "dimension \"w_canvas\" needs the graph's kernel max_shift".to_string()
+                        })?;
+                        dim("w", &graph.stage, c, limits).map(|w| u64::from(w + extra))
+                    }
+                    s => dim(s, &graph.stage, c, limits).map(u64::from),
+                })
                 .map_err(|e| format!("graph {} input {}: {e}", graph.file, input.name))?;
             let dims: Vec<String> = dims.iter().map(u64::to_string).collect();
             parts.push(format!("{}:{}", input.name, dims.join("x")));
@@ -179,6 +190,18 @@ mod tests {
         );
         assert!(segnet.min.contains("plane_request:1,plane_shift:1"));
         assert!(segnet.opt.contains("plane_request:8,") && segnet.opt.contains(&feat(1, 384, 672)));
+        // the canvas: the features' width and the kernel's max_shift more columns
+        let canvas = profile(&m.graphs["segnet_canvas"], &l).unwrap();
+        let cin = m.graphs["segnet_canvas"].inputs[0].shape[1]
+            .as_u64()
+            .unwrap();
+        assert!(
+            canvas
+                .max
+                .starts_with(&format!("canvas:8x{cin}x{}x{}", 1152 / s, 1920 / s + 64)),
+            "{}",
+            canvas.max
+        );
         let regnet = profile(&m.graphs["regnet"], &l).unwrap();
         assert!(
             regnet

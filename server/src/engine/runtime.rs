@@ -327,6 +327,8 @@ pub struct SessionConfig {
     pub pair_cost: super::cost::KernelUse,
     /// Who computes the binary head's SegRefine, as asked (`--segrefine`).
     pub segrefine: super::cost::KernelUse,
+    /// Who builds SegNet's canvas and matching cues, as asked (`--segnet-canvas`).
+    pub segnet_canvas: super::cost::KernelUse,
     /// Threads the server's own kernels spread over (the intra-op pool's size).
     pub kernel_threads: usize,
 }

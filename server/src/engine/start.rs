@@ -17,6 +17,8 @@ struct Graphs {
     /// Each FeatNet graph's per-pair graph (the matching cost), and the outputs SegNet takes from it.
     pair_graph: Vec<Option<String>>,
     pair_outputs: Vec<Vec<(String, usize)>>,
+    /// Each SegNet graph's canvas graph (a trunk's `segnet_canvas`), where it has one.
+    canvas: Vec<Option<String>>,
 }
 
 impl Graphs {
@@ -69,7 +71,17 @@ impl Graphs {
                 None => Vec::new(),
             })
             .collect();
+        let canvas = segnet
+            .iter()
+            .map(|g| {
+                m.trunks
+                    .values()
+                    .find(|t| &t.segnet == g)
+                    .and_then(|t| t.segnet_canvas.clone())
+            })
+            .collect();
         Graphs {
+            canvas,
             pair_graph: pair_trunks
                 .iter()
                 .map(|t| t.and_then(|t| t.pair_graph.clone()))
@@ -110,6 +122,37 @@ impl Graphs {
             )?);
         }
         Ok(kernels)
+    }
+
+    /// Each SegNet graph's canvas kernel, where the server builds SegNet's input itself and runs the
+    /// trunk's canvas graph on it (`--segnet-canvas`, resolved): the canvas graph says what its
+    /// input holds (its manifest `kernel`, checked against the cost when the bundle loaded) and the
+    /// stage tensors are handed on in host memory.
+    fn canvas_kernels(
+        &self,
+        bundle: &Bundle,
+        sessions: &runtime::SessionConfig,
+    ) -> Result<Vec<Option<canvas::CanvasKernel>>, EngineError> {
+        let m = &bundle.manifest;
+        self.segnet
+            .iter()
+            .zip(&self.canvas)
+            .map(|(seg, cg)| {
+                let kernel = cg.as_ref().and_then(|cg| {
+                    let k = m.graphs[cg].kernel.as_ref()?;
+                    canvas::CanvasKernel::from_spec(k, m.feature_channels as usize)
+                        .ok()
+                        .flatten()
+                });
+                choose(
+                    "--segnet-canvas",
+                    sessions.segnet_canvas,
+                    kernel,
+                    sessions.device_resident,
+                    || format!("graph {seg}'s trunk names no canvas graph whose canvas this server builds"),
+                )
+            })
+            .collect()
     }
 
     /// The binary head's SegRefine kernel, where the server computes it instead of running its
@@ -243,6 +286,8 @@ struct Builder<'a> {
     pair_kernels: &'a [Option<cost::CosineCost>],
     /// The kernel that replaces the binary head's SegRefine graph.
     refine_kernel: Option<&'a refine::RefineKernel>,
+    /// Per SegNet graph: the kernel that builds its canvas (its canvas graph runs instead).
+    canvas_kernels: &'a [Option<canvas::CanvasKernel>],
 }
 
 impl Builder<'_> {
@@ -314,8 +359,12 @@ impl Builder<'_> {
             .map(|h| (&m.trunks[&h.trunk].segnet, &h.graph));
         let mut segnet = Vec::new();
         let mut segrefine = Vec::new();
-        for g in &self.graphs.segnet {
-            segnet.push(self.session(g, &self.configs.main)?);
+        for (i, g) in self.graphs.segnet.iter().enumerate() {
+            let run = match (&self.canvas_kernels[i], &self.graphs.canvas[i]) {
+                (Some(_), Some(cg)) => cg,
+                _ => g,
+            };
+            segnet.push(self.session(run, &self.configs.main)?);
             segrefine.push(match binary {
                 Some((trunk_segnet, graph)) if trunk_segnet == g => {
                     Some(match self.refine_kernel {
@@ -331,6 +380,7 @@ impl Builder<'_> {
             io: self.io()?,
             segnet,
             segrefine,
+            canvas: self.canvas_kernels.to_vec(),
             kernel_threads: self.configs.main.kernel_threads,
             pad_input: self.graphs.pad_input.clone(),
         })
@@ -370,7 +420,9 @@ impl Engine {
         let configs = Configs::for_bundle(sessions, &bundle);
         let pair_kernels = graphs.pair_kernels(&bundle, sessions)?;
         let refine_kernel = Graphs::refine_kernel(&bundle, sessions)?;
+        let canvas_kernels = graphs.canvas_kernels(&bundle, sessions)?;
         let builder = Builder {
+            canvas_kernels: &canvas_kernels,
             env,
             bundle: &bundle,
             graphs: &graphs,
@@ -444,6 +496,14 @@ impl Engine {
                 (false, false) => ComputedBy::None,
             },
             segrefine,
+            segnet_canvas: match (
+                canvas_kernels.iter().any(Option::is_some),
+                graphs.canvas.iter().any(Option::is_some),
+            ) {
+                (true, _) => ComputedBy::Kernel,
+                (false, true) => ComputedBy::Graph,
+                (false, false) => ComputedBy::None,
+            },
         })
     }
 }

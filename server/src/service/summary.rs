@@ -57,6 +57,7 @@ pub(super) fn model_summary(
         stage_io: crate::engine::resident::StageIo::as_str(engine.device_resident).to_string(),
         pair_cost: engine.pair_cost.as_str().to_string(),
         segrefine: engine.segrefine.as_str().to_string(),
+        segnet_canvas: engine.segnet_canvas.as_str().to_string(),
         onnxruntime: crate::engine::runtime::library_version(),
         provenance: m.provenance.clone(),
         card: has_card.then(|| "/v1/model/card".to_string()),

@@ -99,6 +99,9 @@ pub struct SegRunner {
     pub segnet: Vec<Session>,
     /// SegRefine for graphs whose trunk feeds the binary head.
     pub segrefine: Vec<Option<Refiner>>,
+    /// Per SegNet graph: the kernel that builds its canvas, where its session is the trunk's canvas
+    /// graph (host stage hand-off only).
+    pub canvas: Vec<Option<crate::engine::canvas::CanvasKernel>>,
     /// Threads the server's own kernels spread over.
     pub kernel_threads: usize,
     /// Per SegNet graph: whether it takes `plane_pad_left` (its trunk has a `left_border`).
@@ -148,6 +151,20 @@ fn pack_features<'a>(
         index.push(i);
     }
     (index, uniq)
+}
+
+/// A SegNet run's logits, `n` of them.
+fn logits_of(outputs: &ort::session::SessionOutputs<'_>, n: usize) -> Result<Vec<f32>, StageError> {
+    let (_, data) = outputs["logits"]
+        .try_extract_tensor::<f32>()
+        .map_err(ort_error)?;
+    if data.len() != n {
+        return Err(StageError::Runtime(format!(
+            "segnet logits have {} values, expected {n}",
+            data.len()
+        )));
+    }
+    Ok(data.to_vec())
 }
 
 /// A SegNet batch's distinct feature sets and how its planes are packed over them.
@@ -267,7 +284,48 @@ impl SegRunner {
                 )
             })
             .collect();
-        let logits: Vec<f32> = {
+        let logits: Vec<f32> = if let Some(kernel) = &self.canvas[graph] {
+            let [(_, _, cost)] = &pair[..] else {
+                return Err(StageError::Runtime(
+                    "a SegNet canvas kernel reads one per-pair tensor, the matching cost".into(),
+                ));
+            };
+            let canvas = kernel
+                .compute(
+                    &lf,
+                    &rf,
+                    cost,
+                    [r, h, w],
+                    &pack.plane_request,
+                    &pack.plane_shift,
+                    self.kernel_threads,
+                )
+                .map_err(StageError::Runtime)?;
+            let cin = kernel.channels();
+            let wc = w + kernel.max_shift;
+            let mut inputs = ort::inputs![
+                "canvas" => TensorRef::from_array_view(([p, cin, h, wc], &canvas[..])).map_err(ort_error)?,
+            ];
+            // a canvas graph takes the shifts and paddings with a left border (checked at load)
+            if self.pad_input[graph] {
+                inputs.push((
+                    "plane_shift".into(),
+                    TensorRef::from_array_view(([p], &pack.plane_shift[..]))
+                        .map_err(ort_error)?
+                        .into(),
+                ));
+                inputs.push((
+                    "plane_pad_left".into(),
+                    TensorRef::from_array_view(([p], &pack.plane_pad_left[..]))
+                        .map_err(ort_error)?
+                        .into(),
+                ));
+            }
+            let outputs = self.segnet[graph]
+                .run_with_options(inputs, &self.run_options)
+                .map_err(ort_error)?;
+            logits_of(&outputs, p * h * w)?
+        } else {
             let mut inputs = ort::inputs![
                 "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
                 "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
@@ -293,17 +351,7 @@ impl SegRunner {
             let outputs = self.segnet[graph]
                 .run_with_options(inputs, &self.run_options)
                 .map_err(ort_error)?;
-            let (_, data) = outputs["logits"]
-                .try_extract_tensor::<f32>()
-                .map_err(ort_error)?;
-            if data.len() != p * h * w {
-                return Err(StageError::Runtime(format!(
-                    "segnet logits have {} values, expected {}",
-                    data.len(),
-                    p * h * w
-                )));
-            }
-            data.to_vec()
+            logits_of(&outputs, p * h * w)?
         };
         let planes_of = |(start, n): (usize, usize)| &logits[start * h * w..(start + n) * h * w];
         // SegRefine for the jobs that want binary confidences, packed by `pack`.
