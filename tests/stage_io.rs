@@ -38,19 +38,30 @@ async fn post_json(http: &str, q: &str, pair: &str) -> (u16, serde_json::Value) 
     (status, serde_json::from_slice(&body).unwrap_or_default())
 }
 
+/// Who computes what the server has kernels for: all by the bundle's graphs, or all by the kernels.
+const GRAPHS: &[&str] = &[
+    "--pair-cost",
+    "graph",
+    "--segrefine",
+    "graph",
+    "--segnet-canvas",
+    "graph",
+];
+const KERNELS: &[&str] = &[
+    "--pair-cost",
+    "kernel",
+    "--segrefine",
+    "kernel",
+    "--segnet-canvas",
+    "kernel",
+];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn device_resident_stages_give_the_host_paths_answers_in_every_mode() {
     // the matching cost, SegRefine and SegNet's canvas from their graphs: the device path computes
     // them where the features are, and the host path would otherwise use the server's kernels
     // (compared below)
-    let host = Server::start(&[
-        "--pair-cost",
-        "graph",
-        "--segrefine",
-        "graph",
-        "--segnet-canvas",
-        "graph",
-    ]);
+    let host = Server::start(GRAPHS);
     // SegNet runs of at most 4 planes: a 7-plane selective range and the full range reach the
     // continuous head as rows of several SegNet outputs, assembled on the device
     let device = Server::start(&["--stage-io", "device", "--segnet-max-batch", "4"]);
@@ -246,22 +257,8 @@ fn the_kernels_equal_their_graphs_within_1e_4() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_kernel_and_the_graph_give_the_same_answers_and_the_server_says_which_ran() {
-    let kernel = Server::start(&[
-        "--pair-cost",
-        "kernel",
-        "--segrefine",
-        "kernel",
-        "--segnet-canvas",
-        "kernel",
-    ]);
-    let graph = Server::start(&[
-        "--pair-cost",
-        "graph",
-        "--segrefine",
-        "graph",
-        "--segnet-canvas",
-        "graph",
-    ]);
+    let kernel = Server::start(KERNELS);
+    let graph = Server::start(GRAPHS);
     for (server, by) in [(&kernel, "kernel"), (&graph, "graph")] {
         let v = get_json(&format!("{}/v1/model", server.http)).await;
         for field in ["pair_cost", "segrefine", "segnet_canvas"] {

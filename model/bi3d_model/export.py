@@ -236,6 +236,13 @@ def share_weights(bundle_dir: str | os.PathLike, names: list[str], weights: str)
     write_manifest(d, m)
 
 
+def served_segnet(model: Bi3DJoint, manifest: dict[str, Any]) -> SegNetGraph:
+    """The SegNet graph a bundle serves, on `model`'s SegNet (`joint_from_bundle`): its max shift,
+    feature stride and the manifest's left border."""
+    cfg = model.cfg
+    return SegNetGraph(model.segnet, cfg.max_shift, serving_additions(manifest)["left_border"], cfg.feature_stride)
+
+
 def add_segnet_canvas(bundle_dir: str | os.PathLike) -> dict[str, Any]:
     """Gives a bundle whose SegNet gathers matching cues from the pair's cost the canvas graph
     (`segnet_canvas.onnx`, `trunks.*.segnet_canvas`) from the weights it already holds
@@ -247,7 +254,7 @@ def add_segnet_canvas(bundle_dir: str | os.PathLike) -> dict[str, Any]:
     seg = {t["segnet"] for t in m["trunks"].values()}
     if len(seg) != 1:
         raise ValueError("the trunks run different SegNets; add_segnet_canvas handles one shared SegNet")
-    graph = SegNetGraph(model.segnet, cfg.max_shift, serving_additions(m)["left_border"], cfg.feature_stride)
+    graph = served_segnet(model, m)
     if not graph.uses_cost:
         raise ValueError("this bundle's SegNet computes no matching cues from a pair cost: it has no canvas to build")
     hh, ww = _example(cfg)

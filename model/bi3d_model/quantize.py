@@ -42,11 +42,9 @@ def _canvas_feeds(d: Path, m: dict, canvas: str, feeds: list[dict[str, np.ndarra
     (`SegNetGraph.canvas`, from the bundle's weights) and, with a left border, the shifts and paddings."""
     import torch
 
-    from .export import joint_from_bundle, serving_additions
-    from .serving import SegNetGraph
+    from .export import joint_from_bundle, served_segnet
 
-    model = joint_from_bundle(d)
-    graph = SegNetGraph(model.segnet, model.cfg.max_shift, serving_additions(m)["left_border"], model.cfg.feature_stride)
+    graph = served_segnet(joint_from_bundle(d), m)
     takes = {i["name"] for i in m["graphs"][canvas]["inputs"]}
     out = []
     with torch.no_grad():

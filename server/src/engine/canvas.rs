@@ -11,7 +11,15 @@
 //! It serves the host stage hand-off; a device-resident run keeps the `segnet` graph, which builds
 //! the canvas where the features are.
 
-use super::cost::KernelSpec;
+use super::cost::{median, rows_by_image_row, spread, KernelSpec};
+
+/// Where one (plane, row) of the canvas reads: a feature channel's row of the plane's pair, and the
+/// matching cost's row at a cue offset (at the plane's shift).
+struct Rows<'a> {
+    left: &'a dyn Fn(usize) -> &'a [f32],
+    right: &'a dyn Fn(usize) -> &'a [f32],
+    cost: &'a dyn Fn(i64) -> &'a [f32],
+}
 
 /// The canvas `[P, 2C + local + 1 + groups, h, w + max_shift]` of plane `p` (request `q`, shift `s`,
 /// clamped to `0..=max_shift`), column `j`, row `y`, in channel order:
@@ -146,21 +154,16 @@ impl CanvasKernel {
             return Ok(out);
         }
         // each (plane, row) owns its cin output rows, one in each channel's plane
-        let mut rows: Vec<Vec<&mut [f32]>> = (0..p * h).map(|_| Vec::with_capacity(cin)).collect();
-        for (k, row) in out.chunks_mut(wc).enumerate() {
-            let (i, y) = (k / (cin * h), k % h);
-            rows[i * h + y].push(row);
-        }
-        let threads = threads.clamp(1, p * h);
-        let per = (p * h).div_ceil(threads);
-        let work = |first: usize, chunk: &mut [Vec<&mut [f32]>]| {
+        let mut rows = rows_by_image_row(&mut out, cin, h, wc);
+        spread(&mut rows, threads, |first, chunk| {
+            // the difference cue's channel sums, one set per thread
+            let mut sums = [vec![0f32; wc], vec![0f32; wc], vec![0f32; wc]];
             for (n, outs) in chunk.iter_mut().enumerate() {
                 let (i, y) = ((first + n) / h, (first + n) % h);
                 let q = request[i] as usize;
                 let s = shift[i].clamp(0, self.max_shift as i64) as usize;
-                let feature = |t: &'_ [f32], ch: usize| -> std::ops::Range<usize> {
+                let feature = |ch: usize| {
                     let at = ((q * c + ch) * h + y) * w;
-                    debug_assert!(at + w <= t.len());
                     at..at + w
                 };
                 let cost_row = |o: i64| {
@@ -168,41 +171,28 @@ impl CanvasKernel {
                     let at = ((q * nd + d) * h + y) * w;
                     &cost[at..at + w]
                 };
-                self.row(
-                    outs,
-                    s,
-                    w,
-                    |ch| &left[feature(left, ch)],
-                    |ch| &right[feature(right, ch)],
-                    cost_row,
-                );
-            }
-        };
-        let work = &work;
-        std::thread::scope(|sc| {
-            let mut chunks = rows.chunks_mut(per).enumerate();
-            let first = chunks.next();
-            for (t, chunk) in chunks {
-                sc.spawn(move || work(t * per, chunk));
-            }
-            if let Some((_, chunk)) = first {
-                work(0, chunk);
+                let rows = Rows {
+                    left: &|ch| &left[feature(ch)],
+                    right: &|ch| &right[feature(ch)],
+                    cost: &cost_row,
+                };
+                self.row(outs, s, w, &rows, &mut sums);
             }
         });
         Ok(out)
     }
 
     /// One row of every channel of one plane (`outs`: its `channels()` rows of `w + max_shift`,
-    /// zero-filled), at shift `s`.
-    fn row<'a>(
+    /// zero-filled), at shift `s`, from `src`'s rows (`sums`: three rows of scratch).
+    fn row(
         &self,
         outs: &mut [&mut [f32]],
         s: usize,
         w: usize,
-        left: impl Fn(usize) -> &'a [f32],
-        right: impl Fn(usize) -> &'a [f32],
-        cost_row: impl Fn(i64) -> &'a [f32],
+        src: &Rows<'_>,
+        sums: &mut [Vec<f32>; 3],
     ) {
+        let (left, right, cost_row) = (src.left, src.right, src.cost);
         let c = self.features;
         let (l, rest) = outs.split_at_mut(c);
         let (r, cues) = rest.split_at_mut(c);
@@ -216,8 +206,10 @@ impl CanvasKernel {
         }
         let (diff, bands) = rest.split_first_mut().expect("one difference cue");
         // mean|l - r| / (mean|l| + mean|r| + eps), the sums over channels in the graph's order
-        let wc = diff.len();
-        let (mut sd, mut sl, mut sr) = (vec![0f32; wc], vec![0f32; wc], vec![0f32; wc]);
+        let [sd, sl, sr] = sums;
+        for v in [&mut *sd, &mut *sl, &mut *sr] {
+            v.fill(0.0);
+        }
         for ch in 0..c {
             for (((d, a), b), (lv, rv)) in sd
                 .iter_mut()
@@ -231,7 +223,7 @@ impl CanvasKernel {
             }
         }
         let inv = 1.0 / c as f32;
-        for (((o, d), a), b) in diff.iter_mut().zip(&sd).zip(&sl).zip(&sr) {
+        for (((o, d), a), b) in diff.iter_mut().zip(&*sd).zip(&*sl).zip(&*sr) {
             *o = (d * inv) / (a * inv + b * inv + self.eps);
         }
         for (o, &[a, b]) in bands.iter_mut().zip(&self.groups) {
@@ -312,10 +304,6 @@ impl super::Engine {
             .collect();
         let pad = vec![0i64; planes];
         let canvas_shape = [planes, kernel.channels(), h, w + s];
-        let median = |mut v: Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
         let logits =
             |o: &ort::session::SessionOutputs<'_>| -> Result<Vec<f32>, super::EngineError> {
                 Ok(o["logits"]

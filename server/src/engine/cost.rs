@@ -126,15 +126,9 @@ impl CosineCost {
             return out;
         }
         // each feature row (pair i, row y) owns its D output rows, one in each channel's plane
-        let mut rows: Vec<Vec<&mut [f32]>> = (0..r * h).map(|_| Vec::with_capacity(nd)).collect();
-        for (k, row) in out.chunks_mut(w).enumerate() {
-            let (i, y) = (k / (nd * h), k % h);
-            rows[i * h + y].push(row);
-        }
-        let threads = threads.clamp(1, r * h);
-        let per = (r * h).div_ceil(threads);
+        let mut rows = rows_by_image_row(&mut out, nd, h, w);
         let plane = c * h * w;
-        let work = |first: usize, chunk: &mut [Vec<&mut [f32]>]| {
+        spread(&mut rows, threads, |first, chunk| {
             let (mut ln, mut rn, mut norm) = (vec![0f32; c * w], vec![0f32; c * w], vec![0f32; w]);
             for (n, outs) in chunk.iter_mut().enumerate() {
                 let (i, y) = ((first + n) / h, (first + n) % h);
@@ -148,20 +142,56 @@ impl CosineCost {
                 );
                 cost_rows(&ln, &rn, c, w, self.d_hi, outs);
             }
-        };
-        let work = &work;
-        std::thread::scope(|s| {
-            let mut chunks = rows.chunks_mut(per).enumerate();
-            let first = chunks.next();
-            for (t, chunk) in chunks {
-                s.spawn(move || work(t * per, chunk));
-            }
-            if let Some((_, chunk)) = first {
-                work(0, chunk);
-            }
         });
         out
     }
+}
+
+/// The rows of `out` (`[n, channels, h, w]`) grouped by image row: entry `i * h + y` holds image
+/// `i`'s row `y` of every channel, in channel order, so that one task can own them all.
+pub(super) fn rows_by_image_row(
+    out: &mut [f32],
+    channels: usize,
+    h: usize,
+    w: usize,
+) -> Vec<Vec<&mut [f32]>> {
+    let n = out.len() / (channels * h * w).max(1);
+    let mut rows: Vec<Vec<&mut [f32]>> = (0..n * h).map(|_| Vec::with_capacity(channels)).collect();
+    for (k, row) in out.chunks_mut(w).enumerate() {
+        let (i, y) = (k / (channels * h), k % h);
+        rows[i * h + y].push(row);
+    }
+    rows
+}
+
+/// `work(first, chunk)` over `items` split into up to `threads` contiguous chunks (`first`: the
+/// chunk's first index), the first chunk on this thread and the others on scoped threads.
+pub(super) fn spread<T: Send>(
+    items: &mut [T],
+    threads: usize,
+    work: impl Fn(usize, &mut [T]) + Sync,
+) {
+    let per = items
+        .len()
+        .div_ceil(threads.clamp(1, items.len().max(1)))
+        .max(1);
+    let work = &work;
+    std::thread::scope(|s| {
+        let mut chunks = items.chunks_mut(per).enumerate();
+        let first = chunks.next();
+        for (t, chunk) in chunks {
+            s.spawn(move || work(t * per, chunk));
+        }
+        if let Some((_, chunk)) = first {
+            work(0, chunk);
+        }
+    });
+}
+
+/// The median of a check's timings.
+pub(super) fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 /// One feature row (`row(ch)`: channel `ch`'s `w` values) into `dst` `[c, w]`, each column divided
@@ -365,10 +395,6 @@ impl super::Engine {
         let shape = [1, m.feature_channels as usize, h, w];
         let n: usize = shape.iter().product();
         let (left, right) = (pseudo_features(n, h * w, 7), pseudo_features(n, h * w, 11));
-        let median = |mut v: Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
         let (mut graph_ms, mut kernel_ms) = (Vec::new(), Vec::new());
         let mut max_abs_diff = 0f32;
         for i in 0..=runs.max(1) {

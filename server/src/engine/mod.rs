@@ -100,6 +100,15 @@ pub enum ComputedBy {
 }
 
 impl ComputedBy {
+    /// The kernel where one runs, the graph where the bundle has one, else none.
+    pub fn of(kernel: bool, graph: bool) -> ComputedBy {
+        match (kernel, graph) {
+            (true, _) => ComputedBy::Kernel,
+            (false, true) => ComputedBy::Graph,
+            (false, false) => ComputedBy::None,
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             ComputedBy::Kernel => "kernel",

@@ -14,7 +14,7 @@
 use serde::Deserialize;
 
 use super::bundle::GuidedFilterSpec;
-use super::cost::{isa, Isa, KernelSpec};
+use super::cost::{isa, median, Isa, KernelSpec};
 
 /// A 3x3 convolution's weights as the manifest gives them: `shape` `[out, in, 3, 3]`, `weight` in
 /// that order, `bias` `[out]` (absent: none).
@@ -869,10 +869,6 @@ impl super::Engine {
             }
         }
         let request: Vec<i64> = vec![0; planes];
-        let median = |mut v: Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
         let (mut graph_ms, mut kernel_ms) = (Vec::new(), Vec::new());
         let (mut max_abs_diff, mut sum) = (0f32, 0f64);
         let threads = self.sessions.kernel_threads;

@@ -465,11 +465,10 @@ impl Engine {
                 metrics.clone(),
             )
         });
-        let segrefine = match (&refine_kernel, &bundle.manifest.heads.binary) {
-            (Some(_), _) => ComputedBy::Kernel,
-            (None, Some(_)) => ComputedBy::Graph,
-            (None, None) => ComputedBy::None,
-        };
+        let segrefine = ComputedBy::of(
+            refine_kernel.is_some(),
+            bundle.manifest.heads.binary.is_some(),
+        );
         Ok(Engine {
             featnet_index: Graphs::index(&graphs.featnet),
             segnet_index: Graphs::index(&graphs.segnet),
@@ -487,23 +486,15 @@ impl Engine {
                 .transpose()?,
             env: env.clone(),
             sessions: sessions.clone(),
-            pair_cost: match (
+            pair_cost: ComputedBy::of(
                 pair_kernels.iter().any(Option::is_some),
                 graphs.pair_graph.iter().any(Option::is_some),
-            ) {
-                (true, _) => ComputedBy::Kernel,
-                (false, true) => ComputedBy::Graph,
-                (false, false) => ComputedBy::None,
-            },
+            ),
             segrefine,
-            segnet_canvas: match (
+            segnet_canvas: ComputedBy::of(
                 canvas_kernels.iter().any(Option::is_some),
                 graphs.canvas.iter().any(Option::is_some),
-            ) {
-                (true, _) => ComputedBy::Kernel,
-                (false, true) => ComputedBy::Graph,
-                (false, false) => ComputedBy::None,
-            },
+            ),
         })
     }
 }

@@ -153,20 +153,6 @@ fn pack_features<'a>(
     (index, uniq)
 }
 
-/// A SegNet run's logits, `n` of them.
-fn logits_of(outputs: &ort::session::SessionOutputs<'_>, n: usize) -> Result<Vec<f32>, StageError> {
-    let (_, data) = outputs["logits"]
-        .try_extract_tensor::<f32>()
-        .map_err(ort_error)?;
-    if data.len() != n {
-        return Err(StageError::Runtime(format!(
-            "segnet logits have {} values, expected {n}",
-            data.len()
-        )));
-    }
-    Ok(data.to_vec())
-}
-
 /// A SegNet batch's distinct feature sets and how its planes are packed over them.
 fn pack_jobs(jobs: &[Queued<SegJob>]) -> (Vec<&Arc<Features>>, SegPacking) {
     let (set_of_job, uniq) = pack_features(jobs.iter().map(|q| &q.job.input.features));
@@ -284,36 +270,66 @@ impl SegRunner {
                 )
             })
             .collect();
-        let logits: Vec<f32> = if let Some(kernel) = &self.canvas[graph] {
-            let [(_, _, cost)] = &pair[..] else {
-                return Err(StageError::Runtime(
-                    "a SegNet canvas kernel reads one per-pair tensor, the matching cost".into(),
-                ));
+        // with a canvas kernel the server builds SegNet's input and the session is the canvas graph
+        let canvas = match &self.canvas[graph] {
+            Some(kernel) => {
+                let [(_, _, cost)] = &pair[..] else {
+                    return Err(StageError::Runtime(
+                        "a SegNet canvas kernel reads one per-pair tensor, the matching cost"
+                            .into(),
+                    ));
+                };
+                let values = kernel
+                    .compute(
+                        &lf,
+                        &rf,
+                        cost,
+                        [r, h, w],
+                        &pack.plane_request,
+                        &pack.plane_shift,
+                        self.kernel_threads,
+                    )
+                    .map_err(StageError::Runtime)?;
+                Some(([p, kernel.channels(), h, w + kernel.max_shift], values))
+            }
+            None => None,
+        };
+        let logits: Vec<f32> = {
+            let mut inputs = match &canvas {
+                Some((shape, values)) => {
+                    let mut inputs = ort::inputs![
+                        "canvas" => TensorRef::from_array_view((*shape, &values[..])).map_err(ort_error)?,
+                    ];
+                    // a canvas graph takes the shifts with a left border (checked at load)
+                    if self.pad_input[graph] {
+                        inputs.push((
+                            "plane_shift".into(),
+                            TensorRef::from_array_view(([p], &pack.plane_shift[..]))
+                                .map_err(ort_error)?
+                                .into(),
+                        ));
+                    }
+                    inputs
+                }
+                None => {
+                    let mut inputs = ort::inputs![
+                        "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
+                        "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
+                        "plane_request" => TensorRef::from_array_view(([p], &pack.plane_request[..])).map_err(ort_error)?,
+                        "plane_shift" => TensorRef::from_array_view(([p], &pack.plane_shift[..])).map_err(ort_error)?,
+                    ];
+                    for (name, pc, data) in &pair {
+                        inputs.push((
+                            name.to_string().into(),
+                            TensorRef::from_array_view(([r, *pc, h, w], &data[..]))
+                                .map_err(ort_error)?
+                                .into(),
+                        ));
+                    }
+                    inputs
+                }
             };
-            let canvas = kernel
-                .compute(
-                    &lf,
-                    &rf,
-                    cost,
-                    [r, h, w],
-                    &pack.plane_request,
-                    &pack.plane_shift,
-                    self.kernel_threads,
-                )
-                .map_err(StageError::Runtime)?;
-            let cin = kernel.channels();
-            let wc = w + kernel.max_shift;
-            let mut inputs = ort::inputs![
-                "canvas" => TensorRef::from_array_view(([p, cin, h, wc], &canvas[..])).map_err(ort_error)?,
-            ];
-            // a canvas graph takes the shifts and paddings with a left border (checked at load)
             if self.pad_input[graph] {
-                inputs.push((
-                    "plane_shift".into(),
-                    TensorRef::from_array_view(([p], &pack.plane_shift[..]))
-                        .map_err(ort_error)?
-                        .into(),
-                ));
                 inputs.push((
                     "plane_pad_left".into(),
                     TensorRef::from_array_view(([p], &pack.plane_pad_left[..]))
@@ -324,34 +340,17 @@ impl SegRunner {
             let outputs = self.segnet[graph]
                 .run_with_options(inputs, &self.run_options)
                 .map_err(ort_error)?;
-            logits_of(&outputs, p * h * w)?
-        } else {
-            let mut inputs = ort::inputs![
-                "left_features" => TensorRef::from_array_view(([r, c, h, w], &lf[..])).map_err(ort_error)?,
-                "right_features" => TensorRef::from_array_view(([r, c, h, w], &rf[..])).map_err(ort_error)?,
-                "plane_request" => TensorRef::from_array_view(([p], &pack.plane_request[..])).map_err(ort_error)?,
-                "plane_shift" => TensorRef::from_array_view(([p], &pack.plane_shift[..])).map_err(ort_error)?,
-            ];
-            if self.pad_input[graph] {
-                inputs.push((
-                    "plane_pad_left".into(),
-                    TensorRef::from_array_view(([p], &pack.plane_pad_left[..]))
-                        .map_err(ort_error)?
-                        .into(),
-                ));
-            }
-            for (name, pc, data) in &pair {
-                inputs.push((
-                    name.to_string().into(),
-                    TensorRef::from_array_view(([r, *pc, h, w], &data[..]))
-                        .map_err(ort_error)?
-                        .into(),
-                ));
-            }
-            let outputs = self.segnet[graph]
-                .run_with_options(inputs, &self.run_options)
+            let (_, data) = outputs["logits"]
+                .try_extract_tensor::<f32>()
                 .map_err(ort_error)?;
-            logits_of(&outputs, p * h * w)?
+            if data.len() != p * h * w {
+                return Err(StageError::Runtime(format!(
+                    "segnet logits have {} values, expected {}",
+                    data.len(),
+                    p * h * w
+                )));
+            }
+            data.to_vec()
         };
         let planes_of = |(start, n): (usize, usize)| &logits[start * h * w..(start + n) * h * w];
         // SegRefine for the jobs that want binary confidences, packed by `pack`.
