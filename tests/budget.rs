@@ -667,3 +667,91 @@ async fn budgets_over_grpc() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("frame_budget_ms"), "{}", e.message());
 }
+
+/// `--calibration-cache`: a start measures its calibration and keeps it; a restart with the same work
+/// settings takes the same points instead of measuring (a setting that does not change the work,
+/// such as a body limit, does not matter), one with other work settings measures and keeps its
+/// own, and a damaged file is measured over and mended.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_reuses_its_calibration() {
+    let dir = std::env::temp_dir().join(format!(
+        "bi3d-test-calibration-restart-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    let dir_s = dir.to_str().unwrap().to_string();
+    let env = [("BI3D_CALIBRATION_CACHE", dir_s.as_str())];
+    async fn model(s: &Server) -> serde_json::Value {
+        get_json(&format!("{}/v1/model", s.http)).await
+    }
+
+    let mut first = Server::start_env(&[], &env);
+    let m1 = model(&first).await;
+    let said = m1["calibration"].as_str().unwrap().to_string();
+    let file = said
+        .strip_prefix("measured, saved: ")
+        .unwrap_or_else(|| panic!("{said}"))
+        .to_string();
+    assert!(std::path::Path::new(&file).starts_with(&dir), "{file}");
+    assert!(!m1["cost_model"].as_array().unwrap().is_empty());
+    assert!(!m1["memory_model"].as_array().unwrap().is_empty());
+    assert!(first
+        .log()
+        .contains("measured the cost model's first points"));
+    first.terminate();
+    drop(first);
+
+    let second = Server::start_env(&["--max-body-bytes", "9000000"], &env);
+    let m2 = model(&second).await;
+    assert_eq!(
+        m2["calibration"]
+            .as_str()
+            .unwrap()
+            .split(" (")
+            .next()
+            .unwrap(),
+        format!("reused: {file}"),
+        "{}",
+        m2["calibration"]
+    );
+    assert_eq!(m2["cost_model"], m1["cost_model"]);
+    assert_eq!(m2["memory_model"], m1["memory_model"]);
+    let log = second.log();
+    assert!(log.contains("reused from the calibration cache"), "{log}");
+    assert!(
+        !log.contains("measured the cost model's first points"),
+        "{log}"
+    );
+    // the reused points serve: a request is answered, and the model goes on learning from it
+    let (l, r) = dev_pair(TSUKUBA);
+    let c = reqwest::Client::new();
+    let resp = c
+        .post(format!(
+            "{}/depth?mode=binary&disparity=20&format=npy",
+            second.http
+        ))
+        .multipart(upload_form(&l, &r))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    drop(second);
+
+    // another work setting: its own measurement, in its own file
+    let third = Server::start_env(&["--segnet-max-batch", "2"], &env);
+    let m3 = model(&third).await;
+    let said3 = m3["calibration"].as_str().unwrap();
+    assert!(said3.starts_with("measured, saved: "), "{said3}");
+    assert_ne!(said3, said);
+    drop(third);
+
+    // a damaged file: measured over, and mended
+    std::fs::write(&file, b"{\"format\":").unwrap();
+    let fourth = Server::start_env(&[], &env);
+    assert_eq!(model(&fourth).await["calibration"].as_str().unwrap(), said);
+    assert!(fourth.log().contains("not usable"), "{}", fourth.log());
+    drop(fourth);
+    let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    assert_eq!(saved["format"], "bi3d-calibration/1");
+    let _ = std::fs::remove_dir_all(&dir);
+}

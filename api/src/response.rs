@@ -284,6 +284,11 @@ pub struct ModelSummary {
     /// The host-memory budget's model: each measured peak growth of the resident set.
     #[serde(default)]
     pub memory_model: Vec<MemoryEntry>,
+    /// Where the two models' first points came from: "measured" (this start's calibration runs),
+    /// "measured, saved: FILE" (and kept in `--calibration-cache`), "reused: FILE (measured at T s
+    /// since the epoch)" (an earlier start's, from the cache); empty before ready.
+    #[serde(default)]
+    pub calibration: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -29,10 +29,12 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use bi3d_api::response::CostEntry;
+use serde::{Deserialize, Serialize};
 
 /// What a cost line is measured for: the trunk that runs the planes and the head that reads them
 /// (the aggregated head runs the binary trunk's planes, then its aggregation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum CostHead {
     Binary,
     Continuous,
@@ -53,6 +55,17 @@ impl CostHead {
 const ALPHA: f64 = 0.25;
 /// Weight of a new measurement in the queue factor.
 const QUEUE_ALPHA: f64 = 0.2;
+/// One padded size's and head's measured own work, as a calibration cache keeps it: each plane
+/// count's smoothed ms and how many answers it was smoothed over, and the answers the size has seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CostPoints {
+    pub head: CostHead,
+    pub padded: [u32; 2],
+    pub samples: u64,
+    /// `(planes, ms, answers)`
+    pub planes: Vec<(u32, f64, u64)>,
+}
+
 /// Work ahead below this (ms) teaches nothing about queueing.
 const MIN_AHEAD_MS: f64 = 5.0;
 /// The quantile of (taken / predicted) the margin tracks, and its step per answer.
@@ -371,6 +384,42 @@ impl CostModel {
         g.margin = 1.1;
     }
 
+    /// Every measured point, for a calibration cache.
+    pub fn points(&self) -> Vec<CostPoints> {
+        let g = self.lock();
+        g.entries
+            .iter()
+            .map(|(k, e)| CostPoints {
+                head: k.head,
+                padded: [k.height, k.width],
+                samples: e.samples,
+                planes: e
+                    .by_planes
+                    .iter()
+                    .map(|(&n, s)| (n, s.ms, s.count))
+                    .collect(),
+            })
+            .collect()
+    }
+
+    /// Starts over from `points` (a calibration cache's), as if they had just been measured.
+    pub fn seed(&self, points: &[CostPoints]) {
+        let mut g = self.lock();
+        g.entries.clear();
+        g.queue_factor = 1.0;
+        g.margin = 1.1;
+        for p in points {
+            let e = g
+                .entries
+                .entry(Key::new((p.padded[0], p.padded[1]), p.head))
+                .or_default();
+            e.samples = p.samples;
+            for &(n, ms, count) in &p.planes {
+                e.by_planes.insert(n, Smoothed { ms, count });
+            }
+        }
+    }
+
     /// Predicted own work, ms, outside any plan (what an unbudgeted request queues).
     pub fn work_ms(&self, padded: (u32, u32), head: CostHead, planes: usize) -> Option<f64> {
         self.lock().work_ms(Key::new(padded, head), planes)
@@ -426,6 +475,32 @@ mod tests {
             .reserve::<_, ()>(padded, CostHead::Binary, |p| Ok(((), p.work_ms(planes))))
             .unwrap();
         m.observe(&r, padded, CostHead::Binary, planes, ms(run));
+    }
+
+    #[test]
+    fn seeded_points_predict_what_the_measured_ones_did() {
+        let m = Arc::new(CostModel::default());
+        for _ in 0..2 {
+            alone(&m, (384, 1248), 1, 50.0);
+            alone(&m, (384, 1248), 4, 141.0);
+        }
+        alone(&m, (192, 624), 2, 30.0);
+        let points = m.points();
+        let round_trip: Vec<CostPoints> =
+            serde_json::from_str(&serde_json::to_string(&points).unwrap()).unwrap();
+        assert_eq!(round_trip, points);
+        let seeded = CostModel::default();
+        seeded.seed(&round_trip);
+        assert_eq!(seeded.snapshot(), m.snapshot());
+        for (size, planes) in [((384, 1248), 7), ((192, 624), 6), ((96, 312), 3)] {
+            assert_eq!(
+                seeded.work_ms(size, CostHead::Binary, planes),
+                m.work_ms(size, CostHead::Binary, planes)
+            );
+        }
+        // seeding starts over: what was there before is gone
+        seeded.seed(&round_trip[..1]);
+        assert_eq!(seeded.points().len(), 1);
     }
 
     #[test]

@@ -317,6 +317,14 @@ pub struct Config {
     #[arg(long, env = "BI3D_WARMUP_UPSCALE", default_value_t = true, action = clap::ArgAction::Set)]
     pub warmup_upscale: bool,
 
+    /// Directory of calibration caches: the latency budget's and the host-memory budget's first
+    /// points, measured after the warm-up, are saved here and reused by a later start with the same
+    /// binary, bundle, ONNX Runtime library, CPU and work settings (every flag but the listeners,
+    /// limits, timeouts, streams and logs), so a restart skips the calibration runs. Unset: always
+    /// measured.
+    #[arg(long, env = "BI3D_CALIBRATION_CACHE")]
+    pub calibration_cache: Option<PathBuf>,
+
     /// gRPC: frames in flight per stream when the client does not say.
     #[arg(long, env = "BI3D_STREAM_INFLIGHT", value_parser = positive(), default_value_t = 4)]
     pub stream_inflight: usize,
@@ -559,6 +567,43 @@ impl Config {
     }
 
     /// Warm-up sizes as (height, width).
+    /// The settings that change what the warm-up's calibration measures, as text: every flag, with
+    /// the ones that cannot change it (the listeners, the connection and body limits, timeouts,
+    /// streams, logs, the cache's own directory) set to their defaults. A flag added later counts
+    /// until it is named here: a cache is reused too rarely, never wrongly.
+    pub fn work_settings(&self) -> String {
+        let mut c = self.clone();
+        let d = Config::parse_from(["bi3d-server"]);
+        c.http_addr = d.http_addr;
+        c.grpc_addr = d.grpc_addr;
+        c.trt_cache_dir = d.trt_cache_dir;
+        c.trt_cache_seed = None;
+        c.exit_after_warmup = false;
+        c.max_connections = d.max_connections;
+        c.handshake_timeout_s = d.handshake_timeout_s;
+        c.header_timeout_s = d.header_timeout_s;
+        c.idle_timeout_s = d.idle_timeout_s;
+        c.body_timeout_s = d.body_timeout_s;
+        c.max_body_bytes = d.max_body_bytes;
+        c.grpc_max_message_bytes = d.grpc_max_message_bytes;
+        c.max_inflight = d.max_inflight;
+        c.default_timeout_ms = d.default_timeout_ms;
+        c.queue_capacity = d.queue_capacity;
+        c.stream_inflight = d.stream_inflight;
+        c.stream_max_inflight = d.stream_max_inflight;
+        c.stream_frame_slots = d.stream_frame_slots;
+        c.stream_config_timeout_s = d.stream_config_timeout_s;
+        c.max_streams = d.max_streams;
+        c.grpc_keepalive_s = d.grpc_keepalive_s;
+        c.keepalive_timeout_s = d.keepalive_timeout_s;
+        c.shutdown_grace_s = d.shutdown_grace_s;
+        c.drain_delay_s = d.drain_delay_s;
+        c.log_format = d.log_format;
+        c.log = d.log;
+        c.calibration_cache = None;
+        format!("{c:?}")
+    }
+
     pub fn warmup_sizes(&self) -> anyhow::Result<Vec<(u32, u32)>> {
         self.warmup
             .iter()

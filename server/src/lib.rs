@@ -36,6 +36,7 @@ use crate::config::{Config, ExecutionProvider};
 use crate::engine::runtime;
 use crate::engine::{Bundle, Engine};
 use crate::metrics::Metrics;
+use crate::service::calibration::CalibrationCache;
 use crate::service::{Service, ServiceLimits};
 
 pub use crate::engine::bundle::DEFAULT_MODEL;
@@ -50,6 +51,50 @@ pub fn disable_ort_telemetry() {
 }
 
 /// Loads the bundle and ONNX Runtime and starts the batched stages (blocking; seconds).
+/// What a calibration is measured with, as the calibration cache's key: this binary (version, size
+/// and time), each file of the bundle, the ONNX Runtime library, the CPU (model, flags, the cores
+/// this process may use) and the work settings (`Config::work_settings`).
+fn calibration_key(config: &Config) -> anyhow::Result<String> {
+    fn file(path: &std::path::Path) -> String {
+        match std::fs::metadata(path) {
+            Ok(m) => {
+                let at = m
+                    .modified()
+                    .ok()
+                    .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                    .map(|d| d.as_nanos())
+                    .unwrap_or(0);
+                format!("{} {} bytes, modified {at}", path.display(), m.len())
+            }
+            Err(e) => format!("{}: {e}", path.display()),
+        }
+    }
+    let mut key = vec![format!("bi3d-server {}", env!("CARGO_PKG_VERSION"))];
+    key.push(file(&std::env::current_exe()?));
+    let dir = config.model_dir()?;
+    let mut files: Vec<_> = std::fs::read_dir(&dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    files.sort();
+    key.extend(files.iter().map(|f| file(f)));
+    key.push(file(&runtime::locate_library(
+        config.ort_lib.as_deref(),
+        config.execution_provider,
+    )?));
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    for field in ["model name", "flags"] {
+        if let Some(line) = cpuinfo.lines().find(|l| l.starts_with(field)) {
+            key.push(line.split_whitespace().collect::<Vec<_>>().join(" "));
+        }
+    }
+    key.push(format!(
+        "cores {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    ));
+    key.push(config.work_settings());
+    Ok(key.join("\n"))
+}
+
 pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<Arc<Service>> {
     let dir = config.model_dir()?;
     let bundle = Bundle::load(&dir)?;
@@ -295,9 +340,15 @@ pub async fn run(config: Config) -> anyhow::Result<()> {
         let sizes = config.warmup_sizes()?;
         let upscale = config.warmup_upscale;
         let batching = config.batch_options();
+        let cache = match &config.calibration_cache {
+            Some(dir) => Some(CalibrationCache::new(dir, calibration_key(&config)?)),
+            None => None,
+        };
         tokio::spawn(async move {
             // warm-up calls the service directly, before readiness and admission
-            let r = service.warm_up(&sizes, upscale, &batching).await;
+            let r = service
+                .warm_up(&sizes, upscale, &batching, cache.as_ref())
+                .await;
             service.set_ready(r.is_ok());
             r
         })

@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use std::sync::Mutex;
 
 use bi3d_api::response::MemoryEntry;
+use serde::{Deserialize, Serialize};
 
 use crate::budget::CostHead;
 
@@ -230,6 +231,15 @@ pub fn huge_pages_on_request() -> bool {
         .is_ok_and(|t| !t.contains("[never]"))
 }
 
+/// One padded size's and head's measured peaks, as a calibration cache keeps them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PeakPoints {
+    pub head: CostHead,
+    pub padded: [u32; 2],
+    /// `(planes, bytes, measurements)`
+    pub planes: Vec<(u32, f64, u64)>,
+}
+
 /// Weight of a new measurement in a decreasing peak; a larger peak is taken at once.
 const ALPHA: f64 = 0.25;
 
@@ -342,6 +352,35 @@ impl PeakModel {
         Some(bytes.max(0.0) as u64)
     }
 
+    /// Every measured peak, for a calibration cache.
+    pub fn points(&self) -> Vec<PeakPoints> {
+        self.lock()
+            .iter()
+            .map(|(k, peaks)| PeakPoints {
+                head: k.head,
+                padded: [k.height, k.width],
+                planes: peaks.iter().map(|(&n, p)| (n, p.bytes, p.count)).collect(),
+            })
+            .collect()
+    }
+
+    /// Starts over from `points` (a calibration cache's), as if they had just been measured.
+    pub fn seed(&self, points: &[PeakPoints]) {
+        let mut g = self.lock();
+        g.clear();
+        for p in points {
+            let key = Key {
+                head: p.head,
+                height: p.padded[0],
+                width: p.padded[1],
+            };
+            let peaks = g.entry(key).or_default();
+            for &(n, bytes, count) in &p.planes {
+                peaks.insert(n, Peak { bytes, count });
+            }
+        }
+    }
+
     /// The model as learned so far, for `/v1/model`: each size's and plane count's peak.
     pub fn snapshot(&self) -> Vec<MemoryEntry> {
         let g = self.lock();
@@ -411,6 +450,29 @@ fn fit(peaks: &BTreeMap<u32, Peak>) -> Option<(f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn seeded_peaks_predict_what_the_measured_ones_did() {
+        let m = PeakModel::default();
+        m.observe(CostHead::Binary, (288, 384), 1, 40 << 20);
+        m.observe(CostHead::Binary, (288, 384), 5, 90 << 20);
+        m.observe(CostHead::Binary, (144, 192), 1, 12 << 20);
+        m.observe(CostHead::Binary, (144, 192), 5, 25 << 20);
+        let points = m.points();
+        let json = serde_json::to_string(&points).unwrap();
+        assert!(json.contains("\"binary\""), "{json}");
+        let seeded = PeakModel::default();
+        seeded.observe(CostHead::Continuous, (288, 384), 3, 1 << 20);
+        seeded.seed(&serde_json::from_str::<Vec<PeakPoints>>(&json).unwrap());
+        assert_eq!(seeded.points(), points);
+        for (size, planes) in [((288, 384), 9), ((576, 768), 2)] {
+            assert_eq!(
+                seeded.predict(CostHead::Binary, size, planes),
+                m.predict(CostHead::Binary, size, planes)
+            );
+        }
+        assert_eq!(seeded.predict(CostHead::Continuous, (288, 384), 3), None);
+    }
 
     #[test]
     fn malloc_is_tuned_once_and_an_operators_tunables_are_kept() {

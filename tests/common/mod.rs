@@ -54,6 +54,12 @@ pub struct Server {
     pub stderr_log: PathBuf,
 }
 
+/// This test process's calibration cache: shared by its servers, never by another run's (a rebuilt
+/// binary is another key anyway).
+pub fn calibration_dir() -> PathBuf {
+    std::env::temp_dir().join(format!("bi3d-test-calibration-{}", std::process::id()))
+}
+
 impl Server {
     pub fn start(extra: &[&str]) -> Server {
         Server::start_env(extra, &[])
@@ -85,6 +91,9 @@ impl Server {
         // 288x384 is a size `upscale=auto` upsamples: its 2x warm-up (on by default) only where a
         // test asks for it (`--warmup-upscale true`), so every other server starts sooner
         .env("BI3D_WARMUP_UPSCALE", "false")
+        // a test binary's servers with the same work settings calibrate once and share the points
+        // (`--calibration-cache`; tests/budget.rs checks the reuse itself)
+        .env("BI3D_CALIBRATION_CACHE", calibration_dir())
         .env(
             "BI3D_LOG",
             std::env::var("BI3D_TEST_LOG").unwrap_or_else(|_| "info,ort=warn".into()),

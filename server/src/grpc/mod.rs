@@ -129,6 +129,7 @@ impl Depth for DepthService {
             pair_cost: s.pair_cost.clone(),
             segrefine: s.segrefine.clone(),
             segnet_canvas: s.segnet_canvas.clone(),
+            calibration: s.calibration.clone(),
             server_version: env!("CARGO_PKG_VERSION").to_string(),
             card_url: s.card.clone().unwrap_or_default(),
             limits: Some(pb::ModelLimits {

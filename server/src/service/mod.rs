@@ -13,6 +13,7 @@
 //! - [`warmup`] runs every head before readiness; [`summary`] is what `/v1/model` says.
 
 mod admission;
+pub mod calibration;
 mod execute;
 mod guard;
 mod memory;
@@ -134,6 +135,8 @@ pub struct Service {
     pub cost: Arc<CostModel>,
     /// Rectifies raw pairs (`rectify=true`), keeping their maps.
     rectifier: Arc<Rectifier>,
+    /// Where the cost and host-memory models' first points came from (set by the warm-up).
+    calibration: std::sync::OnceLock<String>,
 }
 
 /// Admission limits of the service.
@@ -306,6 +309,7 @@ impl Service {
             capabilities,
             cost: Arc::new(CostModel::default()),
             rectifier: Arc::new(Rectifier::new(limits.rectify_cache_bytes)),
+            calibration: std::sync::OnceLock::new(),
         }
     }
 
@@ -337,6 +341,7 @@ impl Service {
             cost_model: self.cost.snapshot(),
             queue_factor: (self.cost.queue_factor() * 1e3).round() / 1e3,
             budget_margin: (self.cost.margin() * 1e3).round() / 1e3,
+            calibration: self.calibration.get().cloned().unwrap_or_default(),
             ..self.summary.clone()
         }
     }

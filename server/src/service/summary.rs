@@ -98,5 +98,6 @@ pub(super) fn model_summary(
         queue_factor: 1.0,
         budget_margin: 1.1,
         memory_model: Vec::new(),
+        calibration: String::new(),
     }
 }

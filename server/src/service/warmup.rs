@@ -1,13 +1,14 @@
 //! Warm-up before readiness: every head at each warm-up size with every stage at its largest batch
 //! (the first client pays no first-run cost and ONNX Runtime's arena reaches its working size), then
 //! the first points of the latency budget's cost model and of the host-memory model (each
-//! calibration run runs alone and is measured), and the idle resident set the host-memory budget
-//! counts from.
+//! calibration run runs alone and is measured; `--calibration-cache` keeps them for a later start),
+//! and the idle resident set the host-memory budget counts from.
 
 use std::time::{Duration, Instant};
 
 use bi3d_api::DepthParams;
 
+use super::calibration::{CalibrationCache, Miss};
 use super::{Output, Pair, Service, Work};
 use crate::codec::decode::RgbImage;
 use crate::engine::BatchConfig;
@@ -25,6 +26,7 @@ impl Service {
         sizes: &[(u32, u32)],
         upscale: bool,
         batching: &BatchConfig,
+        cache: Option<&CalibrationCache>,
     ) -> anyhow::Result<()> {
         let sizes = self.warm_up_sizes(sizes, upscale);
         for &((h, w), upscaled) in &sizes {
@@ -79,7 +81,39 @@ impl Service {
             }
             tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
         }
-        self.calibrate(&sizes).await?;
+        let calibration = match cache.map(|c| (c, c.load())) {
+            Some((c, Ok(saved))) => {
+                self.cost.seed(&saved.cost);
+                self.host.model.seed(&saved.memory);
+                let path = c.path();
+                tracing::info!(file = %path.display(), measured_unix_s = saved.measured_unix_s, "the cost model's and host-memory model's first points reused from the calibration cache");
+                format!(
+                    "reused: {} (measured at {} s since the epoch)",
+                    path.display(),
+                    saved.measured_unix_s
+                )
+            }
+            miss => {
+                if let Some((_, Err(Miss::Unusable(why)))) = &miss {
+                    tracing::warn!(why = %why, "the calibration cache's file is not usable; measuring again");
+                }
+                self.calibrate(&sizes).await?;
+                match miss {
+                    Some((c, _)) => match c.save(self.cost.points(), self.host.model.points()) {
+                        Ok(path) => {
+                            tracing::info!(file = %path.display(), "calibration saved for later starts");
+                            format!("measured, saved: {}", path.display())
+                        }
+                        Err(e) => {
+                            tracing::warn!(file = %c.path().display(), error = %e, "the calibration could not be saved");
+                            "measured".to_string()
+                        }
+                    },
+                    None => "measured".to_string(),
+                }
+            }
+        };
+        let _ = self.calibration.set(calibration);
         // the idle server, warmed up and trimmed: what the host-memory budget leaves for requests
         self.host.open()
     }
