@@ -9,13 +9,17 @@
     precisions.int8.calibration / .guard   how it was calibrated, and how far it moved the answers
 
 Convolutions and transposed convolutions get int8 weights (per output channel) and uint8
-activations (per tensor, MinMax with a moving average over the calibration batches). The first
-convolution, which reads the matching cues, and the last one, which writes the logits, stay in float:
-quantizing them is where the decisions moved (binary decisions at 65 planes agreed with f32 on
-99.37 % of the dev pairs' and held-out scenes' pixels with every convolution int8, 99.86 % with
-those two kept float). The calibration data are generated scenes from the training seed range; the
+activations (per tensor, MinMax with a moving average over the calibration batches). The first two
+convolutions, which read the matching cues, and the last two, which write the logits, stay in float:
+quantizing the first and the last is where the decisions moved (binary decisions at 65 planes agreed
+with f32 on 99.37 % of the dev pairs' and held-out scenes' pixels with every convolution int8, 99.86 %
+with those two kept float). The defaults (24 calibration scenes of 8 planes, two convolutions kept
+float at each end) were picked among MinMax / percentile ranges, 12-48 scenes, 4-8 planes and one or
+two float convolutions at either end by full-mode EPE on held-out generated scenes the guard does not
+read (seeds VALIDATION_SEED+10..+21): the largest change there fell from 0.093 px to 0.083 px and the
+mean from 0.026 to 0.011. The calibration data are generated scenes from the training seed range; the
 guard reads held-out generated scenes and, when given, folders of pairs (the dev pairs are monitored,
-never calibrated on)."""
+never calibrated or tuned on)."""
 
 from __future__ import annotations
 
@@ -83,13 +87,16 @@ def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, plane
 
 def quantize_bundle(
     bundle_dir: str | os.PathLike,
-    scenes: int = 12,
+    scenes: int = 24,
     seed: int = CALIBRATION_SEED,
     height: int = 288,
     width: int = 384,
-    planes: int = 4,
-    keep_float_first: int = 1,
-    keep_float_last: int = 1,
+    planes: int = 8,
+    keep_float_first: int = 2,
+    keep_float_last: int = 2,
+    method: str = "minmax",
+    percentile: float = 99.999,
+    keep_float: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Quantizes the bundle's SegNet in place (see the module doc), and its canvas graph where the trunk
     has one (the same network on the canvas a server builds; their int8 weights are held once, in
@@ -106,6 +113,15 @@ def quantize_bundle(
     seg = trunk["segnet"]
     if any(t["segnet"] != seg for t in m["trunks"].values()):
         raise ValueError("the trunks run different SegNets; quantize_bundle handles one shared SegNet")
+    if method == "minmax":
+        calibrate_method, extra_options = CalibrationMethod.MinMax, {"CalibMovingAverage": True}
+        activations = "uint8, per tensor, MinMax with a moving average over the batches"
+    elif method == "percentile":
+        calibrate_method = CalibrationMethod.Percentile
+        extra_options = {"CalibPercentile": percentile}
+        activations = f"uint8, per tensor, the {percentile} percentile of |x| over the batches"
+    else:
+        raise ValueError(f"calibration method {method!r}: minmax or percentile")
     b = Bundle(d, threads=os.cpu_count())
     feeds = _segnet_feeds(b, scenes, seed, height, width, planes)
 
@@ -116,6 +132,7 @@ def quantize_bundle(
         dst = d / (src.stem + ".int8.onnx")
         convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
         kept = convs[:keep_float_first] + (convs[len(convs) - keep_float_last :] if keep_float_last else [])
+        kept += [c for c in convs if c in keep_float and c not in kept]
 
         class Reader(CalibrationDataReader):
             def __init__(self) -> None:
@@ -136,8 +153,8 @@ def quantize_bundle(
                 weight_type=QuantType.QInt8,
                 op_types_to_quantize=["Conv", "ConvTranspose"],
                 nodes_to_exclude=kept,
-                calibrate_method=CalibrationMethod.MinMax,
-                extra_options={"CalibMovingAverage": True},
+                calibrate_method=calibrate_method,
+                extra_options=extra_options,
             )
             shutil.move(str(out), dst)
         data = dst.read_bytes()
@@ -160,7 +177,7 @@ def quantize_bundle(
         "calibration": {
             "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__}), QDQ",
             "weights": "int8, per output channel (symmetric)",
-            "activations": "uint8, per tensor, MinMax with a moving average over the batches",
+            "activations": activations,
             "ops": ["Conv", "ConvTranspose"],
             "kept_float": kept,
             "quantized_ops": quantized,
@@ -239,7 +256,8 @@ def guard(
 
 def main_quantize(a) -> int:
     entry = quantize_bundle(a.bundle, scenes=a.scenes, seed=a.seed, planes=a.planes,
-                           keep_float_first=a.keep_float_first, keep_float_last=a.keep_float_last)
+                           keep_float_first=a.keep_float_first, keep_float_last=a.keep_float_last,
+                           method=a.method, percentile=a.percentile)
     print(json.dumps({"bundle": a.bundle, "int8": entry["calibration"]}, indent=2))
     if a.guard_held_out or a.guard_pairs:
         print(json.dumps(guard(a.bundle, a.guard_pairs, held_out=a.guard_held_out), indent=2))

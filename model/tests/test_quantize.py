@@ -25,9 +25,12 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     g, f = m["graphs"][INT8_GRAPH], m["graphs"][seg]
     assert (b / g["file"]).is_file() and g["bytes"] == (b / g["file"]).stat().st_size
     assert [i["name"] for i in g["inputs"]] == [i["name"] for i in f["inputs"]] and g["outputs"] == f["outputs"]
-    # generated scenes only, and the cue-reading and logit-writing convolutions float
+    # generated scenes only, and the two cue-reading and the two logit-writing convolutions float
     assert "generated scenes only" in entry["calibration"]["data"]
-    assert entry["calibration"]["kept_float"] == ["/conv1/conv1.0/Conv", "/last_conv/Conv"]
+    assert entry["calibration"]["kept_float"] == [
+        "/conv1/conv1.0/Conv", "/conv1_1/conv1_1.0/Conv", "/deconv1_1/deconv1_1.0/Conv", "/last_conv/Conv"
+    ]
+    assert entry["calibration"]["quantized_ops"] == 17 and "MinMax" in entry["calibration"]["activations"]
     # the int8 graph is smaller and answers close to the float one on a held-out scene
     size = lambda g: g["bytes"] + g.get("data", {}).get("bytes", 0)  # noqa: E731
     assert size(g) < size(f) / 2
