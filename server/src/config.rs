@@ -566,7 +566,6 @@ impl Config {
         })?))
     }
 
-    /// Warm-up sizes as (height, width).
     /// The settings that change what the warm-up's calibration measures, as text: every flag, with
     /// the ones that cannot change it (the listeners, the connection and body limits, timeouts,
     /// streams, logs, the cache's own directory) set to their defaults. A flag added later counts
@@ -604,6 +603,7 @@ impl Config {
         format!("{c:?}")
     }
 
+    /// Warm-up sizes as (height, width).
     pub fn warmup_sizes(&self) -> anyhow::Result<Vec<(u32, u32)>> {
         self.warmup
             .iter()

@@ -50,7 +50,6 @@ pub fn disable_ort_telemetry() {
     std::env::set_var("ORT_DISABLE_TELEMETRY", "1");
 }
 
-/// Loads the bundle and ONNX Runtime and starts the batched stages (blocking; seconds).
 /// What a calibration is measured with, as the calibration cache's key: this binary (version, size
 /// and time), each file of the bundle, the ONNX Runtime library, the CPU (model, flags, the cores
 /// this process may use) and the work settings (`Config::work_settings`).
@@ -82,11 +81,14 @@ fn calibration_key(config: &Config) -> anyhow::Result<String> {
         config.execution_provider,
     )?));
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    for field in ["model name", "flags"] {
-        if let Some(line) = cpuinfo.lines().find(|l| l.starts_with(field)) {
-            key.push(line.split_whitespace().collect::<Vec<_>>().join(" "));
-        }
-    }
+    key.push(format!(
+        "cpu {}",
+        runtime::cpu_model(&cpuinfo).unwrap_or("unknown")
+    ));
+    key.push(format!(
+        "flags {}",
+        runtime::cpu_flags(&cpuinfo).collect::<Vec<_>>().join(" ")
+    ));
     key.push(format!(
         "cores {}",
         std::thread::available_parallelism().map_or(0, |n| n.get())
@@ -95,6 +97,7 @@ fn calibration_key(config: &Config) -> anyhow::Result<String> {
     Ok(key.join("\n"))
 }
 
+/// Loads the bundle and ONNX Runtime and starts the batched stages (blocking; seconds).
 pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<Arc<Service>> {
     let dir = config.model_dir()?;
     let bundle = Bundle::load(&dir)?;

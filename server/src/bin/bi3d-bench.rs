@@ -78,12 +78,6 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// The CPU's model and the flags that decide which kernels run, from /proc/cpuinfo.
 fn machine() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |key: &str| {
-        info.lines()
-            .find(|l| l.starts_with(key))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-    };
     let flags: Vec<&str> = runtime::cpu_flags(&info).collect();
     let has = |f: &str| flags.contains(&f);
     let list: Vec<String> = [
@@ -101,7 +95,7 @@ fn machine() -> String {
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     format!(
         "{} ({cpus} CPUs for this process): {}",
-        field("model name").unwrap_or_else(|| "unknown CPU".into()),
+        runtime::cpu_model(&info).unwrap_or("unknown CPU"),
         list.join(", ")
     )
 }

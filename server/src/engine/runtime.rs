@@ -179,6 +179,15 @@ pub fn cpu_flags(cpuinfo: &str) -> impl Iterator<Item = &str> {
         .split_whitespace()
 }
 
+/// The first CPU's model name in `/proc/cpuinfo`'s text (`AMD EPYC ...`).
+pub fn cpu_model(cpuinfo: &str) -> Option<&str> {
+    cpuinfo
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map(|(_, v)| v.trim())
+}
+
 /// What `auto` knows of int8 on each CPU class, measured (docs/benchmarks.md): why it does not pick it.
 fn int8_on(flags: &CpuClass) -> &'static str {
     if flags.amx_int8 {

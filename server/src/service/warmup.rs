@@ -81,36 +81,11 @@ impl Service {
             }
             tracing::info!(size = %format!("{h}x{w}"), requests = n, ms = t.elapsed().as_millis() as u64, "warmed up at the largest batches");
         }
-        let calibration = match cache.map(|c| (c, c.load())) {
-            Some((c, Ok(saved))) => {
-                self.cost.seed(&saved.cost);
-                self.host.model.seed(&saved.memory);
-                let path = c.path();
-                tracing::info!(file = %path.display(), measured_unix_s = saved.measured_unix_s, "the cost model's and host-memory model's first points reused from the calibration cache");
-                format!(
-                    "reused: {} (measured at {} s since the epoch)",
-                    path.display(),
-                    saved.measured_unix_s
-                )
-            }
-            miss => {
-                if let Some((_, Err(Miss::Unusable(why)))) = &miss {
-                    tracing::warn!(why = %why, "the calibration cache's file is not usable; measuring again");
-                }
+        let calibration = match cache {
+            Some(cache) => self.calibrate_or_reuse(&sizes, cache).await?,
+            None => {
                 self.calibrate(&sizes).await?;
-                match miss {
-                    Some((c, _)) => match c.save(self.cost.points(), self.host.model.points()) {
-                        Ok(path) => {
-                            tracing::info!(file = %path.display(), "calibration saved for later starts");
-                            format!("measured, saved: {}", path.display())
-                        }
-                        Err(e) => {
-                            tracing::warn!(file = %c.path().display(), error = %e, "the calibration could not be saved");
-                            "measured".to_string()
-                        }
-                    },
-                    None => "measured".to_string(),
-                }
+                "measured".to_string()
             }
         };
         let _ = self.calibration.set(calibration);
@@ -139,6 +114,45 @@ impl Service {
             }
         }
         out
+    }
+
+    /// The cache's points for this start, else `calibrate` and keep its points in the cache; says
+    /// which (`/v1/model`'s `calibration`).
+    async fn calibrate_or_reuse(
+        &self,
+        sizes: &[((u32, u32), bool)],
+        cache: &CalibrationCache,
+    ) -> anyhow::Result<String> {
+        let path = cache.path();
+        match cache.load() {
+            Ok(saved) => {
+                self.cost.seed(&saved.cost);
+                self.host.model.seed(&saved.memory);
+                tracing::info!(file = %path.display(), measured_unix_s = saved.measured_unix_s, "the cost model's and host-memory model's first points reused from the calibration cache");
+                return Ok(format!(
+                    "reused: {} (measured at {} s since the epoch)",
+                    path.display(),
+                    saved.measured_unix_s
+                ));
+            }
+            Err(Miss::Unusable(why)) => {
+                tracing::warn!(why = %why, "the calibration cache's file is not usable; measuring again")
+            }
+            Err(Miss::Absent) => {}
+        }
+        self.calibrate(sizes).await?;
+        Ok(
+            match cache.save(self.cost.points(), self.host.model.points()) {
+                Ok(path) => {
+                    tracing::info!(file = %path.display(), "calibration saved for later starts");
+                    format!("measured, saved: {}", path.display())
+                }
+                Err(e) => {
+                    tracing::warn!(file = %path.display(), error = %e, "the calibration could not be saved");
+                    "measured".to_string()
+                }
+            },
+        )
     }
 
     /// Seeds the latency budget's cost model: after the warm-up's one-off costs are forgotten, each
