@@ -171,6 +171,13 @@ struct Inner {
 }
 
 impl Inner {
+    /// Every measurement gone, the queue factor and margin back at their starting values.
+    fn forget(&mut self) {
+        self.entries.clear();
+        self.queue_factor = 1.0;
+        self.margin = 1.1;
+    }
+
     /// The line of `key`, or one borrowed from the nearest measured size (scaled by pixel count).
     fn line(&self, key: Key) -> Option<(f64, f64)> {
         let own = self.entries.get(&key);
@@ -378,10 +385,7 @@ impl CostModel {
 
     /// Forgets every measurement (the warm-up's first runs pay one-off costs that no request will).
     pub fn forget(&self) {
-        let mut g = self.lock();
-        g.entries.clear();
-        g.queue_factor = 1.0;
-        g.margin = 1.1;
+        self.lock().forget();
     }
 
     /// Every measured point, for a calibration cache.
@@ -405,9 +409,7 @@ impl CostModel {
     /// Starts over from `points` (a calibration cache's), as if they had just been measured.
     pub fn seed(&self, points: &[CostPoints]) {
         let mut g = self.lock();
-        g.entries.clear();
-        g.queue_factor = 1.0;
-        g.margin = 1.1;
+        g.forget();
         for p in points {
             let e = g
                 .entries
