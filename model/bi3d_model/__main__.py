@@ -94,6 +94,8 @@ def cmd_upgrade(a: argparse.Namespace) -> int:
         return 2
     print(json.dumps({"bundle": a.out or a.bundle, "format_version": m["format_version"],
                       "trunks": m["trunks"]}, indent=2))
+    if "dropped" in m["provenance"]["upgraded"]:
+        print("note: " + m["provenance"]["upgraded"].split("; ", 1)[-1], file=sys.stderr)
     return 0
 
 

@@ -550,6 +550,19 @@ def upgrade_bundle(
     m["metrics"] = old.get("metrics", {})
     if "aggregated" in old.get("heads", {}):
         m["heads"]["aggregated"] = old["heads"]["aggregated"]
+    dropped = sorted(old.get("precisions", {}))
+    if dropped:
+        # quantized from the old float graphs, with their calibration: stale once those are exported again
+        m["provenance"]["upgraded"] += (
+            f"; the {', '.join(dropped)} graphs were dropped (made from the old float graphs): "
+            "bi3d_model quantize makes them again"
+        )
+        if out.resolve() == src.resolve():
+            used = {f for g in m["graphs"].values() for f in (g["file"], g.get("data", {}).get("file"))}
+            for g in old["graphs"].values():
+                for f in (g["file"], g.get("data", {}).get("file")):
+                    if f and f not in used:
+                        (out / f).unlink(missing_ok=True)
     write_manifest(out, m)
     return m
 

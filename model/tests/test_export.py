@@ -463,3 +463,26 @@ def test_left_border_fills_each_plane_from_its_first_possible_match_and_survives
     dropped = upgrade_bundle(out, tmp_path / "dropped", left_border=None)
     assert "left_border" not in dropped["trunks"]["binary"]
     assert "plane_pad_left" not in [i["name"] for i in dropped["graphs"]["segnet"]["inputs"]]
+
+
+def test_upgrade_drops_quantized_graphs_it_would_leave_stale(small_model, tmp_path):
+    """int8 graphs were quantized from the old float graphs: an upgrade drops them, says so, and in place
+    removes their files (the float graphs it writes again are the ones `bi3d_model quantize` reads)."""
+    import shutil
+
+    from bi3d_model.export import read_manifest, upgrade_bundle, write_manifest
+
+    b = tmp_path / "b"
+    export_bundle(BundleSpec.from_joint(small_model, "q", "random", "n/a"), b)
+    m = read_manifest(b)
+    shutil.copy(b / "segnet.onnx", b / "segnet.int8.onnx")
+    m["graphs"]["segnet_int8"] = {**m["graphs"]["segnet"], "file": "segnet.int8.onnx", "precision": "int8"}
+    m["precisions"] = {"int8": {"graphs": {"segnet": "segnet_int8"}, "calibration": {}}}
+    write_manifest(b, m)
+    copy = upgrade_bundle(b, tmp_path / "copy")
+    assert "precisions" not in copy and "segnet_int8" not in copy["graphs"]
+    assert "int8 graphs were dropped" in copy["provenance"]["upgraded"]
+    assert (b / "segnet.int8.onnx").exists()  # the source bundle is left as it was
+    here = upgrade_bundle(b, b)
+    assert "precisions" not in here and not (b / "segnet.int8.onnx").exists()
+    assert (b / "segnet.onnx").exists() and "precisions" not in read_manifest(b)
