@@ -1,7 +1,7 @@
 //! The precisions other than f32 end to end, against the same binary on ONNX Runtime's CPU provider
 //! in f32 (the path every parity test runs): bf16 on the OpenVINO execution provider (the real
 //! server on loopback on the `onnxruntime-openvino` library, `make ort-openvino`), the fast path on
-//! AMX CPUs; and the bundle's int8 SegNet (`--inference-precision int8`) on the CPU provider and on
+//! AMX CPUs; and the bundle's int8 SegNet and FeatNet (`--inference-precision int8`) on the CPU provider and on
 //! OpenVINO. These are their accuracy guards.
 
 mod common;
@@ -170,20 +170,22 @@ fn held_out_scenes(count: usize) -> (PathBuf, Vec<PathBuf>) {
     (out, scenes)
 }
 
-/// The accuracy guard of int8 planes: on the dev pairs and held-out generated scenes, >= 99.5 % of
-/// binary decisions agree with f32, and full-mode EPE moves by <= 0.1 px on the dev pairs and on the
-/// held-out scenes (each set's mean; no pair's by more than 0.25 px); the bundle says how its int8
-/// graph was calibrated, and `/v1/model` why the server runs int8.
+/// The accuracy guard of int8 planes (SegNet and FeatNet): on the dev pairs and held-out generated
+/// scenes, >= 99.5 % of binary decisions agree with f32, and full-mode EPE moves by <= 0.1 px on
+/// every pair; the bundle says how its int8 graphs were calibrated, and `/v1/model` why the server
+/// runs int8 and which graphs.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn int8_planes_agree_with_f32_on_the_dev_pairs_and_held_out_scenes() {
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(model_dir().join("manifest.json")).unwrap())
             .unwrap();
     let int8 = &manifest["precisions"]["int8"];
-    assert!(
-        int8["graphs"]["segnet"].is_string(),
-        "the shipped bundle has no int8 SegNet"
-    );
+    for g in ["segnet", "featnet"] {
+        assert!(
+            int8["graphs"][g].is_string(),
+            "the shipped bundle has no int8 {g}"
+        );
+    }
     let data = int8["calibration"]["data"].as_str().unwrap();
     assert!(
         data.contains("generated scenes only"),
@@ -193,11 +195,9 @@ async fn int8_planes_agree_with_f32_on_the_dev_pairs_and_held_out_scenes() {
     let int8_server = Server::start(&["--inference-precision", "int8"]);
     let model = get_json(&format!("{}/v1/model", int8_server.http)).await;
     assert_eq!(model["inference_precision"], "int8");
+    let rule = model["inference_precision_rule"].as_str().unwrap();
     assert!(
-        model["inference_precision_rule"]
-            .as_str()
-            .unwrap()
-            .contains("int8"),
+        rule.contains("int8") && rule.contains("featnet") && rule.contains("segnet"),
         "{model}"
     );
     let m = metrics(&int8_server).await;
@@ -252,9 +252,8 @@ async fn int8_planes_agree_with_f32_on_the_dev_pairs_and_held_out_scenes() {
             192.0,
         );
         println!("{name}: full-mode EPE f32 {e0:.3} px, int8 {e1:.3} px");
-        // each set's EPE (its pairs' mean) is the guard; a pair's own moves by up to ~0.2 px either
-        // way (the aggregated head's winning plane flips where two planes' costs nearly tie), and
-        // beyond that the graph is broken
+        // where two planes' costs nearly tie the aggregated head's winning plane flips either way:
+        // a pair's EPE moves by a few hundredths of a pixel, its set's mean by less
         let (set, n) = if held.contains(dir) {
             (&mut held_change, held.len())
         } else {
@@ -262,9 +261,13 @@ async fn int8_planes_agree_with_f32_on_the_dev_pairs_and_held_out_scenes() {
         };
         *set += (e1 - e0) / n as f64;
         assert!(
-            (e1 - e0).abs() <= 0.25,
+            (e1 - e0).abs() <= 0.1,
             "{name}: int8 moves full-mode EPE by {:.3} px",
             e1 - e0
+        );
+        assert!(
+            a as f64 >= 0.99 * t as f64,
+            "{name}: int8 binary decisions agree with f32 on {a} of {t} pixels"
         );
     }
     println!("dev pairs: int8 moves their full-mode EPE by {dev_change:+.3} px; held-out scenes: {held_change:+.3} px");

@@ -1,11 +1,13 @@
-"""int8 planes: SegNet quantized statically (QDQ) and calibrated on generated scenes only.
+"""int8 planes: SegNet and FeatNet quantized statically (QDQ) and calibrated on generated scenes only.
 
-`quantize_bundle` writes `segnet.int8.onnx` beside the float graph and names it in the manifest:
+`quantize_bundle` writes `segnet.int8.onnx` and `featnet.int8.onnx` beside the float graphs and names
+them in the manifest:
 
     graphs.segnet_int8        the quantized graph (same inputs and outputs as `segnet`)
     graphs.segnet_canvas_int8 the same for the trunk's canvas graph, where it has one
-    precisions.int8.graphs    {"segnet": "segnet_int8", "segnet_canvas": "segnet_canvas_int8"}: what
-                              a server running int8 swaps in
+    graphs.featnet_int8       FeatNet's (same inputs and outputs as `featnet`)
+    precisions.int8.graphs    {"featnet": "featnet_int8", "segnet": "segnet_int8", "segnet_canvas":
+                              "segnet_canvas_int8"}: what a server running int8 swaps in
     precisions.int8.calibration / .guard   how it was calibrated, and how far it moved the answers
 
 Convolutions and transposed convolutions get int8 weights (per output channel) and uint8
@@ -19,7 +21,15 @@ two float convolutions at either end by full-mode EPE on held-out generated scen
 read (seeds VALIDATION_SEED+10..+21): the largest change there fell from 0.093 px to 0.083 px and the
 mean from 0.026 to 0.011. The calibration data are generated scenes from the training seed range; the
 guard reads held-out generated scenes and, when given, folders of pairs (the dev pairs are monitored,
-never calibrated or tuned on)."""
+never calibrated or tuned on).
+
+FeatNet is calibrated on the same scenes' network inputs. Its guide branch (full resolution, read only
+by the refinement), its three first convolutions (they read the image) and its last one (the 1x1 that
+writes the features) stay float: 6 of its 13 convolutions, about 70 % of its arithmetic, are int8.
+That split was picked the same way, on the same held-out scenes: with only the first and the last
+float, one scene's EPE moved by 1.2 px (the features feed a correlation, where small errors move the
+winning plane); with the first three float as well, FeatNet alone moved no scene by more than 0.097 px
+(mean 0.000), and with SegNet int8 beside it by no more than 0.117 px (mean 0.026)."""
 
 from __future__ import annotations
 
@@ -39,6 +49,9 @@ from .manifest import read_manifest, write_manifest
 CALIBRATION_SEED = 500_000
 INT8_GRAPH = "segnet_int8"
 INT8_CANVAS_GRAPH = "segnet_canvas_int8"
+INT8_FEATNET_GRAPH = "featnet_int8"
+# the convolutions of FeatNet's guide branch (full resolution, read only by the refinement) are named so
+GUIDE_CONVS = "/featnethr/"
 
 
 def _canvas_feeds(d: Path, m: dict, canvas: str, feeds: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
@@ -59,7 +72,10 @@ def _canvas_feeds(d: Path, m: dict, canvas: str, feeds: list[dict[str, np.ndarra
     return out
 
 
-def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, planes: int) -> list[dict[str, np.ndarray]]:
+def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, planes: int,
+                  images: list[dict[str, np.ndarray]] | None = None) -> list[dict[str, np.ndarray]]:
+    """SegNet's calibration feeds: FeatNet's features of generated scenes and `planes` random planes
+    each; the scenes' network inputs (FeatNet's calibration feeds) are appended to `images`."""
     from .synth import SceneGenerator
 
     gen = SceneGenerator(height, width, bundle.max_disparity)
@@ -69,6 +85,8 @@ def _segnet_feeds(bundle, scenes: int, seed: int, height: int, width: int, plane
     for i in range(scenes):
         s = gen.sample(seed + i)
         p = bundle.prepare(s["left"].astype(np.float32), s["right"].astype(np.float32))
+        if images is not None:
+            images.append({"left": p.left, "right": p.right})
         trunk = bundle.manifest["heads"]["binary"]["trunk"]
         f = bundle.features(trunk, p)
         shifts = np.sort(rng.choice(np.arange(0, top + 1), planes, replace=False)).astype(np.int64)
@@ -97,10 +115,14 @@ def quantize_bundle(
     method: str = "minmax",
     percentile: float = 99.999,
     keep_float: tuple[str, ...] = (),
+    featnet: bool = True,
+    featnet_keep_float_first: int = 3,
+    featnet_keep_float_last: int = 1,
 ) -> dict[str, Any]:
     """Quantizes the bundle's SegNet in place (see the module doc), and its canvas graph where the trunk
     has one (the same network on the canvas a server builds; their int8 weights are held once, in
-    segnet.int8.weights); returns the `precisions.int8` entry."""
+    segnet.int8.weights); with `featnet`, FeatNet too (its guide branch and its first and last
+    convolutions float, see the module doc); returns the `precisions.int8` entry."""
     import onnx
     import onnxruntime
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -111,8 +133,8 @@ def quantize_bundle(
     m = read_manifest(d)
     trunk = m["trunks"][m["heads"]["binary"]["trunk"]]
     seg = trunk["segnet"]
-    if any(t["segnet"] != seg for t in m["trunks"].values()):
-        raise ValueError("the trunks run different SegNets; quantize_bundle handles one shared SegNet")
+    if any(t["segnet"] != seg or t["featnet"] != trunk["featnet"] for t in m["trunks"].values()):
+        raise ValueError("the trunks run different networks; quantize_bundle handles one shared FeatNet and SegNet")
     if method == "minmax":
         calibrate_method, extra_options = CalibrationMethod.MinMax, {"CalibMovingAverage": True}
         activations = "uint8, per tensor, MinMax with a moving average over the batches"
@@ -123,16 +145,20 @@ def quantize_bundle(
     else:
         raise ValueError(f"calibration method {method!r}: minmax or percentile")
     b = Bundle(d, threads=os.cpu_count())
-    feeds = _segnet_feeds(b, scenes, seed, height, width, planes)
+    images: list[dict[str, np.ndarray]] = []
+    feeds = _segnet_feeds(b, scenes, seed, height, width, planes, images)
 
-    def quantize(name: str, graph_feeds: list[dict[str, np.ndarray]], to: str) -> list[str]:
-        """Graph `name` quantized on `graph_feeds` into graph `to` (file <stem>.int8.onnx); returns the
-        convolutions kept float and how many were quantized."""
+    def ends(convs: list[str], first: int, last: int) -> list[str]:
+        return convs[:first] + (convs[len(convs) - last :] if last else [])
+
+    def quantize(name: str, graph_feeds: list[dict[str, np.ndarray]], to: str, keep) -> tuple[list[str], int]:
+        """Graph `name` quantized on `graph_feeds` into graph `to` (file <stem>.int8.onnx), the
+        convolutions `keep(names in graph order)` names kept float; returns those and how many were
+        quantized."""
         src = d / m["graphs"][name]["file"]
         dst = d / (src.stem + ".int8.onnx")
         convs = [n.name for n in onnx.load(str(src)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
-        kept = convs[:keep_float_first] + (convs[len(convs) - keep_float_last :] if keep_float_last else [])
-        kept += [c for c in convs if c in keep_float and c not in kept]
+        kept = keep(convs)
 
         class Reader(CalibrationDataReader):
             def __init__(self) -> None:
@@ -166,12 +192,28 @@ def quantize_bundle(
         m["graphs"][to] = g
         return kept, len(convs) - len(kept)
 
-    kept, quantized = quantize(seg, feeds, INT8_GRAPH)
+    def seg_keep(convs: list[str]) -> list[str]:
+        kept = ends(convs, keep_float_first, keep_float_last)
+        return kept + [c for c in convs if c in keep_float and c not in kept]
+
+    kept, quantized = quantize(seg, feeds, INT8_GRAPH, seg_keep)
     swaps = {seg: INT8_GRAPH}
     canvas = trunk.get("segnet_canvas")
     if canvas:
         swaps[canvas] = INT8_CANVAS_GRAPH
-        quantize(canvas, _canvas_feeds(d, m, canvas, feeds), INT8_CANVAS_GRAPH)
+        quantize(canvas, _canvas_feeds(d, m, canvas, feeds), INT8_CANVAS_GRAPH, seg_keep)
+    feat: dict[str, Any] = {}
+    if featnet:
+        def feat_keep(convs: list[str]) -> list[str]:
+            guide = [c for c in convs if GUIDE_CONVS in c]
+            return ends([c for c in convs if c not in guide], featnet_keep_float_first, featnet_keep_float_last) + guide
+
+        fkept, fquantized = quantize(trunk["featnet"], images, INT8_FEATNET_GRAPH, feat_keep)
+        swaps[trunk["featnet"]] = INT8_FEATNET_GRAPH
+        feat = {"featnet": {"kept_float": fkept, "quantized_ops": fquantized,
+                            "data": "the same scenes' network inputs (both views)"}}
+    elif INT8_FEATNET_GRAPH in m["graphs"]:  # an earlier run's, which this entry no longer swaps in
+        (d / m["graphs"].pop(INT8_FEATNET_GRAPH)["file"]).unlink(missing_ok=True)
     entry = {
         "graphs": swaps,
         "calibration": {
@@ -185,6 +227,7 @@ def quantize_bundle(
                 f"generated scenes only (bi3d_model.synth, training seed range {seed}..{seed + scenes - 1}, "
                 f"{height}x{width}), {planes} random planes each; no real frame"
             ),
+            **feat,
         },
     }
     m.setdefault("precisions", {})["int8"] = entry
@@ -257,7 +300,9 @@ def guard(
 def main_quantize(a) -> int:
     entry = quantize_bundle(a.bundle, scenes=a.scenes, seed=a.seed, planes=a.planes,
                            keep_float_first=a.keep_float_first, keep_float_last=a.keep_float_last,
-                           method=a.method, percentile=a.percentile)
+                           method=a.method, percentile=a.percentile, featnet=not a.segnet_only,
+                           featnet_keep_float_first=a.featnet_keep_float_first,
+                           featnet_keep_float_last=a.featnet_keep_float_last)
     print(json.dumps({"bundle": a.bundle, "int8": entry["calibration"]}, indent=2))
     if a.guard_held_out or a.guard_pairs:
         print(json.dumps(guard(a.bundle, a.guard_pairs, held_out=a.guard_held_out), indent=2))

@@ -1,4 +1,4 @@
-"""bi3d_model quantize: the int8 SegNet it writes, what the manifest says of it, and that it runs."""
+"""bi3d_model quantize: the int8 SegNet and FeatNet it writes, what the manifest says of them, and that they run."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 
 from bi3d_model.manifest import read_manifest
 from bi3d_model.pipeline import Bundle
-from bi3d_model.quantize import INT8_CANVAS_GRAPH, INT8_GRAPH, quantize_bundle
+from bi3d_model.quantize import INT8_CANVAS_GRAPH, INT8_FEATNET_GRAPH, INT8_GRAPH, quantize_bundle
 from bi3d_model.synth import SceneGenerator
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "bi3d-small-synth"
@@ -21,7 +21,8 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     entry = quantize_bundle(b, scenes=2, height=96, width=192, planes=2)
     m = read_manifest(b)
     seg = m["trunks"]["binary"]["segnet"]
-    assert entry["graphs"] == {seg: INT8_GRAPH, "segnet_canvas": INT8_CANVAS_GRAPH} and m["precisions"]["int8"] == entry
+    assert entry["graphs"] == {seg: INT8_GRAPH, "segnet_canvas": INT8_CANVAS_GRAPH, "featnet": INT8_FEATNET_GRAPH}
+    assert m["precisions"]["int8"] == entry
     g, f = m["graphs"][INT8_GRAPH], m["graphs"][seg]
     assert (b / g["file"]).is_file() and g["bytes"] == (b / g["file"]).stat().st_size
     assert [i["name"] for i in g["inputs"]] == [i["name"] for i in f["inputs"]] and g["outputs"] == f["outputs"]
@@ -31,6 +32,14 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
         "/conv1/conv1.0/Conv", "/conv1_1/conv1_1.0/Conv", "/deconv1_1/deconv1_1.0/Conv", "/last_conv/Conv"
     ]
     assert entry["calibration"]["quantized_ops"] == 17 and "MinMax" in entry["calibration"]["activations"]
+    # FeatNet: the image-reading, feature-writing and guide convolutions float, the middle int8
+    fe = entry["calibration"]["featnet"]
+    assert fe["quantized_ops"] == 6 and len(fe["kept_float"]) == 7
+    assert fe["kept_float"][:3] == [f"/featnet/firstconv/firstconv.{i}/firstconv.{i}.0/Conv" for i in range(3)]
+    assert "/featnet/lastconv/lastconv.1/Conv" in fe["kept_float"]
+    assert all(c.startswith("/featnethr/") for c in fe["kept_float"][4:])
+    gf, ff = m["graphs"][INT8_FEATNET_GRAPH], m["graphs"]["featnet"]
+    assert gf["file"] == "featnet.int8.onnx" and gf["inputs"] == ff["inputs"] and gf["outputs"] == ff["outputs"]
     # the int8 graph is smaller and answers close to the float one on a held-out scene
     size = lambda g: g["bytes"] + g.get("data", {}).get("bytes", 0)  # noqa: E731
     assert size(g) < size(f) / 2
@@ -42,10 +51,15 @@ def test_quantize_writes_a_guarded_int8_segnet(tmp_path):
     l, r = s["left"].astype(np.float32), s["right"].astype(np.float32)
     f32, i8 = Bundle(b, threads=2), Bundle(b, threads=2, precision="int8")
     assert i8.manifest["trunks"]["binary"]["segnet"] == INT8_GRAPH
+    assert i8.manifest["trunks"]["binary"]["featnet"] == INT8_FEATNET_GRAPH
     planes = [6, 24, 48]
     a = f32.binary_confidence(f32.prepare(l, r), planes) >= 0.5
     c = i8.binary_confidence(i8.prepare(l, r), planes) >= 0.5
     assert (a == c).mean() >= 0.98
+    # quantize --segnet-only leaves FeatNet float
+    entry = quantize_bundle(b, scenes=2, height=96, width=192, planes=2, featnet=False)
+    assert "featnet" not in entry["graphs"] and "featnet" not in entry["calibration"]
+    assert INT8_FEATNET_GRAPH not in read_manifest(b)["graphs"] and not (b / "featnet.int8.onnx").exists()
 
 
 def test_a_quantized_bundle_still_gives_back_its_float_weights():

@@ -87,7 +87,7 @@ pub struct Config {
     pub execution_provider: ExecutionProvider,
 
     /// Precision: auto picks bf16 for OpenVINO on CPUs with AMX / AVX512-BF16 and f32 everywhere
-    /// else; bf16 needs --execution-provider openvino; int8 runs the bundle's int8 SegNet (OpenVINO
+    /// else; bf16 needs --execution-provider openvino; int8 runs the bundle's int8 graphs (OpenVINO
     /// or the CPU provider).
     #[arg(
         long,

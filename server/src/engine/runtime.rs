@@ -46,8 +46,8 @@ pub enum InferencePrecision {
     Bf16,
     /// Full f32.
     F32,
-    /// The bundle's int8 graphs (SegNet quantized statically, `precisions.int8`), the rest in f32
-    /// (OpenVINO or ONNX Runtime's CPU provider).
+    /// The bundle's int8 graphs (SegNet and FeatNet quantized statically, `precisions.int8`), the
+    /// rest in f32 (OpenVINO or ONNX Runtime's CPU provider).
     Int8,
 }
 
@@ -259,7 +259,7 @@ pub fn resolve_precision(
         }
         (ExecutionProvider::Openvino | ExecutionProvider::Cpu, Int8) => Ok((
             Int8,
-            "--inference-precision int8: the bundle's int8 SegNet, the rest in f32".into(),
+            "--inference-precision int8: the bundle's int8 graphs, the rest in f32".into(),
         )),
         (p, Int8) => Err(EngineError::Runtime(format!(
             "--inference-precision int8 needs --execution-provider openvino or cpu (the {} provider does not run the int8 graphs' kernels)",
