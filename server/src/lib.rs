@@ -106,18 +106,11 @@ pub fn build_service(config: &Config, metrics: Arc<Metrics>) -> anyhow::Result<A
         provider,
         config.inference_precision,
         runtime::CpuClass::detect(),
-        bundle.has_precision("int8"),
+        &bundle.precision_graphs("int8"),
     )?;
-    let (bundle, precision_reason) = match precision {
-        runtime::InferencePrecision::Int8 => {
-            let swapped = bundle.manifest.precisions["int8"].graphs.keys().cloned();
-            let reason = format!(
-                "{precision_reason}; int8: {}",
-                swapped.collect::<Vec<_>>().join(", ")
-            );
-            (bundle.at_precision("int8")?, reason)
-        }
-        _ => (bundle, precision_reason),
+    let bundle = match precision {
+        runtime::InferencePrecision::Int8 => bundle.at_precision("int8")?,
+        _ => bundle,
     };
     let lib = runtime::locate_library(config.ort_lib.as_deref(), provider)?;
     let env = runtime::init_environment(&lib, config.intra_threads)?;

@@ -712,12 +712,15 @@ impl Bundle {
             .unwrap_or(0) as usize
     }
 
-    /// Whether the bundle carries stand-in graphs for `precision` ("int8").
-    pub fn has_precision(&self, precision: &str) -> bool {
+    /// The graphs `precision`'s ("int8") stand-ins replace (`precisions.<p>.graphs`' keys); none
+    /// where the bundle carries no stand-in graphs for it.
+    pub fn precision_graphs(&self, precision: &str) -> Vec<&str> {
         self.manifest
             .precisions
             .get(precision)
-            .is_some_and(|p| !p.graphs.is_empty())
+            .map_or(Vec::new(), |p| {
+                p.graphs.keys().map(String::as_str).collect()
+            })
     }
 
     /// This bundle with its trunks running `precision`'s stand-in graphs (validated at load to take
@@ -911,7 +914,7 @@ mod tests {
         m["precisions"]["int8"]["graphs"] = serde_json::json!({"segnet": "segnet_int8"});
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         let b = Bundle::load(&dir).unwrap();
-        assert!(b.has_precision("int8") && !b.has_precision("fp8"));
+        assert!(!b.precision_graphs("int8").is_empty() && b.precision_graphs("fp8").is_empty());
         let b = b.at_precision("int8").unwrap();
         assert!(b
             .manifest

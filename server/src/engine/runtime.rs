@@ -224,16 +224,18 @@ impl CpuClass {
     }
 }
 
-/// The precision in effect for a provider, what was asked, the CPU and whether the bundle has int8
-/// graphs, and why (for the start-up log and `/v1/model`): `auto` is bf16 only for OpenVINO on a
-/// CPU with bf16 hardware; an explicit bf16 or int8 where it cannot run is an error, not a silent f32.
+/// The precision in effect for a provider, what was asked, the CPU and the graphs the bundle's int8
+/// precision swaps in (`Bundle::precision_graphs`; none: it has no int8 graphs), and why (for the
+/// start-up log and `/v1/model`): `auto` is bf16 only for OpenVINO on a CPU with bf16 hardware; an
+/// explicit bf16 or int8 where it cannot run is an error, not a silent f32.
 pub fn resolve_precision(
     provider: ExecutionProvider,
     asked: InferencePrecision,
     cpu: CpuClass,
-    bundle_int8: bool,
+    int8_graphs: &[&str],
 ) -> Result<(InferencePrecision, String), EngineError> {
     use InferencePrecision::*;
+    let bundle_int8 = !int8_graphs.is_empty();
     let int8_note = if bundle_int8 {
         format!("; {}", int8_on(&cpu))
     } else {
@@ -259,7 +261,10 @@ pub fn resolve_precision(
         }
         (ExecutionProvider::Openvino | ExecutionProvider::Cpu, Int8) => Ok((
             Int8,
-            "--inference-precision int8: the bundle's int8 graphs, the rest in f32".into(),
+            format!(
+                "--inference-precision int8: the bundle's int8 graphs, the rest in f32; int8: {}",
+                int8_graphs.join(", ")
+            ),
         )),
         (p, Int8) => Err(EngineError::Runtime(format!(
             "--inference-precision int8 needs --execution-provider openvino or cpu (the {} provider does not run the int8 graphs' kernels)",
@@ -668,30 +673,33 @@ mod tests {
             amx_int8: false,
         };
         let avx2 = CpuClass::default();
-        let p = |pr, asked, cpu, int8| resolve_precision(pr, asked, cpu, int8).unwrap().0;
-        assert_eq!(p(Openvino, Auto, bf16, false), Bf16);
-        assert_eq!(p(Openvino, Auto, avx2, false), F32);
-        assert_eq!(p(Cpu, Auto, bf16, false), F32);
-        assert_eq!(p(Openvino, F32, bf16, false), F32);
-        assert_eq!(p(Openvino, Bf16, avx2, false), Bf16);
-        let e = resolve_precision(Cpu, Bf16, bf16, false)
+        let (int8, none): (&[&str], &[&str]) = (&["featnet", "segnet"], &[]);
+        let p = |pr, asked, cpu, graphs| resolve_precision(pr, asked, cpu, graphs).unwrap().0;
+        assert_eq!(p(Openvino, Auto, bf16, none), Bf16);
+        assert_eq!(p(Openvino, Auto, avx2, none), F32);
+        assert_eq!(p(Cpu, Auto, bf16, none), F32);
+        assert_eq!(p(Openvino, F32, bf16, none), F32);
+        assert_eq!(p(Openvino, Bf16, avx2, none), Bf16);
+        let e = resolve_precision(Cpu, Bf16, bf16, none)
             .unwrap_err()
             .to_string();
         assert!(e.contains("needs --execution-provider openvino"), "{e}");
         // auto never picks int8, and says why where the bundle has it
         for cpu in [bf16, avx2] {
-            assert_ne!(p(Openvino, Auto, cpu, true), Int8);
+            assert_ne!(p(Openvino, Auto, cpu, int8), Int8);
         }
-        let (_, why) = resolve_precision(Openvino, Auto, avx2, true).unwrap();
+        let (_, why) = resolve_precision(Openvino, Auto, avx2, int8).unwrap();
         assert!(why.contains("AVX2") && why.contains("int8"), "{why}");
         // int8 where it runs, and only with the bundle's int8 graphs
-        assert_eq!(p(Openvino, Int8, avx2, true), Int8);
-        assert_eq!(p(Cpu, Int8, avx2, true), Int8);
-        let e = resolve_precision(Cpu, Int8, avx2, false)
+        assert_eq!(p(Openvino, Int8, avx2, int8), Int8);
+        assert_eq!(p(Cpu, Int8, avx2, int8), Int8);
+        let (_, why) = resolve_precision(Cpu, Int8, avx2, int8).unwrap();
+        assert!(why.ends_with("int8: featnet, segnet"), "{why}");
+        let e = resolve_precision(Cpu, Int8, avx2, none)
             .unwrap_err()
             .to_string();
         assert!(e.contains("int8 graphs"), "{e}");
-        let e = resolve_precision(Cuda, Int8, avx2, true)
+        let e = resolve_precision(Cuda, Int8, avx2, int8)
             .unwrap_err()
             .to_string();
         assert!(e.contains("openvino or cpu"), "{e}");
