@@ -619,8 +619,11 @@ fn band_body<const FMA: bool>(op: &Op<'_>, y0: usize, dst: &mut [f32]) {
                         ww,
                         slot,
                     );
+                    // the slope in a local: read through `kernel` the loop reloaded it for every
+                    // value and stayed scalar, with a branch per value
+                    let slope = kernel.slope;
                     for v in slot.iter_mut() {
-                        *v = if *v < 0.0 { *v * kernel.slope } else { *v };
+                        *v = if *v < 0.0 { *v * slope } else { *v };
                     }
                     hidden.1[hy % 3] = hy;
                 }
@@ -728,12 +731,41 @@ impl<'a> RowCache<'a> {
 }
 
 /// Output row `y` of a 3x3 convolution with zero padding into `out` `[cout][W]`; `input(ci, yy)`
-/// is input channel `ci`'s row `yy`: for each output, input row and tap, one pass of fused
-/// multiply-adds over the row (held in cache). Blocks of columns with their sums held in
-/// registers measured slower here: the compiler kept the sums of 4 outputs x 64 columns on the
-/// stack.
+/// is input channel `ci`'s row `yy`. In the AVX2 + FMA and AVX-512 variants ([`conv_row_simd`]):
+/// blocks of outputs x columns with their sums in registers; elsewhere [`conv_row_passes`]. Both
+/// sum each output in the same order (bias, then input channel, row and tap), so with fused
+/// multiply-adds they give the same bits.
 #[inline(always)]
 fn conv_row<'a, const FMA: bool>(
+    conv: &Conv,
+    input: impl Fn(usize, usize) -> &'a [f32],
+    y: usize,
+    height: usize,
+    ww: usize,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if FMA {
+        let mut rows = Vec::with_capacity(conv.cin * 3);
+        for ci in 0..conv.cin {
+            for ky in 0..3 {
+                let yy = (y + ky).checked_sub(1).filter(|&yy| yy < height);
+                rows.push(yy.map(|yy| &input(ci, yy)[..ww]));
+            }
+        }
+        // SAFETY: FMA is true only in the AVX-512 and AVX2 + FMA variants, which run where isa()
+        // found those features (AVX-512F implies AVX2 and FMA).
+        unsafe { conv_row_simd(conv, &rows, ww, out) };
+        return;
+    }
+    conv_row_passes::<FMA>(conv, input, y, height, ww, out)
+}
+
+/// [`conv_row`] as one pass of multiply-adds over the row (held in cache) for each output, input
+/// row and tap. Blocks of columns with their sums held in registers, left to the compiler,
+/// measured slower: it kept the sums of 4 outputs x 64 columns on the stack.
+#[inline(always)]
+fn conv_row_passes<'a, const FMA: bool>(
     conv: &Conv,
     input: impl Fn(usize, usize) -> &'a [f32],
     y: usize,
@@ -763,6 +795,111 @@ fn conv_row<'a, const FMA: bool>(
                     *d = madd(k[2], *v, *d);
                 }
             }
+        }
+    }
+}
+
+/// [`conv_row`] with AVX2 intrinsics, `rows[ci * 3 + ky]` input channel `ci`'s row `y + ky - 1`
+/// (`None` outside the image). Outputs go in groups of up to 4 and the inner columns in blocks of
+/// 8-32 (up to 8 sums in registers, each tap's input loaded once for the whole group, each
+/// weight broadcast once for the block); the first column and the last few, whose taps reach the
+/// zero padding, one by one.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn conv_row_simd(conv: &Conv, rows: &[Option<&[f32]>], ww: usize, out: &mut [f32]) {
+    let mut o = 0;
+    while o < conv.cout {
+        let n = (conv.cout - o).min(4);
+        let dst = &mut out[o * ww..(o + n) * ww];
+        // SAFETY: the caller's CPU has AVX2 and FMA.
+        unsafe {
+            match n {
+                4 => conv_block::<4, 2>(conv, o, rows, ww, dst),
+                3 => conv_block::<3, 2>(conv, o, rows, ww, dst),
+                2 => conv_block::<2, 3>(conv, o, rows, ww, dst),
+                _ => conv_block::<1, 4>(conv, o, rows, ww, dst),
+            }
+        }
+        o += n;
+    }
+}
+
+/// Outputs `o0..o0 + CO` of [`conv_row_simd`] into `dst` `[CO][W]`, `CX` vectors of 8 columns a
+/// block.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn conv_block<const CO: usize, const CX: usize>(
+    conv: &Conv,
+    o0: usize,
+    rows: &[Option<&[f32]>],
+    ww: usize,
+    dst: &mut [f32],
+) {
+    use std::arch::x86_64::{_mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_storeu_ps};
+    let cin = conv.cin;
+    let taps =
+        |o: usize, ci: usize, ky: usize| &conv.weight[(((o0 + o) * cin + ci) * 3 + ky) * 3..][..3];
+    let block = 8 * CX;
+    // column x reads x - 1 ..= x + 1: a block from x = 1 reads up to x + block, which must be < W
+    let mut x = 1;
+    while x + block < ww {
+        let mut acc = [[_mm256_set1_ps(0.0); CX]; CO];
+        for (o, a) in acc.iter_mut().enumerate() {
+            *a = [_mm256_set1_ps(conv.bias[o0 + o]); CX];
+        }
+        for ci in 0..cin {
+            for ky in 0..3 {
+                let Some(src) = rows[ci * 3 + ky] else {
+                    continue;
+                };
+                for kx in 0..3 {
+                    let at = x + kx - 1;
+                    // SAFETY: at + block <= x + block < W = src.len()
+                    let v: [_; CX] = std::array::from_fn(|j| unsafe {
+                        _mm256_loadu_ps(src.as_ptr().add(at + 8 * j))
+                    });
+                    for (o, a) in acc.iter_mut().enumerate() {
+                        let k = _mm256_set1_ps(taps(o, ci, ky)[kx]);
+                        for (a, v) in a.iter_mut().zip(&v) {
+                            *a = _mm256_fmadd_ps(k, *v, *a);
+                        }
+                    }
+                }
+            }
+        }
+        for (o, a) in acc.iter().enumerate() {
+            let row = &mut dst[o * ww..][..ww];
+            for (j, a) in a.iter().enumerate() {
+                // SAFETY: x + 8 j + 8 <= x + block < W
+                unsafe { _mm256_storeu_ps(row.as_mut_ptr().add(x + 8 * j), *a) };
+            }
+        }
+        x += block;
+    }
+    // the columns left: 0 and x..W, each tap inside the row
+    for col in std::iter::once(0).chain(x..ww) {
+        for o in 0..CO {
+            let mut s = conv.bias[o0 + o];
+            for ci in 0..cin {
+                for ky in 0..3 {
+                    let Some(src) = rows[ci * 3 + ky] else {
+                        continue;
+                    };
+                    for (kx, k) in taps(o, ci, ky).iter().enumerate() {
+                        if let Some(v) = (col + kx).checked_sub(1).and_then(|i| src.get(i)) {
+                            s = k.mul_add(*v, s);
+                        }
+                    }
+                }
+            }
+            dst[o * ww + col] = s;
         }
     }
 }
@@ -952,6 +1089,57 @@ mod tests {
             radius: 12,
             eps: 1e-3,
             subsample: 4,
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_simd_convolution_gives_the_passes_bits() {
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return;
+        }
+        let mut s = 5u32;
+        let mut next = || {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+        };
+        // every output group size (1-4, and 5 = 4 + 1), widths below, at and past a block, rows
+        // at the top, inside and at the bottom
+        for (cout, cin) in [(1, 4), (2, 3), (3, 1), (4, 5), (5, 2)] {
+            let conv = Conv {
+                cout,
+                cin,
+                weight: (0..cout * cin * 9).map(|_| next()).collect(),
+                bias: (0..cout).map(|_| next()).collect(),
+            };
+            for ww in [1, 2, 9, 17, 18, 25, 33, 34, 100] {
+                let height = 4;
+                let input: Vec<f32> = (0..cin * height * ww).map(|_| next()).collect();
+                let row = |ci: usize, yy: usize| &input[(ci * height + yy) * ww..][..ww];
+                for y in 0..height {
+                    let mut want = vec![f32::NAN; cout * ww];
+                    conv_row_passes::<true>(&conv, row, y, height, ww, &mut want);
+                    let rows: Vec<Option<&[f32]>> = (0..cin * 3)
+                        .map(|k| {
+                            (y + k % 3)
+                                .checked_sub(1)
+                                .filter(|&yy| yy < height)
+                                .map(|yy| row(k / 3, yy))
+                        })
+                        .collect();
+                    let mut got = vec![f32::NAN; cout * ww];
+                    // SAFETY: checked above that the CPU has AVX2 and FMA
+                    unsafe { conv_row_simd(&conv, &rows, ww, &mut got) };
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{cout}x{cin} outputs, {ww} columns, row {y}"
+                    );
+                }
+            }
         }
     }
 
