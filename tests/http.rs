@@ -251,6 +251,21 @@ async fn upscaled_pairs_match_the_python_reference_at_the_input_size() {
             ],
             2,
         ),
+        // the paper's CDF bins the down-sampled planes as they are, the uncertainty their monotone curve
+        (
+            "mode=quantized&planes=3,6,9,12&upscale=auto&cdf=paper",
+            &[
+                "--mode",
+                "quantized",
+                "--planes",
+                "3,6,9,12",
+                "--upscale",
+                "auto",
+                "--cdf",
+                "paper",
+            ],
+            2,
+        ),
         (
             "mode=binary&disparity=30&upscale=3",
             &["--mode", "binary", "--disparity", "30", "--upscale", "3"],
@@ -299,8 +314,8 @@ async fn upscaled_pairs_match_the_python_reference_at_the_input_size() {
     .await;
     let summary: serde_json::Value = serde_json::from_slice(&rep.body).unwrap();
     assert_eq!(summary["upscale"], 1);
-    // operations see how many requests ran upsampled, by factor (the loop above ran 2x twice and
-    // 3x twice, binary and quantized, plus the 2x binary just now)
+    // operations see how many requests ran upsampled, by factor (the loop above ran each case
+    // twice: binary at 2x and 3x, quantized at 2x twice; plus the 2x binary just now)
     let m = common::metrics(&server).await;
     let count = |series: &str| -> f64 {
         m.lines()
@@ -319,7 +334,7 @@ async fn upscaled_pairs_match_the_python_reference_at_the_input_size() {
     );
     assert_eq!(
         count(r#"bi3d_upscaled_requests_total{mode="quantized",factor="2"}"#),
-        2.0
+        4.0
     );
     // what cannot run is refused with the reason
     for (q, code, says) in [

@@ -208,13 +208,23 @@ pub async fn estimate(
                 v
             };
             let mids = bin_midpoints(planes_px, max);
-            // cropped and made monotone in one pass where no down-sampling comes between
-            let monotone = if upscale == 1 {
-                heads::monotone_crop(conf, n, &crop)
-            } else {
-                let mut m = crops();
-                heads::make_monotone(&mut m, n, px);
-                m
+            // the paper's CDF bins the planes as they are, the other heads their monotone curve
+            let paper = request.head != DepthHead::Sgm && request.cdf == Cdf::Paper;
+            // cropped and made monotone in one pass where no down-sampling comes between; the
+            // down-sampled crops made once, whoever reads them
+            let (monotone, raw) = match (upscale > 1, paper) {
+                (false, _) => (heads::monotone_crop(conf, n, &crop), paper.then(crops)),
+                (true, false) => {
+                    let mut m = crops();
+                    heads::make_monotone(&mut m, n, px);
+                    (m, None)
+                }
+                (true, true) => {
+                    let raw = crops();
+                    let mut m = raw.clone();
+                    heads::make_monotone(&mut m, n, px);
+                    (m, Some(raw))
+                }
             };
             let (mut levels, mut disparity, head) = if request.head == DepthHead::Sgm {
                 let (agg, _) =
@@ -224,10 +234,7 @@ pub async fn estimate(
                 let disparity = levels.iter().map(|&l| mids[l as usize]).collect();
                 (levels, disparity, "aggregated")
             } else {
-                let (l, d) = match request.cdf {
-                    Cdf::Monotone => heads::argmax_bins(&monotone, n, &mids),
-                    Cdf::Paper => heads::argmax_bins(&crops(), n, &mids),
-                };
+                let (l, d) = heads::argmax_bins(raw.as_deref().unwrap_or(&monotone), n, &mids);
                 (l, d, "binary")
             };
             let (scale, calibrated) = bundle.uncertainty_scale(head);
