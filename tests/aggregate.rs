@@ -9,11 +9,6 @@ use common::*;
 
 const TSUKUBA: &str = "middlebury2001_tsukuba";
 
-fn python() -> String {
-    std::env::var("BI3D_PYTHON")
-        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string())
-}
-
 /// On the same confidences (the reference pipeline's, saved by `plane-cache`) the two implementations
 /// agree to the bit: the costs, the aggregation and the winner are integer arithmetic, the sub-bin
 /// offset the same float32 operations in the same order.
@@ -26,7 +21,7 @@ fn the_server_and_the_reference_aggregate_the_same_confidences_identically() {
     // one dev pair as its own pair folder
     let src = repo().join("tests/data").join(TSUKUBA);
     std::os::unix::fs::symlink(&src, pair_dir.join(TSUKUBA)).unwrap();
-    let status = Command::new(python())
+    let status = Command::new(model_python())
         .current_dir(repo().join("model"))
         .args([
             "-m",
@@ -87,7 +82,7 @@ fn the_server_and_the_reference_aggregate_the_same_confidences_identically() {
             p = p.to_string(),
             reference = reference.display().to_string(),
         );
-        let py = Command::new(python())
+        let py = Command::new(model_python())
             .current_dir(repo().join("model"))
             .args(["-c", &script])
             .output()

@@ -210,8 +210,7 @@ fn tmp(name: &str, bytes: &[u8]) -> PathBuf {
 
 /// Reads a PFM with OpenCV (the model environment's cv2), as an independent reader would.
 fn opencv_pfm(bytes: &[u8]) -> Vec<f32> {
-    let python = std::env::var("BI3D_PYTHON")
-        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string());
+    let python = model_python();
     let pfm = tmp("d.pfm", bytes);
     let out = pfm.with_extension("npy");
     let script = "import sys, cv2, numpy as np\nimg = cv2.imread(sys.argv[1], cv2.IMREAD_UNCHANGED)\nassert img is not None and img.dtype == np.float32, img\nnp.save(sys.argv[2], img)\n";

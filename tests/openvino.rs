@@ -141,8 +141,7 @@ async fn binary_agreement(
 /// Held-out generated scenes (seeds the training never used) at 288x384, written by the model
 /// package's generator into a fresh folder: `(folder, scene folders)`.
 fn held_out_scenes(count: usize) -> (PathBuf, Vec<PathBuf>) {
-    let python = std::env::var("BI3D_PYTHON")
-        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string());
+    let python = model_python();
     let out = std::env::temp_dir().join(format!("bi3d-held-out-{}", std::process::id()));
     let status = Command::new(&python)
         .current_dir(repo().join("model"))

@@ -261,10 +261,15 @@ pub fn read_npy(b: &[u8]) -> (Vec<f32>, usize, usize) {
     (v, dims[0], dims[1])
 }
 
+/// The model environment's Python (`BI3D_PYTHON`, else `make model-env`'s `model/.venv`).
+pub fn model_python() -> String {
+    std::env::var("BI3D_PYTHON")
+        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string())
+}
+
 /// The Python reference pipeline (`python -m bi3d_model infer`) on the same bundle and inputs.
 pub fn python_infer(left: &Path, right: &Path, args: &[&str]) -> Vec<f32> {
-    let python = std::env::var("BI3D_PYTHON")
-        .unwrap_or_else(|_| repo().join("model/.venv/bin/python").display().to_string());
+    let python = model_python();
     assert!(Path::new(&python).exists(), "the reference pipeline needs the model environment: run `make model-env` (or set BI3D_PYTHON)");
     let out = std::env::temp_dir().join(format!(
         "bi3d-ref-{}-{}.npy",
