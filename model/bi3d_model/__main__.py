@@ -80,7 +80,7 @@ def _left_border(text: str | None) -> int | None:
 
 
 def cmd_upgrade(a: argparse.Namespace) -> int:
-    from .export import upgrade_bundle
+    from .export import dropped_note, read_manifest, stale_precisions, upgrade_bundle
     from .refine import GuidedFilter
     from .upscale import UpscaleRule
 
@@ -88,14 +88,15 @@ def cmd_upgrade(a: argparse.Namespace) -> int:
         gf = "keep" if a.guided_filter is None else None if a.guided_filter == "none" else GuidedFilter.parse(a.guided_filter)
         up = "keep" if a.upscale is None else None if a.upscale == "none" else UpscaleRule.parse(a.upscale).spec()
         lb = "keep" if a.left_border is None else _left_border(a.left_border)
+        dropped = stale_precisions(read_manifest(a.bundle))
         m = upgrade_bundle(a.bundle, a.out or a.bundle, gf, up, lb)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps({"bundle": a.out or a.bundle, "format_version": m["format_version"],
                       "trunks": m["trunks"]}, indent=2))
-    if "dropped" in m["provenance"]["upgraded"]:
-        print("note: " + m["provenance"]["upgraded"].split("; ", 1)[-1], file=sys.stderr)
+    if dropped:
+        print("note: " + dropped_note(dropped), file=sys.stderr)
     return 0
 
 

@@ -515,6 +515,22 @@ def serving_additions(manifest: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def graph_files(g: dict[str, Any]) -> list[str]:
+    """A manifest graph entry's files: the graph, and its external weights where it has them."""
+    return [f for f in (g["file"], g.get("data", {}).get("file")) if f]
+
+
+def stale_precisions(manifest: dict[str, Any]) -> list[str]:
+    """The precisions `upgrade_bundle` drops from a bundle with this manifest: all of them, as their
+    graphs were quantized from the float graphs it exports again."""
+    return sorted(manifest.get("precisions", {}))
+
+
+def dropped_note(dropped: list[str]) -> str:
+    """What `upgrade_bundle` says of the precisions it dropped (provenance, and the command's stderr)."""
+    return f"the {', '.join(dropped)} graphs were dropped (made from the old float graphs): bi3d_model quantize makes them again"
+
+
 def upgrade_bundle(
     src: str | os.PathLike, out_dir: str | os.PathLike, guided_filter: dict[str, Any] | None | str = "keep",
     upscale: dict[str, Any] | None | str = "keep", left_border: int | None | str = "keep",
@@ -550,18 +566,14 @@ def upgrade_bundle(
     m["metrics"] = old.get("metrics", {})
     if "aggregated" in old.get("heads", {}):
         m["heads"]["aggregated"] = old["heads"]["aggregated"]
-    dropped = sorted(old.get("precisions", {}))
+    dropped = stale_precisions(old)
     if dropped:
-        # quantized from the old float graphs, with their calibration: stale once those are exported again
-        m["provenance"]["upgraded"] += (
-            f"; the {', '.join(dropped)} graphs were dropped (made from the old float graphs): "
-            "bi3d_model quantize makes them again"
-        )
+        m["provenance"]["upgraded"] += "; " + dropped_note(dropped)
         if out.resolve() == src.resolve():
-            used = {f for g in m["graphs"].values() for f in (g["file"], g.get("data", {}).get("file"))}
+            used = {f for g in m["graphs"].values() for f in graph_files(g)}
             for g in old["graphs"].values():
-                for f in (g["file"], g.get("data", {}).get("file")):
-                    if f and f not in used:
+                for f in graph_files(g):
+                    if f not in used:
                         (out / f).unlink(missing_ok=True)
     write_manifest(out, m)
     return m
