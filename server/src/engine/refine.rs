@@ -850,10 +850,8 @@ unsafe fn conv_block<const CO: usize, const CX: usize>(
     // column x reads x - 1 ..= x + 1: a block from x = 1 reads up to x + block, which must be < W
     let mut x = 1;
     while x + block < ww {
-        let mut acc = [[_mm256_set1_ps(0.0); CX]; CO];
-        for (o, a) in acc.iter_mut().enumerate() {
-            *a = [_mm256_set1_ps(conv.bias[o0 + o]); CX];
-        }
+        let mut acc: [[_; CX]; CO] =
+            std::array::from_fn(|o| [_mm256_set1_ps(conv.bias[o0 + o]); CX]);
         for ci in 0..cin {
             for ky in 0..3 {
                 let Some(src) = rows[ci * 3 + ky] else {
@@ -861,7 +859,8 @@ unsafe fn conv_block<const CO: usize, const CX: usize>(
                 };
                 for kx in 0..3 {
                     let at = x + kx - 1;
-                    // SAFETY: at + block <= x + block < W = src.len()
+                    // SAFETY: the loads read at..at + block, and at + block <= x + 1 + block <= W
+                    // = src.len()
                     let v: [_; CX] = std::array::from_fn(|j| unsafe {
                         _mm256_loadu_ps(src.as_ptr().add(at + 8 * j))
                     });
