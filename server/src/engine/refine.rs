@@ -734,7 +734,7 @@ impl<'a> RowCache<'a> {
 /// is input channel `ci`'s row `yy`. In the AVX2 + FMA and AVX-512 variants ([`conv_row_simd`]):
 /// blocks of outputs x columns with their sums in registers; elsewhere [`conv_row_passes`]. Both
 /// sum each output in the same order (bias, then input channel, row and tap), so with fused
-/// multiply-adds they give the same bits.
+/// multiply-adds they give the same bits. Both read the rows [`conv_rows`] picks.
 #[inline(always)]
 fn conv_row<'a, const FMA: bool>(
     conv: &Conv,
@@ -744,32 +744,43 @@ fn conv_row<'a, const FMA: bool>(
     ww: usize,
     out: &mut [f32],
 ) {
+    let rows = conv_rows(conv.cin, input, y, height, ww);
     #[cfg(target_arch = "x86_64")]
     if FMA {
-        let mut rows = Vec::with_capacity(conv.cin * 3);
-        for ci in 0..conv.cin {
-            for ky in 0..3 {
-                let yy = (y + ky).checked_sub(1).filter(|&yy| yy < height);
-                rows.push(yy.map(|yy| &input(ci, yy)[..ww]));
-            }
-        }
         // SAFETY: FMA is true only in the AVX-512 and AVX2 + FMA variants, which run where isa()
         // found those features (AVX-512F implies AVX2 and FMA).
         unsafe { conv_row_simd(conv, &rows, ww, out) };
         return;
     }
-    conv_row_passes::<FMA>(conv, input, y, height, ww, out)
+    conv_row_passes::<FMA>(conv, &rows, ww, out)
+}
+
+/// The input rows output row `y` of a 3x3 convolution reads: `[ci * 3 + ky]` is input channel
+/// `ci`'s row `y + ky - 1` (its first `ww` values), `None` where that row is outside the image's
+/// `height` rows (the zero padding).
+#[inline(always)]
+fn conv_rows<'a>(
+    cin: usize,
+    input: impl Fn(usize, usize) -> &'a [f32],
+    y: usize,
+    height: usize,
+    ww: usize,
+) -> Vec<Option<&'a [f32]>> {
+    (0..cin * 3)
+        .map(|k| {
+            let yy = (y + k % 3).checked_sub(1).filter(|&yy| yy < height);
+            yy.map(|yy| &input(k / 3, yy)[..ww])
+        })
+        .collect()
 }
 
 /// [`conv_row`] as one pass of multiply-adds over the row (held in cache) for each output, input
 /// row and tap. Blocks of columns with their sums held in registers, left to the compiler,
 /// measured slower: it kept the sums of 4 outputs x 64 columns on the stack.
 #[inline(always)]
-fn conv_row_passes<'a, const FMA: bool>(
+fn conv_row_passes<const FMA: bool>(
     conv: &Conv,
-    input: impl Fn(usize, usize) -> &'a [f32],
-    y: usize,
-    height: usize,
+    rows: &[Option<&[f32]>],
     ww: usize,
     out: &mut [f32],
 ) {
@@ -779,10 +790,9 @@ fn conv_row_passes<'a, const FMA: bool>(
         dst.fill(conv.bias[o]);
         for ci in 0..conv.cin {
             for ky in 0..3 {
-                let Some(yy) = (y + ky).checked_sub(1).filter(|&yy| yy < height) else {
+                let Some(src) = rows[ci * 3 + ky] else {
                     continue;
                 };
-                let src = input(ci, yy);
                 let k = &conv.weight[((o * conv.cin + ci) * 3 + ky) * 3..][..3];
                 // dst[x] += k0·src[x-1] + k1·src[x] + k2·src[x+1]
                 for (d, v) in dst[1..].iter_mut().zip(&src[..ww - 1]) {
@@ -799,8 +809,7 @@ fn conv_row_passes<'a, const FMA: bool>(
     }
 }
 
-/// [`conv_row`] with AVX2 intrinsics, `rows[ci * 3 + ky]` input channel `ci`'s row `y + ky - 1`
-/// (`None` outside the image). Outputs go in groups of up to 4 and the inner columns in blocks of
+/// [`conv_row`] with AVX2 intrinsics on the rows [`conv_rows`] picks. Outputs go in groups of up to 4 and the inner columns in blocks of
 /// 8-32 (up to 8 sums in registers, each tap's input loaded once for the whole group, each
 /// weight broadcast once for the block); the first column and the last few, whose taps reach the
 /// zero padding, one by one.
@@ -1118,16 +1127,9 @@ mod tests {
                 let input: Vec<f32> = (0..cin * height * ww).map(|_| next()).collect();
                 let row = |ci: usize, yy: usize| &input[(ci * height + yy) * ww..][..ww];
                 for y in 0..height {
+                    let rows = conv_rows(cin, row, y, height, ww);
                     let mut want = vec![f32::NAN; cout * ww];
-                    conv_row_passes::<true>(&conv, row, y, height, ww, &mut want);
-                    let rows: Vec<Option<&[f32]>> = (0..cin * 3)
-                        .map(|k| {
-                            (y + k % 3)
-                                .checked_sub(1)
-                                .filter(|&yy| yy < height)
-                                .map(|yy| row(k / 3, yy))
-                        })
-                        .collect();
+                    conv_row_passes::<true>(&conv, &rows, ww, &mut want);
                     let mut got = vec![f32::NAN; cout * ww];
                     // SAFETY: checked above that the CPU has AVX2 and FMA
                     unsafe { conv_row_simd(&conv, &rows, ww, &mut got) };
